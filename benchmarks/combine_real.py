@@ -23,7 +23,11 @@ Both source models are scored beside the combinations (each is exact on its own 
 with all its modes: a check of the protocol, not a result).
 
 Run: ``OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/combine_real.py
-[--n-scans 20] [--n-test 50]``; writes ``.cache/bench/combine_real/combine_real.json``.
+[--n-scans 20] [--n-test 50] [--save-models DIR]``; writes
+``.cache/bench/combine_real/combine_real.json``. ``--save-models`` also writes the head
+model and the three combinations (with the ICT ear landmarks and expressions) as native
+models, for ``headrecon evaluate reconstruction`` (never commit them: derived from
+../shared/data).
 """
 
 from __future__ import annotations
@@ -77,6 +81,8 @@ def main() -> None:
     ap.add_argument("--n-random-heads", type=int, default=500)
     ap.add_argument("--n-test", type=int, default=50)
     ap.add_argument("--out", default=str(REPO / ".cache" / "bench" / "combine_real"))
+    ap.add_argument("--save-models", default="", metavar="DIR",
+                    help="write ict-skin.npz and cfhm-{gp,reg,ref}.npz here")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
@@ -96,7 +102,9 @@ def main() -> None:
     print(f"cpus {os.cpu_count()}, load average {os.getloadavg()[0]:.1f}, "
           f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}", flush=True)
     ict = load_ict_facekit(args.ict)
-    head = ict.marginal(ict.region("skin"), name="ict-facekit-skin")
+    from headrecon.ears import with_ear_landmarks
+
+    head = with_ear_landmarks(ict.marginal(ict.region("skin"), name="ict-facekit-skin"))
     face = load_sfm(args.sfm)
     print(f"head {head.info.name}: {head.n_vertices} vertices, {head.shape.n_components} "
           f"modes; face {face.info.name}: {face.n_vertices} vertices, "
@@ -135,6 +143,15 @@ def main() -> None:
         print(f"{n}: {b['seconds']:.1f} s, rss peak {b['rss_mb']:.0f} MB, traced peak "
               f"{b['traced_mb']:.0f} MB, {results[n].model.shape.n_components} "
               f"components{extra}", flush=True)
+
+    if args.save_models:
+        from headrecon.io import save_model
+
+        d = Path(args.save_models)
+        save_model(head, d / "ict-skin.npz")
+        for n, r in results.items():
+            save_model(r.model, d / f"{n}.npz")
+        print(f"saved the models in {d}", flush=True)
 
     # held-out samples of each source model
     ict_test = head.shape.sample(args.n_test, torch.Generator().manual_seed(101))

@@ -6,8 +6,14 @@ A command group; each evaluation is a sub-command:
   generalization and specificity curves over the number of components (paper Sec. 4,
   Fig. 5), written as ``intrinsic.json`` and ``intrinsic.png``.
 
-Further evaluations (e.g. ``evaluate reconstruction``) join by adding a ``_register_*``
-function and calling it from :func:`register`.
+- ``evaluate reconstruction --models M... --test-heads synthetic|samples[:SEED]|DIR -o DIR``:
+  full heads from rendered test heads (paper Sec. 5, Tables 1–2, Fig. 8): AUC and failure
+  rate of the CED of normalised dense errors, (a) from the fitted face and (b) from the
+  ground-truth face, per region and in mm; ``reconstruction.json``, ``ced.png``,
+  ``ced_regions.png``, ``error_maps.png``.
+
+Further evaluations join by adding a ``_register_*`` function and calling it from
+:func:`register`.
 """
 
 from __future__ import annotations
@@ -202,9 +208,200 @@ def _register_intrinsic(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_intrinsic)
 
 
+def _parse_floats(text: str, flag: str) -> list[float]:
+    from ..errors import InvalidInputError
+
+    try:
+        vals = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise InvalidInputError(f"{flag}: expected a comma list of numbers, got {text!r}") from None
+    if not vals:
+        raise InvalidInputError(f"{flag}: expected at least one number, got {text!r}")
+    return vals
+
+
+def _mesh_head_set(directory: str, model, n_heads: int):
+    """Meshes of ``directory`` in ``model``'s topology as ground-truth heads."""
+    from ..evaluation.reconstruction import EVAL_REGIONS, HeadTestSet
+    from ..mesh import Mesh
+
+    shapes = _mesh_test_shapes(directory, model)
+    v = shapes.vertices[:n_heads]
+    meshes = tuple(Mesh(x, model.faces) for x in v)
+    return HeadTestSet(
+        meshes=meshes, landmarks=model.landmarks,
+        regions={r: model.region(r) for r in EVAL_REGIONS if r in model.regions},
+        names=shapes.names[:n_heads], source=shapes.source,
+        on_model=lambda m, i: meshes[i].vertices if m.n_vertices == model.n_vertices
+        else _topology_error(m, model),
+    )
+
+
+def _topology_error(m, model):
+    from ..errors import TopologyError
+
+    raise TopologyError(f"model {m.info.name!r}: the test meshes are in the topology of "
+                        f"{model.info.name!r}; mode gt_face needs the same template")
+
+
+def _run_reconstruction(args: argparse.Namespace) -> int:
+    from ..errors import InvalidInputError
+    from ..evaluation import reconstruction as R
+    from ..evaluation.plots import plot_ced_panels
+    from ..io import resolve_model
+    from ..io.atomic import atomic_write_text
+    from ._common import dump_json, progress, progress_callback
+    from .ears import _ensure_ears
+
+    modes = [m for m in args.modes.split(",") if m]
+    bad = [m for m in modes if m not in R.MODES]
+    if bad or not modes:
+        raise InvalidInputError(f"--modes: expected a comma list of {R.MODES}, got {args.modes!r}")
+    yaws = _parse_floats(args.yaws, "--yaws")
+    if args.n_heads < 1:
+        raise InvalidInputError(f"--n-heads: expected >= 1, got {args.n_heads}")
+    models = [_ensure_ears(resolve_model(s, args.cache_dir))
+              for s in progress(args.models, "loading models")]
+    names = _names(args.models, models)
+    spec = args.test_heads
+    if spec == "synthetic":
+        tests = R.synthetic_head_test_set(args.n_heads, args.cache_dir)
+    elif spec == "samples" or spec.startswith("samples:"):
+        seed = int(spec.split(":", 1)[1]) if ":" in spec else 101
+        tests = R.model_sample_test_set(
+            models[0], args.n_heads, seed, score_region=args.score_region or None,
+            source=f"{args.n_heads} samples of {names[0]!r} (seed {seed}, not used by any "
+            "model build)")
+    else:
+        tests = _mesh_head_set(spec, models[0], args.n_heads)
+    if args.score_region and spec == "synthetic":
+        log.warning("--score-region is used with samples test heads only; ignored")
+    update = progress_callback()
+    views = R.render_test_views(tests, yaws, all_yaws=args.all_yaws, size=args.size,
+                                seed=args.seed,
+                                progress=lambda d, t: update("rendering test heads", d, t))
+    scores = R.evaluate_reconstruction(list(zip(names, models, strict=True)), tests, views,
+                                       modes=modes, method=args.method, cache=args.cache_dir,
+                                       progress=update)
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    result = {
+        "protocol": "per ground-truth vertex distance to the similarity-aligned reconstruction "
+                    "(landmarks + trimmed similarity ICP), / outer-eye-corner distance; CED "
+                    "on [0, 0.105]; AUC = integral / 0.105 (Simpson 0.01 and exact); failure "
+                    "rate = 1 - CED(0.105); Ploumpis et al. CVPR 2019 Tables 1-2",
+        "test_heads": tests.source, "n_heads": len(tests), "n_views": len(views),
+        "yaws_deg": yaws, "all_yaws": args.all_yaws, "method": args.method,
+        "models": [{"name": n, "model": s, "vertices": m.n_vertices,
+                    "components": m.shape.n_components}
+                   for n, s, m in zip(names, args.models, models, strict=True)],
+        "scores": [{**sc.summary(), "per_view": sc.per_view} for sc in scores],
+    }
+    json_path = out / "reconstruction.json"
+    atomic_write_text(json_path, dump_json(result) + "\n")
+    titles = {"fitted": "(a) fitted face", "gt_face": "(b) ground-truth face"}
+    panels = {titles[m]: {sc.model: sc.curve for sc in scores if sc.mode == m} for m in modes}
+    plot_ced_panels(panels, out / "ced.png", title=f"Head reconstruction: {tests.source}")
+    region_panels = {}
+    for m in modes:
+        for sc in scores:
+            if sc.mode == m:
+                for r, c in sc.regions.items():
+                    region_panels.setdefault(f"{titles[m]}, {r}", {})[sc.model] = c
+    if region_panels:
+        plot_ced_panels(region_panels, out / "ced_regions.png")
+    _error_maps(scores, tests, out / "error_maps.png")
+    write_config(out, "evaluate-reconstruction", args, names=names, yaws_resolved=yaws)
+    emit(result, args.json, _reconstruction_text(result, out))
+    return 0
+
+
+def _error_maps(scores, tests, path: Path) -> None:
+    """Mean per-vertex error of each model and mode on the mean test head (front, sides,
+    back), one row each."""
+    import numpy as np
+
+    from ..evaluation.plots import plot_image_rows
+    from ..mesh import Mesh
+    from ..render import turntable
+
+    mean = np.mean([m.vertices for m in tests.meshes], axis=0)
+    faces = tests.meshes[0].faces
+    rows = {}
+    maps = [(sc, sc.vertex_mean_mm) for sc in scores if sc.vertex_mean_mm is not None]
+    if not maps:
+        return
+    vmax = float(np.quantile(np.concatenate([v for _, v in maps]), 0.98))
+    import matplotlib
+
+    cmap = matplotlib.colormaps["viridis"]
+    for sc, v in maps:
+        full = np.full(len(mean), np.nan)
+        ids = tests.error_vertices if tests.error_vertices is not None else slice(None)
+        full[ids] = v
+        rgb = np.where(np.isnan(full)[:, None], 0.6,
+                       cmap(np.clip(np.nan_to_num(full) / max(vmax, 1e-9), 0, 1))[:, :3])
+        rows[f"{sc.model}\n{sc.mode}"] = turntable(
+            Mesh(mean, faces, colors=rgb), (-90, -45, 0, 45, 90, 180), width=220, height=220,
+            labels=False)
+    plot_image_rows(rows, path, title="mean error per ground-truth vertex",
+                    colorbar=("mm", vmax))
+
+
+def _reconstruction_text(result: dict, out: Path) -> str:
+    lines = [f"wrote {out / 'reconstruction.json'}, ced.png, ced_regions.png, error_maps.png",
+             f"test heads: {result['test_heads']}; {result['n_views']} views, yaw "
+             f"{result['yaws_deg']}",
+             f"{'model':<18}{'mode':<9}{'AUC':>7}{'fine':>7}{'fail %':>8}{'mean mm':>9}"
+             f"{'face':>7}{'cran':>7}{'ears':>7}{'neck':>7}{'failed':>7}"]
+    for s in result["scores"]:
+        mm = s["mm"]
+        reg = "".join(f"{mm.get(r, {}).get('mean', float('nan')):>7.2f}"
+                      for r in ("face", "cranium", "ears", "neck"))
+        lines.append(f"{s['model']:<18}{s['mode']:<9}{s['auc']:>7.3f}{s['auc_fine']:>7.3f}"
+                     f"{100 * s['failure_rate']:>8.2f}{mm['all']['mean']:>9.2f}{reg}"
+                     f"{s['n_failed']:>7d}")
+    return "\n".join(lines)
+
+
+def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "reconstruction",
+        help="full heads from rendered test heads: CED, AUC, failure rate (paper Tables 1-2)",
+        description="Render held-out test heads at yaws from -20 to +20 degrees, reconstruct "
+        "each with every model (detect, fit, ears, regress) and score it against the "
+        "ground truth: (a) from the fitted face, (b) from the ground-truth face. Writes "
+        "reconstruction.json, ced.png, ced_regions.png and error_maps.png.",
+    )
+    p.add_argument("--models", nargs="+", required=True, metavar="MODEL",
+                   help="head models with expressions (path, cached name, synthetic-head)")
+    p.add_argument("--test-heads", default="synthetic", metavar="synthetic|samples[:SEED]|DIR",
+                   help="'synthetic': the synthetic default's held-out heads; 'samples:SEED': "
+                   "random heads of the first model; or a directory of OBJ/PLY meshes in the "
+                   "first model's topology")
+    p.add_argument("--n-heads", type=int, default=30, help="test heads (default 30)")
+    p.add_argument("--yaws", default="-20,-10,0,10,20",
+                   help="yaw angles, degrees (write --yaws=-20,0,20: the value starts with a "
+                   "minus); head i is rendered at the (i mod n)-th")
+    p.add_argument("--all-yaws", action="store_true", help="render every head at every yaw")
+    p.add_argument("--modes", default="fitted,gt_face",
+                   help="fitted (a: the whole pipeline) and/or gt_face (b)")
+    p.add_argument("--method", default="gaussian", choices=("lstsq", "ridge", "gaussian"),
+                   help="regression map (default: the conditional Gaussian's mean)")
+    p.add_argument("--score-region", default="",
+                   help="with samples test heads: score only this region (e.g. skin for ICT)")
+    p.add_argument("--size", type=int, default=640, help="rendered image size, px")
+    p.add_argument("--seed", type=int, default=0, help="seed of skin tones and lighting")
+    p.add_argument("-o", "--output", required=True, help="output directory")
+    add_json_flag(p)
+    add_cache_flag(p)
+    p.set_defaults(func=_run_reconstruction)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("evaluate", help="evaluate models (intrinsic measures)",
+    p = sub.add_parser("evaluate", help="evaluate models (intrinsic measures, reconstruction)",
                        description="Evaluate morphable models.")
     group = p.add_subparsers(dest="evaluation", metavar="EVALUATION")
     group.required = True
     _register_intrinsic(group)
+    _register_reconstruction(group)

@@ -13,15 +13,14 @@ def _run(args: argparse.Namespace) -> int:
 
     from ..atomic import atomic_write_text
     from ..io import resolve_model, write_mesh
-    from ..reconstruct import reconstruct
+    from ..reconstruct import RegressorConfig, cached_regressor, reconstruct
     from ..render import Renderer, save_png, turntable
-    from ..rng import make_generator
 
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     model = resolve_model(args.model, args.cache_dir)
-    rec = reconstruct(args.image, model, cache=args.cache_dir,
-                      generator=make_generator(args.seed))
+    regressor = cached_regressor(model, RegressorConfig(seed=args.seed), args.cache_dir)
+    rec = reconstruct(args.image, model, regressor=regressor, cache=args.cache_dir)
     files = {}
     for key, mesh in (("head", rec.head), ("head_expression", rec.head_expression)):
         for ext in ("obj", "ply"):
@@ -61,7 +60,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="head model with ear landmarks (default: synthetic-head)")
     p.add_argument("--uncertainty", action="store_true",
                    help="also write the head with per-vertex uncertainty as colours")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the regressor's synthesised heads (cached per model and seed)")
     add_json_flag(p)
     add_cache_flag(p)
     p.set_defaults(func=_run)

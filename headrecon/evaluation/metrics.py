@@ -42,9 +42,21 @@ class CEDCurve:
     n: int
 
 
+def _errors(errors: object) -> np.ndarray:
+    """Non-negative errors; ``+inf`` marks a failed reconstruction, NaN is refused."""
+    e = as_array(errors, "errors", finite=False).ravel()
+    if np.isnan(e).any():
+        raise InvalidInputError(f"errors: expected numbers, got {int(np.isnan(e).sum())} NaN "
+                                "(use +inf for a failed reconstruction)")
+    if (e < 0).any():
+        raise InvalidInputError("errors: expected non-negative values")
+    return e
+
+
 def ced(errors: object, thresholds: object) -> np.ndarray:
-    """Fraction of ``errors`` at or below each threshold, (T,)."""
-    e = np.sort(as_array(errors, "errors").ravel())
+    """Fraction of ``errors`` at or below each threshold, (T,); ``+inf`` errors (failed
+    reconstructions) count as above every threshold."""
+    e = np.sort(_errors(errors))
     t = as_array(thresholds, "thresholds").ravel()
     if e.size == 0:
         raise InvalidInputError("errors: expected at least one value")
@@ -72,11 +84,11 @@ def failure_rate(errors: object, max_error: float = DEFAULT_THRESHOLD) -> float:
 
 def ced_curve(errors: object, max_error: float = DEFAULT_THRESHOLD) -> CEDCurve:
     """The full CED summary used in reports and plots."""
-    e = as_array(errors, "errors").ravel()
+    e = _errors(errors)
     t = np.linspace(0.0, max_error, 1001)
     # Exact area of the empirical (step) CED: integral of P(e <= t) dt over [0, T]
     # equals T - mean(min(e, T)) (errors are non-negative).
-    exact = float(max_error - np.minimum(np.clip(e, 0, None), max_error).mean()) / max_error
+    exact = float(max_error - np.minimum(e, max_error).mean()) / max_error
     return CEDCurve(
         thresholds=t,
         fraction=ced(e, t),

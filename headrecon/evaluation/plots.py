@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from .intrinsic import IntrinsicCurves
 from .metrics import CEDCurve
 
-__all__ = ["plot_intrinsic", "plot_ced"]
+__all__ = ["plot_intrinsic", "plot_ced", "plot_ced_panels", "plot_image_rows"]
 
 
 def _pyplot():
@@ -91,5 +91,57 @@ def plot_ced(
     if title:
         ax.set_title(title)
     fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_ced_panels(
+    panels: dict[str, dict[str, CEDCurve]], path: str | os.PathLike[str], title: str = "",
+    xlabel: str = "",
+) -> None:
+    """Several CED plots side by side (e.g. the paper's Fig. 8 a and b): panel title ->
+    {method: curve}."""
+    plt = _pyplot()
+    n = len(panels)
+    fig, axes = plt.subplots(1, n, figsize=(5.2 * n, 4.2), squeeze=False)
+    for ax, (ptitle, curves) in zip(axes[0], panels.items(), strict=True):
+        for name, c in curves.items():
+            ax.plot(c.thresholds, c.fraction,
+                    label=f"{name} (AUC {c.auc_simpson:.3f}, fail {100 * c.failure_rate:.2f}%)")
+        ax.set(xlabel=xlabel or "normalised dense vertex error", ylabel="fraction of vertices",
+               ylim=(0, 1), title=ptitle,
+               xlim=(0, float(max(c.thresholds[-1] for c in curves.values()))))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_image_rows(rows: dict[str, object], path: str | os.PathLike[str], title: str = "",
+                    colorbar: tuple[str, float] | None = None) -> None:
+    """Images stacked in rows, each with a label on its left (e.g. error maps per model);
+    ``colorbar`` = (label, max value) adds a shared viridis scale from 0."""
+    plt = _pyplot()
+    n = len(rows)
+    first = next(iter(rows.values()))
+    h, w = first.shape[:2]
+    fig, axes = plt.subplots(n, 1, figsize=(2.2 + 9 * w / max(w, h) * 0.6, 9 * 0.6 * n * h / w
+                                            + 0.8), squeeze=False)
+    for ax, (label, im) in zip(axes[:, 0], rows.items(), strict=True):
+        ax.imshow(im)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_ylabel(label, rotation=0, ha="right", va="center", fontsize=9)
+    if colorbar is not None:
+        import matplotlib as mpl
+
+        label, vmax = colorbar
+        sm = mpl.cm.ScalarMappable(norm=mpl.colors.Normalize(0, vmax), cmap="viridis")
+        fig.colorbar(sm, ax=axes[:, 0].tolist(), label=label, fraction=0.03)
+    if title:
+        fig.suptitle(title)
     _save(fig, path)
     plt.close(fig)

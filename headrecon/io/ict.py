@@ -45,7 +45,9 @@ What the importer makes of it:
   - ``neck``: the remaining skin vertices below the plane through 5 mm under the chin
     landmark ibug09 that rises 0.078 mm per mm towards the back (so it meets the nape at
     y ~ -95 mm, z = -80 mm);
-  - ``face``: the rest of ``ict_face``; ``cranium``: the rest of ``ict_head_neck``.
+  - ``face``: the rest of ``ict_face``; ``cranium``: the rest of ``ict_head_neck``;
+  - ``face_inner`` (inside ``face``, for the face+ear regressor): ``ict_narrow_face``
+    without neck vertices.
 
   The rule was checked on scatter plots of the template (front, side, back).
 """
@@ -146,7 +148,8 @@ def _read_indices(path: Path) -> dict:
 
 
 def ict_standard_regions(neutral_mm: np.ndarray, chin_vertex: int) -> dict[str, np.ndarray]:
-    """``face``, ``cranium``, ``ears``, ``neck`` on the ICT template (rule in the docstring).
+    """``face``, ``cranium``, ``ears``, ``neck`` (and ``face_inner``) on the ICT template
+    (rule in the module docstring).
 
     Args:
         neutral_mm: (26719, 3) neutral template, mm.
@@ -167,7 +170,9 @@ def ict_standard_regions(neutral_mm: np.ndarray, chin_vertex: int) -> dict[str, 
     face_end = ICT_SEGMENTS["ict_face"][1]
     face = (idx <= face_end) & ~ears & ~neck
     cranium = (idx > face_end) & ~ears & ~neck
-    return {"face": idx[face], "cranium": idx[cranium], "ears": idx[ears], "neck": idx[neck]}
+    inner = face & (idx <= ICT_SEGMENTS["ict_narrow_face"][1])
+    return {"face": idx[face], "face_inner": idx[inner], "cranium": idx[cranium],
+            "ears": idx[ears], "neck": idx[neck]}
 
 
 class _Reader:

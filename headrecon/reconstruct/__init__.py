@@ -2,13 +2,24 @@
 reconstruction pipeline built on fitting and ear lifting."""
 
 from .pipeline import Reconstruction, reconstruct
-from .regressor import HeadPrediction, HeadRegressor, RegressorConfig, fit_regressor
+from .regressor import (
+    HeadPrediction,
+    HeadRegressor,
+    RegressorConfig,
+    cached_regressor,
+    fit_regressor,
+    load_regressor,
+    save_regressor,
+)
 
 __all__ = [
     "HeadPrediction",
     "HeadRegressor",
     "Reconstruction",
     "RegressorConfig",
+    "cached_regressor",
     "fit_regressor",
+    "load_regressor",
     "reconstruct",
+    "save_regressor",
 ]

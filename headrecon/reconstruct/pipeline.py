@@ -26,7 +26,7 @@ import numpy as np
 from ..camera import Camera
 from ..mesh import Mesh
 from ..model import Model
-from .regressor import HeadRegressor, RegressorConfig, fit_regressor
+from .regressor import HeadRegressor, RegressorConfig, cached_regressor, fit_regressor
 
 __all__ = ["Reconstruction", "reconstruct"]
 
@@ -87,8 +87,9 @@ def reconstruct(
     Args:
         model: a :class:`~headrecon.model.Model` with ear landmarks (``ear_*``) and an
             inner-face region, or a spec for :func:`headrecon.io.resolve_model`.
-        regressor: a fitted regressor for ``model`` (built here when ``None``: 10,000
-            synthesised heads, a few seconds).
+        regressor: a fitted regressor for ``model`` (when ``None``: from the cache, or
+            built there on first use — 10,000 synthesised heads, a few seconds).
+        generator: draws the regressor's heads (bypasses the cache).
     """
     from ..ears import NoVisibleEarError, ear_landmarks
     from ..fitting import fit_image
@@ -109,7 +110,8 @@ def reconstruct(
 
     t = time.perf_counter()
     if regressor is None:
-        regressor = fit_regressor(model, RegressorConfig(), generator)
+        regressor = (cached_regressor(model, RegressorConfig(), cache) if generator is None
+                     else fit_regressor(model, RegressorConfig(), generator))
     timings["regressor"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -30,7 +30,15 @@ from ..pca import PCAModel, fit_pca
 from ..regression import ConditionalGaussian, LinearMap, fit_least_squares, fit_ridge_cv
 from ..rng import standard_normal
 
-__all__ = ["RegressorConfig", "HeadRegressor", "HeadPrediction", "fit_regressor"]
+__all__ = [
+    "RegressorConfig",
+    "HeadRegressor",
+    "HeadPrediction",
+    "fit_regressor",
+    "save_regressor",
+    "load_regressor",
+    "cached_regressor",
+]
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +55,8 @@ class RegressorConfig:
         ear_prefix: landmarks whose name starts with this are the ear points.
         face_ear_variance: share of the face+ear variance the PCA keeps.
         holdout: share of the heads kept aside to report the regression error.
+        seed: seed of the synthesised heads when no generator is given (so a regressor
+            is a function of the model and this config, and can be cached).
     """
 
     n_heads: int = 10_000
@@ -54,6 +64,15 @@ class RegressorConfig:
     ear_prefix: str = "ear_"
     face_ear_variance: float = 0.9999
     holdout: float = 0.1
+    seed: int = 0
+
+    def key(self) -> str:
+        """A short stable digest of the settings (part of the cache key)."""
+        import hashlib
+        import json
+        from dataclasses import asdict
+
+        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
 
 
 @dataclass(frozen=True, eq=False)
@@ -157,8 +176,15 @@ class HeadRegressor:
 def fit_regressor(
     head_model: Model, config: RegressorConfig | None = None, generator=None
 ) -> HeadRegressor:
-    """Synthesise heads, build the face+ear PCA and fit the three maps."""
+    """Synthesise heads, build the face+ear PCA and fit the three maps.
+
+    Without ``generator`` the heads come from ``config.seed``, so the result is
+    reproducible (and :func:`cached_regressor` can keep it)."""
     cfg = config or RegressorConfig()
+    if generator is None:
+        from ..rng import make_generator
+
+        generator = make_generator(cfg.seed)
     head = head_model.shape
     face_ids = head_model.region(cfg.face_region)
     ears = head_model.landmarks.select(cfg.ear_prefix)
@@ -210,3 +236,124 @@ def fit_regressor(
     log.info("regressor: face+ear %d points, %d components; held-out error %s",
              feats.shape[1], face_ear.n_components, holdout)
     return HeadRegressor(head, face_ids, ears, face_ear, lstsq, ridge, gaussian, std, holdout)
+
+
+# ----------------------------------------------------------------------------- persistence
+
+_FORMAT = "headrecon-regressor/1"
+
+
+def _model_digest(model: Model) -> str:
+    """Digest of what a regressor depends on: the identity PCA, the regions' face ids and
+    the ear landmarks."""
+    import hashlib
+
+    h = hashlib.sha1()
+    s = model.shape
+    for a in (s.mean, s.basis, s.variances):
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    for name, ids in sorted(model.regions.items()):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
+    lm = model.landmarks
+    h.update("\0".join(lm.names).encode())
+    h.update(np.ascontiguousarray(lm.triangles, dtype=np.int64).tobytes())
+    h.update(np.ascontiguousarray(lm.weights, dtype=np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def save_regressor(reg: HeadRegressor, path, *, model_digest: str = "") -> None:
+    """Write everything but the head PCA (which belongs to the model) to ``path`` (.npz,
+    atomic, no pickles)."""
+    import json
+
+    from ..atomic import atomic_path
+
+    meta = {
+        "format": _FORMAT,
+        "model_digest": model_digest,
+        "ear_names": list(reg.ears.names),
+        "ridge_alpha": reg.ridge.ridge,
+        "holdout_vertex_mm": reg.holdout_vertex_mm,
+    }
+    arrays = {
+        "face_ids": reg.face_ids,
+        "ear_triangles": reg.ears.triangles,
+        "ear_weights": reg.ears.weights,
+        "fe_mean": reg.face_ear.mean,
+        "fe_basis": reg.face_ear.basis,
+        "fe_variances": reg.face_ear.variances,
+        "lstsq_weight": reg.lstsq.weight,
+        "lstsq_bias": reg.lstsq.bias,
+        "ridge_weight": reg.ridge.weight,
+        "ridge_bias": reg.ridge.bias,
+        "ridge_cv_errors": reg.ridge.cv_errors if reg.ridge.cv_errors is not None
+        else np.zeros(0),
+        "ridge_alphas": reg.ridge.alphas if reg.ridge.alphas is not None else np.zeros(0),
+        "gauss_weight": reg.gaussian.regression.weight,
+        "gauss_bias": reg.gaussian.regression.bias,
+        "gauss_cov": reg.gaussian.cov_y,
+        "std_mm": reg.std_mm,
+        "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
+    }
+    with atomic_path(path, suffix=".npz") as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+
+def load_regressor(path, model: Model, *, check: bool = True) -> HeadRegressor:
+    """Read a regressor written by :func:`save_regressor` for ``model``.
+
+    Raises:
+        InvalidInputError: the file is not a regressor, or (``check``) it was built for
+            another model.
+    """
+    import json
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            a = {k: z[k] for k in z.files}
+        meta = json.loads(bytes(a.pop("meta")).decode())
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, UnicodeDecodeError) as e:
+        raise InvalidInputError(f"{path}: not a headrecon regressor file ({e})") from None
+    if meta.get("format") != _FORMAT:
+        raise InvalidInputError(f"{path}: expected format {_FORMAT}, got {meta.get('format')!r}")
+    if check and meta["model_digest"] != _model_digest(model):
+        raise InvalidInputError(
+            f"{path}: built for another model than {model.info.name!r} (digest "
+            f"{meta['model_digest']} != {_model_digest(model)})"
+        )
+    ears = LandmarkSet(tuple(meta["ear_names"]), a["ear_triangles"], a["ear_weights"])
+    face_ear = PCAModel(a["fe_mean"], a["fe_basis"], a["fe_variances"],
+                        np.zeros((0, 3), np.int64))
+    cv = a["ridge_cv_errors"] if a["ridge_cv_errors"].size else None
+    alphas = a["ridge_alphas"] if a["ridge_alphas"].size else None
+    gaussian = ConditionalGaussian(LinearMap(a["gauss_weight"], a["gauss_bias"]), a["gauss_cov"])
+    return HeadRegressor(
+        model.shape, a["face_ids"], ears, face_ear,
+        LinearMap(a["lstsq_weight"], a["lstsq_bias"]),
+        LinearMap(a["ridge_weight"], a["ridge_bias"], float(meta["ridge_alpha"]), cv, alphas),
+        gaussian, a["std_mm"], dict(meta["holdout_vertex_mm"]),
+    )
+
+
+def cached_regressor(model: Model, config: RegressorConfig | None = None, cache=None
+                     ) -> HeadRegressor:
+    """The regressor of ``model`` from the cache directory, fitted and stored on first use
+    (``<cache>/regressors/<model digest>-<config digest>.npz``)."""
+    from ..cache import cache_dir
+
+    cfg = config or RegressorConfig()
+    digest = _model_digest(model)
+    path = cache_dir(cache) / "regressors" / f"{digest}-{cfg.key()}.npz"
+    if path.exists():
+        try:
+            return load_regressor(path, model)
+        except InvalidInputError as e:
+            log.warning("%s; refitting", e)
+    reg = fit_regressor(model, cfg)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_regressor(reg, path, model_digest=digest)
+    log.info("regressor for %r cached in %s", model.info.name, path)
+    return reg

@@ -5,7 +5,7 @@ from headrecon.evaluation import auc, ced, compactness, failure_rate, generaliza
 from headrecon.evaluation.metrics import ced_curve
 from headrecon.pca import fit_pca
 
-from .helpers import random_model
+from ..helpers import random_model
 
 
 def test_ced_on_hand_computed_values():
@@ -68,3 +68,16 @@ def test_pca_of_samples_generalizes_better_with_more_components(rng, generator):
     g, _ = generalization(fitted, test, [1, 3, m.n_components])
     assert g[0] > g[1] > g[2]
     assert g[2] < 1e-6  # the test shapes lie in the span of the training shapes
+
+
+def test_failed_reconstructions_count_as_infinite_errors():
+    e = np.array([0.0, 0.0, np.inf, np.inf])
+    c = ced_curve(e)
+    assert c.failure_rate == pytest.approx(0.5)
+    assert c.auc_simpson == pytest.approx(0.5) and c.auc_fine == pytest.approx(0.5)
+    from headrecon.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match="NaN"):
+        ced_curve(np.array([0.0, np.nan]))
+    with pytest.raises(InvalidInputError, match="non-negative"):
+        ced_curve(np.array([-0.1]))

@@ -1,0 +1,437 @@
+"""Head reconstruction against known heads: the protocol behind the paper's Tables 1–2.
+
+Paper Sec. 5: "We evaluate ... by rendering 30 distinct head scans from our test set in
+frontal and side poses varying from 20 to −20 degrees around the y-axis ... Then for each
+method we exploit the bespoke regression matrix to predict the entire head shape."
+
+Two inputs to the regressor are scored, as in Tables 1 and 2:
+
+- ``"fitted"`` (a): the whole pipeline on the rendered image — detect, fit, ears, regress
+  (:func:`headrecon.reconstruct.reconstruct`);
+- ``"gt_face"`` (b): the ground-truth inner face and ear landmarks, on the model's
+  template, straight into the regressor.
+
+Errors follow ``DESIGN.md``: the reconstruction is similarity-aligned to the ground truth
+(Umeyama on the landmarks both carry — iBUG-68 and the ear points — then a few trimmed
+similarity-ICP steps of the ground-truth vertices against the reconstructed surface); per
+ground-truth vertex the distance to the nearest point on the reconstructed surface, in mm
+and divided by the ground truth's outer-eye-corner distance (iBUG 37–46, 1-based); pooled
+over all vertices of all test heads into one CED on [0, 0.105] (:mod:`.metrics`), also per
+region of the ground-truth template (face, cranium, ears, neck).
+
+A head whose image yields no face (or whose fit fails) counts as failed: every one of its
+vertices gets an infinite error, so it lowers the CED and raises the failure rate.
+
+Rendering and the pipeline are imported lazily; :func:`head_errors` is pure geometry.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import HeadreconError, InvalidInputError
+from ..landmarks import LandmarkSet
+from ..mesh import Mesh
+from ..model import Model
+from .metrics import DEFAULT_THRESHOLD, CEDCurve, ced_curve
+
+__all__ = [
+    "HeadTestSet",
+    "TestView",
+    "HeadErrors",
+    "ReconstructionScores",
+    "synthetic_head_test_set",
+    "model_sample_test_set",
+    "render_test_views",
+    "head_errors",
+    "evaluate_reconstruction",
+    "MODES",
+    "EVAL_REGIONS",
+]
+
+log = logging.getLogger(__name__)
+
+MODES = ("fitted", "gt_face")
+EVAL_REGIONS = ("face", "cranium", "ears", "neck")
+OUTER_EYE_CORNERS = ("ibug37", "ibug46")
+
+
+@dataclass(frozen=True, eq=False)
+class HeadTestSet:
+    """Held-out heads with their ground truth.
+
+    Attributes:
+        meshes: the ground-truth heads (one template), mm, model frame.
+        landmarks: that template's landmarks (iBUG-68, ear points).
+        regions: that template's regions (vertex ids) reported separately.
+        names: one name per head.
+        source: how the heads were chosen (for reports).
+        on_model: ``on_model(model, i)`` → (V_model, 3), head ``i`` on ``model``'s
+            template (for scoring the ground-truth face, mode ``"gt_face"``); ``None``
+            when it is not known.
+        error_vertices: the ground-truth vertices scored (default: all).
+    """
+
+    __test__ = False
+
+    meshes: tuple[Mesh, ...]
+    landmarks: LandmarkSet
+    regions: dict
+    names: tuple[str, ...]
+    source: str
+    on_model: Callable[[Model, int], np.ndarray] | None = None
+    error_vertices: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.meshes)
+
+
+@dataclass(frozen=True, eq=False)
+class TestView:
+    """One rendered test head: the image and the camera it was rendered with."""
+
+    __test__ = False
+
+    head: int
+    yaw_deg: float
+    image: np.ndarray
+    camera: object
+
+
+@dataclass(frozen=True, eq=False)
+class HeadErrors:
+    """Errors of one reconstruction against its ground truth.
+
+    Attributes:
+        mm: (V_gt,) distance of each scored ground-truth vertex to the aligned
+            reconstruction, mm (``inf`` for a failed reconstruction).
+        normalised: ``mm`` divided by ``eye_distance_mm``.
+        eye_distance_mm: the ground truth's outer-eye-corner distance.
+        scale: the similarity's scale (reconstruction → ground truth).
+    """
+
+    mm: np.ndarray
+    normalised: np.ndarray
+    eye_distance_mm: float
+    scale: float
+
+
+def _eye_distance(vertices: np.ndarray, landmarks: LandmarkSet) -> float:
+    missing = [n for n in OUTER_EYE_CORNERS if n not in landmarks]
+    if missing:
+        raise InvalidInputError(f"ground truth: expected landmarks {OUTER_EYE_CORNERS}, "
+                                f"missing {missing}")
+    p = landmarks.subset(OUTER_EYE_CORNERS).positions(vertices)
+    return float(np.linalg.norm(p[0] - p[1]))
+
+
+def head_errors(
+    recon: Mesh,
+    recon_landmarks: LandmarkSet,
+    truth: Mesh,
+    truth_landmarks: LandmarkSet,
+    *,
+    vertices: np.ndarray | None = None,
+    icp_iterations: int = 5,
+    icp_points: int = 4000,
+    trim: float = 0.9,
+) -> HeadErrors:
+    """Similarity-align ``recon`` to ``truth`` and measure per ground-truth vertex.
+
+    Args:
+        recon, truth: the two surfaces (any templates), mm.
+        recon_landmarks, truth_landmarks: their landmarks; those with the same name
+            (at least 4) drive the initial similarity.
+        vertices: ids of the ground-truth vertices scored (default all).
+        icp_iterations: trimmed similarity-ICP refinements after the landmark alignment
+            (0: landmarks only).
+        icp_points: ground-truth vertices (an even subsample) the ICP steps use.
+        trim: share of the closest pairs each ICP step uses.
+    """
+    from ..registration import procrustes
+    from ..registration.correspondence import SurfaceIndex
+
+    shared = [n for n in truth_landmarks.names if n in recon_landmarks]
+    if len(shared) < 4:
+        raise InvalidInputError(
+            f"recon/truth: expected at least 4 landmarks with the same name, got {len(shared)}"
+        )
+    src = recon_landmarks.subset(shared).positions(recon.vertices)
+    dst = truth_landmarks.subset(shared).positions(truth.vertices)
+    tf = procrustes(src, dst, scale=True)
+    gt = truth.vertices if vertices is None else truth.vertices[vertices]
+    rv = tf.apply(recon.vertices)
+    # ICP on an even subsample of at most icp_points ground-truth vertices (the final
+    # distances use all of them).
+    sub = gt[:: max(1, len(gt) // icp_points)]
+    for _ in range(icp_iterations):
+        cp = SurfaceIndex(rv, recon.faces).query(sub)
+        keep = cp.distances <= np.quantile(cp.distances, trim)
+        step = procrustes(cp.points[keep], sub[keep], scale=True)
+        rv = step.apply(rv)
+        tf = step @ tf
+    d = SurfaceIndex(rv, recon.faces).query(gt).distances
+    eye = _eye_distance(truth.vertices, truth_landmarks)
+    return HeadErrors(d, d / eye, eye, float(tf.scale))
+
+
+def failed_errors(truth: Mesh, truth_landmarks: LandmarkSet,
+                  vertices: np.ndarray | None = None) -> HeadErrors:
+    """The errors of a head that could not be reconstructed (all infinite)."""
+    n = truth.n_vertices if vertices is None else len(vertices)
+    inf = np.full(n, np.inf)
+    return HeadErrors(inf, inf, _eye_distance(truth.vertices, truth_landmarks), float("nan"))
+
+
+# ----------------------------------------------------------------------------- test sets
+
+
+def synthetic_head_test_set(n_heads: int = 30, cache=None, config=None) -> HeadTestSet:
+    """The first ``n_heads`` held-out heads of the synthetic default (or of the build
+    ``config``), exact geometry on the dense ``test`` template (26,001 vertices; no model
+    was built from them)."""
+    from ..synthetic import default_models, get_template
+    from .testsets import synthetic_template_of
+
+    d = default_models(cache, config=config) if config is not None else default_models(cache)
+    if not 1 <= n_heads <= len(d.test_heads):
+        raise InvalidInputError(
+            f"n_heads: expected 1..{len(d.test_heads)} (the synthetic default's held-out "
+            f"heads), got {n_heads}"
+        )
+    t = get_template("test")
+    meshes = tuple(d.test_head_mesh(i, "test") for i in range(n_heads))
+
+    def on_model(model: Model, i: int) -> np.ndarray:
+        name, _ = synthetic_template_of(model)
+        return d.test_head_mesh(i, name).vertices
+
+    return HeadTestSet(
+        meshes=meshes, landmarks=t.landmarks,
+        regions={r: np.asarray(t.regions[r]) for r in EVAL_REGIONS if r in t.regions},
+        names=tuple(f"test{int(i):05d}" for i in d.test_heads.stream_index[:n_heads]),
+        source=f"synthetic default held-out heads 0..{n_heads - 1} (exact geometry, "
+        f"{t.n_vertices}-vertex test template; in no model's training set)",
+        on_model=on_model,
+    )
+
+
+def model_sample_test_set(model: Model, n_heads: int, seed: int, *,
+                          score_region: str | None = None, source: str = "") -> HeadTestSet:
+    """``n_heads`` random heads of ``model`` (coefficients N(0, 1) from ``seed``) as
+    ground truth — for real models, whose training scans are not available. Only models on
+    the same template can be scored against them in mode ``"gt_face"``."""
+    from ..rng import make_generator, standard_normal
+
+    p = standard_normal((n_heads, model.shape.n_components), make_generator(seed))
+    meshes = tuple(model.mesh(model.shape.instance(c)) for c in p)
+    n_v = model.n_vertices
+
+    def on_model(m: Model, i: int) -> np.ndarray:
+        if m.n_vertices != n_v:
+            raise InvalidInputError(
+                f"model {m.info.name!r}: {m.n_vertices} vertices, but these test heads are "
+                f"on a {n_v}-vertex template; mode gt_face needs the same template"
+            )
+        return meshes[i].vertices
+
+    ids = model.region(score_region) if score_region else None
+    regions = {}
+    for r in EVAL_REGIONS:
+        if r in model.regions:
+            rr = np.asarray(model.region(r))
+            if ids is not None:
+                # Region ids relative to the scored vertices.
+                pos = np.full(n_v, -1)
+                pos[ids] = np.arange(len(ids))
+                rr = pos[rr]
+                rr = rr[rr >= 0]
+            regions[r] = rr
+    return HeadTestSet(
+        meshes=meshes, landmarks=model.landmarks, regions=regions,
+        names=tuple(f"{model.info.name}-sample{i:03d}" for i in range(n_heads)),
+        source=source or f"{n_heads} samples of {model.info.name!r} (seed {seed})",
+        on_model=on_model, error_vertices=None if ids is None else np.asarray(ids),
+    )
+
+
+def view_yaws(n_heads: int, yaws: Sequence[float], all_yaws: bool) -> list[tuple[int, float]]:
+    """(head, yaw) pairs: every yaw for every head, or one yaw per head in turn."""
+    if not yaws:
+        raise InvalidInputError("yaws: expected at least one angle")
+    if all_yaws:
+        return [(i, float(y)) for i in range(n_heads) for y in yaws]
+    return [(i, float(yaws[i % len(yaws)])) for i in range(n_heads)]
+
+
+def render_test_views(
+    tests: HeadTestSet,
+    yaws: Sequence[float] = (-20.0, -10.0, 0.0, 10.0, 20.0),
+    *,
+    all_yaws: bool = False,
+    size: int = 640,
+    seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[TestView]:
+    """Render the test heads with pyrender: skin tone and lighting drawn per view from
+    ``seed``, the head filling 70 % of a ``size``² image, yaw around the y-axis."""
+    from ..render import Lighting, Renderer, frame_mesh
+    from ..render.skin import sample_skin_tone, skin_colors
+    from ..rng import make_generator
+
+    g = make_generator(seed)
+    pairs = view_yaws(len(tests), yaws, all_yaws)
+    views = []
+    with Renderer(size, size) as r:
+        for k, (i, yaw) in enumerate(pairs):
+            mesh = tests.meshes[i]
+            skin = sample_skin_tone(g)
+            light = Lighting.random(g)
+            cam = frame_mesh(mesh.vertices, yaw, 0.0, width=size, height=size, fill=0.7)
+            res = r.render(mesh.with_colors(skin_colors(mesh.n_vertices, skin)), cam,
+                           lighting=light, background=(0.92, 0.93, 0.95))
+            views.append(TestView(i, yaw, res.color, cam))
+            if progress is not None:
+                progress(k + 1, len(pairs))
+    return views
+
+
+# ----------------------------------------------------------------------------- scoring
+
+
+@dataclass(frozen=True, eq=False)
+class ReconstructionScores:
+    """Pooled errors of one model in one mode.
+
+    Attributes:
+        model, mode: what was scored.
+        curve: the CED of all pooled normalised errors.
+        regions: region -> CED of that region's normalised errors.
+        mm: summary of the errors in mm: mean / median over finite errors, per region.
+        n_views, n_failed: views scored and views that failed (no face, fit error).
+        per_view: one dict per view (head, yaw, mean mm, ear source, seconds, error).
+        seconds: total time of the pipeline for these views.
+        vertex_mean_mm: (V_scored,) mean error of each scored ground-truth vertex over the
+            views that did not fail (the test heads share one template), mm.
+    """
+
+    model: str
+    mode: str
+    curve: CEDCurve
+    regions: dict
+    mm: dict
+    n_views: int
+    n_failed: int
+    per_view: list = field(default_factory=list)
+    seconds: float = 0.0
+    vertex_mean_mm: np.ndarray | None = None
+
+    def summary(self) -> dict:
+        return {
+            "model": self.model, "mode": self.mode,
+            "auc": self.curve.auc_simpson, "auc_fine": self.curve.auc_fine,
+            "failure_rate": self.curve.failure_rate,
+            "regions": {r: {"auc": c.auc_simpson, "auc_fine": c.auc_fine,
+                            "failure_rate": c.failure_rate} for r, c in self.regions.items()},
+            "mm": self.mm, "n_views": self.n_views, "n_failed": self.n_failed,
+            "seconds": self.seconds,
+        }
+
+
+def _score(model_name: str, mode: str, errors: list[HeadErrors], tests: HeadTestSet,
+           per_view: list, seconds: float, max_error: float) -> ReconstructionScores:
+    norm = np.concatenate([e.normalised for e in errors])
+    curve = ced_curve(norm, max_error)
+    regions, mm = {}, {}
+
+    def stats(values: np.ndarray) -> dict:
+        fin = values[np.isfinite(values)]
+        return {"mean": float(fin.mean()) if fin.size else float("nan"),
+                "median": float(np.median(fin)) if fin.size else float("nan")}
+
+    mm["all"] = stats(np.concatenate([e.mm for e in errors]))
+    for r, ids in tests.regions.items():
+        if len(ids) == 0:
+            continue
+        regions[r] = ced_curve(np.concatenate([e.normalised[ids] for e in errors]), max_error)
+        mm[r] = stats(np.concatenate([e.mm[ids] for e in errors]))
+    n_failed = sum(1 for v in per_view if v.get("error"))
+    ok = [e.mm for e in errors if np.isfinite(e.mm).all()]
+    vmean = np.mean(ok, axis=0) if ok else None
+    return ReconstructionScores(model_name, mode, curve, regions, mm, len(errors), n_failed,
+                                per_view, seconds, vmean)
+
+
+def evaluate_reconstruction(
+    models: Sequence[tuple[str, Model]],
+    tests: HeadTestSet,
+    views: Sequence[TestView],
+    *,
+    modes: Sequence[str] = MODES,
+    regressors: dict | None = None,
+    method: str = "gaussian",
+    fit_config=None,
+    cache=None,
+    max_error: float = DEFAULT_THRESHOLD,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> list[ReconstructionScores]:
+    """Score every model on every view in every mode (see the module docstring).
+
+    Args:
+        models: (name, model) pairs; each needs iBUG-68 and ear landmarks and the
+            regressor's face region.
+        regressors: name -> :class:`~headrecon.reconstruct.HeadRegressor` (default: the
+            cached regressor of each model).
+        method: the regressor's map (``"lstsq"``, ``"ridge"`` or ``"gaussian"``).
+    """
+    from ..reconstruct import cached_regressor, reconstruct
+
+    bad = [m for m in modes if m not in MODES]
+    if bad:
+        raise InvalidInputError(f"modes: expected some of {MODES}, got {bad}")
+    if "gt_face" in modes and tests.on_model is None:
+        raise InvalidInputError("mode gt_face: these test heads are not known on the models' "
+                                "templates")
+    ids = tests.error_vertices
+    out = []
+    for name, model in models:
+        reg = (regressors or {}).get(name) or cached_regressor(model, cache=cache)
+        for mode in modes:
+            errors, per_view = [], []
+            t0 = time.perf_counter()
+            for k, v in enumerate(views):
+                truth = tests.meshes[v.head]
+                row = {"head": tests.names[v.head], "yaw_deg": v.yaw_deg}
+                t = time.perf_counter()
+                try:
+                    if mode == "fitted":
+                        rec = reconstruct(v.image, model, regressor=reg, fit_config=fit_config,
+                                          cache=cache, name=f"{row['head']}@{v.yaw_deg:+.0f}")
+                        head = rec.head
+                        row["ear_source"] = rec.ear_source
+                    else:
+                        gv = tests.on_model(model, v.head)
+                        pred = reg.predict(gv[reg.face_ids], reg.ears.positions(gv),
+                                           method=method)
+                        head = model.mesh(pred.vertices)
+                    e = head_errors(head, model.landmarks, truth, tests.landmarks,
+                                    vertices=ids)
+                except HeadreconError as err:
+                    log.warning("%s %s %s: %s", name, mode, row["head"], err)
+                    row["error"] = str(err)
+                    e = failed_errors(truth, tests.landmarks, ids)
+                row["seconds"] = time.perf_counter() - t
+                fin = e.mm[np.isfinite(e.mm)]
+                row["mean_mm"] = float(fin.mean()) if fin.size else float("inf")
+                errors.append(e)
+                per_view.append(row)
+                if progress is not None:
+                    progress(f"{name} {mode}", k + 1, len(views))
+            out.append(_score(name, mode, errors, tests, per_view,
+                              time.perf_counter() - t0, max_error))
+    return out

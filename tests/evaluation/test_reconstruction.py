@@ -1,0 +1,196 @@
+"""The head-reconstruction protocol (paper Tables 1-2) against constructed ground truth."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from headrecon.evaluation.reconstruction import (
+    HeadTestSet,
+    TestView,
+    evaluate_reconstruction,
+    head_errors,
+    synthetic_head_test_set,
+    view_yaws,
+)
+from headrecon.mesh import Mesh
+from headrecon.reconstruct import (
+    RegressorConfig,
+    cached_regressor,
+    fit_regressor,
+    load_regressor,
+    save_regressor,
+)
+from headrecon.registration import SimilarityTransform
+from headrecon.synthetic import DefaultConfig, default_models
+
+SMALL = DefaultConfig(n_head=80, n_face=40, n_test=4, head_components=30, face_components=20,
+                      seed=5)
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    return default_models(tmp_path_factory.mktemp("eval-rec"), config=SMALL)
+
+
+@pytest.fixture(scope="module")
+def tests_set(synth, tmp_path_factory):
+    return synthetic_head_test_set(3, synth_cache(synth), config=SMALL)
+
+
+def synth_cache(synth):
+    # default_models caches by config under the directory it was given; reuse the fixture's
+    return None
+
+
+@pytest.fixture(scope="module")
+def regressor(synth):
+    return fit_regressor(synth.head_model, RegressorConfig(n_heads=1000),
+                         torch.Generator().manual_seed(0))
+
+
+def _rotation(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def test_same_surface_under_a_similarity_scores_zero(synth):
+    head = synth.test_head_mesh(0, "head")
+    lm = synth.head_model.landmarks
+    tf = SimilarityTransform(_rotation(25.0), np.array([10.0, -40.0, 5.0]), 1.15)
+    recon = Mesh(tf.apply(head.vertices), head.faces)
+    e = head_errors(recon, lm, head, lm)
+    assert e.mm.max() < 1e-6
+    assert e.scale == pytest.approx(1 / 1.15, rel=1e-6)
+    eye = np.linalg.norm(np.subtract(*lm.subset(("ibug37", "ibug46")).positions(head.vertices)))
+    assert e.eye_distance_mm == pytest.approx(eye)
+
+
+def test_a_known_bump_is_measured_where_it_is(synth):
+    """Push the cranium out by 3 mm along the normals: with landmark alignment only (face
+    and ears unchanged) the cranium errors are ~3 mm and the face's ~0."""
+    model = synth.head_model
+    head = synth.test_head_mesh(0, "head")
+    cranium = model.region("cranium")
+    v = head.vertices.copy()
+    v[cranium] += 3.0 * head.vertex_normals[cranium]
+    recon = Mesh(v, head.faces)
+    e = head_errors(recon, model.landmarks, head, model.landmarks, icp_iterations=0)
+    inner = np.setdiff1d(cranium, np.unique(head.faces[np.isin(head.faces, np.setdiff1d(
+        np.arange(head.n_vertices), cranium)).any(1)]))
+    assert np.median(e.mm[inner]) == pytest.approx(3.0, abs=0.15)
+    # The face barely moves (a few ear landmarks sit on displaced vertices).
+    assert np.median(e.mm[model.region("face_inner")]) < 0.1
+    np.testing.assert_allclose(e.normalised, e.mm / e.eye_distance_mm)
+    # ICP may only reduce the pooled error (it minimises it over similarities).
+    e_icp = head_errors(recon, model.landmarks, head, model.landmarks)
+    assert e_icp.mm.mean() <= e.mm.mean() + 1e-9
+
+
+def test_ground_truth_face_beats_the_mean_head(synth, tests_set, regressor):
+    model = synth.head_model
+    views = [TestView(i, 0.0, None, None) for i in range(len(tests_set))]
+    (sc,) = evaluate_reconstruction([("head", model)], tests_set, views, modes=("gt_face",),
+                                    regressors={"head": regressor})
+    assert sc.n_views == 3 and sc.n_failed == 0
+    assert set(sc.regions) == {"face", "cranium", "ears", "neck"}
+    mean_head = model.mesh(model.shape.mean)
+    base = np.mean([head_errors(mean_head, model.landmarks, t, tests_set.landmarks).mm.mean()
+                    for t in tests_set.meshes])
+    assert sc.mm["all"]["mean"] < 0.7 * base
+    assert 0.5 < sc.curve.auc_simpson <= 1.0
+    assert sc.vertex_mean_mm.shape == (tests_set.meshes[0].n_vertices,)
+
+
+def test_a_photo_without_a_face_counts_as_failed(synth, tests_set, regressor, landmark_cache):
+    model = synth.head_model
+    blank = np.full((240, 240, 3), 200, np.uint8)
+    views = [TestView(0, 0.0, blank, None)]
+    (sc,) = evaluate_reconstruction([("head", model)], tests_set, views, modes=("fitted",),
+                                    regressors={"head": regressor}, cache=landmark_cache)
+    assert sc.n_failed == 1
+    assert sc.curve.failure_rate == 1.0 and sc.curve.auc_simpson == 0.0
+    assert "expected a face" in sc.per_view[0]["error"]
+
+
+def test_view_yaws_cycle_or_cover_every_angle():
+    assert view_yaws(3, (-20.0, 20.0), False) == [(0, -20.0), (1, 20.0), (2, -20.0)]
+    assert len(view_yaws(3, (-20.0, 0.0, 20.0), True)) == 9
+
+
+def test_regressor_round_trip_and_checks(synth, regressor, tmp_path):
+    model = synth.head_model
+    path = tmp_path / "reg.npz"
+    from headrecon.reconstruct.regressor import _model_digest
+
+    save_regressor(regressor, path, model_digest=_model_digest(model))
+    back = load_regressor(path, model)
+    v = synth.test_head_mesh(1, "head").vertices
+    f = regressor.features_of(v)
+    m = len(regressor.face_ids)
+    for method in ("lstsq", "ridge", "gaussian"):
+        a = regressor.predict(f[:m], f[m:], method=method).vertices
+        b = back.predict(f[:m], f[m:], method=method).vertices
+        np.testing.assert_array_equal(a, b)
+    from headrecon.errors import InvalidInputError
+
+    other = default_models(tmp_path / "other", config=DefaultConfig(
+        n_head=60, n_face=40, n_test=2, head_components=20, face_components=10, seed=9))
+    with pytest.raises(InvalidInputError, match="another model"):
+        load_regressor(path, other.head_model)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(InvalidInputError, match="not a headrecon regressor"):
+        load_regressor(tmp_path / "bad.npz", model)
+
+
+def test_cached_regressor_is_reused(synth, tmp_path):
+    cfg = RegressorConfig(n_heads=500, seed=3)
+    a = cached_regressor(synth.head_model, cfg, tmp_path)
+    files = list((tmp_path / "regressors").glob("*.npz"))
+    assert len(files) == 1
+    mtime = files[0].stat().st_mtime_ns
+    b = cached_regressor(synth.head_model, cfg, tmp_path)
+    assert files[0].stat().st_mtime_ns == mtime
+    np.testing.assert_array_equal(a.gaussian.regression.weight, b.gaussian.regression.weight)
+
+
+@pytest.mark.render
+def test_cli_evaluate_reconstruction(tmp_path, landmark_cache):
+    out = tmp_path / "eval"
+    r = subprocess.run(
+        [sys.executable, "-m", "headrecon", "evaluate", "reconstruction", "--models",
+         "synthetic-head", "--n-heads", "2", "--yaws=-20,20", "-o", str(out), "--json",
+         "--cache-dir", str(landmark_cache)],
+        capture_output=True, text=True, timeout=900,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout)
+    assert res["n_views"] == 2 and [v["yaw_deg"] for v in res["scores"][0]["per_view"]] == [
+        -20.0, 20.0]
+    modes = {s["mode"]: s for s in res["scores"]}
+    assert set(modes) == {"fitted", "gt_face"}
+    for s in modes.values():
+        assert 0.0 <= s["auc"] <= 1.0 and 0.0 <= s["failure_rate"] <= 1.0
+    # The ground-truth face is a better regressor input than a fit from a photo.
+    assert modes["gt_face"]["mm"]["all"]["mean"] < modes["fitted"]["mm"]["all"]["mean"]
+    for f in ("reconstruction.json", "ced.png", "ced_regions.png", "error_maps.png"):
+        assert (out / f).stat().st_size > 0
+    assert json.loads((out / "reconstruction.json").read_text())["n_heads"] == 2
+
+
+def test_cli_rejects_bad_modes(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-m", "headrecon", "evaluate", "reconstruction", "--models",
+         "synthetic-head", "--modes", "fitted,bogus", "-o", str(tmp_path / "x")],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "--modes" in r.stderr and "bogus" in r.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_test_set_type_is_not_collected():
+    assert HeadTestSet.__test__ is False and TestView.__test__ is False
