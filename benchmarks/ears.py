@@ -5,8 +5,13 @@ landmarks (``synthetic-head``'s held-out test heads, or ICT-FaceKit with the pro
 landmarks: ``--model ict-facekit:DIR``), drawn with ``--seed`` (training used other seeds),
 rendered at 640×480 (f = 1200 px, 900 mm: the ear is ~80 px tall) over a yaw grid with
 random lighting, skin tone and background. Detection and lifting use the **ground-truth
-camera and mesh** (this isolates the ear part; the fitted camera and mesh come with the
-fitting issue). Reported per yaw:
+camera and mesh** (this isolates the ear part), or with ``--fitted`` the camera and mesh
+of :func:`headrecon.fitting.fit_image` on the render (detector landmarks; brows, eyes and
+lips painted on the skin so the face detector sees a face) — then 3D errors are measured
+after a rigid alignment of the fitted face to the true one (iBUG-68 landmarks), i.e. the
+ear's placement relative to the face, which is what the head regressor consumes; the
+depth lift (default) is compared with the rigid PnP-only lift ("3D rigid"). Reported per
+yaw:
 
 - 2D error of the detected points (mean over the points visible under the camera, px;
   and / the inter-ocular distance, here the 3D outer-eye-corner distance scaled to pixels
@@ -23,6 +28,7 @@ detection; error = mean distance of the 10 FRL points / the outer-eye-corner dis
 Usage::
 
     PYTHONPATH=. python benchmarks/ears.py --model ict-facekit:FaceXModel --ear-model ict
+    PYTHONPATH=. python benchmarks/ears.py --model synthetic-head --fitted --heads 4
     PYTHONPATH=. python benchmarks/ears.py --frl ../shared/data/frl-london --ear-model frl
 """
 
@@ -90,11 +96,20 @@ def _perturb_ears(model, v, spec, g):
 
 def renders(args) -> None:
     from headrecon.camera import Camera
-    from headrecon.ears import EarLandmarker, detect_ear_landmarks, ear_names, lift_ear_landmarks
+    from headrecon.ears import (
+        EarConfig,
+        EarLandmarker,
+        detect_ear_landmarks,
+        ear_names,
+        lift_ear_landmarks,
+    )
     from headrecon.ears.train import _background
-    from headrecon.landmarks import IBUG_OUTER_EYE_CORNERS
+    from headrecon.fitting import fit_image
+    from headrecon.landmarks import IBUG68, IBUG_OUTER_EYE_CORNERS
     from headrecon.mesh import Mesh
+    from headrecon.registration import rigid_procrustes
     from headrecon.render import Lighting, Renderer, sample_skin_tone, skin_colors
+    from headrecon.render.skin import face_feature_colors
     from headrecon.rng import make_generator
 
     model = _load_model(args.model)
@@ -106,10 +121,11 @@ def renders(args) -> None:
     t0 = time.perf_counter()
     with Renderer(640, 480) as r:
         for v in _heads(args, model, g):
-            full = Mesh(v, model.shape.faces)
+            colors = skin_colors(len(v), sample_skin_tone(g), g, variation=0.04)
+            if args.fitted:
+                colors = face_feature_colors(v, model.landmarks, colors)
+            full = Mesh(v, model.shape.faces, colors=colors)
             mesh = full.submesh(skin)[0] if skin is not None else full
-            mesh = mesh.with_colors(skin_colors(mesh.n_vertices, sample_skin_tone(g), g,
-                                                variation=0.04))
             truth = np.stack([model.landmarks.subset(n).positions(v) for n in names])
             eyes = model.landmarks.subset(list(IBUG_OUTER_EYE_CORNERS)).positions(v)
             centre = v[skin].mean(0) if skin is not None else v.mean(0)
@@ -120,36 +136,59 @@ def renders(args) -> None:
                 img = np.where(res.mask[..., None], res.color / 255.0, bg)
                 img = np.clip(np.rint(img * 255), 0, 255).astype(np.uint8)
                 vf = _perturb_ears(model, v, args.perturb, g) if args.perturb else v
+                align = None
+                cam_true = cam
+                if args.fitted:
+                    try:
+                        f = fit_image(img, model)
+                    except Exception:  # noqa: BLE001 - no face: counted as a miss
+                        rows[yaw].append(None)
+                        continue
+                    cam, vf = f.result.cameras[0], f.result.vertices[0]
+                    ib = model.landmarks.subset(IBUG68)
+                    align = rigid_procrustes(ib.positions(vf), ib.positions(v))
                 det = detect_ear_landmarks(img, cam, model, vertices=vf, landmarker=net)
-                z = cam.to_camera_frame(centre[None])[0, 2]
-                iod_px = cam.fx * np.linalg.norm(eyes[0] - eyes[1]) / z
-                gt2d = np.stack([cam.project(e).pixels for e in truth])
+                z = cam_true.to_camera_frame(centre[None])[0, 2]
+                iod_px = cam_true.fx * np.linalg.norm(eyes[0] - eyes[1]) / z
+                gt2d = np.stack([cam_true.project(e).pixels for e in truth])
                 if det.visible_ear is None:
                     rows[yaw].append(None)
                     continue
                 lift = lift_ear_landmarks(det, cam, model, vertices=vf)
+                rigid = lift_ear_landmarks(det, cam, model, vertices=vf,
+                                           config=EarConfig(lift="rigid"))
+
+                def to_true(p, align=align):
+                    return p if align is None else align.apply(p)
+
                 k = ("left", "right").index(det.visible_ear)
                 vis = det.visible[k]
                 e2 = np.linalg.norm(det.points[k, vis] - gt2d[k, vis], axis=1).mean()
-                e3 = np.linalg.norm(lift.points[k] - truth[k], axis=1).mean()
-                eb = np.nanmean(np.linalg.norm(lift.backprojected[k, vis] - truth[k, vis],
-                                               axis=1))
-                e0 = np.linalg.norm(lift.fitted[k] - truth[k], axis=1).mean()
+                e3 = np.linalg.norm(to_true(lift.points[k]) - truth[k], axis=1).mean()
+                er = np.linalg.norm(to_true(rigid.points[k]) - truth[k], axis=1).mean()
+                eb = np.nanmean(np.linalg.norm(to_true(lift.backprojected[k, vis])
+                                               - truth[k, vis], axis=1))
+                e0 = np.linalg.norm(to_true(lift.fitted[k]) - truth[k], axis=1).mean()
                 em = np.nan
                 if lift.mirrored[1 - k]:
-                    em = np.linalg.norm(lift.points[1 - k] - truth[1 - k], axis=1).mean()
+                    em = np.linalg.norm(to_true(lift.points[1 - k]) - truth[1 - k],
+                                        axis=1).mean()
                 rows[yaw].append((det.visible_ear, e2, e2 / iod_px, e3, eb, em, e0,
-                                  int(det.detected.sum()), float(lift.correction_ok[k])))
+                                  int(det.detected.sum()), float(lift.correction_ok[k]), er))
     dt = time.perf_counter() - t0
     src = "held-out test heads" if args.model == "synthetic-head" else \
         f"random identities, seed {args.seed}"
+    how = ("fitted camera + mesh (fit_image, detector landmarks); 3D after rigid "
+           "alignment of the fitted face to the truth") if args.fitted \
+        else "ground-truth camera + mesh"
     print(f"model {model.info.name!r}, {args.heads} heads ({src}), ear network "
-          f"{net.path.name}; ground-truth camera + mesh; {dt:.0f} s")
+          f"{net.path.name}; {how}; {dt:.0f} s")
     if args.perturb:
         print(f"fitted mesh = truth with each ear turned {args.perturb.split(',')[0]} deg "
               f"and shifted {args.perturb.split(',')[1]} mm (random axis/direction)")
     print(f"{'yaw':>5} {'ear':>6} {'2D px':>7} {'2D/IOD':>7} {'3D lift':>8} {'3D back':>8} "
-          f"{'3D mirr':>8} {'3D fit':>7} {'ears det':>8} {'PnP used':>8}")
+          f"{'3D mirr':>8} {'3D fit':>7} {'ears det':>8} {'PnP used':>8} {'3D rigid':>8} "
+          f"{'views':>6}")
     for yaw in YAWS:
         good = [x for x in rows[yaw] if x is not None]
         if not good:
@@ -160,7 +199,8 @@ def renders(args) -> None:
         print(f"{yaw:>+5} {sides:>6} {a[:, 0].mean():7.2f} {a[:, 1].mean():7.3f} "
               f"{a[:, 2].mean():8.2f} {np.nanmean(a[:, 3]):8.2f} "
               f"{(np.nanmean(a[:, 4]) if np.isfinite(a[:, 4]).any() else np.nan):8.2f} "
-              f"{a[:, 5].mean():7.2f} {a[:, 6].mean():8.1f} {a[:, 7].mean():8.2f}")
+              f"{a[:, 5].mean():7.2f} {a[:, 6].mean():8.1f} {a[:, 7].mean():8.2f} "
+              f"{a[:, 8].mean():8.2f} {len(good):>3}/{len(rows[yaw])}")
     print("3D lift = PnP-corrected ear (20 points, mm); 3D back = back-projected visible "
           "points; 3D mirr = the other ear, mirrored (mm); 3D fit = the fitted mesh's ear "
           "before lifting (0 with the true mesh); PnP used = fraction of visible ears "
@@ -202,6 +242,8 @@ def main() -> None:
     ap.add_argument("--ear-model", default=None)
     ap.add_argument("--heads", type=int, default=4)
     ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--fitted", action="store_true",
+                    help="detect and lift with the fitted camera and mesh (fit_image)")
     ap.add_argument("--perturb", default=None,
                     help="DEG,MM: misplace the 'fitted' ears by this rotation and shift")
     args = ap.parse_args()

@@ -278,7 +278,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
         log.warning("--score-region is used with samples test heads only; ignored")
     update = progress_callback()
     views = R.render_test_views(tests, yaws, all_yaws=args.all_yaws, size=args.size,
-                                seed=args.seed,
+                                seed=args.seed, paint_features=not args.plain_skin,
                                 progress=lambda d, t: update("rendering test heads", d, t))
     scores = R.evaluate_reconstruction(list(zip(names, models, strict=True)), tests, views,
                                        modes=modes, method=args.method, cache=args.cache_dir,
@@ -292,6 +292,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
                     "rate = 1 - CED(0.105); Ploumpis et al. CVPR 2019 Tables 1-2",
         "test_heads": tests.source, "n_heads": len(tests), "n_views": len(views),
         "yaws_deg": yaws, "all_yaws": args.all_yaws, "method": args.method,
+        "painted_features": not args.plain_skin,
         "models": [{"name": n, "model": s, "vertices": m.n_vertices,
                     "components": m.shape.n_components}
                    for n, s, m in zip(names, args.models, models, strict=True)],
@@ -391,6 +392,9 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--score-region", default="",
                    help="with samples test heads: score only this region (e.g. skin for ICT)")
     p.add_argument("--size", type=int, default=640, help="rendered image size, px")
+    p.add_argument("--plain-skin", action="store_true",
+                   help="render untextured skin (default: brows, eyes and lips painted at "
+                   "the heads' landmarks, as a scan's texture would show them)")
     p.add_argument("--seed", type=int, default=0, help="seed of skin tones and lighting")
     p.add_argument("-o", "--output", required=True, help="output directory")
     add_json_flag(p)

@@ -22,7 +22,14 @@ network is trained on crops jittered by ±15 % of their side, ×0.8–1.3 in siz
    the detector's error (RMS >= ``min_misfit_px``; otherwise PnP would fit detection
    noise), and a correction beyond ``max_correction_deg`` / ``max_correction_mm`` is
    rejected (the ear stays where the fit put it); ``correction_ok`` says which.
-3. *Mirroring*: the head's sagittal mirror is estimated from the fitted mesh's
+3. *Depth lift* (``lift="depth"``, the default): each visible detected point is placed
+   on the ray through its pixel at the camera-frame depth of the corrected ear landmark
+   (the fitted mesh's depth there), so the lifted ear reprojects exactly onto the
+   detections; the ear's points that are not visible move by the mean of those moves.
+   (A ray cast onto the fitted mesh — ``backprojected`` — can hit the cheek or hair
+   region of a misplaced fitted ear, so depth comes from the ear's own landmarks.)
+   ``lift="rigid"`` keeps the rigidly corrected ear.
+4. *Mirroring*: the head's sagittal mirror is estimated from the fitted mesh's
    left/right landmark pairs (iBUG-68 and the ear points; Procrustes of the points with
    their mirror image, :func:`headrecon.ears.geometry.sagittal_mirror`). An ear that is
    not visible is replaced by the mirror image of the visible ear's lifted points.
@@ -76,6 +83,10 @@ class EarConfig:
     # detector's own error (RMS px; the packaged network's is ~3 px on 80 px ears):
     # below that, PnP would fit detection noise
     min_misfit_px: float = 4.0
+    # "rigid": the (PnP-corrected) fitted ear; "depth": then each visible detected point
+    # is moved onto its pixel's ray at the camera depth of that (corrected) ear landmark,
+    # the ear's other points by the mean of those moves (see the module docstring)
+    lift: str = "depth"
 
 
 @dataclass(frozen=True, eq=False)
@@ -273,6 +284,8 @@ def detect_ear_landmarks(
     img = np.asarray(image)
     if img.ndim not in (2, 3) or img.dtype != np.uint8:
         raise InvalidInputError(f"image: expected (H, W[, 3]) uint8, got {img.shape} {img.dtype}")
+    if config.lift not in ("rigid", "depth"):
+        raise InvalidInputError(f"config.lift: expected 'rigid' or 'depth', got {config.lift!r}")
     model = _model_of(layer)
     cam, verts = _camera_and_vertices(fit, vertices)
     if len(verts) != model.shape.n_vertices:
@@ -397,6 +410,8 @@ def lift_ear_landmarks(
                 if ang <= config.max_correction_deg and shift <= config.max_correction_mm:
                     corr_R[k], corr_t[k], ok[k] = R_T, t_T, True
                     lifted[k] = fitted[k] @ R_T.T + t_T
+        if config.lift == "depth" and use.any():
+            lifted[k] = _depth_lift(lifted[k], pts, use, cam)
         proj = cam.project(lifted[k]).pixels
         good = np.isfinite(pts).all(1)
         if good.any():
@@ -414,6 +429,21 @@ def lift_ear_landmarks(
         detections.names, out, back, fitted, corr_R, corr_t, ok, mirrored,
         detections.visible_ear, rmse, mirror,
     )
+
+
+def _depth_lift(ear: np.ndarray, pixels: np.ndarray, use: np.ndarray, cam: Camera
+                ) -> np.ndarray:
+    """``ear`` (20, 3) with the ``use`` points moved onto the rays of ``pixels`` at their
+    own camera depth, and the others by the mean move."""
+    z = cam.to_camera_frame(ear[use])[:, 2]
+    uv1 = np.concatenate([pixels[use], np.ones((int(use.sum()), 1))], axis=1)
+    x_cam = (np.linalg.inv(cam.K) @ uv1.T).T * z[:, None]
+    world = (x_cam - cam.t) @ cam.R  # R^T (x - t), row-wise
+    out = ear.copy()
+    moves = world - ear[use]
+    out[~use] += moves.mean(0)
+    out[use] = world
+    return out
 
 
 def ear_landmarks(image, fit, layer, *, vertices=None, landmarker=None,

@@ -276,12 +276,18 @@ def render_test_views(
     all_yaws: bool = False,
     size: int = 640,
     seed: int = 0,
+    paint_features: bool = True,
     progress: Callable[[int, int], None] | None = None,
 ) -> list[TestView]:
     """Render the test heads with pyrender: skin tone and lighting drawn per view from
-    ``seed``, the head filling 70 % of a ``size``² image, yaw around the y-axis."""
+    ``seed``, the head filling 70 % of a ``size``² image, yaw around the y-axis.
+
+    ``paint_features`` draws brows, eyes and lips on the skin at the heads' iBUG
+    landmarks (:func:`headrecon.render.skin.face_feature_colors`), as the texture of a
+    real scan would show them: an untextured synthetic face defeats the face detector
+    on some views (3 of 30 in a test), a painted one did not (30 of 30)."""
     from ..render import Lighting, Renderer, frame_mesh
-    from ..render.skin import sample_skin_tone, skin_colors
+    from ..render.skin import face_feature_colors, sample_skin_tone, skin_colors
     from ..rng import make_generator
 
     g = make_generator(seed)
@@ -293,8 +299,11 @@ def render_test_views(
             skin = sample_skin_tone(g)
             light = Lighting.random(g)
             cam = frame_mesh(mesh.vertices, yaw, 0.0, width=size, height=size, fill=0.7)
-            res = r.render(mesh.with_colors(skin_colors(mesh.n_vertices, skin)), cam,
-                           lighting=light, background=(0.92, 0.93, 0.95))
+            colors = skin_colors(mesh.n_vertices, skin)
+            if paint_features:
+                colors = face_feature_colors(mesh.vertices, tests.landmarks, colors)
+            res = r.render(mesh.with_colors(colors), cam, lighting=light,
+                           background=(0.92, 0.93, 0.95))
             views.append(TestView(i, yaw, res.color, cam))
             if progress is not None:
                 progress(k + 1, len(pairs))

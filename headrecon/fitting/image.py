@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,11 +30,13 @@ class ImageFit:
         result: the :class:`FitResult` (batch of one).
         landmarks: the detector's :class:`headrecon.landmarks2d.FaceLandmarks` used.
         image: (H, W, 3) uint8 RGB.
+        seconds: ``{"detect": ..., "fit": ...}`` wall time of the two stages.
     """
 
     result: FitResult
     landmarks: object
     image: np.ndarray
+    seconds: dict | None = None
 
 
 def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
@@ -48,6 +51,7 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
     """
     from ..landmarks2d import as_rgb, landmarks
 
+    t0 = time.perf_counter()
     img = as_rgb(image)
     faces = landmarks(img, cache=cache)
     if not faces:
@@ -55,4 +59,6 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
                           f"({img.shape[1]}x{img.shape[0]} px)")
     face = faces[0]
     target = FitTarget(np.asarray(face.ibug68, dtype=np.float64), image=img, names=IBUG68)
-    return ImageFit(fit(model, target, config=config), face, img)
+    t1 = time.perf_counter()
+    result = fit(model, target, config=config)
+    return ImageFit(result, face, img, {"detect": t1 - t0, "fit": time.perf_counter() - t1})

@@ -114,9 +114,8 @@ def reconstruct(
                      else fit_regressor(model, RegressorConfig(), generator))
     timings["regressor"] = time.perf_counter() - t
 
-    t = time.perf_counter()
     fitted = fit_image(image, model, config=fit_config, cache=cache, name=name)
-    timings["detect_and_fit"] = time.perf_counter() - t
+    timings.update(fitted.seconds)
     res = fitted.result
     params = res.parameters(0)
     ident = np.asarray(params["identity"], dtype=np.float64)

@@ -106,6 +106,29 @@ def test_pnp_correction_recovers_a_rigidly_moved_ear(model):
     assert res.correction_ok[1]
 
 
+def test_depth_lift_puts_visible_points_on_their_rays(model):
+    """PnP switched off: the fitted ear is 3 mm off; the depth lift moves every visible
+    point onto the ray of its (exact) detection, at the fitted depth, so the lifted ear
+    reprojects onto the detections and lies closer to the truth; 'rigid' keeps it."""
+    v_fit = model.shape.mean
+    ear_ids = np.unique(model.landmarks.subset(NAMES[1]).triangles)
+    v_true = v_fit.copy()
+    v_true[ear_ids] += np.array([0.0, 2.5, -1.5])
+    cam = Camera.orbit(50.0, 0.0, 700.0, focal_px=1400.0)
+    d = _exact_detections(model, v_true, v_fit, cam)
+    off = EarConfig(min_misfit_px=1e9)
+    res = lift_ear_landmarks(d, cam, model, vertices=v_fit, config=off)
+    vis = d.visible[1]
+    assert np.abs(cam.project(res.points[1, vis]).pixels - d.points[1, vis]).max() < 1e-6
+    truth = _ears(model, v_true)[1]
+    before = np.linalg.norm(res.fitted[1] - truth, axis=1).mean()
+    after = np.linalg.norm(res.points[1] - truth, axis=1).mean()
+    assert before > 2.5 and after < 0.6 * before
+    rigid = lift_ear_landmarks(d, cam, model, vertices=v_fit,
+                               config=EarConfig(min_misfit_px=1e9, lift="rigid"))
+    np.testing.assert_allclose(rigid.points[1], rigid.fitted[1])
+
+
 def test_sagittal_mirror_of_a_tilted_symmetric_head_is_its_plane(model):
     v = model.shape.mean
     R = np.asarray(axis_angle_to_matrix(np.array([0.1, 0.3, -0.2])))

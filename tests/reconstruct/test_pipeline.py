@@ -26,5 +26,5 @@ def test_reconstruct_example_image(tmp_path_factory, landmark_cache):
     assert np.isfinite(rec.head.vertices).all() and np.isfinite(rec.head_expression.vertices).all()
     # The example is rendered at yaw +20: the subject's right ear faces the camera.
     assert rec.ear_source == "lifted-right"
-    assert set(rec.timings) >= {"detect_and_fit", "ears", "regress"}
+    assert set(rec.timings) >= {"detect", "fit", "ears", "regress"}
     assert (rec.std_mm >= 0).all()
