@@ -281,7 +281,8 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
                                 seed=args.seed, paint_features=not args.plain_skin,
                                 progress=lambda d, t: update("rendering test heads", d, t))
     scores = R.evaluate_reconstruction(list(zip(names, models, strict=True)), tests, views,
-                                       modes=modes, method=args.method, cache=args.cache_dir,
+                                       modes=modes, method=args.method, ears=args.ears,
+                                       cache=args.cache_dir,
                                        progress=update)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
@@ -292,7 +293,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
                     "rate = 1 - CED(0.105); Ploumpis et al. CVPR 2019 Tables 1-2",
         "test_heads": tests.source, "n_heads": len(tests), "n_views": len(views),
         "yaws_deg": yaws, "all_yaws": args.all_yaws, "method": args.method,
-        "painted_features": not args.plain_skin,
+        "painted_features": not args.plain_skin, "ears": args.ears,
         "models": [{"name": n, "model": s, "vertices": m.n_vertices,
                     "components": m.shape.n_components}
                    for n, s, m in zip(names, args.models, models, strict=True)],
@@ -389,6 +390,9 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
                    help="fitted (a: the whole pipeline) and/or gt_face (b)")
     p.add_argument("--method", default="gaussian", choices=("lstsq", "ridge", "gaussian"),
                    help="regression map (default: the conditional Gaussian's mean)")
+    p.add_argument("--ears", default="lifted", choices=("lifted", "fitted"),
+                   help="mode fitted: ear landmarks detected in the image and lifted "
+                   "(default), or the fitted model's own (ablation)")
     p.add_argument("--score-region", default="",
                    help="with samples test heads: score only this region (e.g. skin for ICT)")
     p.add_argument("--size", type=int, default=640, help="rendered image size, px")

@@ -384,6 +384,7 @@ def evaluate_reconstruction(
     modes: Sequence[str] = MODES,
     regressors: dict | None = None,
     method: str = "gaussian",
+    ears: str = "lifted",
     fit_config=None,
     cache=None,
     max_error: float = DEFAULT_THRESHOLD,
@@ -397,6 +398,8 @@ def evaluate_reconstruction(
         regressors: name -> :class:`~headrecon.reconstruct.HeadRegressor` (default: the
             cached regressor of each model).
         method: the regressor's map (``"lstsq"``, ``"ridge"`` or ``"gaussian"``).
+        ears: ear landmarks of mode ``"fitted"``: ``"lifted"`` from the photo, or the
+            fitted model's own (see :func:`headrecon.reconstruct.reconstruct`).
     """
     from ..reconstruct import cached_regressor, reconstruct
 
@@ -420,7 +423,8 @@ def evaluate_reconstruction(
                 try:
                     if mode == "fitted":
                         rec = reconstruct(v.image, model, regressor=reg, fit_config=fit_config,
-                                          cache=cache, name=f"{row['head']}@{v.yaw_deg:+.0f}")
+                                          cache=cache, name=f"{row['head']}@{v.yaw_deg:+.0f}",
+                                          ears=ears)
                         head = rec.head
                         row["ear_source"] = rec.ear_source
                     else:

@@ -81,6 +81,8 @@ def reconstruct(
     cache: str | os.PathLike[str] | None = None,
     generator=None,
     name: str | None = None,
+    ears: str = "lifted",
+    ear_config=None,
 ) -> Reconstruction:
     """Reconstruct the full head in ``image`` (a path or an (H, W, 3) uint8 RGB array).
 
@@ -90,6 +92,11 @@ def reconstruct(
         regressor: a fitted regressor for ``model`` (when ``None``: from the cache, or
             built there on first use — 10,000 synthesised heads, a few seconds).
         generator: draws the regressor's heads (bypasses the cache).
+        ears: ``"lifted"`` — detect the ear landmarks in the photo and lift them
+            (:func:`headrecon.ears.ear_landmarks`, settings ``ear_config``); ``"fitted"`` —
+            skip the ear step and regress from the fitted model's own ear landmarks (an
+            ablation: on synthetic renders the lifted ears were not closer to the truth
+            than the fitted ones, see docs/reconstruction.md).
     """
     from ..ears import NoVisibleEarError, ear_landmarks
     from ..fitting import fit_image
@@ -123,24 +130,30 @@ def reconstruct(
     camera = res.cameras[0]
     neutral = model.shape.instance(ident)
 
+    if ears not in ("lifted", "fitted"):
+        from ..errors import InvalidInputError
+
+        raise InvalidInputError(f"ears: expected 'lifted' or 'fitted', got {ears!r}")
     t = time.perf_counter()
-    ear_names = regressor.ears.names
-    try:
-        _, lifted = ear_landmarks(image, res, model)
-        by_name = {}
-        for side in range(2):
-            for n, p in zip(lifted.names[side], lifted.points[side], strict=True):
-                by_name[n] = p
-        ears = np.stack([by_name[n] for n in ear_names])
+    lifted = None
+    if ears == "lifted":
+        try:
+            kw = {} if ear_config is None else {"config": ear_config}
+            _, lifted = ear_landmarks(image, res, model, **kw)
+        except NoVisibleEarError:
+            log.warning("%s: no ear visible; regressing from the fitted model's ears", name)
+    if lifted is not None:
+        by_name = {n: p for side in range(2)
+                   for n, p in zip(lifted.names[side], lifted.points[side], strict=True)}
+        ear_points = np.stack([by_name[n] for n in regressor.ears.names])
         ear_source = f"lifted-{lifted.visible_ear}"
-    except NoVisibleEarError:
-        log.warning("%s: no ear visible; regressing from the fitted model's ears", name)
-        ears = regressor.ears.positions(neutral)
+    else:
+        ear_points = regressor.ears.positions(neutral)
         ear_source = "model"
     timings["ears"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    pred = regressor.predict(neutral[regressor.face_ids], ears, method="gaussian")
+    pred = regressor.predict(neutral[regressor.face_ids], ear_points, method="gaussian")
     head = model.mesh(pred.vertices)
     with_expr = pred.vertices
     if model.expressions is not None and expr:

@@ -26,7 +26,7 @@ from .._validate import as_array
 from ..errors import InvalidInputError
 from ..landmarks import LandmarkSet
 from ..model import Model
-from ..pca import PCAModel, fit_pca
+from ..pca import PCAModel
 from ..regression import ConditionalGaussian, LinearMap, fit_least_squares, fit_ridge_cv
 from ..rng import standard_normal
 
@@ -198,15 +198,15 @@ def fit_regressor(
             f"head components, got {n}"
         )
     p_h = standard_normal((n, head.n_components), generator)
-    # Only the face+ear rows of each head are needed: (N, M + E, 3) without the full heads.
+    # The face+ear points are linear in p_h: x = m_fe + A_fe p_h, with A_fe the face and
+    # ear rows of the scaled head basis. Their PCA and coefficients follow from A_fe and
+    # the K x K statistics of p_h, without forming the (N, M + E, 3) samples (1.6 GB for
+    # 10,000 ICT heads) or decomposing an N x 3(M + E) matrix.
     a = head.scaled_basis.reshape(head.n_vertices, 3, -1)
-    rows_f = head.mean[face_ids] + np.einsum("mdk,nk->nmd", a[face_ids], p_h)
-    ear_mean = ears.positions(head.mean)
     ear_a = np.einsum("lc,lcdk->ldk", ears.weights, a[ears.triangles])
-    rows_e = ear_mean + np.einsum("ldk,nk->nld", ear_a, p_h)
-    feats = np.concatenate([rows_f, rows_e], axis=1)
-    face_ear = fit_pca(feats, np.zeros((0, 3), np.int64), variance_ratio=cfg.face_ear_variance)
-    p_fe = face_ear.coefficients(feats)
+    a_fe = np.concatenate([a[face_ids], ear_a]).reshape(-1, head.n_components)  # (D, K)
+    m_fe = np.concatenate([head.mean[face_ids], ears.positions(head.mean)])
+    face_ear, p_fe = _linear_sample_pca(m_fe, a_fe, p_h, cfg.face_ear_variance)
     n_val = max(1, int(round(cfg.holdout * n)))
     tr, va = slice(n_val, None), slice(0, n_val)
     maps = {
@@ -234,8 +234,42 @@ def fit_regressor(
     b = (sb @ half).reshape(head.n_vertices, 3, -1)
     std = np.sqrt((b**2).sum(axis=(1, 2)))
     log.info("regressor: face+ear %d points, %d components; held-out error %s",
-             feats.shape[1], face_ear.n_components, holdout)
+             len(m_fe), face_ear.n_components, holdout)
     return HeadRegressor(head, face_ids, ears, face_ear, lstsq, ridge, gaussian, std, holdout)
+
+
+def _linear_sample_pca(mean: np.ndarray, a: np.ndarray, p: np.ndarray, variance_ratio: float
+                       ) -> tuple[PCAModel, np.ndarray]:
+    """PCA (as :func:`headrecon.pca.fit_pca` would build it) of the samples
+    ``x_n = mean + a p_n`` ((P, 3) mean, (3P, K) ``a``, (N, K) ``p``) and the samples'
+    coefficients (N, k), through K x K eigenproblems only.
+
+    With ``Pc = p - p̄ = U_p S_p W^T`` (eigh of ``Pc^T Pc``) the centred data is
+    ``Pc a^T = U_p B`` with ``B = S_p W^T a^T`` (r x 3P); ``B B^T = Q Λ Q^T`` gives the
+    data's singular values ``√Λ`` and right singular vectors ``Λ^-1/2 Q^T B``.
+    """
+    n = len(p)
+    pbar = p.mean(0)
+    pc = p - pbar
+    ev, w = np.linalg.eigh(pc.T @ pc)
+    keep = ev > ev.max(initial=0.0) * 1e-12
+    sp, w = np.sqrt(ev[keep]), w[:, keep]
+    b = (sp[:, None] * w.T) @ a.T  # (r, 3P)
+    lam, q = np.linalg.eigh(b @ b.T)
+    order = np.argsort(lam)[::-1]
+    lam, q = np.clip(lam[order], 0.0, None), q[:, order]
+    rank = int((lam > lam.max(initial=0.0) * 1e-14).sum())
+    lam, q = lam[:rank], q[:, :rank]
+    vt = (q.T @ b) / np.sqrt(lam)[:, None]  # (rank, 3P), orthonormal rows
+    var = lam / (n - 1)
+    ratio = np.cumsum(var) / var.sum()
+    k = int(np.searchsorted(ratio, variance_ratio - 1e-12) + 1)
+    vt, var = vt[:k], var[:k]
+    model = PCAModel((mean.reshape(-1) + a @ pbar).reshape(-1, 3), vt.T, var,
+                     np.zeros((0, 3), np.int64))
+    # coefficients = diag(var)^-1/2 U^T (x - mean_pca) = Pc (a^T U) / sqrt(var)
+    coef = (pc @ (a.T @ vt.T)) / np.sqrt(var)
+    return model, coef
 
 
 # ----------------------------------------------------------------------------- persistence

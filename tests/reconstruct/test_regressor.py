@@ -65,3 +65,23 @@ def test_input_shapes_are_checked(regressor):
 
     with pytest.raises(ShapeMismatchError, match="face_vertices"):
         regressor.predict(np.zeros((3, 3)), np.zeros((len(regressor.ears), 3)))
+
+
+def test_face_ear_pca_from_the_basis_matches_an_explicit_pca():
+    """The regressor's K x K route to the face+ear PCA gives fit_pca's model."""
+    from headrecon.pca import fit_pca
+    from headrecon.reconstruct.regressor import _linear_sample_pca
+
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal((3 * 40, 6)) * np.array([5.0, 4, 3, 2, 1, 0.5])
+    mean = rng.standard_normal((40, 3))
+    p = rng.standard_normal((300, 6))
+    x = mean + (p @ a.T).reshape(300, 40, 3)
+    ref = fit_pca(x, np.zeros((0, 3), np.int64), variance_ratio=0.999)
+    got, coef = _linear_sample_pca(mean, a, p, 0.999)
+    assert got.n_components == ref.n_components
+    np.testing.assert_allclose(got.variances, ref.variances, rtol=1e-9)
+    np.testing.assert_allclose(got.mean, ref.mean, atol=1e-10)
+    np.testing.assert_allclose(np.abs(got.basis.T @ ref.basis), np.eye(ref.n_components),
+                               atol=1e-8)
+    np.testing.assert_allclose(np.abs(coef), np.abs(ref.coefficients(x)), atol=1e-8)
