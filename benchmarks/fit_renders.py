@@ -1,9 +1,18 @@
 """Fitting accuracy on renders with known parameters.
 
-For each model: random identities (N(0, I)) with random expressions (1-3 blendshapes,
-weights U(0.3, 1)), skin tones and lighting, rendered with headrecon.render (pyrender) at
-yaw -20..+20 deg (pitch 0), 640x480, focal 960 px; the fitter starts from a focal 10 %
-too long. Two landmark sources:
+For each model, heads with random expressions (1-3 blendshapes, weights U(0.3, 1)), skin
+tones and lighting, rendered with headrecon.render (pyrender) at yaw -20..+20 deg
+(pitch 0), 640x480, focal 960 px, with brows, eyes and lips painted on the skin at the
+head's landmarks (``headrecon.render.skin.face_feature_colors``, as a scan's texture
+shows them); the fitter starts from a focal 10 % too long. The heads:
+
+* synthetic default: its **held-out test heads** on the face template (people neither
+  model was built from, with the population's per-person detail), so the oracle is not 0;
+* ICT-FaceKit: random identities of the full model (N(0, I), 100 modes) fitted with the
+  model **truncated to its first ``--ict-fit-components`` modes** (default 50), so the
+  truth lies outside the fitting model's span and the oracle is not 0.
+
+Two landmark sources:
 
 * ``gt``: the known mesh's landmarks projected with the known camera, the jaw points as
   the silhouette vertices of their contour lines (what an annotator marks; see
@@ -15,8 +24,8 @@ Figures: pose error (geodesic angle between fitted and true head rotations, deg)
 face-region shape error (mean per-vertex distance in mm over the model's narrow face
 region, after similarity alignment, Umeyama 1991) of the fit and, as the floor, of the
 **oracle** (the ground truth projected onto the fitted model's span — identity plus
-expressions — by least squares after the same alignment: the best the model can do; 0 for
-samples of the same model, as here) and of the mean shape (the baseline); expression
+expressions — by least squares after the same alignment: the best the model can do) and
+of the mean shape (the baseline); expression
 recovery: RMSE of the blendshape weights, their Pearson correlation over all frames, and
 the expression part's vertex error (mean distance between Σ w_fit b and Σ w_true b over
 the face region, mm).
@@ -63,30 +72,64 @@ def face_ids(model) -> np.ndarray:
     return np.arange(model.n_vertices)
 
 
+def _random_expression(names, g) -> dict:
+    from headrecon.rng import uniform
+
+    u = uniform((1 + 2 * len(names),), g)
+    k = 1 + int(u[0] * 3) % 3
+    pick = np.argsort(u[1:1 + len(names)])[:k]
+    return {names[i]: float(0.3 + 0.7 * u[1 + len(names) + j]) for j, i in enumerate(pick)}
+
+
+def synthetic_heads(d, n, g):
+    """(mesh, expression weights) of the first n held-out test heads on the face
+    template, each with a random expression."""
+    from headrecon.render.skin import face_feature_colors, sample_skin_tone, skin_colors
+
+    names = d.face_model.expression_names
+    t = d.template("face")
+    for i in range(min(n, len(d.test_heads))):
+        w = _random_expression(names, g)
+        mesh = d.test_head_mesh(i, "face", expression_weights=w)
+        c = face_feature_colors(mesh.vertices, t.landmarks,
+                                skin_colors(mesh.n_vertices, sample_skin_tone(g)))
+        yield mesh.with_colors(c), w
+
+
+def model_heads(model, n, g):
+    """(mesh, expression weights) of n random identities of ``model``, painted."""
+    from headrecon.render import model_samples
+    from headrecon.render.skin import face_feature_colors
+
+    for s in model_samples(model, n, expressions="random", generator=g):
+        c = face_feature_colors(s.mesh.vertices, model.landmarks, s.mesh.colors)
+        yield s.mesh.with_colors(c), dict(s.expression)
+
+
 def load_models(args):
+    """(name, fitting model, heads(n, g) generator function)."""
     from headrecon.io import load_model
 
     out = []
-    try:
-        from headrecon.synthetic import default_models
+    from headrecon.synthetic import default_models
 
-        d = default_models()
-        face = d.face_model
-        if face.expressions is None:
-            face = face.replace(expressions=d.face_expressions())
-        out.append(("synthetic-face", face))
-    except ImportError:
-        from tests.fitting._face import face_model
-
-        out.append(("procedural test face (stand-in: headrecon.synthetic not on main)",
-                    face_model()))
+    d = default_models()
+    face = d.face_model
+    if face.expressions is None:
+        face = face.replace(expressions=d.face_expressions())
+    out.append(("synthetic-face (held-out heads)", face,
+                lambda n, g, d=d: synthetic_heads(d, n, g)))
     ict = Path(args.ict) if args.ict else None
     if ict is None:
         cands = sorted((REPO.parent / "main" / ".cache" / "tests" / "models").glob(
             "ict-facekit-*.npz"))
         ict = cands[-1] if cands else None
     if ict is not None and ict.exists():
-        out.append(("ICT-FaceKit", load_model(ict)))
+        full = load_model(ict)
+        k = min(args.ict_fit_components, full.shape.n_components)
+        fitm = full.replace(shape=full.shape.truncate(k))
+        out.append((f"ICT-FaceKit (fit {k} of {full.shape.n_components} modes)", fitm,
+                    lambda n, g, full=full: model_heads(full, n, g)))
     else:
         print("ICT-FaceKit: no native import found (--ict), skipped")
     return out
@@ -98,6 +141,8 @@ def main() -> None:
     ap.add_argument("--yaws", default="-20,-10,0,10,20")
     ap.add_argument("--ict", default=None, help="native ICT-FaceKit .npz")
     ap.add_argument("--iterations", type=int, default=None)
+    ap.add_argument("--ict-fit-components", type=int, default=50,
+                    help="identity modes of the ICT model that is fitted (renders use all)")
     ap.add_argument("--landmark-cache", default=os.environ.get("HEADRECON_CACHE"))
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -110,7 +155,7 @@ def main() -> None:
     from headrecon.landmarks import IBUG68
     from headrecon.landmarks2d import landmarks
     from headrecon.morphable import MorphableModel
-    from headrecon.render import Lighting, Renderer, model_samples
+    from headrecon.render import Lighting, Renderer
     from headrecon.rng import make_generator
 
     yaws = [float(y) for y in args.yaws.split(",")]
@@ -119,7 +164,7 @@ def main() -> None:
         focal_px=1.1 * F, iterations=args.iterations)
     rows = []
     with Renderer(W, H, supersample=3) as r:
-        for name, model in load_models(args):
+        for name, model, heads in load_models(args):
             g = make_generator(args.seed)
             layer = MorphableModel(model)
             fid = face_ids(model)
@@ -128,11 +173,10 @@ def main() -> None:
             A = layer.basis_t.double().numpy().T  # (3V, P)
             A_face = A.reshape(model.n_vertices, 3, -1)[fid].reshape(-1, A.shape[1])
             mean_face = model.shape.mean[fid]
-            samples = model_samples(model, args.heads, expressions="random", generator=g)
             res_by_src: dict[str, list] = {"gt": [], "det": []}
-            for s in samples:
-                v_true = s.mesh.vertices
-                w_true = np.array([s.expression.get(n, 0.0) for n in names])
+            for mesh, expression in heads(args.heads, g):
+                v_true = mesh.vertices
+                w_true = np.array([expression.get(n, 0.0) for n in names])
                 fv = v_true[fid]
                 centre = (fv.max(0) + fv.min(0)) / 2
                 radius = float(np.linalg.norm(fv - centre, axis=1).max())
@@ -146,7 +190,7 @@ def main() -> None:
                 mean_err = np.linalg.norm(similarity_align(mean_face, fv) - fv, axis=1).mean()
                 for yaw in yaws:
                     cam = Camera.orbit(yaw, 0.0, dist, centre, F, W, H)
-                    img = r.render(s.mesh, cam, lighting=Lighting.random(g)).color
+                    img = r.render(mesh, cam, lighting=Lighting.random(g)).color
                     srcs = {"gt": model_landmarks_2d(model, v_true, cam, IBUG68)}
                     faces = landmarks(img, cache=args.landmark_cache)
                     if faces:

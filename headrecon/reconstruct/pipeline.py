@@ -101,6 +101,10 @@ def reconstruct(
     from ..ears import NoVisibleEarError, ear_landmarks
     from ..fitting import fit_image
 
+    if ears not in ("lifted", "fitted"):
+        from ..errors import InvalidInputError
+
+        raise InvalidInputError(f"ears: expected 'lifted' or 'fitted', got {ears!r}")
     timings: dict[str, float] = {}
     t = time.perf_counter()
     if isinstance(image, str | os.PathLike):
@@ -130,10 +134,6 @@ def reconstruct(
     camera = res.cameras[0]
     neutral = model.shape.instance(ident)
 
-    if ears not in ("lifted", "fitted"):
-        from ..errors import InvalidInputError
-
-        raise InvalidInputError(f"ears: expected 'lifted' or 'fitted', got {ears!r}")
     t = time.perf_counter()
     lifted = None
     if ears == "lifted":

@@ -28,3 +28,15 @@ def test_reconstruct_example_image(tmp_path_factory, landmark_cache):
     assert rec.ear_source == "lifted-right"
     assert set(rec.timings) >= {"detect", "fit", "ears", "regress"}
     assert (rec.std_mm >= 0).all()
+    # The ablation: regress from the fitted model's own ears; the fit is the same, so the
+    # heads differ only through the ear inputs.
+    fe = reconstruct(EXAMPLE, model, regressor=reg, cache=landmark_cache,
+                     fit_config=FitConfig(iterations=20), ears="fitted")
+    assert fe.ear_source == "model"
+    np.testing.assert_allclose(fe.fitted.vertices, rec.fitted.vertices)
+    assert not np.allclose(fe.head.vertices, rec.head.vertices)
+    from headrecon.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match="ears"):
+        reconstruct(EXAMPLE, model, regressor=reg, cache=landmark_cache,
+                    fit_config=FitConfig(iterations=1), ears="both")
