@@ -20,7 +20,8 @@ def _run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     model = resolve_model(args.model, args.cache_dir)
     regressor = cached_regressor(model, RegressorConfig(seed=args.seed), args.cache_dir)
-    rec = reconstruct(args.image, model, regressor=regressor, cache=args.cache_dir)
+    rec = reconstruct(args.image, model, regressor=regressor, cache=args.cache_dir,
+                      ears=args.ears)
     files = {}
     for key, mesh in (("head", rec.head), ("head_expression", rec.head_expression)):
         for ext in ("obj", "ply"):
@@ -58,6 +59,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", required=True, help="output directory")
     p.add_argument("--model", default="synthetic-head",
                    help="head model with ear landmarks (default: synthetic-head)")
+    p.add_argument("--ears", default="lifted", choices=("lifted", "fitted"),
+                   help="ear landmarks for the regression: detected and lifted from the photo "
+                   "(the paper's pipeline, default) or the fitted model's own (measured "
+                   "better on synthetic renders, see docs/reconstruction.md)")
     p.add_argument("--uncertainty", action="store_true",
                    help="also write the head with per-vertex uncertainty as colours")
     p.add_argument("--seed", type=int, default=0,
