@@ -201,10 +201,11 @@ def renders(args) -> None:
               f"{(np.nanmean(a[:, 4]) if np.isfinite(a[:, 4]).any() else np.nan):8.2f} "
               f"{a[:, 5].mean():7.2f} {a[:, 6].mean():8.1f} {a[:, 7].mean():8.2f} "
               f"{a[:, 8].mean():8.2f} {len(good):>3}/{len(rows[yaw])}")
-    print("3D lift = PnP-corrected ear (20 points, mm); 3D back = back-projected visible "
-          "points; 3D mirr = the other ear, mirrored (mm); 3D fit = the fitted mesh's ear "
-          "before lifting (0 with the true mesh); PnP used = fraction of visible ears "
-          "whose rigid correction was applied.")
+    print("3D lift = the lifted ear (PnP-corrected, then depth lift; 20 points, mm); "
+          "3D back = back-projected visible points; 3D mirr = the other ear, mirrored (mm); "
+          "3D fit = the fitted mesh's ear before lifting (0 with the true mesh); PnP used = "
+          "fraction of visible ears whose rigid correction was applied; 3D rigid = the "
+          "lift without the depth step; views = renders where an ear was lifted.")
 
 
 def frl(args) -> None:
