@@ -27,7 +27,10 @@ def test_core_does_not_import_leaves():
     offenders = []
     for path in PKG.rglob("*.py"):
         rel = path.relative_to(PKG)
-        if rel.parts[0] in LEAVES or rel.name == "__init__.py" and len(rel.parts) == 1:
+        # the leaves themselves, and the package's entry points (__init__ re-exports,
+        # __main__ runs the CLI)
+        if rel.parts[0] in LEAVES or rel.name in ("__init__.py", "__main__.py") \
+                and len(rel.parts) == 1:
             continue
         for name in _top_level_imports(path):
             stripped = name.lstrip(".")
