@@ -104,6 +104,8 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=None, help="first N photos only")
     ap.add_argument("--eos-python", default="/tmp/eosvenv/bin/python")
     ap.add_argument("--iterations", type=int, default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a numeric FitConfig field (repeatable)")
     ap.add_argument("--landmark-cache", default=os.environ.get("HEADRECON_CACHE"),
                     help="headrecon cache holding the converted landmark networks")
     args = ap.parse_args()
@@ -145,7 +147,13 @@ def main() -> None:
     from headrecon.landmarks2d import load_image
 
     layer = MorphableModel(model)
-    cfg = FitConfig() if args.iterations is None else FitConfig(iterations=args.iterations)
+    over = {} if args.iterations is None else {"iterations": args.iterations}
+    for item in args.set:
+        k, v = item.split("=", 1)
+        over[k] = type(getattr(FitConfig(), k))(float(v)) if k != "use_contour" else v == "1"
+    cfg = FitConfig(**over)
+    if over:
+        print(f"FitConfig overrides: {over}")
     ours, secs = [], []
     for p, y in zip(photos, lms, strict=True):
         img = load_image(p)

@@ -86,7 +86,7 @@ def synthetic_heads(d, n, g):
     template, each with a random expression."""
     from headrecon.render.skin import face_feature_colors, sample_skin_tone, skin_colors
 
-    names = d.face_model.expression_names
+    names = d.face_expressions().names
     t = d.template("face")
     for i in range(min(n, len(d.test_heads))):
         w = _random_expression(names, g)
