@@ -194,3 +194,32 @@ def test_cli_rejects_bad_modes(tmp_path):
 
 def test_test_set_type_is_not_collected():
     assert HeadTestSet.__test__ is False and TestView.__test__ is False
+
+
+@pytest.mark.render
+def test_cli_scores_a_directory_of_test_meshes(tmp_path, landmark_cache, capsys):
+    from headrecon.cli.main import main
+    from headrecon.io import write_mesh
+
+    d = default_models(landmark_cache)
+    heads = tmp_path / "heads"
+    for i in range(2):
+        write_mesh(d.test_head_mesh(i, "head"), heads / f"h{i}.obj")
+    out = tmp_path / "eval"
+    rc = main(["evaluate", "reconstruction", "--models", "synthetic-head", "--test-heads",
+               str(heads), "--modes", "gt_face", "-o", str(out), "--json",
+               "--cache-dir", str(landmark_cache)])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out)
+    (s,) = res["scores"]
+    assert res["n_heads"] == 2 and s["mode"] == "gt_face" and s["n_failed"] == 0
+    # Exact heads of the synthetic population on the model's own template: the regressor
+    # recovers them to about a millimetre.
+    assert s["mm"]["all"]["mean"] < 2.0
+    (tmp_path / "bad").mkdir()
+    write_mesh(d.test_head_mesh(0, "face"), tmp_path / "bad" / "f.obj")
+    rc = main(["evaluate", "reconstruction", "--models", "synthetic-head", "--test-heads",
+               str(tmp_path / "bad"), "-o", str(tmp_path / "e2"),
+               "--cache-dir", str(landmark_cache)])
+    assert rc == 2
+    assert "f.obj" in capsys.readouterr().err
