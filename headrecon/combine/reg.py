@@ -69,6 +69,11 @@ class RegConfig:
             ``p_f`` carry an offset that real scans do not; the intercept absorbs it.
         merge_fixed_share: in stage 2, the scan vertices nearer the nose tip than this
             share of the largest nose distance stay fixed, so only the outer face bends.
+        transfer_blend_mm: stage 3 by transfer: the move from the head to the merged
+            face fades out linearly over this distance before the template vertices the
+            face does not cover (0: no fade). Without it a face that reaches beyond the
+            head's face region leaves a step at its rim (up to ~30 mm at the cheek sides
+            for the Surrey face on ICT-FaceKit, seen on renders).
     """
 
     n_random_heads: int = 500
@@ -95,6 +100,7 @@ class RegConfig:
     holdout: float = 0.2
     intercept: bool = True
     merge_fixed_share: float = 0.5
+    transfer_blend_mm: float = 25.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -251,16 +257,35 @@ def register_template(
     return np.asarray(res.vertices)
 
 
+def transfer_fade(setup: CombinationSetup, blend_mm: float) -> np.ndarray:
+    """(N_t,) weight of the merged face in :func:`transfer_to_template`: 0 outside the
+    covered template vertices, rising linearly to 1 at ``blend_mm`` from the nearest
+    uncovered vertex (on the template as placed on the head)."""
+    from scipy.spatial import cKDTree
+
+    covered = np.asarray(setup.template_to_face.valid, bool)
+    if blend_mm <= 0 or covered.all():
+        return covered.astype(np.float64)
+    tpl = setup.template_on_head
+    dist, _ = cKDTree(tpl[~covered]).query(tpl)
+    return np.where(covered, np.clip(dist / blend_mm, 0.0, 1.0), 0.0)
+
+
 def transfer_to_template(
-    setup: CombinationSetup, head_vertices: np.ndarray, merged_face: np.ndarray
+    setup: CombinationSetup, head_vertices: np.ndarray, merged_face: np.ndarray,
+    fade: np.ndarray | None = None,
 ) -> np.ndarray:
     """Stage 3 by transfer: template vertices the face covers take their barycentric
-    position on the merged face, the others their position on the head, (N_t, 3)."""
+    position on the merged face, the others their position on the head, (N_t, 3); with
+    ``fade`` (:func:`transfer_fade`) the covered ones blend from the head to the face."""
     out = setup.template_to_head.apply(head_vertices)
     fmap = setup.template_to_face
     on_face = np.einsum("nk,nkd->nd", fmap.weights, merged_face[fmap.triangles])
-    out[fmap.valid] = on_face[fmap.valid]
-    return out
+    if fade is None:
+        out[fmap.valid] = on_face[fmap.valid]
+        return out
+    w = np.asarray(fade, np.float64)[:, None]
+    return np.where(fmap.valid[:, None], out + w * (on_face - out), out)
 
 
 @dataclass(frozen=True, eq=False)
@@ -282,6 +307,7 @@ def cfhm_reg_iter(
     """Stages 2–3 over the scans, one state per scan (the caller builds the PCA)."""
     head, face, tpl = setup.head, setup.face, setup.template
     ear_names = [n for n in tpl.landmarks.names if n.startswith("ear_") and n in head.landmarks]
+    fade = transfer_fade(setup, config.transfer_blend_mm)
     for i, scan in enumerate(scans):
         scan_v = scan.mesh.vertices
         if scan.mesh.n_vertices == face.n_vertices:
@@ -296,7 +322,7 @@ def cfhm_reg_iter(
         head_v = head.shape.instance(p_h)
         merged, merged_face = merge_scan(setup, scan, head_v, config)
         if config.stage3 in ("auto", "transfer"):
-            v = transfer_to_template(setup, head_v, merged_face)
+            v = transfer_to_template(setup, head_v, merged_face, fade)
             yield RegProgress(i, len(scans), scan.name, v)
             continue
         # The outer face moved in the merge: read the landmarks off the merged face.

@@ -126,3 +126,37 @@ def test_ref_reproduces_the_scan_and_predicts_the_head(setup, synth, truth_scans
     print(f"ref face {err_face:.2f} mm; cranium {err_cr:.2f} mm vs mean {base_cr:.2f} mm")
     assert err_face < 1.0
     assert err_cr < base_cr
+
+
+def test_stage3_transfer_fades_into_the_head_without_a_step(setup):
+    """A face displaced 20 mm everywhere: with the fade, no template edge between a
+    covered and an uncovered vertex stretches by more than the fade's slope allows; without
+    it the rim shows the full step."""
+    from headrecon.combine.reg import transfer_fade, transfer_to_template
+
+    head_v = setup.head.shape.mean
+    face_v = setup.face.shape.mean + np.array([0.0, 0.0, 20.0])
+    fade = transfer_fade(setup, 25.0)
+    hard = transfer_to_template(setup, head_v, face_v)
+    soft = transfer_to_template(setup, head_v, face_v, fade)
+    base = setup.template_to_head.apply(head_v)
+    covered = setup.template_to_face.valid
+    f = setup.template.faces
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    cross = edges[covered[edges[:, 0]] != covered[edges[:, 1]]]
+    assert len(cross) > 0
+
+    def step(v):
+        d = v - base
+        return np.linalg.norm(d[cross[:, 0]] - d[cross[:, 1]], axis=1).max()
+
+    assert step(hard) > 15.0
+    # the fade rises 20 mm over 25 mm: across an edge of length L the step is <= 0.8 L
+    tpl = setup.template_on_head
+    longest = np.linalg.norm(tpl[cross[:, 0]] - tpl[cross[:, 1]], axis=1).max()
+    assert step(soft) <= 20.0 * longest / 25.0 + 0.5
+    assert step(soft) < 0.6 * step(hard)
+    # Deep inside the face (fade 1) the face is kept exactly.
+    inner = fade >= 1.0
+    assert inner.any()
+    np.testing.assert_allclose(soft[inner], hard[inner])
