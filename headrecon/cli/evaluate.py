@@ -311,7 +311,8 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
                 for r, c in sc.regions.items():
                     region_panels.setdefault(f"{titles[m]}, {r}", {})[sc.model] = c
     if region_panels:
-        plot_ced_panels(region_panels, out / "ced_regions.png")
+        plot_ced_panels(region_panels, out / "ced_regions.png",
+                        columns=len(region_panels) // len(modes))
     _error_maps(scores, tests, out / "error_maps.png")
     write_config(out, "evaluate-reconstruction", args, names=names, yaws_resolved=yaws)
     emit(result, args.json, _reconstruction_text(result, out))

@@ -68,28 +68,26 @@ def plot_intrinsic(
     plt.close(fig)
 
 
+def _draw_ced(ax, curves: dict[str, CEDCurve], xlabel: str, title: str) -> None:
+    """One CED axes: a line per method, AUC and failure rate in the legend."""
+    for name, c in curves.items():
+        ax.plot(c.thresholds, c.fraction,
+                label=f"{name} (AUC {c.auc_simpson:.3f}, fail {100 * c.failure_rate:.2f}%)")
+    ax.set(xlabel=xlabel or "normalised dense vertex error", ylabel="fraction of vertices",
+           ylim=(0, 1), xlim=(0, float(max(c.thresholds[-1] for c in curves.values()))))
+    if title:
+        ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+
+
 def plot_ced(
     curves: dict[str, CEDCurve], path: str | os.PathLike[str], title: str = "", xlabel: str = ""
 ) -> None:
     """Cumulative error distributions, one line per method, AUC / failure in the legend."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.2, 4.0))
-    for name, c in curves.items():
-        ax.plot(
-            c.thresholds,
-            c.fraction,
-            label=f"{name} (AUC {c.auc_simpson:.3f}, fail {100 * c.failure_rate:.2f}%)",
-        )
-    ax.set(
-        xlabel=xlabel or "normalised dense vertex error",
-        ylabel="fraction of vertices",
-        ylim=(0, 1),
-        xlim=(0, float(max(c.thresholds[-1] for c in curves.values()))),
-    )
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
-    if title:
-        ax.set_title(title)
+    _draw_ced(ax, curves, xlabel, title)
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
@@ -97,22 +95,20 @@ def plot_ced(
 
 def plot_ced_panels(
     panels: dict[str, dict[str, CEDCurve]], path: str | os.PathLike[str], title: str = "",
-    xlabel: str = "",
+    xlabel: str = "", columns: int | None = None,
 ) -> None:
-    """Several CED plots side by side (e.g. the paper's Fig. 8 a and b): panel title ->
-    {method: curve}."""
+    """Several CED plots in a grid (e.g. the paper's Fig. 8 a and b): panel title ->
+    {method: curve}; ``columns`` per row (default: all in one row)."""
     plt = _pyplot()
     n = len(panels)
-    fig, axes = plt.subplots(1, n, figsize=(5.2 * n, 4.2), squeeze=False)
-    for ax, (ptitle, curves) in zip(axes[0], panels.items(), strict=True):
-        for name, c in curves.items():
-            ax.plot(c.thresholds, c.fraction,
-                    label=f"{name} (AUC {c.auc_simpson:.3f}, fail {100 * c.failure_rate:.2f}%)")
-        ax.set(xlabel=xlabel or "normalised dense vertex error", ylabel="fraction of vertices",
-               ylim=(0, 1), title=ptitle,
-               xlim=(0, float(max(c.thresholds[-1] for c in curves.values()))))
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="lower right")
+    ncol = min(n, columns or n)
+    nrow = -(-n // ncol)
+    fig, grid = plt.subplots(nrow, ncol, figsize=(5.2 * ncol, 4.2 * nrow), squeeze=False)
+    axes = grid.ravel()
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    for ax, (ptitle, curves) in zip(axes, panels.items(), strict=False):
+        _draw_ced(ax, curves, xlabel, ptitle)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
