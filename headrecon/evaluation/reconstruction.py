@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import HeadreconError, InvalidInputError
-from ..landmarks import LandmarkSet
+from ..landmarks import IBUG_OUTER_EYE_CORNERS, LandmarkSet
 from ..mesh import Mesh
 from ..model import Model
 from .metrics import DEFAULT_THRESHOLD, CEDCurve, ced_curve
@@ -58,7 +58,6 @@ log = logging.getLogger(__name__)
 
 MODES = ("fitted", "gt_face")
 EVAL_REGIONS = ("face", "cranium", "ears", "neck")
-OUTER_EYE_CORNERS = ("ibug37", "ibug46")
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,11 +121,11 @@ class HeadErrors:
 
 
 def _eye_distance(vertices: np.ndarray, landmarks: LandmarkSet) -> float:
-    missing = [n for n in OUTER_EYE_CORNERS if n not in landmarks]
+    missing = [n for n in IBUG_OUTER_EYE_CORNERS if n not in landmarks]
     if missing:
-        raise InvalidInputError(f"ground truth: expected landmarks {OUTER_EYE_CORNERS}, "
+        raise InvalidInputError(f"ground truth: expected landmarks {IBUG_OUTER_EYE_CORNERS}, "
                                 f"missing {missing}")
-    p = landmarks.subset(OUTER_EYE_CORNERS).positions(vertices)
+    p = landmarks.subset(IBUG_OUTER_EYE_CORNERS).positions(vertices)
     return float(np.linalg.norm(p[0] - p[1]))
 
 
