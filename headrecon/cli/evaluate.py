@@ -352,6 +352,8 @@ def _error_maps(scores, tests, path: Path) -> None:
 
 
 def _reconstruction_text(result: dict, out: Path) -> str:
+    from ..evaluation.reconstruction import EVAL_REGIONS
+
     lines = [f"wrote {out / 'reconstruction.json'}, ced.png, ced_regions.png, error_maps.png",
              f"test heads: {result['test_heads']}; {result['n_views']} views, yaw "
              f"{result['yaws_deg']}",
@@ -360,7 +362,7 @@ def _reconstruction_text(result: dict, out: Path) -> str:
     for s in result["scores"]:
         mm = s["mm"]
         reg = "".join(f"{mm.get(r, {}).get('mean', float('nan')):>7.2f}"
-                      for r in ("face", "cranium", "ears", "neck"))
+                      for r in EVAL_REGIONS)
         lines.append(f"{s['model']:<18}{s['mode']:<9}{s['auc']:>7.3f}{s['auc_fine']:>7.3f}"
                      f"{100 * s['failure_rate']:>8.2f}{mm['all']['mean']:>9.2f}{reg}"
                      f"{s['n_failed']:>7d}")
