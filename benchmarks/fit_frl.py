@@ -40,6 +40,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks import _fitconfig  # noqa: E402
+
 SHARED = Path(os.environ.get("HEADRECON_SHARED_DATA", REPO.parent / "shared" / "data"))
 CACHE = Path(os.environ.get("HEADRECON_BENCH_CACHE", REPO / ".cache" / "bench"))
 
@@ -105,9 +107,15 @@ def main() -> None:
     ap.add_argument("--eos-python", default="/tmp/eosvenv/bin/python")
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a numeric FitConfig field (repeatable)")
+                    help=_fitconfig.HELP)
     ap.add_argument("--landmark-cache", default=os.environ.get("HEADRECON_CACHE"),
                     help="headrecon cache holding the converted landmark networks")
+    ap.add_argument("--drop", default="", metavar="NAMES",
+                    help="comma-separated iBUG landmarks (e.g. ibug28,ibug62) the headrecon "
+                         "fit leaves out (eos always uses its mapping)")
+    ap.add_argument("--dump", default=None, metavar="NPZ",
+                    help="also save both methods' projected vertices, the detector "
+                         "landmarks and the FRL points (for diagnosis)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
@@ -148,17 +156,22 @@ def main() -> None:
 
     layer = MorphableModel(model)
     over = {} if args.iterations is None else {"iterations": args.iterations}
-    for item in args.set:
-        k, v = item.split("=", 1)
-        over[k] = type(getattr(FitConfig(), k))(float(v)) if k != "use_contour" else v == "1"
+    over.update(_fitconfig.overrides(args.set, ap))
     cfg = FitConfig(**over)
     if over:
         print(f"FitConfig overrides: {over}")
+    from headrecon.landmarks import IBUG68
+
+    drop = {n for n in args.drop.split(",") if n}
+    if drop - set(IBUG68):
+        ap.error(f"--drop: not iBUG-68 names: {sorted(drop - set(IBUG68))}")
+    keep = [i for i, n in enumerate(IBUG68) if n not in drop]
+    names = tuple(IBUG68[i] for i in keep)
     ours, secs = [], []
     for p, y in zip(photos, lms, strict=True):
         img = load_image(p)
         t0 = time.perf_counter()
-        res = fit(layer, FitTarget(y, image=img), config=cfg)
+        res = fit(layer, FitTarget(y[keep], image=img, names=names), config=cfg)
         secs.append(time.perf_counter() - t0)
         ours.append(res.cameras[0].project(res.vertices[0])[0])
 
@@ -166,6 +179,11 @@ def main() -> None:
     for i, tem in enumerate(tems):
         rows["headrecon"].append(score(ours[i], tem, outline, vid))
         rows["eos 1.5.0"].append(score(eos_out["projected"][i], tem, outline, vid))
+    if args.dump:
+        np.savez(args.dump, names=np.array([p.name for p in photos]), detector=lms,
+                 frl=np.stack(tems), headrecon=np.stack(ours),
+                 eos=eos_out["projected"], outline=outline,
+                 vertex_ids=np.array([vid[ib] for _, ib in POINTS.values()]))
     keys = list(rows["headrecon"][0])
     print(f"FRL London neutral_front, {len(photos)} photos, Surrey Face Model 3448, "
           f"detector iBUG-68; error / inter-pupil distance (mean | median)")

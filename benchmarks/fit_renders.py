@@ -52,6 +52,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks import _fitconfig  # noqa: E402
+
 
 def similarity_align(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """``src`` moved by the least-squares similarity onto ``dst`` (Umeyama 1991)."""
@@ -145,6 +147,8 @@ def main() -> None:
                     help="identity modes of the ICT model that is fitted (renders use all)")
     ap.add_argument("--landmark-cache", default=os.environ.get("HEADRECON_CACHE"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help=_fitconfig.HELP)
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
@@ -160,8 +164,11 @@ def main() -> None:
 
     yaws = [float(y) for y in args.yaws.split(",")]
     W, H, F = 640, 480, 960.0
-    cfg = FitConfig(focal_px=1.1 * F) if args.iterations is None else FitConfig(
-        focal_px=1.1 * F, iterations=args.iterations)
+    over = {} if args.iterations is None else {"iterations": args.iterations}
+    over.update(_fitconfig.overrides(args.set, ap))
+    cfg = FitConfig(focal_px=1.1 * F, **over)
+    if over:
+        print(f"FitConfig overrides: {over}")
     rows = []
     with Renderer(W, H, supersample=3) as r:
         for name, model, heads in load_models(args):

@@ -34,6 +34,13 @@ class FitConfig:
         landmark_sigma: σ of the landmark reprojection error, in units of the face size
             (√ of the area of the bounding box of the 2D landmarks).
         contour_sigma: σ of the dynamic jaw-contour landmarks (less precise), same units.
+        sliding_landmarks: groups of landmark names, each placed along a curve in its
+            order (default: the nose ridge, iBUG 28-31); their error along the curve
+            (the tangent of the detected points) gets ``sliding_factor`` times the σ of
+            their error across it, because detectors and annotators place these points
+            by spacing, not by a feature (:func:`headrecon.fitting.linear.whitening`).
+            Groups whose names the targets lack are skipped; ``()`` turns it off.
+        sliding_factor: see ``sliding_landmarks`` (≥ 1; ``math.inf``: free to slide).
         robust_scale: Geman-McClure scale k in units of σ:
             ``ρ(x) = x² k² / (k² + x²)`` (≈ x² below k σ, saturating at k²).
         use_contour: match iBUG 1-8 / 10-17 to re-selected silhouette vertices (else to
@@ -69,6 +76,9 @@ class FitConfig:
     focal_prior_sigma: float = 0.3
     landmark_sigma: float = 0.02
     contour_sigma: float = 0.03
+    sliding_landmarks: tuple[tuple[str, ...], ...] = (("ibug28", "ibug29", "ibug30",
+                                                        "ibug31"),)
+    sliding_factor: float = 10.0
     robust_scale: float = 3.0
     use_contour: bool = True
     contour_reach_mm: float = 40.0
@@ -97,6 +107,14 @@ class FitConfig:
         for n in ("iterations", "init_passes", "init_gauss_newton", "photometric_weight",
                   "albedo_smoothness", "visibility_tol_mm", "photometric_samples"):
             pos(n, strict=False)
+        if not self.sliding_factor >= 1:
+            raise InvalidInputError(
+                f"FitConfig.sliding_factor: expected >= 1, got {self.sliding_factor}")
+        for g in self.sliding_landmarks:
+            if isinstance(g, str) or len(g) < 2:
+                raise InvalidInputError(
+                    "FitConfig.sliding_landmarks: expected groups of at least 2 names, "
+                    f"got {g!r}")
         if self.focal_px is not None and not self.focal_px > 0:
             raise InvalidInputError(f"FitConfig.focal_px: expected > 0, got {self.focal_px}")
         if self.expression_bounds is not None:

@@ -12,21 +12,23 @@ pixels), SH lighting ``γ (9, 3)`` and a per-vertex albedo.
    refinement on the fitted shape, re-selecting the jaw contour (:mod:`.contour`) each time.
 2. **Refinement**: Adam on
 
-   E = ½ Σ_l ρ(|π(X_l) - y_l| / (s σ_l))                         landmarks (fixed)
+   E = ½ Σ_l ρ(|W_l (π(X_l) - y_l)| / (s σ_l))                   landmarks (fixed)
      + ½ Σ_j ρ(|π(X_c(j)) - y_j| / (s σ_c))                     jaw contour, c(j) re-selected
      + ½ n_p · mean_v∈vis ρ(|I(π(X_v)) - a_v ⊙ Y(n_v) γ| / σ_p)  photometric
      + ½ |α|² + ½ |w / σ_w|² + ½ (log f/f₀)² / σ_f²              priors
 
-   with ``π`` the projection of a kornia ``PinholeCamera`` built from K(f), R(r), t at
-   every step, ``s`` the face size in pixels, ``ρ`` Geman-McClure (Geman & McClure 1987;
-   ``ρ(x) = x² k² / (k² + x²)``), ``I`` the image (linear RGB) bilinearly sampled at the
-   projected vertices (``grid_sample``), ``Y`` the SH basis of the camera-frame normals
-   (:mod:`.shading`) and ``vis`` the vertices passing back-face culling and the z-buffer
-   test (:mod:`.visibility`, recomputed every ``visibility_every`` steps). The lighting γ
-   and the albedo are solved in closed form at every step from the current geometry
-   (:func:`.shading.solve_sh_lighting`, :func:`.shading.solve_albedo`: a mean albedo
-   plus a per-vertex deviation with a Gaussian prior of strength μ), and held fixed while
-   the geometry takes its gradient step (block-coordinate descent).
+   with ``W_l = I``, or for sliding landmarks (the nose ridge) ``n nᵀ + t tᵀ / s_l``
+   (tangent ``t`` of the detected curve: error along it counts ``1/s_l`` as much,
+   :func:`.linear.whitening`), ``π`` the projection of a kornia ``PinholeCamera`` built from
+   K(f), R(r), t at every step, ``s`` the face size in pixels, ``ρ`` Geman-McClure (Geman &
+   McClure 1987; ``ρ(x) = x² k² / (k² + x²)``), ``I`` the image (linear RGB) bilinearly
+   sampled at the projected vertices (``grid_sample``), ``Y`` the SH basis of the
+   camera-frame normals (:mod:`.shading`) and ``vis`` the vertices passing back-face culling
+   and the z-buffer test (:mod:`.visibility`, recomputed every ``visibility_every`` steps).
+   The lighting γ and the albedo are solved in closed form at every step from the current
+   geometry (:func:`.shading.solve_sh_lighting`, :func:`.shading.solve_albedo`: a mean
+   albedo plus a per-vertex deviation with a Gaussian prior of strength μ), and held fixed
+   while the geometry takes its gradient step (block-coordinate descent).
 
    Adam rather than L-BFGS: the energy changes discretely as visibility and contour
    correspondences are re-selected, which breaks L-BFGS's curvature pairs and line
@@ -59,7 +61,7 @@ from ..model import Model
 from ..morphable import MorphableModel
 from .config import FitConfig
 from .contour import ContourLines, contour_lines, select_contour
-from .linear import gauss_newton_landmarks, linear_landmark_fit
+from .linear import gauss_newton_landmarks, linear_landmark_fit, whitening
 from .shading import sh_basis, solve_albedo, solve_sh_lighting, srgb_to_linear
 from .visibility import median_edge_px, vertex_normals, zbuffer_visibility
 
@@ -442,6 +444,35 @@ def _images(targets: tuple[FitTarget, ...], dev, dt) -> torch.Tensor | None:
     return out
 
 
+def sliding_whitening(y: torch.Tensor, names: Sequence[str],
+                      groups: Sequence[Sequence[str]], factor: float) -> torch.Tensor:
+    """(B, L, 2, 2) unit-σ whitening matrices of landmarks ``y`` (B, L, 2) named ``names``.
+
+    Identity, except for the landmarks of each group in ``groups`` (at least two of its
+    names present): ``n nᵀ + t tᵀ / factor`` with ``t`` the unit tangent of the group's
+    detected polyline at the point (central difference, one-sided at the ends) and ``n``
+    its normal.
+    """
+    B, L, _ = y.shape
+    W = torch.eye(2, dtype=y.dtype, device=y.device).expand(B, L, 2, 2).clone()
+    index = {n: i for i, n in enumerate(names)}
+    for g in groups:
+        ids = [index[n] for n in g if n in index]
+        if len(ids) < 2:
+            continue
+        p = y[:, ids]  # (B, G, 2)
+        d = torch.empty_like(p)
+        d[:, 1:-1] = p[:, 2:] - p[:, :-2]
+        d[:, 0] = p[:, 1] - p[:, 0]
+        d[:, -1] = p[:, -1] - p[:, -2]
+        t = d / d.norm(dim=-1, keepdim=True).clamp(min=1e-9)
+        tt = t[..., :, None] * t[..., None, :]
+        w_along = 0.0 if math.isinf(factor) else 1.0 / factor
+        eye = torch.eye(2, dtype=y.dtype, device=y.device)
+        W[:, ids] = eye - tt + w_along * tt
+    return W
+
+
 class _Fit:
     """The state machine behind :func:`fit_iter` (internal)."""
 
@@ -465,6 +496,8 @@ class _Fit:
               for t in targets]
         self.log_f0 = torch.log(f(f0))
         self.y_fixed = self.y[:, self.prob.fixed_target_idx]
+        self.W_fixed = sliding_whitening(self.y_fixed, self.prob.fixed_names,
+                                         config.sliding_landmarks, config.sliding_factor)
         self.y_contour = self.y[:, self.prob.contour_target_idx]
         lo, hi = (-math.inf, math.inf) if config.expression_bounds is None \
             else config.expression_bounds
@@ -522,11 +555,13 @@ class _Fit:
             principal = self.principal[b].to(f64)
             log_f0 = self.log_f0[b].to(f64)
 
-            def gather(theta, R, t, focal, y_f=y_f, y_c=y_c, s_px=s_px, principal=principal):
+            W_f = self.W_fixed[b].to(f64) / (cfg.landmark_sigma * s_px)
+
+            def gather(theta, R, t, focal, y_f=y_f, y_c=y_c, s_px=s_px, principal=principal,
+                       W_f=W_f):
                 """The landmark system for the current pose (contour re-selected)."""
                 means, bases, tg = [lm_mean], [lm_basis], [y_f]
-                sig = [torch.full((len(y_f),), cfg.landmark_sigma * s_px, dtype=f64,
-                                  device=self.dev)]
+                sig = [W_f]
                 if prob.n_lines:
                     X = c_mean + c_basis @ theta
                     pc = X @ R.T + t
@@ -537,8 +572,8 @@ class _Fit:
                     means.append(c_mean[sel])
                     bases.append(c_basis[sel])
                     tg.append(y_c)
-                    sig.append(torch.full((len(sel),), cfg.contour_sigma * s_px, dtype=f64,
-                                          device=self.dev))
+                    sig.append(whitening(torch.full((len(sel),), cfg.contour_sigma * s_px,
+                                                    dtype=f64, device=self.dev)))
                 return torch.cat(means), torch.cat(bases), torch.cat(tg), torch.cat(sig)
 
             # eos-style alternation: linear shape fit at the current pose, then PnP
@@ -623,8 +658,8 @@ class _Fit:
         extra: dict[str, torch.Tensor] = {}
         lm3 = prob.landmark_points(verts)
         lm2 = cam.project(lm3)
-        r2 = ((lm2 - self.y_fixed) ** 2).sum(-1) / (cfg.landmark_sigma * self.face_size[:, None]
-                                                    ) ** 2
+        rw = torch.einsum("blij,blj->bli", self.W_fixed, lm2 - self.y_fixed)
+        r2 = (rw ** 2).sum(-1) / (cfg.landmark_sigma * self.face_size[:, None]) ** 2
         out["landmarks"] = 0.5 * geman_mcclure(r2, k).sum(-1)
         extra["fixed_2d"] = lm2
         if prob.n_lines:

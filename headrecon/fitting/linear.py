@@ -18,13 +18,31 @@ prior plus box bounds (eos's ``fit_expressions`` uses non-negative least squares
 box-constrained quadratic is solved exactly by an active-set loop (:func:`box_qp`); the
 depths ``z⁰`` are updated and
 the solve repeated (``passes``), which converges to the perspective least-squares fit.
+
+**Anisotropic landmark noise.** Every function here takes the noise either as ``σ_l``
+(isotropic, pixels) or as a whitening matrix ``W_l`` (2×2, ``W_lᵀ W_l = Σ_l⁻¹``) so that
+the residual in noise units is ``W_l (π(X_l) - y_l)``; ``|r|² / σ_l²`` is the case
+``W_l = I / σ_l``. Sliding landmarks (points placed along a curve, e.g. the nose ridge,
+whose position along it the annotation does not fix) use
+``W_l = (n nᵀ + t tᵀ / s) / σ_l`` with the curve's tangent ``t`` and normal ``n`` and a
+large along-curve factor ``s`` (:func:`whitening`).
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["linear_landmark_fit", "box_qp"]
+__all__ = ["linear_landmark_fit", "box_qp", "whitening"]
+
+
+def whitening(sigma: torch.Tensor) -> torch.Tensor:
+    """(L, 2, 2) whitening matrices from σ (L,) or from (L, 2, 2) matrices (returned as is)."""
+    if sigma.ndim == 1:
+        eye = torch.eye(2, dtype=sigma.dtype, device=sigma.device)
+        return eye[None] / sigma[:, None, None]
+    if sigma.ndim != 3 or sigma.shape[1:] != (2, 2):
+        raise ValueError(f"sigma: expected (L,) or (L, 2, 2), got {tuple(sigma.shape)}")
+    return sigma
 
 
 def box_qp(H: torch.Tensor, g: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
@@ -100,7 +118,8 @@ def linear_landmark_fit(
         basis: (L, 3, P) d X_l / d θ.
         target: (L, 2) pixels.
         K: (3, 3) intrinsics. R: (3, 3), t: (3,) cam_from_world.
-        sigma_px: (L,) landmark noise, pixels.
+        sigma_px: (L,) landmark noise, pixels, or (L, 2, 2) whitening matrices (module
+            docstring).
         prior_precision: (P,) diagonal of Λ.
         lo, hi: (P,) bounds.
         passes: depth re-linearisations.
@@ -112,13 +131,14 @@ def linear_landmark_fit(
     p = basis.shape[-1]
     theta = torch.zeros(p, dtype=mean.dtype, device=mean.device) if theta0 is None else theta0
     M = K[None, :2, :] - target[:, :, None] * K[None, 2:3, :]  # (L, 2, 3)
-    MR = M @ R  # (L, 2, 3)
-    w = 1.0 / sigma_px
+    W = whitening(sigma_px)
+    MR = W @ M @ R  # (L, 2, 3)
+    Mt = W @ M @ t  # (L, 2)
     for _ in range(passes):
         X = mean + torch.einsum("ldp,p->ld", basis, theta)
         z0 = (X @ R[2] + t[2]).clamp(min=1e-6)  # (L,)
-        J = torch.einsum("lkd,ldp->lkp", MR, basis) * (w / z0)[:, None, None]  # (L, 2, P)
-        c = (torch.einsum("lkd,ld->lk", MR, mean) + M @ t) * (w / z0)[:, None]  # (L, 2)
+        J = torch.einsum("lkd,ldp->lkp", MR, basis) / z0[:, None, None]  # (L, 2, P)
+        c = (torch.einsum("lkd,ld->lk", MR, mean) + Mt) / z0[:, None]  # (L, 2)
         J = J.reshape(-1, p)
         c = c.reshape(-1)
         H = J.T @ J + torch.diag(prior_precision)
@@ -147,11 +167,12 @@ def _so3_exp(w: torch.Tensor) -> torch.Tensor:
 def landmark_energy(mean, basis, target, sigma_px, theta, R, t, focal, principal,
                     prior_precision, log_f0, focal_sigma) -> torch.Tensor:
     """The least-squares landmark energy that :func:`gauss_newton_landmarks` minimises:
-    ``½ Σ |π(X_l) - y_l|² / σ_l² + ½ θᵀ Λ θ + ½ ((log f - log f₀) / σ_f)²``."""
+    ``½ Σ |W_l (π(X_l) - y_l)|² + ½ θᵀ Λ θ + ½ ((log f - log f₀) / σ_f)²``
+    (``W_l = I / σ_l`` for isotropic noise)."""
     X = mean + torch.einsum("ldp,p->ld", basis, theta)
     Xc = X @ R.T + t
     uv = Xc[:, :2] / Xc[:, 2:3] * focal + principal
-    r = ((uv - target) / sigma_px[:, None]) ** 2
+    r = torch.einsum("lij,lj->li", whitening(sigma_px), uv - target) ** 2
     e = 0.5 * r.sum() + 0.5 * (prior_precision * theta * theta).sum()
     if focal_sigma is not None:
         e = e + 0.5 * ((torch.log(focal) - log_f0) / focal_sigma) ** 2
@@ -195,22 +216,22 @@ def gauss_newton_landmarks(
     Xc = Xr + t
     x, y, z = Xc.unbind(-1)
     uv = torch.stack([x / z, y / z], -1) * focal + principal
-    w = 1.0 / sigma_px
-    res = ((uv - target) * w[:, None]).reshape(-1)
+    W = whitening(sigma_px)
+    res = torch.einsum("lij,lj->li", W, uv - target).reshape(-1)
     L = len(X)
     Jp = torch.zeros(L, 2, 3, dtype=X.dtype, device=X.device)
     Jp[:, 0, 0] = focal / z
     Jp[:, 1, 1] = focal / z
     Jp[:, 0, 2] = -focal * x / z ** 2
     Jp[:, 1, 2] = -focal * y / z ** 2
-    Jp = Jp * w[:, None, None]
+    Jp = W @ Jp
     J_theta = torch.einsum("lkd,de,lep->lkp", Jp, R, basis)
     J_rot = -torch.einsum("lkd,lde->lke", Jp, _skew(Xr))
     J_t = Jp
     cols = [J_theta, J_rot, J_t]
     use_f = focal_sigma is not None
     if use_f:
-        cols.append(((uv - principal) * w[:, None])[..., None])
+        cols.append(torch.einsum("lij,lj->li", W, uv - principal)[..., None])
     J = torch.cat(cols, -1).reshape(2 * L, -1)
     n = J.shape[1]
     prec = torch.zeros(n, dtype=X.dtype, device=X.device)

@@ -94,6 +94,63 @@ def test_linear_fit_recovers_coefficients_at_known_pose(model):
     np.testing.assert_allclose(theta.numpy(), np.r_[c, 0.2, 0.5, 0.1], atol=1e-6)
 
 
+def test_sliding_whitening_frees_the_along_curve_error_only():
+    from headrecon.fitting.fitter import sliding_whitening
+
+    # a vertical group (tangent ±y) and a diagonal pair, and one name the targets lack
+    y = torch.tensor([[[0.0, 0.0], [0.0, 10.0], [0.0, 20.0], [5.0, 5.0], [8.0, 8.0],
+                       [1.0, 1.0]]], dtype=torch.float64)
+    names = ["a", "b", "c", "d", "e", "f"]
+    W = sliding_whitening(y, names, [("a", "b", "c"), ("d", "e"), ("f", "zz")], 4.0)[0]
+    for i in range(3):
+        torch.testing.assert_close(W[i], torch.diag(torch.tensor([1.0, 0.25],
+                                                                 dtype=torch.float64)))
+    t = torch.tensor([1.0, 1.0], dtype=torch.float64) / 2 ** 0.5
+    n = torch.tensor([1.0, -1.0], dtype=torch.float64) / 2 ** 0.5
+    for i in (3, 4):
+        torch.testing.assert_close(W[i] @ t, 0.25 * t)
+        torch.testing.assert_close(W[i] @ n, n)
+    torch.testing.assert_close(W[5], torch.eye(2, dtype=torch.float64))  # "zz" missing
+    W_inf = sliding_whitening(y, names, [("a", "b", "c")], float("inf"))[0]
+    torch.testing.assert_close(W_inf[1] @ torch.tensor([0.0, 1.0], dtype=torch.float64),
+                               torch.zeros(2, dtype=torch.float64))
+
+
+def test_linear_fit_ignores_along_curve_shifts_of_sliding_landmarks(model):
+    # exact projections, then the nose-ridge points moved 6 px along the ridge's tangents: with the
+    # along-ridge error free (W = n nᵀ) the linear fit returns the exact θ; with isotropic
+    # noise the same shift moves it (so the check can fail).
+    from headrecon.fitting.fitter import sliding_whitening
+
+    layer = _as_layer(model, None, torch.float64)
+    c, verts, cam = _truth(model, 5, 10.0, expr=(0.2, 0.5, 0.1))
+    lm = model.landmarks.subset(IBUG68)
+    p = layer.basis_t.shape[0]
+    basis = torch.einsum("plkd,lk->ldp",
+                         layer.basis_t.view(p, -1, 3)[:, torch.as_tensor(np.array(lm.triangles))],
+                         torch.as_tensor(np.array(lm.weights)))
+    mean = torch.as_tensor(lm.positions(model.shape.mean))
+    y = torch.as_tensor(cam.project(lm.positions(verts))[0])
+    ridge = ("ibug28", "ibug29", "ibug30", "ibug31")
+    W = sliding_whitening(y[None], IBUG68, [ridge], float("inf"))[0]
+    y_slid = y.clone()
+    for n in ridge:  # along each point's own tangent: the null vector of its W
+        i = IBUG68.index(n)
+        evals, evecs = torch.linalg.eigh(W[i])
+        assert abs(float(evals[0])) < 1e-12
+        y_slid[i] += 6.0 * evecs[:, 0]
+    f64 = dict(dtype=torch.float64)
+    args = (torch.as_tensor(cam.K), torch.as_tensor(cam.R), torch.as_tensor(cam.t))
+    box = (torch.full((p,), 1e-10, **f64), torch.full((p,), -np.inf, **f64),
+           torch.full((p,), np.inf, **f64))
+    truth = np.r_[c, 0.2, 0.5, 0.1]
+    theta = linear_landmark_fit(mean, basis, y_slid, *args, W, *box, passes=4)
+    iso = linear_landmark_fit(mean, basis, y_slid, *args, torch.ones(68, **f64), *box,
+                              passes=4)
+    assert np.abs(iso.numpy() - truth).max() > 1e-2
+    np.testing.assert_allclose(theta.numpy(), truth, atol=1e-5)
+
+
 def test_box_qp_matches_scipy_bounded_least_squares():
     # min |A x - b|² with box bounds: H = AᵀA, g = Aᵀb; scipy's lsq_linear is an
     # independent solver (tolerance: its own convergence, 1e-6).
