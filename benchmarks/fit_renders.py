@@ -55,6 +55,12 @@ sys.path.insert(0, str(REPO))
 from benchmarks import _fitconfig  # noqa: E402
 
 
+def out_face_size(y: np.ndarray) -> float:
+    """√ of the area of the landmarks' bounding box (the fitter's face size), pixels."""
+    ext = y.max(0) - y.min(0)
+    return float(np.sqrt(max(ext[0] * ext[1], 1e-6)))
+
+
 def similarity_align(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """``src`` moved by the least-squares similarity onto ``dst`` (Umeyama 1991)."""
     ms, md = src.mean(0), dst.mean(0)
@@ -205,8 +211,8 @@ def main() -> None:
                     for src, y in srcs.items():
                         out = fit(layer, FitTarget(y, image=img), config=cfg)
                         Rf = out.cameras[0].R
-                        pose = np.degrees(np.linalg.norm(np.asarray(
-                            matrix_to_axis_angle(Rf @ cam.R.T))))
+                        rvec = np.degrees(np.asarray(matrix_to_axis_angle(Rf @ cam.R.T)))
+                        pose = float(np.linalg.norm(rvec))
                         vf = out.vertices[0][fid]
                         shape = np.linalg.norm(similarity_align(vf, fv) - fv, axis=1).mean()
                         w_fit = out.expression[0]
@@ -216,7 +222,9 @@ def main() -> None:
                         else:
                             expr_v = np.nan
                         res_by_src[src].append(dict(
-                            yaw=yaw, pose=pose, shape=shape, oracle=oracle_err, mean=mean_err,
+                            yaw=yaw, pose=pose, rvec=rvec, shape=shape,
+                            lm_err=(y - srcs["gt"]) / out_face_size(y), oracle=oracle_err,
+                            mean=mean_err,
                             w_fit=w_fit, w_true=w_true, expr_v=expr_v))
             for src, lst in res_by_src.items():
                 if not lst:
@@ -246,6 +254,17 @@ def main() -> None:
         by_yaw = {y: np.mean([x["pose"] for x in lst if x["yaw"] == y]) for y in yaws}
         print(f"{'':<32}pose by yaw: " + ", ".join(f"{y:+.0f}: {v:.2f}"
                                                     for y, v in by_yaw.items()))
+        rv = np.mean([x["rvec"] for x in lst], 0)
+        print(f"{'':<32}mean rotation error about camera x (pitch) / y / z: "
+              f"{rv[0]:+.2f} / {rv[1]:+.2f} / {rv[2]:+.2f} deg")
+        if src == "det":
+            e = np.stack([x["lm_err"] for x in lst])  # (n, 68, 2) / face size
+            mean_e = e.mean(0)
+            worst = np.argsort(-np.linalg.norm(mean_e, axis=1))[:6]
+            print(f"{'':<32}detector - model landmarks, mean |error| / face size "
+                  f"{np.linalg.norm(e, axis=2).mean():.3f}; largest mean offsets (x, y): "
+                  + ", ".join(f"{IBUG68[k]} ({mean_e[k, 0]:+.3f}, {mean_e[k, 1]:+.3f})"
+                              for k in worst))
     _ = torch
 
 

@@ -13,7 +13,7 @@ pixels), SH lighting ``γ (9, 3)`` and a per-vertex albedo.
 2. **Refinement**: Adam on
 
    E = ½ Σ_l ρ(|W_l (π(X_l) - y_l)| / (s σ_l))                   landmarks (fixed)
-     + ½ Σ_j ρ(|π(X_c(j)) - y_j| / (s σ_c))                     jaw contour, c(j) re-selected
+     + ½ Σ_j ρ(|W_j (π(X_c(j)) - y_j)| / (s σ_c))               jaw contour, c(j) re-selected
      + ½ n_p · mean_v∈vis ρ(|I(π(X_v)) - a_v ⊙ Y(n_v) γ| / σ_p)  photometric
      + ½ |α|² + ½ |w / σ_w|² + ½ (log f/f₀)² / σ_f²              priors
 
@@ -61,7 +61,7 @@ from ..model import Model
 from ..morphable import MorphableModel
 from .config import FitConfig
 from .contour import ContourLines, contour_lines, select_contour
-from .linear import gauss_newton_landmarks, linear_landmark_fit, whitening
+from .linear import gauss_newton_landmarks, linear_landmark_fit
 from .shading import sh_basis, solve_albedo, solve_sh_lighting, srgb_to_linear
 from .visibility import median_edge_px, vertex_normals, zbuffer_visibility
 
@@ -496,8 +496,10 @@ class _Fit:
               for t in targets]
         self.log_f0 = torch.log(f(f0))
         self.y_fixed = self.y[:, self.prob.fixed_target_idx]
-        self.W_fixed = sliding_whitening(self.y_fixed, self.prob.fixed_names,
-                                         config.sliding_landmarks, config.sliding_factor)
+        W = sliding_whitening(self.y, targets[0].names, config.sliding_landmarks,
+                              config.sliding_factor)
+        self.W_fixed = W[:, self.prob.fixed_target_idx]
+        self.W_contour = W[:, self.prob.contour_target_idx]
         self.y_contour = self.y[:, self.prob.contour_target_idx]
         lo, hi = (-math.inf, math.inf) if config.expression_bounds is None \
             else config.expression_bounds
@@ -556,9 +558,10 @@ class _Fit:
             log_f0 = self.log_f0[b].to(f64)
 
             W_f = self.W_fixed[b].to(f64) / (cfg.landmark_sigma * s_px)
+            W_c = self.W_contour[b].to(f64) / (cfg.contour_sigma * s_px)
 
-            def gather(theta, R, t, focal, y_f=y_f, y_c=y_c, s_px=s_px, principal=principal,
-                       W_f=W_f):
+            def gather(theta, R, t, focal, y_f=y_f, y_c=y_c, principal=principal, W_f=W_f,
+                       W_c=W_c):
                 """The landmark system for the current pose (contour re-selected)."""
                 means, bases, tg = [lm_mean], [lm_basis], [y_f]
                 sig = [W_f]
@@ -572,8 +575,7 @@ class _Fit:
                     means.append(c_mean[sel])
                     bases.append(c_basis[sel])
                     tg.append(y_c)
-                    sig.append(whitening(torch.full((len(sel),), cfg.contour_sigma * s_px,
-                                                    dtype=f64, device=self.dev)))
+                    sig.append(W_c)
                 return torch.cat(means), torch.cat(bases), torch.cat(tg), torch.cat(sig)
 
             # eos-style alternation: linear shape fit at the current pose, then PnP
@@ -669,8 +671,8 @@ class _Fit:
             sel = select_contour(cpix.detach(), cdepth.detach(), prob.line_index, prob.n_lines,
                                  self.outward(R.detach()), prob.contour_side)
             c2 = torch.gather(cpix, 1, sel[..., None].expand(-1, -1, 2))
-            r2c = ((c2 - self.y_contour) ** 2).sum(-1) / (
-                cfg.contour_sigma * self.face_size[:, None]) ** 2
+            rwc = torch.einsum("blij,blj->bli", self.W_contour, c2 - self.y_contour)
+            r2c = (rwc ** 2).sum(-1) / (cfg.contour_sigma * self.face_size[:, None]) ** 2
             out["contour"] = 0.5 * geman_mcclure(r2c, k).sum(-1)
             extra["contour_2d"] = c2
             extra["contour_sel"] = sel

@@ -221,6 +221,25 @@ def test_energy_gradients_match_finite_differences_on_a_tiny_model():
     assert gradcheck(energy, args, eps=1e-6, atol=1e-4, rtol=1e-4)
 
 
+def test_sliding_groups_reach_both_fixed_and_contour_landmarks(model):
+    # a group spanning the dynamic jaw contour and the fixed chin: each target's matrix
+    # is the one sliding_whitening gives for its name, wherever the fitter files it.
+    from headrecon.fitting.fitter import sliding_whitening
+
+    c, verts, cam = _truth(model, 2, 5.0)
+    y = model_landmarks_2d(model, verts, cam, IBUG68)
+    jaw = tuple(IBUG68[:17])
+    cfg = FitConfig(sliding_landmarks=(jaw,), sliding_factor=5.0)
+    run = _Fit(_as_layer(model, None, torch.float64), (FitTarget(y, size=(W, H)),), cfg)
+    assert run.prob.contour_names and "ibug09" in run.prob.fixed_names
+    ref = sliding_whitening(torch.as_tensor(y)[None], IBUG68, (jaw,), 5.0)[0]
+    for names, Wm in ((run.prob.fixed_names, run.W_fixed), (run.prob.contour_names,
+                                                              run.W_contour)):
+        for j, n in enumerate(names):
+            torch.testing.assert_close(Wm[0, j], ref[IBUG68.index(n)])
+    assert not torch.allclose(run.W_contour[0, 0], torch.eye(2, dtype=torch.float64))
+
+
 def test_zbuffer_hides_points_behind_a_surface_and_back_faces():
     # a near plane (z = 500) covering the left half of the image in front of a far plane
     # (z = 600): far points behind it are hidden, others visible; a back-facing query is
