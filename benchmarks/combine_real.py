@@ -81,9 +81,17 @@ def main() -> None:
     ap.add_argument("--n-random-heads", type=int, default=500)
     ap.add_argument("--n-test", type=int, default=50)
     ap.add_argument("--out", default=str(REPO / ".cache" / "bench" / "combine_real"))
+    ap.add_argument("--methods", default="gp,reg,ref",
+                    help="comma-separated subset of gp,reg,ref to build (ref needs gp; "
+                         "it is built too)")
     ap.add_argument("--save-models", default="", metavar="DIR",
                     help="write ict-skin.npz and cfhm-{gp,reg,ref}.npz here")
     args = ap.parse_args()
+    methods = set(args.methods.split(","))
+    if methods - {"gp", "reg", "ref"}:
+        ap.error(f"--methods: unknown {sorted(methods - {'gp', 'reg', 'ref'})}")
+    if "ref" in methods:
+        methods.add("gp")
     logging.basicConfig(level=logging.WARNING)
 
     from headrecon.atomic import atomic_write_text
@@ -120,18 +128,21 @@ def main() -> None:
     scans = scans_from_face_model(setup.face, args.n_scans, torch.Generator().manual_seed(1))
 
     results, builds = {}, {}
-    with measure() as m:
-        results["cfhm-gp"] = cfhm_gp(head, face, setup=setup)
-    builds["cfhm-gp"] = m.as_dict()
-    with measure() as m:
-        results["cfhm-reg"] = cfhm_reg(head, face, setup=setup, scans=scans,
-                                       config=RegConfig(n_random_heads=args.n_random_heads),
-                                       generator=torch.Generator().manual_seed(2))
-    builds["cfhm-reg"] = m.as_dict()
-    with measure() as m:
-        results["cfhm-ref"] = cfhm_ref(head, face, setup=setup, scans=scans,
-                                       gp_model=results["cfhm-gp"].model)
-    builds["cfhm-ref"] = {**m.as_dict(), "note": "given the CFHM-GP model built above"}
+    if "gp" in methods:
+        with measure() as m:
+            results["cfhm-gp"] = cfhm_gp(head, face, setup=setup)
+        builds["cfhm-gp"] = m.as_dict()
+    if "reg" in methods:
+        with measure() as m:
+            results["cfhm-reg"] = cfhm_reg(head, face, setup=setup, scans=scans,
+                                           config=RegConfig(n_random_heads=args.n_random_heads),
+                                           generator=torch.Generator().manual_seed(2))
+        builds["cfhm-reg"] = m.as_dict()
+    if "ref" in methods:
+        with measure() as m:
+            results["cfhm-ref"] = cfhm_ref(head, face, setup=setup, scans=scans,
+                                           gp_model=results["cfhm-gp"].model)
+        builds["cfhm-ref"] = {**m.as_dict(), "note": "given the CFHM-GP model built above"}
     for n, b in builds.items():
         rep = results[n].report
         extra = ""

@@ -17,7 +17,8 @@ import numpy as np
 from ._validate import as_array
 from .errors import InvalidInputError, ShapeMismatchError
 
-__all__ = ["LinearMap", "fit_least_squares", "fit_ridge", "fit_ridge_cv", "ConditionalGaussian"]
+__all__ = ["LinearMap", "fit_least_squares", "fit_ridge", "fit_ridge_cv", "fit_floored_gaussian",
+           "ConditionalGaussian"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,6 +153,43 @@ def fit_ridge_cv(
     best = float(alphas[int(np.argmin(errs))])
     fitted = fit_ridge(x, y, best, intercept=intercept)
     return LinearMap(fitted.weight, fitted.bias, best, errs, alphas)
+
+
+def fit_floored_gaussian(x: object, y: object, *, floor: float = 1.0,
+                         intercept: bool = True) -> LinearMap:
+    """Linear MMSE map ``W = Σ_yx Σ_x⁻¹`` with the input covariance floored at ``floor``.
+
+    For inputs that, where the map is *used*, carry variation the training pairs lack.
+    CFHM-reg's stage 1 is the case: its pairs are noise-free (the face ``x = p_f`` is an
+    exact linear function of the head ``y = p_h``), so least squares inverts directions
+    in which a head barely moves the face (sample variance ``λ ≪ 1``) with weights
+    ``∝ 1/√λ`` — and a real scan's coefficients, which are N(0, I) under the face model
+    and thus have variance ≈ 1 in *every* direction, get amplified (measured on the
+    synthetic default: scans of ``|p_f| ≈ 10`` mapped to heads of ``|p_h| ≈ 50-70``, the
+    ears pulled 14 mm into the head). Modelling a scan as the head-induced face plus
+    independent detail whose total covariance is the face model's own prior, floored so
+    that it is never below what the heads induce,
+
+        Σ_x = U diag(max(λ_i, floor)) Uᵀ   (``U, λ`` the eigen-decomposition of the
+                                             sample covariance of x),
+
+    the best linear predictor is ``W = Σ_yx Σ_x⁻¹`` (sample cross-covariance): directions
+    the heads move strongly (λ ≥ floor) are inverted exactly as by least squares; weak
+    ones are shrunk in proportion to how little they tell. ``floor`` is the prior variance
+    of the inputs (1 for standard-normal model coefficients).
+    """
+    x, y = _check_xy(x, y)
+    if not floor > 0:
+        raise InvalidInputError(f"floor: expected > 0, got {floor}")
+    mx = x.mean(0) if intercept else np.zeros(x.shape[1])
+    my = y.mean(0) if intercept else np.zeros(y.shape[1])
+    xc, yc = x - mx, y - my
+    n = len(x)
+    ev, u = np.linalg.eigh(xc.T @ xc / n)
+    inv = 1.0 / np.maximum(np.clip(ev, 0.0, None), floor)
+    cxy = xc.T @ yc / n  # (d_in, d_out) = Σ_xy
+    w = u @ (inv[:, None] * (u.T @ cxy))  # Σ_x⁻¹ Σ_xy
+    return LinearMap(w.T, my - mx @ w, 0.0)
 
 
 @dataclass(frozen=True, eq=False)

@@ -96,7 +96,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--n-scans", type=int, default=200, help="face-model samples as scans")
     p.add_argument("--n-random-heads", type=int, default=500, help="CFHM-reg stage 1 n_r")
     p.add_argument("--registration", choices=["transfer", "nicp"], default="transfer")
-    p.add_argument("--regression", choices=["lstsq", "ridge"], default="ridge")
+    p.add_argument("--regression", choices=["lstsq", "ridge", "gaussian"], default="gaussian",
+                   help="CFHM-reg stage-1 map: the paper's least squares, ridge (CV), or the "
+                        "MMSE map with the face covariance floored at the face prior "
+                        "(default; see headrecon.regression.fit_floored_gaussian)")
     p.add_argument("--components", type=int, default=None, help="components to keep")
     p.add_argument("--seed", type=int, default=0)
     add_json_flag(p)

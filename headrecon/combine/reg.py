@@ -3,7 +3,13 @@
 Stage 1 — regression matrix. Draw ``n_r`` heads ``p_h ~ N(0, I)`` from the head model,
 register the face model's mean onto each head's face region, project the registered face
 onto the face model to get ``p_f``, and solve ``W_hf`` from the pairs (Eq. 5–6; ridge with
-cross-validation beside it).
+cross-validation beside it). The pairs are noise-free — ``p_f`` is an exact linear function
+of ``p_h`` — so Eq. 6 inverts directions in which a head barely moves the face, and a real
+scan, whose coefficients vary in every direction, is mapped to a head far outside the prior
+(synthetic default: ``|p_h|`` 45-72 for scans of ``|p_f|`` ≈ 10, ears pulled up to 14 mm
+into the head). The default map is therefore the linear MMSE estimator with the face
+covariance floored at the face model's prior (``regression="gaussian"``,
+:func:`headrecon.regression.fit_floored_gaussian`); ``"lstsq"`` is the paper's.
 
 Stage 2 — model combination. For each face scan: ``p_h = W_hf p_f`` predicts its head;
 the head's face region is replaced by the detailed scan, merged by an NICP of the scan onto
@@ -33,7 +39,7 @@ import numpy as np
 from ..errors import InvalidInputError
 from ..mesh import Mesh
 from ..registration import NICPConfig, nricp, stiffness_from_distance, surface_centroid
-from ..regression import LinearMap, fit_least_squares, fit_ridge_cv
+from ..regression import LinearMap, fit_floored_gaussian, fit_least_squares, fit_ridge_cv
 from .scans import FaceScan
 from .setup import NOSE_TIP, CombinationSetup, shared_landmarks
 
@@ -49,8 +55,12 @@ class RegConfig:
     Attributes:
         n_random_heads: ``n_r``, head samples for the regression (stage 1).
         registration: ``"transfer"`` or ``"nicp"`` (see the module docstring).
-        regression: which ``W_hf`` drives stage 2: ``"lstsq"`` (the paper's) or
-            ``"ridge"`` (strength by 5-fold CV). Both are always fitted and reported.
+        regression: which ``W_hf`` drives stage 2: ``"lstsq"`` (the paper's),
+            ``"ridge"`` (strength by 5-fold CV on the pairs) or ``"gaussian"`` (default:
+            the linear MMSE map with the face covariance floored at the face model's
+            prior, :func:`headrecon.regression.fit_floored_gaussian` — the pairs are
+            noise-free, so both others amplify what a real scan has beyond the head
+            model's face). All three are fitted and reported.
         merge_nicp: NICP settings of stage 2.
         merge_inner_stiffness, merge_outer_stiffness: stage-2 stiffness at the nose tip
             and at the rim of the face.
@@ -78,7 +88,7 @@ class RegConfig:
 
     n_random_heads: int = 500
     registration: Literal["transfer", "nicp"] = "transfer"
-    regression: Literal["lstsq", "ridge"] = "ridge"
+    regression: Literal["lstsq", "ridge", "gaussian"] = "gaussian"
     merge_nicp: NICPConfig = field(
         default_factory=lambda: NICPConfig(
             stiffness=(10.0, 2.0, 0.5), landmark_weights=(0.0, 0.0, 0.0),
@@ -110,6 +120,7 @@ class RegressionStage:
     Attributes:
         lstsq: the paper's least-squares ``W_hf`` (face -> head coefficients).
         ridge: ridge regression with CV-chosen strength.
+        gaussian: the floored-covariance MMSE map (``RegConfig.regression``).
         used: the map stage 2 uses.
         holdout_rmse: {"lstsq": ..., "ridge": ...} RMSE of predicted head coefficients on
             held-out pairs (standard-normal units), and the same in mm of head vertices.
@@ -118,6 +129,7 @@ class RegressionStage:
 
     lstsq: LinearMap
     ridge: LinearMap
+    gaussian: LinearMap
     used: LinearMap
     holdout_rmse: dict
     p_h: np.ndarray
@@ -171,7 +183,8 @@ def fit_head_from_face(
     tr, va = slice(n_val, None), slice(0, n_val)
     rmse: dict[str, float] = {}
     maps = {}
-    for name, fit in (("lstsq", fit_least_squares), ("ridge", None)):
+    for name, fit in (("lstsq", fit_least_squares), ("ridge", None),
+                      ("gaussian", fit_floored_gaussian)):
         if fit:
             m = fit(p_f[tr], p_h[tr], intercept=config.intercept)
         else:
@@ -188,10 +201,15 @@ def fit_head_from_face(
     ridge_full = fit_ridge(p_f, p_h, maps["ridge"].ridge, intercept=config.intercept)
     ridge = LinearMap(ridge_full.weight, ridge_full.bias, maps["ridge"].ridge,
                       maps["ridge"].cv_errors, maps["ridge"].alphas)
-    used = lstsq if config.regression == "lstsq" else ridge
-    log.info("stage 1: held-out RMSE lstsq %.3f, ridge %.3f (alpha %.3g)",
-             rmse["lstsq"], rmse["ridge"], ridge.ridge)
-    return RegressionStage(lstsq, ridge, used, rmse, p_h, p_f)
+    gaussian = fit_floored_gaussian(p_f, p_h, intercept=config.intercept)
+    maps_full = {"lstsq": lstsq, "ridge": ridge, "gaussian": gaussian}
+    if config.regression not in maps_full:
+        raise InvalidInputError(f"RegConfig.regression: expected one of {list(maps_full)}, "
+                                f"got {config.regression!r}")
+    used = maps_full[config.regression]
+    log.info("stage 1: held-out RMSE lstsq %.3f, ridge %.3f (alpha %.3g), gaussian %.3f",
+             rmse["lstsq"], rmse["ridge"], ridge.ridge, rmse["gaussian"])
+    return RegressionStage(lstsq, ridge, gaussian, used, rmse, p_h, p_f)
 
 
 def merge_scan(

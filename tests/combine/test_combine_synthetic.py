@@ -98,6 +98,35 @@ def test_reg_stage1_predicts_the_cranium_from_the_face(setup, synth, truth_scans
     assert err < 0.8 * base  # face and cranium are correlated in the population
 
 
+def test_reg_stage1_default_map_does_not_amplify_scan_detail(setup, synth, truth_scans):
+    # Held-out people's faces carry detail the head model's face lacks. The noise-free
+    # stage-1 pairs make least squares amplify it (heads far outside the prior, ears
+    # pulled into the head); the default floored-Gaussian map predicts heads of prior-like
+    # size and the ears and cranium closer to the truth.
+    from headrecon.combine.reg import fit_head_from_face
+
+    scans, heads = truth_scans
+    st = fit_head_from_face(setup, RegConfig(n_random_heads=200), torch.Generator().manual_seed(0))
+    assert st.used is st.gaussian
+    head = synth.head_model
+    p_f = np.stack([setup.face.shape.coefficients(s.mesh.vertices) for s in scans])
+    k = head.shape.n_components
+    norms = {n: np.linalg.norm(m(p_f), axis=1).mean() for n, m in
+             (("lstsq", st.lstsq), ("gaussian", st.gaussian))}
+    ears = head.region("ears")
+
+    def err(m, ids):
+        return float(np.linalg.norm(head.shape.instance(m(p_f))[:, ids] - heads[:, ids],
+                                    axis=-1).mean())
+
+    errs = {n: (err(m, ears), err(m, head.region("cranium"))) for n, m in
+            (("lstsq", st.lstsq), ("gaussian", st.gaussian))}
+    print(f"|p_h| {norms} (prior ~{np.sqrt(k):.1f}); ears / cranium mm {errs}")
+    assert norms["gaussian"] < 1.5 * np.sqrt(k) < norms["lstsq"]
+    assert errs["gaussian"][0] < errs["lstsq"][0]
+    assert errs["gaussian"][1] < errs["lstsq"][1]
+
+
 def test_reg_end_to_end(setup, synth, truth_scans):
     scans, heads = truth_scans
     res = cfhm_reg(synth.head_model, synth.face_model, setup=setup, scans=scans,
