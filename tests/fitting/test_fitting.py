@@ -74,8 +74,9 @@ def test_landmark_init_recovers_pose_and_identity_with_small_noise_model(model):
     np.testing.assert_allclose(res.expression[0], [0.4, 0.3, 0.0], atol=0.02)
 
 
-def test_linear_fit_recovers_coefficients_at_known_pose(model):
-    # eos-style linear step at the true pose with a negligible prior: exact θ.
+def _linear_problem(model):
+    """A known-pose linear landmark system: (truth θ, mean, basis, exact y, camera K/R/t,
+    (prior precision 1e-10, unbounded box))."""
     layer = _as_layer(model, None, torch.float64)
     c, verts, cam = _truth(model, 5, 10.0, expr=(0.2, 0.5, 0.1))
     lm = model.landmarks.subset(IBUG68)
@@ -85,13 +86,19 @@ def test_linear_fit_recovers_coefficients_at_known_pose(model):
                          torch.as_tensor(np.array(lm.weights)))
     mean = torch.as_tensor(lm.positions(model.shape.mean))
     y = torch.as_tensor(cam.project(lm.positions(verts))[0])
-    theta = linear_landmark_fit(
-        mean, basis, y, torch.as_tensor(cam.K), torch.as_tensor(cam.R), torch.as_tensor(cam.t),
-        torch.full((68,), 1.0, dtype=torch.float64), torch.full((p,), 1e-10, dtype=torch.float64),
-        torch.full((p,), -np.inf, dtype=torch.float64), torch.full((p,), np.inf,
-                                                                   dtype=torch.float64),
-        passes=4)
-    np.testing.assert_allclose(theta.numpy(), np.r_[c, 0.2, 0.5, 0.1], atol=1e-6)
+    f64 = dict(dtype=torch.float64)
+    krt = (torch.as_tensor(cam.K), torch.as_tensor(cam.R), torch.as_tensor(cam.t))
+    box = (torch.full((p,), 1e-10, **f64), torch.full((p,), -np.inf, **f64),
+           torch.full((p,), np.inf, **f64))
+    return np.r_[c, 0.2, 0.5, 0.1], mean, basis, y, krt, box
+
+
+def test_linear_fit_recovers_coefficients_at_known_pose(model):
+    # eos-style linear step at the true pose with a negligible prior: exact θ.
+    truth, mean, basis, y, krt, box = _linear_problem(model)
+    theta = linear_landmark_fit(mean, basis, y, *krt, torch.ones(68, dtype=torch.float64),
+                                *box, passes=4)
+    np.testing.assert_allclose(theta.numpy(), truth, atol=1e-6)
 
 
 def test_sliding_whitening_frees_the_along_curve_error_only():
@@ -117,20 +124,12 @@ def test_sliding_whitening_frees_the_along_curve_error_only():
 
 
 def test_linear_fit_ignores_along_curve_shifts_of_sliding_landmarks(model):
-    # exact projections, then the nose-ridge points moved 6 px along the ridge's tangents: with the
-    # along-ridge error free (W = n nᵀ) the linear fit returns the exact θ; with isotropic
+    # exact projections, then the nose-ridge points moved 6 px along the ridge's tangents:
+    # with the along-ridge error free (W = n nᵀ) the linear fit returns the exact θ; with isotropic
     # noise the same shift moves it (so the check can fail).
     from headrecon.fitting.fitter import sliding_whitening
 
-    layer = _as_layer(model, None, torch.float64)
-    c, verts, cam = _truth(model, 5, 10.0, expr=(0.2, 0.5, 0.1))
-    lm = model.landmarks.subset(IBUG68)
-    p = layer.basis_t.shape[0]
-    basis = torch.einsum("plkd,lk->ldp",
-                         layer.basis_t.view(p, -1, 3)[:, torch.as_tensor(np.array(lm.triangles))],
-                         torch.as_tensor(np.array(lm.weights)))
-    mean = torch.as_tensor(lm.positions(model.shape.mean))
-    y = torch.as_tensor(cam.project(lm.positions(verts))[0])
+    truth, mean, basis, y, krt, box = _linear_problem(model)
     ridge = ("ibug28", "ibug29", "ibug30", "ibug31")
     W = sliding_whitening(y[None], IBUG68, [ridge], float("inf"))[0]
     y_slid = y.clone()
@@ -139,14 +138,9 @@ def test_linear_fit_ignores_along_curve_shifts_of_sliding_landmarks(model):
         evals, evecs = torch.linalg.eigh(W[i])
         assert abs(float(evals[0])) < 1e-12
         y_slid[i] += 6.0 * evecs[:, 0]
-    f64 = dict(dtype=torch.float64)
-    args = (torch.as_tensor(cam.K), torch.as_tensor(cam.R), torch.as_tensor(cam.t))
-    box = (torch.full((p,), 1e-10, **f64), torch.full((p,), -np.inf, **f64),
-           torch.full((p,), np.inf, **f64))
-    truth = np.r_[c, 0.2, 0.5, 0.1]
-    theta = linear_landmark_fit(mean, basis, y_slid, *args, W, *box, passes=4)
-    iso = linear_landmark_fit(mean, basis, y_slid, *args, torch.ones(68, **f64), *box,
-                              passes=4)
+    theta = linear_landmark_fit(mean, basis, y_slid, *krt, W, *box, passes=4)
+    iso = linear_landmark_fit(mean, basis, y_slid, *krt, torch.ones(68, dtype=torch.float64),
+                              *box, passes=4)
     assert np.abs(iso.numpy() - truth).max() > 1e-2
     np.testing.assert_allclose(theta.numpy(), truth, atol=1e-5)
 
