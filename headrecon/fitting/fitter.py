@@ -454,7 +454,9 @@ def sliding_whitening(y: torch.Tensor, names: Sequence[str],
     its normal.
     """
     B, L, _ = y.shape
-    W = torch.eye(2, dtype=y.dtype, device=y.device).expand(B, L, 2, 2).clone()
+    eye = torch.eye(2, dtype=y.dtype, device=y.device)
+    W = eye.expand(B, L, 2, 2).clone()
+    freed = 1.0 if math.isinf(factor) else 1.0 - 1.0 / factor  # share of t tᵀ removed
     index = {n: i for i, n in enumerate(names)}
     for g in groups:
         ids = [index[n] for n in g if n in index]
@@ -466,10 +468,7 @@ def sliding_whitening(y: torch.Tensor, names: Sequence[str],
         d[:, 0] = p[:, 1] - p[:, 0]
         d[:, -1] = p[:, -1] - p[:, -2]
         t = d / d.norm(dim=-1, keepdim=True).clamp(min=1e-9)
-        tt = t[..., :, None] * t[..., None, :]
-        w_along = 0.0 if math.isinf(factor) else 1.0 / factor
-        eye = torch.eye(2, dtype=y.dtype, device=y.device)
-        W[:, ids] = eye - tt + w_along * tt
+        W[:, ids] = eye - freed * (t[..., :, None] * t[..., None, :])  # n nᵀ + t tᵀ / factor
     return W
 
 
