@@ -260,11 +260,14 @@ def main() -> None:
         if src == "det":
             e = np.stack([x["lm_err"] for x in lst])  # (n, 68, 2) / face size
             mean_e = e.mean(0)
-            worst = np.argsort(-np.linalg.norm(mean_e, axis=1))[:6]
+            norm = np.linalg.norm(mean_e, axis=1)
             print(f"{'':<32}detector - model landmarks, mean |error| / face size "
-                  f"{np.linalg.norm(e, axis=2).mean():.3f}; largest mean offsets (x, y): "
-                  + ", ".join(f"{IBUG68[k]} ({mean_e[k, 0]:+.3f}, {mean_e[k, 1]:+.3f})"
-                              for k in worst))
+                  f"{np.linalg.norm(e, axis=2).mean():.3f}")
+            for label, ids in (("jaw 1-17", np.arange(17)), ("inner 18-68", np.arange(17, 68))):
+                worst = ids[np.argsort(-norm[ids])[:6]]
+                print(f"{'':<32}  largest mean offsets (x, y), {label}: "
+                      + ", ".join(f"{IBUG68[k]} ({mean_e[k, 0]:+.3f}, {mean_e[k, 1]:+.3f})"
+                                  for k in worst))
     _ = torch
 
 
