@@ -257,7 +257,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     bad = [m for m in modes if m not in R.MODES]
     if bad or not modes:
         raise InvalidInputError(f"--modes: expected a comma list of {R.MODES}, got {args.modes!r}")
-    yaws = _parse_floats(args.yaws, "--yaws")
+    yaws = _parse_floats(",".join(args.yaws), "--yaws")
     if args.n_heads < 1:
         raise InvalidInputError(f"--n-heads: expected >= 1, got {args.n_heads}")
     models = [_ensure_ears(resolve_model(s, args.cache_dir))
@@ -385,9 +385,10 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
                    "random heads of the first model; or a directory of OBJ/PLY meshes in the "
                    "first model's topology")
     p.add_argument("--n-heads", type=int, default=30, help="test heads (default 30)")
-    p.add_argument("--yaws", default="-20,-10,0,10,20",
-                   help="yaw angles, degrees (write --yaws=-20,0,20: the value starts with a "
-                   "minus); head i is rendered at the (i mod n)-th")
+    p.add_argument("--yaws", nargs="+", default=["-20,-10,0,10,20"], metavar="DEG",
+                   help="yaw angles, degrees, as separate values (--yaws -20 0 20) or one "
+                   "comma list with '=' (--yaws=-20,0,20); head i is rendered at the "
+                   "(i mod n)-th")
     p.add_argument("--all-yaws", action="store_true", help="render every head at every yaw")
     p.add_argument("--modes", default="fitted,gt_face",
                    help="fitted (a: the whole pipeline) and/or gt_face (b)")

@@ -157,6 +157,17 @@ def test_cached_regressor_is_reused(synth, tmp_path):
     np.testing.assert_array_equal(a.gaussian.regression.weight, b.gaussian.regression.weight)
 
 
+def test_cli_evaluate_reconstruction_takes_negative_yaws_either_way():
+    from headrecon.cli.main import build_parser
+
+    base = ["evaluate", "reconstruction", "--models", "m", "-o", "out"]
+    for form in (["--yaws", "-20", "-10", "0", "20"], ["--yaws=-20,-10,0,20"],
+                 ["--yaws", "-20", "-10", "0,20"]):
+        args = build_parser().parse_args(base + form)
+        assert ",".join(args.yaws).split(",") == ["-20", "-10", "0", "20"], form
+    assert build_parser().parse_args(base).yaws == ["-20,-10,0,10,20"]
+
+
 @pytest.mark.render
 def test_cli_evaluate_reconstruction(tmp_path, landmark_cache):
     out = tmp_path / "eval"
