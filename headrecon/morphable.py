@@ -74,6 +74,8 @@ class MorphableModel(nn.Module):
         basis_t = np.concatenate(rows, axis=0) if rows else np.zeros((0, 3 * shape.n_vertices))
 
         self.model = model
+        self.vertex_ids: np.ndarray | None = None  # set on a restricted layer
+        self._landmark_set = model.landmarks
         self.n_identity = k
         self.expression_names: tuple[str, ...] = () if blend is None else blend.names
         self.n_expressions = len(self.expression_names)
@@ -137,7 +139,7 @@ class MorphableModel(nn.Module):
 
     def landmark_index(self, names: Sequence[str]) -> torch.Tensor:
         """(L',) long indices of ``names`` into :meth:`landmarks`' output."""
-        idx = [self.model.landmarks.index(n) for n in names]
+        idx = [self._landmark_set.index(n) for n in names]
         return torch.as_tensor(idx, dtype=torch.long, device=self.mean.device)
 
     def region_mask(self, name: str) -> torch.Tensor:
@@ -147,6 +149,65 @@ class MorphableModel(nn.Module):
                 f"region {name!r}: not defined (have {', '.join(self.region_names) or 'none'})"
             )
         return getattr(self, f"region_{name}")
+
+    def restrict(self, vertex_ids: Sequence[int] | np.ndarray | torch.Tensor) -> MorphableModel:
+        """The layer over a vertex subset: same coefficients, ``V' = len(vertex_ids)``.
+
+        ``restrict(ids)(α, w)`` equals ``self(α, w)[:, ids]`` (the same rows of the mean and
+        the basis, not a re-orthonormalised marginal as :meth:`Model.marginal`); faces whose
+        three corners are kept, landmarks whose triangle lies in the subset and regions
+        are re-indexed to it. Same device and dtype; ``model`` stays the full model and
+        ``vertex_ids`` says which of its vertices the layer evaluates.
+
+        Args:
+            vertex_ids: (V',) distinct vertex ids of this layer.
+        """
+        ids = np.asarray(vertex_ids.detach().cpu() if isinstance(vertex_ids, torch.Tensor)
+                         else vertex_ids)
+        if ids.ndim != 1 or not (np.issubdtype(ids.dtype, np.integer) or ids.size == 0):
+            raise InvalidInputError(
+                f"vertex_ids: expected a 1-D array of integers, got {ids.dtype} {ids.shape}")
+        ids = ids.astype(np.int64)
+        if ids.size and (ids.min() < 0 or ids.max() >= self.n_vertices):
+            raise InvalidInputError(f"vertex_ids: expected ids in 0..{self.n_vertices - 1}, "
+                                    f"got {ids.min()}..{ids.max()}")
+        if len(np.unique(ids)) != len(ids):
+            raise InvalidInputError("vertex_ids: expected distinct ids, got repeats")
+        lookup = np.full(self.n_vertices, -1, np.int64)
+        lookup[ids] = np.arange(len(ids))
+        dev = self.mean.device
+        idx = torch.as_tensor(ids, device=dev)
+        p = self.basis_t.shape[0]
+        new = MorphableModel.__new__(MorphableModel)
+        nn.Module.__init__(new)
+        new.model = self.model
+        base = self.vertex_ids
+        new.vertex_ids = ids if base is None else base[ids]
+        new.n_identity = self.n_identity
+        new.expression_names = self.expression_names
+        new.n_expressions = self.n_expressions
+        new.n_vertices = len(ids)
+        lms = self._landmark_set.remap(lookup)
+        new._landmark_set = lms
+        new.landmark_names = lms.names
+        faces = lookup[self.faces.cpu().numpy()]
+        faces = faces[(faces >= 0).all(1)]
+        new.register_buffer("mean", self.mean.view(-1, 3)[idx].reshape(-1).clone())
+        new.register_buffer("basis_t", self.basis_t.view(p, -1, 3)[:, idx].reshape(p, -1)
+                            .clone())
+        new.register_buffer("faces", torch.as_tensor(faces, device=dev))
+        new.register_buffer("landmark_triangles",
+                            torch.as_tensor(np.array(lms.triangles), device=dev))
+        new.register_buffer("landmark_weights", torch.as_tensor(
+            np.array(lms.weights), dtype=self.mean.dtype, device=dev))
+        names = []
+        for name in self.region_names:
+            mask = getattr(self, f"region_{name}")[idx]
+            if bool(mask.any()):
+                new.register_buffer(f"region_{name}", mask.clone())
+                names.append(name)
+        new.region_names = tuple(names)
+        return new
 
     def zeros(self, batch: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
         """Zero identity (B, K) and expression (B, E) tensors on this layer's device/dtype."""

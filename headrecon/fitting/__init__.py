@@ -17,13 +17,25 @@ kornia (the camera), OpenCV (PnP) and onnxruntime (landmarks) are imported when 
 
 from .config import FitConfig
 from .contour import ContourLines, contour_lines, model_landmarks_2d, select_contour
-from .fitter import TERMS, FitResult, FitState, FitTarget, fit, fit_iter, kornia_camera
+from .fitter import (
+    FIT_FORMAT_VERSION,
+    TERMS,
+    FitResult,
+    FitState,
+    FitTarget,
+    fit,
+    fit_iter,
+    kornia_camera,
+)
 from .image import ImageFit, NoFaceError, fit_image
-from .linear import gauss_newton_landmarks, linear_landmark_fit
+from .linear import linear_landmark_fit
+from .params import FitParams
 
 __all__ = [
     "ContourLines",
+    "FIT_FORMAT_VERSION",
     "FitConfig",
+    "FitParams",
     "FitResult",
     "FitState",
     "FitTarget",
@@ -34,7 +46,6 @@ __all__ = [
     "fit",
     "fit_image",
     "fit_iter",
-    "gauss_newton_landmarks",
     "kornia_camera",
     "linear_landmark_fit",
     "model_landmarks_2d",

@@ -19,10 +19,10 @@ class FitConfig:
     ``½ (log f / f₀)² / σ_f²`` (focal length).
 
     Attributes:
-        iterations: gradient (Adam) steps after the closed-form initialisation.
-        init_passes: pose (PnP) / linear shape alternations of the initialisation.
-        init_gauss_newton: joint Levenberg-Marquardt steps on the least-squares landmark
-            energy after the alternations (pose, shape, expression and focal together).
+        iterations: photometric refinement (Adam) steps after the landmark solve; 0 (the
+            default: it measured no better, docs/fitting.md) skips the stage.
+        lm_iterations: most Levenberg-Marquardt steps of the landmark solve (pose,
+            focal, identity and expression together; :mod:`headrecon.fitting.solver`).
         learning_rate: multiplier of the per-parameter step sizes (rotation 0.004 rad,
             translation 0.2 % of the distance, identity 0.04, expression 0.03, log focal
             0.004 per step at 1.0), decayed linearly to 10 % over the iterations.
@@ -41,6 +41,11 @@ class FitConfig:
             by spacing, not by a feature (:func:`headrecon.fitting.linear.whitening`).
             Groups whose names the targets lack are skipped; ``()`` turns it off.
         sliding_factor: see ``sliding_landmarks`` (≥ 1; ``math.inf``: free to slide).
+        dense_noise_scale: multiplier of the σ of targets that carry measured covariances
+            (dense landmarks): the calibration measures each point's error alone, but
+            neighbouring points' errors are correlated, so the 468 points carry less
+            independent evidence than their count says.
+        dense_covariance_floor: smallest σ of a measured covariance, face-size units.
         robust_scale: Geman-McClure scale k in units of σ:
             ``ρ(x) = x² k² / (k² + x²)`` (≈ x² below k σ, saturating at k²).
         use_contour: match iBUG 1-8 / 10-17 to re-selected silhouette vertices (else to
@@ -66,9 +71,8 @@ class FitConfig:
         seed: seeds the choice of photometric samples.
     """
 
-    iterations: int = 60
-    init_passes: int = 2
-    init_gauss_newton: int = 15
+    iterations: int = 0
+    lm_iterations: int = 30
     learning_rate: float = 1.0
     focal_px: float | None = None
     focal_factor: float = 1.5
@@ -79,6 +83,8 @@ class FitConfig:
     sliding_landmarks: tuple[tuple[str, ...], ...] = (("ibug28", "ibug29", "ibug30",
                                                         "ibug31"),)
     sliding_factor: float = 10.0
+    dense_noise_scale: float = 2.0
+    dense_covariance_floor: float = 0.005
     robust_scale: float = 3.0
     use_contour: bool = True
     contour_reach_mm: float = 40.0
@@ -102,9 +108,10 @@ class FitConfig:
 
         for n in ("landmark_sigma", "contour_sigma", "robust_scale", "photometric_sigma",
                   "focal_prior_sigma", "expression_sigma", "focal_factor", "contour_reach_mm",
-                  "visibility_every", "learning_rate"):
+                  "visibility_every", "learning_rate", "dense_noise_scale",
+                  "dense_covariance_floor"):
             pos(n)
-        for n in ("iterations", "init_passes", "init_gauss_newton", "photometric_weight",
+        for n in ("iterations", "lm_iterations", "photometric_weight",
                   "albedo_smoothness", "visibility_tol_mm", "photometric_samples"):
             pos(n, strict=False)
         if not self.sliding_factor >= 1:
@@ -122,7 +129,7 @@ class FitConfig:
             if not lo < hi:
                 raise InvalidInputError("FitConfig.expression_bounds: expected lo < hi, "
                                         f"got {self.expression_bounds}")
-        for n in ("iterations", "init_passes", "init_gauss_newton", "photometric_samples",
+        for n in ("iterations", "lm_iterations", "photometric_samples",
                   "visibility_every"):
             if int(getattr(self, n)) != getattr(self, n):
                 raise InvalidInputError(f"FitConfig.{n}: expected an integer, got "

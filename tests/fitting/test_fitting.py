@@ -10,6 +10,7 @@ from headrecon.camera import Camera, matrix_to_axis_angle, project_points
 from headrecon.errors import InvalidInputError, NonFiniteError, ShapeMismatchError
 from headrecon.fitting import (
     FitConfig,
+    FitParams,
     FitTarget,
     NoFaceError,
     fit,
@@ -19,7 +20,8 @@ from headrecon.fitting import (
     linear_landmark_fit,
     model_landmarks_2d,
 )
-from headrecon.fitting.fitter import _as_layer, _Fit
+from headrecon.fitting.fitter import _as_layer, landmark_data
+from headrecon.fitting.problem import FitProblem
 from headrecon.fitting.visibility import zbuffer_visibility
 from headrecon.landmarks import IBUG68
 
@@ -102,7 +104,7 @@ def test_linear_fit_recovers_coefficients_at_known_pose(model):
 
 
 def test_sliding_whitening_frees_the_along_curve_error_only():
-    from headrecon.fitting.fitter import sliding_whitening
+    from headrecon.fitting.terms import sliding_whitening
 
     # a vertical group (tangent ±y) and a diagonal pair, and one name the targets lack
     y = torch.tensor([[[0.0, 0.0], [0.0, 10.0], [0.0, 20.0], [5.0, 5.0], [8.0, 8.0],
@@ -127,7 +129,7 @@ def test_linear_fit_ignores_along_curve_shifts_of_sliding_landmarks(model):
     # exact projections, then the nose-ridge points moved 6 px along the ridge's tangents:
     # with the along-ridge error free (W = n nᵀ) the linear fit returns the exact θ; with isotropic
     # noise the same shift moves it (so the check can fail).
-    from headrecon.fitting.fitter import sliding_whitening
+    from headrecon.fitting.terms import sliding_whitening
 
     truth, mean, basis, y, krt, box = _linear_problem(model)
     ridge = ("ibug28", "ibug29", "ibug30", "ibug31")
@@ -190,48 +192,95 @@ def test_kornia_camera_projects_like_headrecon_and_passes_gradcheck():
     assert gradcheck(proj, (f, r, t, X), eps=1e-6, atol=1e-5)
 
 
-def test_energy_gradients_match_finite_differences_on_a_tiny_model():
-    # gradcheck (float64) of the fitter's landmark + prior energy w.r.t. every parameter,
-    # through the kornia camera.
-    from torch.autograd import gradcheck
-
+def _tiny_problem(cfg):
     m = face_model(rows=14, cols=16, n_identity=3)
     c, verts, cam = _truth(m, 1, 8.0)
-    y = m.landmarks.subset(IBUG68).positions(verts)
-    y = cam.project(y)[0] + 0.5
+    y = model_landmarks_2d(m, verts, cam, IBUG68) + 0.5
     layer = _as_layer(m, None, torch.float64)
-    run = _Fit(layer, (FitTarget(y, size=(W, H)),),
-               FitConfig(use_contour=False, photometric_weight=0.0, robust_scale=2.0))
-    init = run.initialise()
+    targets = (FitTarget(y, size=(W, H)),)
+    prob = FitProblem(layer, IBUG68, cfg)
+    data = landmark_data(prob, targets, cfg, layer.n_identity, layer.n_expressions, "cpu",
+                         torch.float64)
+    return layer, prob, data
+
+
+def test_photometric_stage_energy_gradients_match_finite_differences_on_a_tiny_model():
+    # gradcheck (float64) of the refinement's landmark + contour + prior energy w.r.t.
+    # every parameter, through the kornia camera.
+    from torch.autograd import gradcheck
+
+    from headrecon.fitting.init import initial_params
+    from headrecon.fitting.photometric import Photometric
+
+    cfg = FitConfig(photometric_weight=0.0, robust_scale=2.0)
+    layer, prob, data = _tiny_problem(cfg)
+    init = initial_params(prob.systems(torch.float64), data, layer.n_identity)
+    ph = Photometric(prob, data, None, torch.tensor([False]),
+                     torch.tensor([[W, H]], dtype=torch.float64), cfg)
+    sh = torch.zeros(1, 9, 3, dtype=torch.float64)
 
     def energy(ident, expr, rot, trans, logf):
-        p = {"identity": ident, "expression": expr, "rotation": rot, "translation": trans,
-             "log_focal": logf, "sh": torch.zeros(1, 9, 3, dtype=torch.float64)}
-        losses, _ = run.energy(p, None)
+        p = FitParams(identity=ident, expression=expr, axis_angle=rot, translation=trans,
+                      log_focal=logf)
+        losses, _ = ph.energy(p, None, sh)
         return sum(losses.values())
 
-    args = tuple(init[k].clone().requires_grad_(True) for k in
-                 ("identity", "expression", "rotation", "translation", "log_focal"))
+    args = tuple(getattr(init, k).clone().requires_grad_(True) for k in
+                 ("identity", "expression", "axis_angle", "translation", "log_focal"))
     assert gradcheck(energy, args, eps=1e-6, atol=1e-4, rtol=1e-4)
+
+
+def test_solver_normal_equations_give_the_exact_energy_gradient():
+    # -g of the LM system is the gradient of the (robust, contour-selected) energy with
+    # respect to the increments (δθ, δr, δt, δ log f), compared with autograd through
+    # E(θ + δθ, exp([δr]x) R, t + δt, f e^δ) at δ = 0 (float64; 1e-6 relative).
+    from headrecon.camera import axis_angle_to_matrix, matrix_to_axis_angle
+    from headrecon.fitting.init import initial_params
+    from headrecon.fitting.solver import LMConfig, landmark_energy, normal_equations
+
+    cfg = FitConfig(robust_scale=2.0)
+    layer, prob, data = _tiny_problem(cfg)
+    sys = prob.systems(torch.float64)
+    p0 = initial_params(sys, data, layer.n_identity)
+    p0 = p0.replace(identity=p0.identity + 0.3, expression=p0.expression + 0.2)
+    lm = LMConfig(robust_scale=2.0, focal_sigma=0.3)
+    _, g = normal_equations(sys, data, p0, lm)
+    P = layer.n_identity + layer.n_expressions
+    d = torch.zeros(1, P + 7, dtype=torch.float64, requires_grad=True)
+    R0 = p0.rotation
+    p = FitParams(identity=p0.identity + d[:, :layer.n_identity],
+                  expression=p0.expression + d[:, layer.n_identity:P],
+                  axis_angle=matrix_to_axis_angle(axis_angle_to_matrix(d[:, P:P + 3]) @ R0),
+                  translation=p0.translation + d[:, P + 3:P + 6],
+                  log_focal=p0.log_focal + d[:, -1])
+    e = sum(landmark_energy(sys, data, p, 2.0, 0.3).values()).sum()
+    (grad,) = torch.autograd.grad(e, d)
+    torch.testing.assert_close(-g, grad, rtol=1e-6, atol=1e-8)
 
 
 def test_sliding_groups_reach_both_fixed_and_contour_landmarks(model):
     # a group spanning the dynamic jaw contour and the fixed chin: each target's matrix
     # is the one sliding_whitening gives for its name, wherever the fitter files it.
-    from headrecon.fitting.fitter import sliding_whitening
+    from headrecon.fitting.terms import sliding_whitening
 
     c, verts, cam = _truth(model, 2, 5.0)
     y = model_landmarks_2d(model, verts, cam, IBUG68)
     jaw = tuple(IBUG68[:17])
     cfg = FitConfig(sliding_landmarks=(jaw,), sliding_factor=5.0)
-    run = _Fit(_as_layer(model, None, torch.float64), (FitTarget(y, size=(W, H)),), cfg)
-    assert run.prob.contour_names and "ibug09" in run.prob.fixed_names
+    layer = _as_layer(model, None, torch.float64)
+    tg = FitTarget(y, size=(W, H))
+    prob = FitProblem(layer, IBUG68, cfg)
+    data = landmark_data(prob, (tg,), cfg, layer.n_identity, layer.n_expressions, "cpu",
+                         torch.float64)
+    assert prob.contour_names and "ibug09" in prob.fixed_names
     ref = sliding_whitening(torch.as_tensor(y)[None], IBUG68, (jaw,), 5.0)[0]
-    for names, Wm in ((run.prob.fixed_names, run.W_fixed), (run.prob.contour_names,
-                                                              run.W_contour)):
+    s = tg.face_size_px
+    for names, Wm, sig in ((prob.fixed_names, data.W_fixed, cfg.landmark_sigma),
+                           (prob.contour_names, data.W_contour, cfg.contour_sigma)):
         for j, n in enumerate(names):
-            torch.testing.assert_close(Wm[0, j], ref[IBUG68.index(n)])
-    assert not torch.allclose(run.W_contour[0, 0], torch.eye(2, dtype=torch.float64))
+            torch.testing.assert_close(Wm[0, j] * sig * s, ref[IBUG68.index(n)])
+    assert not torch.allclose(data.W_contour[0, 0] * cfg.contour_sigma * s,
+                              torch.eye(2, dtype=torch.float64))
 
 
 def test_zbuffer_hides_points_behind_a_surface_and_back_faces():
@@ -252,9 +301,9 @@ def test_zbuffer_hides_points_behind_a_surface_and_back_faces():
 
 
 def test_fit_iter_yields_frozen_states_and_does_not_raise_the_energy(model):
-    # The LM initialisation is at the least-squares optimum; Adam then adds the robust
-    # kernel. Its first steps may overshoot, but after the decayed steps the total must
-    # not exceed the initial one by more than 0.5 % (measured: -0.5 % on renders).
+    # States: the PnP start, the landmark solve (LM only accepts steps that lower the
+    # energy, so it is below the start), then one per photometric (Adam) step, whose
+    # decayed steps must not end more than 0.5 % above the LM solution.
     import dataclasses
 
     c, verts, cam = _truth(model, 2, 5.0)
@@ -268,10 +317,12 @@ def test_fit_iter_yields_frozen_states_and_does_not_raise_the_energy(model):
         except StopIteration as stop:
             res = stop.value
             break
-    assert [s.iteration for s in states] == list(range(41))
+    lm = states[1].iteration
+    assert [s.iteration for s in states] == [0, lm] + list(range(lm + 1, lm + 41))
     assert res.state is states[-1] and res.initial is states[0]
-    assert states[-1].total[0] <= 1.005 * states[0].total[0]
-    assert res.history["total"].shape == (41, 1)
+    assert states[1].total[0] < states[0].total[0]
+    assert states[-1].total[0] <= 1.005 * states[1].total[0]
+    assert res.history["total"].shape == (42, 1)
     with pytest.raises(dataclasses.FrozenInstanceError):
         states[0].iteration = 3
 

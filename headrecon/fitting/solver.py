@@ -1,0 +1,278 @@
+"""Batched Levenberg-Marquardt on the landmark energy (second-order solver).
+
+The energy of B independent fits (terms in :mod:`.terms`):
+
+    E(θ, R, t, f) = ½ Σ_l ρ(|W_l (π(X_l(θ)) - y_l)|²)             fixed landmarks
+                  + ½ Σ_j ρ(|W_j (π(X_c(j)(θ)) - y_j)|²)          jaw contour, c(j) re-selected
+                  + ½ θᵀ Λ θ + ½ ((log f - log f₀) / σ_f)²         priors, lo ≤ θ ≤ hi
+
+with ``X(θ) = m + A θ`` linear in the stacked coefficients ``θ = [α; w]``, ``Λ = diag(1,
+..., 1/σ_w², ...)`` and ``π`` the pinhole of ``K(f), R, t``. Every step linearises the
+whitened residuals ``r`` in the increments ``δ = (δθ, δr, δt, δ log f)`` — left rotation
+increment ``R ← exp([δr]ₓ) R``; exact pinhole Jacobian
+``∂(u, v)/∂X_c = [[f/z, 0, -f x/z²], [0, f/z, -f y/z²]]`` chained with
+``∂X_c/∂θ = R A``, ``∂X_c/∂δr = -[R X]ₓ``, ``∂X_c/∂δt = I`` and
+``∂(u, v)/∂ log f = (u - c_x, v - c_y)`` — and solves the damped, iteratively reweighted
+normal equations (IRLS weights ``ω = ρ'(|r|²)``, Geman-McClure)
+
+    (Jᵀ Ω J + Λ̃ + λ diag(Jᵀ Ω J + Λ̃)) δ = -(Jᵀ Ω r + Λ̃ x)
+
+(Levenberg 1944; Marquardt 1963). The box on the expression weights is kept by a
+projected step: a variable at a bound whose descent direction leaves the box is held
+there, the others are solved for and the result is clipped. A step is kept only where it
+lowers that fit's energy (λ ÷ 3), else λ × 5 — per fit, so a batch gives the same answer
+as its fits one by one. The jaw contour's correspondence is re-selected at every
+evaluation (Zhu et al. 2015's landmark marching, :mod:`.contour`).
+
+The linear algebra runs in float64 whatever the model's dtype (the systems are
+(P + 7)² per fit; the inputs are the landmarks' rows of the basis only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..camera import _skew, axis_angle_to_matrix, matrix_to_axis_angle, project_points
+from .contour import select_contour
+from .params import FitParams
+from .problem import LandmarkSystems
+from .terms import geman_mcclure, geman_mcclure_weight
+
+__all__ = ["LandmarkData", "LMConfig", "solve_landmarks", "landmark_energy", "contour_points",
+           "intrinsics", "normal_equations"]
+
+
+def intrinsics(focal: torch.Tensor, principal: torch.Tensor) -> torch.Tensor:
+    """(B, 3, 3) pinhole intrinsics from focal lengths (B,) and principal points (B, 2),
+    pixels (square pixels, no skew); differentiable."""
+    z, o = torch.zeros_like(focal), torch.ones_like(focal)
+    return torch.stack([
+        torch.stack([focal, z, principal[:, 0]], -1),
+        torch.stack([z, focal, principal[:, 1]], -1),
+        torch.stack([z, z, o], -1)], -2)
+
+
+@dataclass(frozen=True, eq=False)
+class LandmarkData:
+    """The landmark targets of B fits with their whitening (see :mod:`.terms`).
+
+    Attributes:
+        y_fixed: (B, L, 2) px. W_fixed: (B, L, 2, 2) whitening (residual in σ units).
+        y_contour: (B, J, 2) px. W_contour: (B, J, 2, 2).
+        principal: (B, 2) px. log_f0: (B,) prior mean of log f.
+        prior_precision: (P,) diagonal of Λ. lo, hi: (P,) bounds of θ.
+    """
+
+    y_fixed: torch.Tensor
+    W_fixed: torch.Tensor
+    y_contour: torch.Tensor
+    W_contour: torch.Tensor
+    principal: torch.Tensor
+    log_f0: torch.Tensor
+    prior_precision: torch.Tensor
+    lo: torch.Tensor
+    hi: torch.Tensor
+
+    def to(self, dtype: torch.dtype) -> LandmarkData:
+        return LandmarkData(**{k: v.to(dtype) for k, v in self.__dict__.items()})
+
+
+@dataclass(frozen=True, kw_only=True)
+class LMConfig:
+    """Settings of :func:`solve_landmarks`.
+
+    Attributes:
+        iterations: maximum LM steps.
+        robust_scale: Geman-McClure k (units of σ).
+        focal_sigma: σ_f of the log-focal prior; None keeps f fixed.
+        damping: initial λ.
+        tolerance: stop when every fit's relative energy decrease is below this.
+    """
+
+    iterations: int = 30
+    robust_scale: float = 3.0
+    focal_sigma: float | None = 0.3
+    damping: float = 1e-3
+    tolerance: float = 1e-7
+
+
+def contour_points(sys: LandmarkSystems, theta: torch.Tensor, R: torch.Tensor,
+                   t: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, J) the silhouette-most candidate of each contour line for the current pose, and
+    their (B, J, 3) points (model frame)."""
+    X = sys.candidates(theta)
+    proj = project_points(X, K, R, t)
+    outward = R[:, :2, 0] / R[:, :2, 0].norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    sel = select_contour(proj.pixels, proj.depth, sys.line_index, sys.n_lines, outward,
+                         sys.contour_side)
+    return sel, torch.gather(X, 1, sel[..., None].expand(-1, -1, 3))
+
+
+def landmark_energy(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
+                    k: float, focal_sigma: float | None) -> dict[str, torch.Tensor]:
+    """Per-term energies (B,) of the objective (module docstring) at ``params``; ``sys``,
+    ``data`` and ``params`` in one dtype."""
+    theta = params.coefficients
+    R, t = params.rotation, params.translation
+    K = intrinsics(params.focal, data.principal)
+    out = {}
+    r = torch.einsum("blij,blj->bli", data.W_fixed,
+                     project_points(sys.landmarks(theta), K, R, t).pixels - data.y_fixed)
+    out["landmarks"] = 0.5 * geman_mcclure((r ** 2).sum(-1), k).sum(-1)
+    if sys.n_lines:
+        _, Xc = contour_points(sys, theta, R, t, K)
+        rc = torch.einsum("blij,blj->bli", data.W_contour,
+                          project_points(Xc, K, R, t).pixels - data.y_contour)
+        out["contour"] = 0.5 * geman_mcclure((rc ** 2).sum(-1), k).sum(-1)
+    else:
+        out["contour"] = torch.zeros_like(out["landmarks"])
+    kk = params.identity.shape[1]
+    prec = data.prior_precision
+    out["identity_prior"] = 0.5 * (prec[:kk] * params.identity ** 2).sum(1)
+    out["expression_prior"] = 0.5 * (prec[kk:] * params.expression ** 2).sum(1)
+    if focal_sigma is not None:
+        out["focal_prior"] = 0.5 * ((params.log_focal - data.log_f0) / focal_sigma) ** 2
+    else:
+        out["focal_prior"] = torch.zeros_like(out["landmarks"])
+    return out
+
+
+def _total(sys, data, params, cfg) -> torch.Tensor:
+    return sum(landmark_energy(sys, data, params, cfg.robust_scale, cfg.focal_sigma).values())
+
+
+def normal_equations(sys: LandmarkSystems, data: LandmarkData, p: FitParams,
+                     cfg: LMConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The reweighted Gauss-Newton system ``(H, g)`` of every fit at ``p``.
+
+    ``H = Jᵀ Ω J + Λ̃`` (B, n, n) and ``g = -(Jᵀ Ω r + Λ̃ x)`` (B, n) over the increments
+    ``(δθ, δr, δt[, δ log f])``; ``-g`` is the exact gradient of the energy with respect
+    to them (Geman-McClure IRLS: ``∂ ½ρ(|r|²) = ρ'(|r|²) Jᵀ r``; checked against autograd
+    in the tests).
+    """
+    B = p.batch
+    P = data.prior_precision.shape[0]
+    theta = p.coefficients
+    R, t, f = p.rotation, p.translation, p.focal
+    K = intrinsics(f, data.principal)
+    X = sys.landmarks(theta)  # (B, L, 3)
+    A = sys.landmarks.basis.expand(B, -1, -1, -1)  # (B, L, 3, P)
+    y, W = data.y_fixed, data.W_fixed
+    if sys.n_lines:
+        sel, Xc = contour_points(sys, theta, R, t, K)
+        Ac = sys.candidates.basis[sel]  # (B, J, 3, P)
+        X = torch.cat([X, Xc], 1)
+        A = torch.cat([A, Ac], 1)
+        y = torch.cat([y, data.y_contour], 1)
+        W = torch.cat([W, data.W_contour], 1)
+    Xr = X @ R.transpose(1, 2)
+    Xc_ = Xr + t[:, None]
+    x, yy, z = Xc_.unbind(-1)
+    z = z.clamp(min=1e-6)
+    fz = f[:, None] / z
+    uv = torch.stack([x * fz, yy * fz], -1) + data.principal[:, None]
+    r = torch.einsum("bnij,bnj->bni", W, uv - y)  # (B, N, 2) whitened
+    w = geman_mcclure_weight((r ** 2).sum(-1), cfg.robust_scale)  # (B, N) IRLS weights
+    zero = torch.zeros_like(fz)
+    Jp = torch.stack([torch.stack([fz, zero, -fz * x / z], -1),
+                      torch.stack([zero, fz, -fz * yy / z], -1)], -2)  # (B, N, 2, 3)
+    Jp = W @ Jp
+    cols = [torch.einsum("bnkd,bde,bnep->bnkp", Jp, R, A),  # θ
+            -Jp @ _skew(Xr),  # δr
+            Jp]  # δt
+    use_f = cfg.focal_sigma is not None
+    if use_f:
+        cols.append(torch.einsum("bnij,bnj->bni", W, uv - data.principal[:, None])[..., None])
+    J = torch.cat(cols, -1)  # (B, N, 2, n)
+    n = J.shape[-1]
+    Jw = J * w[..., None, None]
+    H = torch.einsum("bnki,bnkj->bij", Jw, J)
+    g = -torch.einsum("bnki,bnk->bi", Jw, r)
+    prec = torch.zeros(n, dtype=H.dtype, device=H.device)
+    prec[:P] = data.prior_precision
+    g[:, :P] -= data.prior_precision * theta
+    if use_f:
+        prec[-1] = 1.0 / cfg.focal_sigma ** 2
+        g[:, -1] -= (p.log_focal - data.log_f0) / cfg.focal_sigma ** 2
+    return H + torch.diag(prec), g
+
+
+def _step(sys: LandmarkSystems, data: LandmarkData, p: FitParams, lam: torch.Tensor,
+          cfg: LMConfig) -> FitParams:
+    """The damped, projected Gauss-Newton step of every fit (module docstring)."""
+    B = p.batch
+    P = data.prior_precision.shape[0]
+    theta = p.coefficients
+    H, g = normal_equations(sys, data, p, cfg)
+    n = H.shape[-1]
+    use_f = cfg.focal_sigma is not None
+    R, t = p.rotation, p.translation
+    H = H + lam[:, None, None] * torch.diag_embed(H.diagonal(dim1=1, dim2=2).clamp(min=1e-9))
+    # projected step: hold variables at a bound whose descent direction leaves the box
+    lo = torch.cat([data.lo, torch.full((n - P,), -torch.inf, dtype=H.dtype, device=H.device)])
+    hi = torch.cat([data.hi, torch.full((n - P,), torch.inf, dtype=H.dtype, device=H.device)])
+    x0 = torch.cat([theta, torch.zeros(B, n - P, dtype=H.dtype, device=H.device)], 1)
+    held = ((x0 <= lo) & (g < 0)) | ((x0 >= hi) & (g > 0))
+    for _ in range(3):
+        free = (~held).to(H.dtype)
+        Hm = H * free[:, :, None] * free[:, None, :] + torch.diag_embed(1.0 - free)
+        d = torch.linalg.solve(Hm, (g * free)[..., None])[..., 0]
+        nxt = torch.minimum(torch.maximum(x0 + d, lo), hi)
+        # a free variable that the step pushed past a bound is held for the next solve
+        out = ((x0 + d < lo) | (x0 + d > hi)) & ~held
+        if not bool(out.any()):
+            break
+        held = held | out
+    d = nxt - x0
+    R_n = axis_angle_to_matrix(d[:, P:P + 3]) @ R
+    return FitParams(
+        identity=nxt[:, : p.identity.shape[1]], expression=nxt[:, p.identity.shape[1]:P],
+        axis_angle=matrix_to_axis_angle(R_n), translation=t + d[:, P + 3:P + 6],
+        log_focal=p.log_focal + d[:, -1] if use_f else p.log_focal)
+
+
+def solve_landmarks(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
+                    config: LMConfig | None = None) -> tuple[FitParams, int]:
+    """Minimise the landmark energy of B fits from ``params`` (module docstring).
+
+    Args:
+        sys: the fit's landmark and contour systems (:meth:`FitProblem.systems`; any
+            dtype, solved in float64).
+        data: targets and whitening.
+        params: the starting point.
+
+    Returns:
+        ``(params, steps)``: the solution (in ``params``' dtype) and the steps taken.
+    """
+    cfg = config or LMConfig()
+    f64 = torch.float64
+    dtype = params.identity.dtype
+    prob = LandmarkSystems(sys.landmarks.to(f64), sys.candidates.to(f64), sys.line_index,
+                           sys.n_lines, sys.contour_side.to(f64))
+    data = data.to(f64)
+    p = params.to(f64)
+    e = _total(prob, data, p, cfg)
+    lam = torch.full_like(e, cfg.damping)
+    active = torch.ones_like(e, dtype=torch.bool)
+    steps = 0
+    for steps in range(1, cfg.iterations + 1):  # noqa: B007
+        q = _step(prob, data, p, lam, cfg)
+        e_new = _total(prob, data, q, cfg)
+        ok = torch.isfinite(e_new) & (e_new < e) & active & (q.translation[:, 2] > 0)
+        rel = torch.where(ok, (e - e_new) / e.abs().clamp(min=1e-12), torch.zeros_like(e))
+        m = ok[:, None]
+        p = FitParams(
+            identity=torch.where(m, q.identity, p.identity),
+            expression=torch.where(m, q.expression, p.expression),
+            axis_angle=torch.where(m, q.axis_angle, p.axis_angle),
+            translation=torch.where(m, q.translation, p.translation),
+            log_focal=torch.where(ok, q.log_focal, p.log_focal))
+        e = torch.where(ok, e_new, e)
+        lam = torch.where(ok, lam / 3.0, lam * 5.0).clamp(1e-9, 1e9)
+        # a fit is done once a kept step gains almost nothing or λ has run away
+        active = active & ~((ok & (rel < cfg.tolerance)) | (lam >= 1e9))
+        if not bool(active.any()):
+            break
+    return p.to(dtype), steps
