@@ -105,8 +105,8 @@ def _camera_rays(camera: Camera, pixels: np.ndarray, vertices: np.ndarray,
     the unit world directions ``dirs`` (N, 3), ``inf`` where the ray misses.
     """
     px = np.asarray(pixels, np.float64)
-    kinv = np.linalg.inv(camera.K)
-    dirs = np.c_[px, np.ones(len(px))] @ kinv.T @ camera.R  # camera -> world: R^T d
+    # the point at depth 1 mm on each pixel's ray, minus the centre: R^T K^-1 (u, v, 1)
+    dirs = camera.unproject(px, np.ones(len(px))) - camera.center
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)

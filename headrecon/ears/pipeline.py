@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._validate import as_array
-from ..camera import Camera, matrix_to_axis_angle, solve_pnp
+from ..camera import Camera, matrix_to_axis_angle, solve_pnp, transform_points
 from ..errors import HeadreconError, InvalidInputError, ShapeMismatchError
 from ..landmarks import IBUG68
 from .crop import EarCrop, crop_from_points
@@ -409,7 +409,7 @@ def lift_ear_landmarks(
                 ang = float(np.degrees(np.linalg.norm(matrix_to_axis_angle(R_T))))
                 if ang <= config.max_correction_deg and shift <= config.max_correction_mm:
                     corr_R[k], corr_t[k], ok[k] = R_T, t_T, True
-                    lifted[k] = fitted[k] @ R_T.T + t_T
+                    lifted[k] = transform_points(fitted[k], R_T, t_T)
         if config.lift == "depth" and use.any():
             lifted[k] = _depth_lift(lifted[k], pts, use, cam)
         proj = cam.project(lifted[k]).pixels
@@ -436,9 +436,7 @@ def _depth_lift(ear: np.ndarray, pixels: np.ndarray, use: np.ndarray, cam: Camer
     """``ear`` (20, 3) with the ``use`` points moved onto the rays of ``pixels`` at their
     own camera depth, and the others by the mean move."""
     z = cam.to_camera_frame(ear[use])[:, 2]
-    uv1 = np.concatenate([pixels[use], np.ones((int(use.sum()), 1))], axis=1)
-    x_cam = (np.linalg.inv(cam.K) @ uv1.T).T * z[:, None]
-    world = (x_cam - cam.t) @ cam.R  # R^T (x - t), row-wise
+    world = cam.unproject(pixels[use], z)
     out = ear.copy()
     moves = world - ear[use]
     out[~use] += moves.mean(0)

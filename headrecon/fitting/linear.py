@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import torch
 
+from ..camera import axis_angle_to_matrix, intrinsics, project_points, skew, transform_points
+
 __all__ = ["linear_landmark_fit", "box_qp", "whitening"]
 
 
@@ -136,7 +138,7 @@ def linear_landmark_fit(
     Mt = W @ M @ t  # (L, 2)
     for _ in range(passes):
         X = mean + torch.einsum("ldp,p->ld", basis, theta)
-        z0 = (X @ R[2] + t[2]).clamp(min=1e-6)  # (L,)
+        z0 = transform_points(X, R, t)[:, 2].clamp(min=1e-6)  # (L,) camera depth
         J = torch.einsum("lkd,ldp->lkp", MR, basis) / z0[:, None, None]  # (L, 2, P)
         c = (torch.einsum("lkd,ld->lk", MR, mean) + Mt) / z0[:, None]  # (L, 2)
         J = J.reshape(-1, p)
@@ -147,31 +149,13 @@ def linear_landmark_fit(
     return theta
 
 
-def _skew(v: torch.Tensor) -> torch.Tensor:
-    z = torch.zeros_like(v[..., 0])
-    return torch.stack([
-        torch.stack([z, -v[..., 2], v[..., 1]], -1),
-        torch.stack([v[..., 2], z, -v[..., 0]], -1),
-        torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
-
-
-def _so3_exp(w: torch.Tensor) -> torch.Tensor:
-    th = w.norm()
-    k = _skew(w)
-    if float(th) < 1e-12:
-        return torch.eye(3, dtype=w.dtype, device=w.device) + k
-    return (torch.eye(3, dtype=w.dtype, device=w.device) + torch.sin(th) / th * k
-            + (1 - torch.cos(th)) / th ** 2 * (k @ k))
-
-
 def landmark_energy(mean, basis, target, sigma_px, theta, R, t, focal, principal,
                     prior_precision, log_f0, focal_sigma) -> torch.Tensor:
     """The least-squares landmark energy that :func:`gauss_newton_landmarks` minimises:
     ``½ Σ |W_l (π(X_l) - y_l)|² + ½ θᵀ Λ θ + ½ ((log f - log f₀) / σ_f)²``
     (``W_l = I / σ_l`` for isotropic noise)."""
     X = mean + torch.einsum("ldp,p->ld", basis, theta)
-    Xc = X @ R.T + t
-    uv = Xc[:, :2] / Xc[:, 2:3] * focal + principal
+    uv = project_points(X, intrinsics(focal, principal), R, t).pixels
     r = torch.einsum("lij,lj->li", whitening(sigma_px), uv - target) ** 2
     e = 0.5 * r.sum() + 0.5 * (prior_precision * theta * theta).sum()
     if focal_sigma is not None:
@@ -212,10 +196,10 @@ def gauss_newton_landmarks(
     """
     p = basis.shape[-1]
     X = mean + torch.einsum("ldp,p->ld", basis, theta)
-    Xr = X @ R.T
+    Xr = X @ R.T  # rotated points, for ∂X_c/∂δr
     Xc = Xr + t
     x, y, z = Xc.unbind(-1)
-    uv = torch.stack([x / z, y / z], -1) * focal + principal
+    uv = project_points(X, intrinsics(focal, principal), R, t).pixels
     W = whitening(sigma_px)
     res = torch.einsum("lij,lj->li", W, uv - target).reshape(-1)
     L = len(X)
@@ -226,7 +210,7 @@ def gauss_newton_landmarks(
     Jp[:, 1, 2] = -focal * y / z ** 2
     Jp = W @ Jp
     J_theta = torch.einsum("lkd,de,lep->lkp", Jp, R, basis)
-    J_rot = -torch.einsum("lkd,lde->lke", Jp, _skew(Xr))
+    J_rot = -torch.einsum("lkd,lde->lke", Jp, skew(Xr))
     J_t = Jp
     cols = [J_theta, J_rot, J_t]
     use_f = focal_sigma is not None
@@ -249,7 +233,7 @@ def gauss_newton_landmarks(
     hi_d = torch.cat([hi - theta, big])
     d = box_qp(H, g, lo_d, hi_d)
     theta_n = theta + d[:p]
-    R_n = _so3_exp(d[p:p + 3]) @ R
+    R_n = axis_angle_to_matrix(d[p:p + 3]) @ R
     t_n = t + d[p + 3:p + 6]
     f_n = focal * torch.exp(d[-1]) if use_f else focal
     e0 = landmark_energy(mean, basis, target, sigma_px, theta, R, t, focal, principal,
