@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from .errors import InvalidInputError, ShapeMismatchError
+from .landmarks import LandmarkSet
 from .model import Model
 
 __all__ = ["MorphableModel"]
@@ -32,6 +33,13 @@ class MorphableModel(nn.Module):
         expressions: names of the expressions to include, in this order (default all;
             ``()`` for none).
         dtype: float32 (default) or float64.
+
+    Attributes:
+        model: the model data (of the whole template, also for a :meth:`restrict` ed
+            layer).
+        vertex_ids: (V,) int64, the template vertex of each of this layer's vertices
+            (``arange(V)`` unless restricted).
+        landmark_set: the landmarks on this layer's vertices.
 
     Example:
         >>> import torch, headrecon
@@ -77,22 +85,107 @@ class MorphableModel(nn.Module):
         self.n_identity = k
         self.expression_names: tuple[str, ...] = () if blend is None else blend.names
         self.n_expressions = len(self.expression_names)
-        self.n_vertices = shape.n_vertices
-        self.landmark_names = model.landmarks.names
-        self.region_names = tuple(model.regions)
 
-        def buf(name: str, arr: np.ndarray, as_dtype: torch.dtype) -> None:
-            self.register_buffer(name, torch.tensor(np.array(arr), dtype=as_dtype))
+        def t(arr: np.ndarray, as_dtype: torch.dtype) -> torch.Tensor:
+            return torch.tensor(np.array(arr), dtype=as_dtype)
 
-        buf("mean", shape.mean.reshape(-1), dtype)
-        buf("basis_t", basis_t, dtype)
-        buf("faces", shape.faces, torch.long)
-        buf("landmark_triangles", model.landmarks.triangles, torch.long)
-        buf("landmark_weights", model.landmarks.weights, dtype)
+        masks = {}
         for name, ids in model.regions.items():
             mask = np.zeros(shape.n_vertices, dtype=bool)
             mask[ids] = True
-            buf(f"region_{name}", mask, torch.bool)
+            masks[name] = t(mask, torch.bool)
+        self._set_geometry(
+            np.arange(shape.n_vertices), t(shape.mean.reshape(-1), dtype), t(basis_t, dtype),
+            t(shape.faces, torch.long), model.landmarks, masks)
+
+    def _set_geometry(self, vertex_ids: np.ndarray, mean: torch.Tensor, basis_t: torch.Tensor,
+                      faces: torch.Tensor, landmarks: LandmarkSet,
+                      masks: dict[str, torch.Tensor]) -> None:
+        """Register the buffers of a layer over ``vertex_ids`` of ``self.model``'s template."""
+        ids = np.array(vertex_ids, dtype=np.int64)
+        ids.setflags(write=False)
+        self.vertex_ids = ids
+        self.n_vertices = len(ids)
+        self.landmark_set = landmarks
+        self.landmark_names = landmarks.names
+        self.region_names = tuple(masks)
+        dev, dt = mean.device, mean.dtype
+        self.register_buffer("mean", mean)
+        self.register_buffer("basis_t", basis_t)
+        self.register_buffer("faces", faces)
+        self.register_buffer("landmark_triangles", torch.as_tensor(
+            np.array(landmarks.triangles), dtype=torch.long, device=dev))
+        self.register_buffer("landmark_weights", torch.as_tensor(
+            np.array(landmarks.weights), dtype=dt, device=dev))
+        for name, mask in masks.items():
+            self.register_buffer(f"region_{name}", mask)
+
+    # ------------------------------------------------------------------ new layers
+    def restrict(self, vertex_ids: object) -> MorphableModel:
+        """The same layer over a subset of its vertices (a view of the same model, unlike
+        :meth:`Model.marginal`, which re-orthonormalises and changes the coefficients).
+
+        ``restrict(ids)(identity, expression)`` equals ``self(identity, expression)[:, ids]``
+        for every batch, with the same coefficients and gradients: the mean and the basis
+        columns of those vertices, evaluated by the same forward. Vertex ``i`` of the new
+        layer is ``vertex_ids[i]`` of this one (``vertex_ids`` of the result maps it to the
+        model's template). Faces are those whose three corners are kept, re-indexed;
+        landmarks whose triangles lie in the subset are kept (the others dropped); region
+        masks are re-indexed (regions left empty are dropped). Device and dtype stay.
+
+        Args:
+            vertex_ids: (V',) unique integer vertex indices into this layer, in ``[0, V)``.
+
+        Returns:
+            a :class:`MorphableModel` with ``n_vertices == V'``.
+        """
+        ids = self._check_vertex_ids(vertex_ids)
+        dev = self.mean.device
+        idx = torch.as_tensor(ids, device=dev)
+        cols = (3 * idx[:, None] + torch.arange(3, device=dev)).reshape(-1)
+        lookup = np.full(self.n_vertices, -1, dtype=np.int64)
+        lookup[ids] = np.arange(len(ids))
+        lookup_t = torch.as_tensor(lookup, device=dev)
+        faces = lookup_t[self.faces]
+        faces = faces[(faces >= 0).all(1)]
+        masks = {}
+        for name in self.region_names:
+            m = self.region_mask(name)[idx]
+            if bool(m.any()):
+                masks[name] = m
+        new = MorphableModel.__new__(MorphableModel)
+        nn.Module.__init__(new)
+        new.model = self.model
+        new.n_identity = self.n_identity
+        new.expression_names = self.expression_names
+        new.n_expressions = self.n_expressions
+        new._set_geometry(self.vertex_ids[ids], self.mean[cols], self.basis_t[:, cols],
+                          faces, self.landmark_set.remap(lookup), masks)
+        return new
+
+    def _check_vertex_ids(self, vertex_ids: object) -> np.ndarray:
+        if isinstance(vertex_ids, torch.Tensor):
+            vertex_ids = vertex_ids.detach().cpu().numpy()
+        ids = np.asarray(vertex_ids)
+        if ids.dtype == bool or not (np.issubdtype(ids.dtype, np.integer) or ids.size == 0):
+            raise InvalidInputError(
+                f"vertex_ids: expected integer indices, got dtype {ids.dtype}"
+                + (" (pass np.flatnonzero(mask) for a mask)" if ids.dtype == bool else ""))
+        if ids.ndim != 1:
+            raise ShapeMismatchError(f"vertex_ids: expected shape (V',), got {ids.shape}")
+        if ids.size == 0:
+            raise InvalidInputError("vertex_ids: expected at least one vertex, got none")
+        lo, hi = int(ids.min()), int(ids.max())
+        if lo < 0 or hi >= self.n_vertices:
+            raise InvalidInputError(
+                f"vertex_ids: expected indices in [0, {self.n_vertices}), got range [{lo}, {hi}]")
+        uniq, counts = np.unique(ids, return_counts=True)
+        if len(uniq) != len(ids):
+            dup = uniq[counts > 1]
+            raise InvalidInputError(
+                f"vertex_ids: expected unique indices, got {len(dup)} repeated "
+                f"(e.g. {int(dup[0])})")
+        return ids.astype(np.int64)
 
     # ------------------------------------------------------------------ forward
     def forward(
@@ -137,7 +230,7 @@ class MorphableModel(nn.Module):
 
     def landmark_index(self, names: Sequence[str]) -> torch.Tensor:
         """(L',) long indices of ``names`` into :meth:`landmarks`' output."""
-        idx = [self.model.landmarks.index(n) for n in names]
+        idx = [self.landmark_set.index(n) for n in names]
         return torch.as_tensor(idx, dtype=torch.long, device=self.mean.device)
 
     def region_mask(self, name: str) -> torch.Tensor:
