@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from .._validate import as_array
-from ..camera import Camera, axis_angle_to_matrix
+from ..camera import Camera, axis_angle_to_matrix, kornia_camera
 from ..errors import InvalidInputError, NonFiniteError, ShapeMismatchError
 from ..landmarks import IBUG68, LandmarkSet
 from ..mesh import Mesh
@@ -43,7 +43,7 @@ from ..morphable import MorphableModel
 from .config import FitConfig
 from .init import initial_params
 from .params import FitParams
-from .photometric import Photometric, images_tensor, kornia_camera, refine_iter
+from .photometric import Photometric, images_tensor, refine_iter
 from .problem import FitProblem
 from .solver import LandmarkData, LMConfig, landmark_energy, solve_landmarks
 from .terms import covariance_whitening, geman_mcclure, sliding_whitening

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import torch
 
-from ..camera import matrix_to_axis_angle, solve_pnp
+from ..camera import intrinsics, matrix_to_axis_angle, solve_pnp
 from ..errors import InvalidInputError
 from .params import FitParams
 from .problem import LandmarkSystems
-from .solver import LandmarkData, intrinsics
+from .solver import LandmarkData
 
 __all__ = ["initial_params"]
 

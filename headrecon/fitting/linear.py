@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import torch
 
+from ..camera import transform_points
+
 __all__ = ["linear_landmark_fit", "box_qp", "whitening"]
 
 
@@ -136,7 +138,7 @@ def linear_landmark_fit(
     Mt = W @ M @ t  # (L, 2)
     for _ in range(passes):
         X = mean + torch.einsum("ldp,p->ld", basis, theta)
-        z0 = (X @ R[2] + t[2]).clamp(min=1e-6)  # (L,)
+        z0 = transform_points(X, R, t)[:, 2].clamp(min=1e-6)  # (L,) camera depth
         J = torch.einsum("lkd,ldp->lkp", MR, basis) / z0[:, None, None]  # (L, 2, P)
         c = (torch.einsum("lkd,ld->lk", MR, mean) + Mt) / z0[:, None]  # (L, 2)
         J = J.reshape(-1, p)

@@ -15,7 +15,8 @@ albedo are solved in closed form before every step from the current geometry
 per-vertex deviation with a Gaussian prior of strength μ) and held fixed while the
 geometry takes its gradient step (block-coordinate descent). The camera is a kornia
 ``PinholeCamera`` assembled from (f, R, t) tensors at every step
-(:func:`kornia_camera`), so gradients reach the pose and the focal length through it.
+(:func:`headrecon.camera.kornia_camera`), so gradients reach the pose and the focal
+length through it.
 
 Adam rather than the second-order solver here: the energy changes discretely as
 visibility and contour correspondences are re-selected, the robust photometric residuals
@@ -31,13 +32,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..camera import transform_points
+from ..camera import intrinsics, kornia_camera, project_points, transform_points
 from .config import FitConfig
 from .contour import select_contour
 from .params import FitParams
 from .problem import FitProblem
 from .shading import sh_basis, solve_albedo, solve_sh_lighting, srgb_to_linear
-from .solver import LandmarkData, intrinsics
+from .solver import LandmarkData
 from .terms import geman_mcclure, prior_terms
 from .visibility import median_edge_px, vertex_normals, zbuffer_visibility
 
@@ -47,30 +48,6 @@ __all__ = ["kornia_camera", "Photometric", "refine_iter", "images_tensor"]
 # fraction of the initial distance, identity / expression coefficients, log focal.
 _LR = {"axis_angle": 0.004, "translation": 0.002, "identity": 0.04, "expression": 0.03,
        "log_focal": 0.004}
-
-
-def kornia_camera(focal: torch.Tensor, principal: torch.Tensor, R: torch.Tensor,
-                  t: torch.Tensor, sizes: torch.Tensor):
-    """A batched kornia ``PinholeCamera`` from tensors, differentiably.
-
-    Args:
-        focal: (B,) px. principal: (B, 2) px. R: (B, 3, 3). t: (B, 3) mm.
-        sizes: (B, 2) (width, height).
-
-    The 4×4 matrices are assembled with ``torch.stack``/``cat`` (no in-place writes into
-    a leaf), so gradients reach ``focal``, ``R`` and ``t`` through kornia's
-    ``PinholeCamera.project`` (checked by ``gradcheck`` in ``tests/fitting``).
-    """
-    from kornia.geometry.camera import PinholeCamera
-
-    b = focal.shape[0]
-    K3 = intrinsics(focal, principal)
-    col = torch.zeros(b, 3, 1, dtype=focal.dtype, device=focal.device)
-    row = torch.cat([torch.zeros(b, 1, 3, dtype=focal.dtype, device=focal.device),
-                     torch.ones(b, 1, 1, dtype=focal.dtype, device=focal.device)], -1)
-    intr = torch.cat([torch.cat([K3, col], -1), row], -2)
-    extr = torch.cat([torch.cat([R, t[:, :, None]], -1), row.to(R.dtype)], -2)
-    return PinholeCamera(intr, extr, sizes[:, 1].to(focal.dtype), sizes[:, 0].to(focal.dtype))
 
 
 def images_tensor(images: list[np.ndarray | None], sizes: list[tuple[int, int]], dev, dt
@@ -205,8 +182,6 @@ class Photometric:
             pts = torch.cat([full, full[:, faces].mean(2)], 1)
             pc = transform_points(pts, R, t)
             z = pc[..., 2]
-            from ..camera import project_points
-
             pix = project_points(pts, K, R, t).pixels
             V = full.shape[1]
             edge = median_edge_px(pix[:, :V], faces)

@@ -34,24 +34,20 @@ from dataclasses import dataclass
 
 import torch
 
-from ..camera import _skew, axis_angle_to_matrix, matrix_to_axis_angle, project_points
+from ..camera import (
+    axis_angle_to_matrix,
+    intrinsics,
+    matrix_to_axis_angle,
+    project_points,
+    skew,
+)
 from .contour import select_contour
 from .params import FitParams
 from .problem import LandmarkSystems
 from .terms import geman_mcclure, geman_mcclure_weight
 
 __all__ = ["LandmarkData", "LMConfig", "solve_landmarks", "landmark_energy", "contour_points",
-           "intrinsics", "normal_equations"]
-
-
-def intrinsics(focal: torch.Tensor, principal: torch.Tensor) -> torch.Tensor:
-    """(B, 3, 3) pinhole intrinsics from focal lengths (B,) and principal points (B, 2),
-    pixels (square pixels, no skew); differentiable."""
-    z, o = torch.zeros_like(focal), torch.ones_like(focal)
-    return torch.stack([
-        torch.stack([focal, z, principal[:, 0]], -1),
-        torch.stack([z, focal, principal[:, 1]], -1),
-        torch.stack([z, z, o], -1)], -2)
+           "normal_equations"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -180,7 +176,7 @@ def normal_equations(sys: LandmarkSystems, data: LandmarkData, p: FitParams,
                       torch.stack([zero, fz, -fz * yy / z], -1)], -2)  # (B, N, 2, 3)
     Jp = W @ Jp
     cols = [torch.einsum("bnkd,bde,bnep->bnkp", Jp, R, A),  # θ
-            -Jp @ _skew(Xr),  # δr
+            -Jp @ skew(Xr),  # δr
             Jp]  # δt
     use_f = cfg.focal_sigma is not None
     if use_f:
