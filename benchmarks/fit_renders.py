@@ -12,13 +12,19 @@ shows them); the fitter starts from a focal 10 % too long. The heads:
   model **truncated to its first ``--ict-fit-components`` modes** (default 50), so the
   truth lies outside the fitting model's span and the oracle is not 0.
 
-Two landmark sources:
+Two landmark schemes (``--landmarks``), each from two sources:
 
-* ``gt``: the known mesh's landmarks projected with the known camera, the jaw points as
-  the silhouette vertices of their contour lines (what an annotator marks; see
-  :func:`headrecon.fitting.model_landmarks_2d`) — fitting error alone;
-* ``det``: headrecon's detector + landmarker on the render (where it finds the face) —
-  landmark error plus fitting error.
+* ``ibug68``: the model's iBUG-68 landmarks; ``gt``: projected from the known mesh with
+  the known camera, the jaw points as the silhouette vertices of their contour lines
+  (what an annotator marks; :func:`headrecon.fitting.model_landmarks_2d`); ``det``: the
+  detector's iBUG-68 on the render;
+* ``dense``: the detector's 468 face-mesh points through the model's dense
+  correspondence (:func:`headrecon.fitting.dense.dense_map_for`, with its measured
+  per-point covariances); ``gt``: the map's points projected from the known mesh;
+  ``det``: the detector's 468 points on the render.
+
+``gt`` measures fitting error alone, ``det`` landmark error plus fitting error. The
+dense maps were refined on renders of other samples (other seeds) than these.
 
 Figures: pose error (geodesic angle between fitted and true head rotations, deg);
 face-region shape error (mean per-vertex distance in mm over the model's narrow face
@@ -36,7 +42,8 @@ Models: the synthetic default's face model with its face expressions
 so) and ICT-FaceKit with its 53 ARKit expressions (the native import cached by the io
 tests, or ``--ict``).
 
-Run: ``PYTHONPATH=. python benchmarks/fit_renders.py [--heads 2]``.
+Run: ``.venv/bin/python benchmarks/fit_renders.py [--heads 2] [--landmarks dense,ibug68]``
+(ICT-FaceKit is unpacked from ``../shared/data`` into ``.cache/benchmarks`` on first use).
 """
 
 from __future__ import annotations
@@ -44,15 +51,11 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import sys
-from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from benchmarks import _fitconfig  # noqa: E402
+import _data
+import _fitconfig
 
 
 def out_face_size(y: np.ndarray) -> float:
@@ -126,20 +129,15 @@ def load_models(args):
     if face.expressions is None:
         face = face.replace(expressions=d.face_expressions())
     out.append(("synthetic-face (held-out heads)", face,
-                lambda n, g, d=d: synthetic_heads(d, n, g)))
-    ict = Path(args.ict) if args.ict else None
-    if ict is None:
-        cands = sorted((REPO.parent / "main" / ".cache" / "tests" / "models").glob(
-            "ict-facekit-*.npz"))
-        ict = cands[-1] if cands else None
-    if ict is not None and ict.exists():
-        full = load_model(ict)
+                lambda n, g, d=d: synthetic_heads(d, n, g), face))
+    full = load_model(args.ict) if args.ict else _data.ict_model()
+    if full is not None:
         k = min(args.ict_fit_components, full.shape.n_components)
         fitm = full.replace(shape=full.shape.truncate(k))
         out.append((f"ICT-FaceKit (fit {k} of {full.shape.n_components} modes)", fitm,
-                    lambda n, g, full=full: model_heads(full, n, g)))
+                    lambda n, g, full=full: model_heads(full, n, g), full))
     else:
-        print("ICT-FaceKit: no native import found (--ict), skipped")
+        print("ICT-FaceKit: ../shared/data/ict-facekit missing (or --ict), skipped")
     return out
 
 
@@ -153,6 +151,8 @@ def main() -> None:
                     help="identity modes of the ICT model that is fitted (renders use all)")
     ap.add_argument("--landmark-cache", default=os.environ.get("HEADRECON_CACHE"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--landmarks", default="dense,ibug68",
+                    help="landmark schemes to run, comma-separated (dense, ibug68)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help=_fitconfig.HELP)
     args = ap.parse_args()
@@ -162,6 +162,8 @@ def main() -> None:
 
     from headrecon.camera import Camera, matrix_to_axis_angle
     from headrecon.fitting import FitConfig, FitTarget, fit, model_landmarks_2d
+    from headrecon.fitting.dense import dense_map_for
+    from headrecon.fitting.image import dense_target
     from headrecon.landmarks import IBUG68
     from headrecon.landmarks2d import landmarks
     from headrecon.morphable import MorphableModel
@@ -177,8 +179,12 @@ def main() -> None:
         print(f"FitConfig overrides: {over}")
     rows = []
     with Renderer(W, H, supersample=3) as r:
-        for name, model, heads in load_models(args):
+        schemes = [x for x in args.landmarks.split(",") if x]
+        for name, model, heads, map_model in load_models(args):
             g = make_generator(args.seed)
+            dmap = dense_map_for(map_model) if "dense" in schemes else None
+            if dmap is not None:
+                print(f"{name}: dense map {dmap.source}, {len(dmap.point_ids)} of 468 points")
             layer = MorphableModel(model)
             fid = face_ids(model)
             names = model.expression_names
@@ -186,7 +192,8 @@ def main() -> None:
             A = layer.basis_t.double().numpy().T  # (3V, P)
             A_face = A.reshape(model.n_vertices, 3, -1)[fid].reshape(-1, A.shape[1])
             mean_face = model.shape.mean[fid]
-            res_by_src: dict[str, list] = {"gt": [], "det": []}
+            res_by_src: dict[str, list] = {f"{sc}/{src}": [] for sc in schemes
+                                           for src in ("gt", "det")}
             for mesh, expression in heads(args.heads, g):
                 v_true = mesh.vertices
                 w_true = np.array([expression.get(n, 0.0) for n in names])
@@ -204,12 +211,29 @@ def main() -> None:
                 for yaw in yaws:
                     cam = Camera.orbit(yaw, 0.0, dist, centre, F, W, H)
                     img = r.render(mesh, cam, lighting=Lighting.random(g)).color
-                    srcs = {"gt": model_landmarks_2d(model, v_true, cam, IBUG68)}
+                    gt68 = model_landmarks_2d(model, v_true, cam, IBUG68)
                     faces = landmarks(img, cache=args.landmark_cache)
-                    if faces:
-                        srcs["det"] = np.asarray(faces[0].ibug68)
-                    for src, y in srcs.items():
-                        out = fit(layer, FitTarget(y, image=img), config=cfg)
+                    srcs = {}
+                    if "ibug68" in schemes:
+                        srcs["ibug68/gt"] = (FitTarget(gt68, image=img), None)
+                        if faces:
+                            srcs["ibug68/det"] = (
+                                FitTarget(np.asarray(faces[0].ibug68), image=img), None)
+                    if dmap is not None:
+                        pts = np.full((468, 2), np.nan)
+                        pts[dmap.point_ids] = cam.project(dmap.positions(v_true))[0]
+                        if faces:  # the detector's face size for the gt covariances too
+                            pts_all = np.asarray(faces[0].points)[:, :2].copy()
+                            pts_all[dmap.point_ids] = pts[dmap.point_ids]
+                        else:
+                            pts_all = np.where(np.isnan(pts), np.nanmean(pts, 0), pts)
+                        srcs["dense/gt"] = (dense_target(pts_all, dmap, img), dmap.landmarks())
+                        if faces:
+                            srcs["dense/det"] = (dense_target(faces[0], dmap, img),
+                                                 dmap.landmarks())
+                    for src, (target, extra) in srcs.items():
+                        y = target.landmarks
+                        out = fit(layer, target, config=cfg, landmarks=extra)
                         Rf = out.cameras[0].R
                         rvec = np.degrees(np.asarray(matrix_to_axis_angle(Rf @ cam.R.T)))
                         pose = float(np.linalg.norm(rvec))
@@ -223,7 +247,8 @@ def main() -> None:
                             expr_v = np.nan
                         res_by_src[src].append(dict(
                             yaw=yaw, pose=pose, rvec=rvec, shape=shape,
-                            lm_err=(y - srcs["gt"]) / out_face_size(y), oracle=oracle_err,
+                            lm_err=((y - gt68) / out_face_size(y)) if src == "ibug68/det"
+                            else None, oracle=oracle_err,
                             mean=mean_err,
                             w_fit=w_fit, w_true=w_true, expr_v=expr_v))
             for src, lst in res_by_src.items():
@@ -233,12 +258,12 @@ def main() -> None:
                 rows.append((name, src, len(lst), lst))
     print(f"renders {W}x{H}, f={F:.0f} px (fit starts at {1.1 * F:.0f}), yaws {yaws}, "
           f"{args.heads} heads per model, random expressions, skin and lighting")
-    hdr = (f"{'model':<28}{'lmk':>4}{'n':>4}{'pose deg':>16}{'shape mm':>16}{'oracle':>8}"
+    hdr = (f"{'model':<28}{'landmarks':>11}{'n':>4}{'pose deg':>16}{'shape mm':>16}{'oracle':>8}"
            f"{'mean shp':>9}{'w RMSE':>8}{'w corr':>7}{'expr mm':>8}")
     print(hdr)
     for name, src, n, lst in rows:
         if not lst:
-            print(f"{name[:27]:<28}{src:>4}{0:>4}   (detector found no face)")
+            print(f"{name[:27]:<28}{src:>11}{0:>4}   (detector found no face)")
             continue
         pose = np.array([x["pose"] for x in lst])
         shape = np.array([x["shape"] for x in lst])
@@ -246,18 +271,20 @@ def main() -> None:
         wt = np.concatenate([x["w_true"] for x in lst])
         rmse = float(np.sqrt(((wf - wt) ** 2).mean())) if wf.size else np.nan
         corr = float(np.corrcoef(wf, wt)[0, 1]) if wf.size and wf.std() > 0 else np.nan
-        print(f"{name[:27]:<28}{src:>4}{n:>4}{pose.mean():>8.2f} ±{pose.std():5.2f}"
+        print(f"{name[:27]:<28}{src:>11}{n:>4}{pose.mean():>8.2f} ±{pose.std():5.2f}"
               f"{shape.mean():>8.2f} ±{shape.std():5.2f}"
               f"{np.mean([x['oracle'] for x in lst]):>8.3f}"
               f"{np.mean([x['mean'] for x in lst]):>9.2f}{rmse:>8.3f}{corr:>7.2f}"
               f"{np.nanmean([x['expr_v'] for x in lst]):>8.2f}")
+        mean_shape = np.mean([x["mean"] for x in lst])
+        print(f"{'':<32}face shape / mean shape: {shape.mean() / mean_shape:.2f}")
         by_yaw = {y: np.mean([x["pose"] for x in lst if x["yaw"] == y]) for y in yaws}
         print(f"{'':<32}pose by yaw: " + ", ".join(f"{y:+.0f}: {v:.2f}"
                                                     for y, v in by_yaw.items()))
         rv = np.mean([x["rvec"] for x in lst], 0)
         print(f"{'':<32}mean rotation error about camera x (pitch) / y / z: "
               f"{rv[0]:+.2f} / {rv[1]:+.2f} / {rv[2]:+.2f} deg")
-        if src == "det":
+        if src == "ibug68/det":
             e = np.stack([x["lm_err"] for x in lst])  # (n, 68, 2) / face size
             mean_e = e.mean(0)
             norm = np.linalg.norm(mean_e, axis=1)

@@ -32,40 +32,43 @@ def overlay_image(image, result, index: int = 0, alpha: float = 0.6):
 
 
 def _fit(args: argparse.Namespace) -> int:
-    import json
-
     import cv2
     import numpy as np
 
     from ..fitting import FitConfig, fit_image
-    from ..io import resolve_model, write_mesh
-    from ..io.atomic import atomic_path, atomic_write_text
+    from ..fitting.image import check_scheme
+    from ..io import resolve_model, write_fit_json, write_mesh
+    from ..io.atomic import atomic_path
     from ..landmarks2d import load_image
 
+    check_scheme(args.landmarks)
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        from ..errors import InvalidInputError
+
+        raise InvalidInputError(f"-o {out}: expected a folder, got an existing file")
     image = load_image(args.image)
     model = resolve_model(args.model, cache_dir=args.cache_dir)
     cfg = FitConfig(iterations=args.iterations, photometric_weight=args.photometric_weight,
                     focal_px=args.focal, use_contour=not args.no_contour)
-    out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    fitted = fit_image(image, model, config=cfg, cache=args.cache_dir, name=str(args.image))
+    fitted = fit_image(image, model, config=cfg, landmarks=args.landmarks,
+                       cache=args.cache_dir, name=str(args.image))
     res = fitted.result
     mesh_path = write_mesh(res.mesh(0), out / f"fit.{args.mesh_format}")
-    params = {
+    params_path = write_fit_json(out / "fit.json", res, extra={
         "image": str(args.image),
         "model": str(args.model),
-        "units": "mm; model frame; camera OpenCV (cam_from_world)",
-        **res.parameters(0),
-        "landmark_rmse_px": float(res.landmark_rmse_px()[0]),
+        "landmark_scheme": fitted.scheme,
         "landmarks": {"names": list(res.landmark_names),
                       "target_px": res.landmarks_2d[0].tolist(),
                       "fitted_px": res.landmarks_fitted[0].tolist(),
                       "contour_vertices": res.contour_vertices[0].tolist()},
         "detector": {"box": list(map(float, fitted.landmarks.box)),
                      "score": float(fitted.landmarks.score)},
-    }
-    params_path = out / "fit.json"
-    atomic_write_text(params_path, json.dumps(params, indent=2) + "\n")
+    })
+    params = {"landmark_rmse_px": float(res.landmark_rmse_px()[0]),
+              **res.parameters(0)}
     overlay_path = out / "overlay.png"
     if not args.no_overlay:
         vis = overlay_image(image, res)
@@ -78,7 +81,8 @@ def _fit(args: argparse.Namespace) -> int:
                "focal_px": params["focal_px"], "losses": params["losses"]}
     p = res.parameters(0)
     yaw_pitch = np.degrees(np.asarray(p["rotation_axis_angle_rad"]))
-    text = (f"{args.image}: fitted {model.info.name} in {res.state.iteration} steps; landmark "
+    text = (f"{args.image}: fitted {model.info.name} to {len(res.landmark_names)} "
+            f"{fitted.scheme} landmarks in {res.state.iteration} steps; landmark "
             f"RMSE {summary['landmark_rmse_px']:.2f} px, focal {summary['focal_px']:.0f} px, "
             f"rotation (axis-angle, deg) {np.round(yaw_pitch, 1).tolist()}\n"
             f"  mesh {mesh_path}\n  parameters {params_path}"
@@ -93,8 +97,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", required=True,
                    help="model: .npz path, synthetic-face/synthetic-head, or a cached name")
     p.add_argument("-o", "--output", required=True, help="output folder")
+    p.add_argument("--landmarks", choices=("dense", "ibug68"), default="dense",
+                   help="dense: the detector's 468 face-mesh points through the model's "
+                        "dense correspondence (default); ibug68: the 68 iBUG points")
     p.add_argument("--iterations", type=int, default=FitConfigDefaults.iterations,
-                   help="gradient steps after the landmark initialisation")
+                   help="photometric refinement steps after the landmark solve (0: none)")
     p.add_argument("--photometric-weight", type=float,
                    default=FitConfigDefaults.photometric_weight,
                    help="weight of the photometric term (0: landmarks only)")
@@ -112,5 +119,5 @@ def register(sub: argparse._SubParsersAction) -> None:
 class FitConfigDefaults:
     """Defaults shown in --help without importing the fitter (and torch) at parse time."""
 
-    iterations = 60
+    iterations = 0
     photometric_weight = 50.0

@@ -21,7 +21,7 @@ def _run(args: argparse.Namespace) -> int:
     model = resolve_model(args.model, args.cache_dir)
     regressor = cached_regressor(model, RegressorConfig(seed=args.seed), args.cache_dir)
     rec = reconstruct(args.image, model, regressor=regressor, cache=args.cache_dir,
-                      ears=args.ears)
+                      ears=args.ears, landmarks=args.landmarks)
     files = {}
     for key, mesh in (("head", rec.head), ("head_expression", rec.head_expression)):
         for ext in ("obj", "ply"):
@@ -59,6 +59,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", required=True, help="output directory")
     p.add_argument("--model", default="synthetic-head",
                    help="head model with ear landmarks (default: synthetic-head)")
+    p.add_argument("--landmarks", choices=("dense", "ibug68"), default=None,
+                   help="the face fit's landmarks: dense (the detector's 468 points through "
+                        "the model's dense correspondence; default) or ibug68")
     p.add_argument("--ears", default="lifted", choices=("lifted", "fitted"),
                    help="ear landmarks for the regression: detected and lifted from the photo "
                    "(the paper's pipeline, default) or the fitted model's own (measured "

@@ -188,7 +188,7 @@ class Photometric:
             cell = (2.0 * edge).clamp(min=1.0)
             depth_med = z[:, :V].median(1).values
             tol = self.config.visibility_tol_mm + cell * depth_med / K[:, 0, 0]
-            verts_u = full[:, torch.as_tensor(prob.sub.vertex_ids, device=full.device)]
+            verts_u = full[:, prob.used]
             n = vertex_normals(verts_u, prob.sample_faces, prob.n_used)[:, prob.samples]
             q = verts_u[:, prob.samples]
             qc = transform_points(q, R, t)

@@ -135,6 +135,7 @@ class FitProblem:
         lookup[used] = np.arange(len(used))
         self.layer = layer
         self.sub = layer.restrict(used)  # (U,) vertices, the same rows of the layer
+        self.used = torch.as_tensor(used, device=dev)  # (U,) their ids in the layer
         self.n_used = len(used)
         long = lambda a: torch.as_tensor(a, dtype=torch.long, device=dev)  # noqa: E731
         self.lm_tri = long(lookup[lms.triangles])

@@ -20,11 +20,14 @@ import os
 
 from ..errors import InvalidInputError
 from ..model import Model
+from .fit import read_fit_json, write_fit_json
 from .mesh_io import read_mesh, write_mesh
 from .native import load_model, save_model
 from .resolve import resolve_model
 
 __all__ = [
+    "read_fit_json",
+    "write_fit_json",
     "FORMATS",
     "import_model",
     "load_flame",

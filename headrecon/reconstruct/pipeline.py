@@ -83,6 +83,7 @@ def reconstruct(
     name: str | None = None,
     ears: str = "lifted",
     ear_config=None,
+    landmarks: str | None = None,
 ) -> Reconstruction:
     """Reconstruct the full head in ``image`` (a path or an (H, W, 3) uint8 RGB array).
 
@@ -92,6 +93,9 @@ def reconstruct(
         regressor: a fitted regressor for ``model`` (when ``None``: from the cache, or
             built there on first use — 10,000 synthesised heads, a few seconds).
         generator: draws the regressor's heads (bypasses the cache).
+        landmarks: the fit's landmark scheme, ``"dense"`` or ``"ibug68"`` (default
+            :data:`headrecon.fitting.image.DEFAULT_LANDMARKS`; see
+            :func:`headrecon.fitting.fit_image`).
         ears: ``"lifted"`` — detect the ear landmarks in the photo and lift them
             (:func:`headrecon.ears.ear_landmarks`, settings ``ear_config``); ``"fitted"`` —
             skip the ear step and regress from the fitted model's own ear landmarks (an
@@ -100,11 +104,13 @@ def reconstruct(
     """
     from ..ears import NoVisibleEarError, ear_landmarks
     from ..fitting import fit_image
+    from ..fitting.image import DEFAULT_LANDMARKS, check_scheme
 
     if ears not in ("lifted", "fitted"):
         from ..errors import InvalidInputError
 
         raise InvalidInputError(f"ears: expected 'lifted' or 'fitted', got {ears!r}")
+    check_scheme(landmarks or DEFAULT_LANDMARKS)
     timings: dict[str, float] = {}
     t = time.perf_counter()
     if isinstance(image, str | os.PathLike):
@@ -125,7 +131,8 @@ def reconstruct(
                      else fit_regressor(model, RegressorConfig(), generator))
     timings["regressor"] = time.perf_counter() - t
 
-    fitted = fit_image(image, model, config=fit_config, cache=cache, name=name)
+    fitted = fit_image(image, model, config=fit_config, landmarks=landmarks or DEFAULT_LANDMARKS,
+                       cache=cache, name=name)
     timings.update(fitted.seconds)
     res = fitted.result
     params = res.parameters(0)

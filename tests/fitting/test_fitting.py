@@ -431,3 +431,50 @@ def test_select_contour_picks_the_outermost_candidate_of_each_line():
             sc = (pix[b, ids] @ outward[b]) * side[j]
             sc[depth[b, ids] <= 0] = -np.inf
             assert got[b, j] == ids[int(np.argmax(sc))]
+
+
+def test_lm_batch_equals_single_and_float32_equals_float64(model):
+    # The LM solve is per fit (per-fit damping and acceptance), so a batch gives its fits
+    # one by one (float64: rounding only, 1e-9); float32 layers solve in float64 from
+    # float32 basis rows, so they agree with float64 to the basis' rounding (pose 1e-4 deg,
+    # identity 1e-3 sd, measured ~1e-6 / 1e-5).
+    targets = []
+    for seed, yaw in ((4, -15.0), (6, 12.0), (8, 3.0)):
+        c, verts, cam = _truth(model, seed, yaw)
+        y = model_landmarks_2d(model, verts, cam, IBUG68)
+        targets.append(FitTarget(y + np.random.default_rng(seed).normal(0, 1.0, y.shape),
+                                 size=(W, H)))
+    cfg = FitConfig(photometric_weight=0.0)
+    both = fit(model, targets, config=cfg, dtype=torch.float64)
+    f32 = fit(model, targets, config=cfg, dtype=torch.float32)
+    for i, tg in enumerate(targets):
+        one = fit(model, tg, config=cfg, dtype=torch.float64)
+        np.testing.assert_allclose(both.identity[i], one.identity[0], atol=1e-9)
+        np.testing.assert_allclose(both.state.axis_angle[i], one.state.axis_angle[0],
+                                   atol=1e-9)
+        assert _rot_err_deg(f32.cameras[i].R, both.cameras[i].R) < 1e-4
+        np.testing.assert_allclose(f32.identity[i], both.identity[i], atol=1e-3)
+
+
+def test_fit_result_round_trips_through_fit_json(model, tmp_path):
+    # to_dict -> FIT.json -> from_dict keeps every parameter, camera and landmark, and the
+    # vertices re-evaluated from the model equal the fitted ones (float64, 1e-9 mm).
+    from headrecon.io import read_fit_json, write_fit_json
+
+    c, verts, cam = _truth(model, 2, 5.0)
+    y = model_landmarks_2d(model, verts, cam, IBUG68)
+    res = fit(model, FitTarget(y, size=(W, H)), config=FitConfig(), dtype=torch.float64)
+    path = write_fit_json(tmp_path / "fit.json", res, extra={"image": "x.png"})
+    back = read_fit_json(path, model)
+    np.testing.assert_allclose(back.vertices, res.vertices, atol=1e-9)
+    for k in ("identity", "expression", "axis_angle", "translation", "focal_px", "total"):
+        np.testing.assert_array_equal(getattr(back.state, k), getattr(res.state, k))
+    np.testing.assert_array_equal(back.cameras[0].K, res.cameras[0].K)
+    np.testing.assert_array_equal(back.landmarks_fitted, res.landmarks_fitted)
+    assert back.landmark_names == res.landmark_names and back.config == res.config
+    from headrecon.errors import FileFormatError
+
+    old = tmp_path / "old.json"
+    old.write_text(path.read_text().replace('"format_version": 1', '"format_version": 0'))
+    with pytest.raises(FileFormatError, match="old.json.*format_version"):
+        read_fit_json(old, model)
