@@ -1,115 +1,90 @@
-"""Seconds per image of the fitter for an ICT-size model, and the ratio to eos's time.
+"""Seconds per image of the fitter on ICT-FaceKit, on FRL London photos.
 
-Model: ICT-FaceKit (26,719 vertices, 100 identity modes, 53 expressions; the native import
-cached by the io tests, or ``--ict``); without it a random model of that size (and the
-output says so). Photos: the first ``--photos`` FRL London neutral-front images with
-headrecon's detector landmarks (cached by ``benchmarks/fit_frl.py`` in .cache/bench);
-default ``FitConfig``. The time covers the fit only (landmarks given), image upload
-included. eos 1.5.0's ``fit_shape_and_pose`` runs on the same photos and landmarks with
-the Surrey Face Model (the model eos ships; it cannot fit ICT) in the throw-away venv
-(``--eos-python``), timed inside that process.
+Model: ICT-FaceKit (26,719 vertices, 100 identity modes, 53 expressions), unpacked from
+``../shared/data`` into ``.cache/benchmarks`` on first use. Photos: the first
+``--photos`` FRL London neutral-front images with headrecon's detector (cached by
+:func:`fit_frl.frl_detections`); landmarks ``--landmarks`` (default dense: the 468
+face-mesh points through ICT's dense correspondence); default ``FitConfig``. The time
+covers the fit only (landmarks given; image upload included), after one warm-up fit.
+The same model against eos on the same photos is ``benchmarks/fit_frl.py`` (SFM, the model
+eos ships: ``ratio to eos (same model)``).
 
-On a shared machine the wall time depends on the load (other processes on the same
-cores; with 2 torch threads OpenMP spin-waits make it far worse), so the process CPU
-time is printed as well.
+On a shared machine the wall time depends on the load (with 2 torch threads per process,
+OpenMP spin-waits make concurrent jobs far slower), so the process CPU time and the load
+average are printed as well.
 
-Run: ``PYTHONPATH=. python benchmarks/fit.py [--threads 2]``. Prints
-``seconds per image: X`` and ``ratio to eos: Y`` (ours / eos's).
+Run: ``.venv/bin/python benchmarks/fit.py [--photos 10] [--threads 2]``. Prints
+``seconds per image: X``.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
+from fit_frl import frl_detections
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-SHARED = Path(os.environ.get("HEADRECON_SHARED_DATA", REPO.parent / "shared" / "data"))
-
-
-def random_ict_size_model():
-    from headrecon import Blendshapes, LandmarkSet, Model, PCAModel
-    from headrecon.landmarks import IBUG68
-    from tests.fitting._face import face_model
-
-    base = face_model(rows=160, cols=167, n_identity=2)  # 26,720 vertices
-    rng = np.random.default_rng(0)
-    V = base.n_vertices - 1
-    mean = base.shape.mean[:V]
-    faces = base.faces[(base.faces < V).all(1)]
-    q, _ = np.linalg.qr(rng.standard_normal((3 * V, 100)))
-    shape = PCAModel(mean, q, np.linspace(40.0, 1.0, 100) ** 2 * V / 100, faces)
-    expr = Blendshapes(tuple(f"e{i}" for i in range(53)), rng.normal(0, 0.5, (53, V, 3)))
-    lm = LandmarkSet.from_vertex_ids(
-        list(zip(IBUG68, base.landmarks.vertex_ids().tolist(), strict=True)))
-    return Model(shape=shape, expressions=expr, landmarks=lm,
-                 regions={"face": np.arange(V)})
+import _data
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--photos", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--ict", default=None)
-    ap.add_argument("--eos-python", default="/tmp/eosvenv/bin/python")
+    ap.add_argument("--landmarks", choices=("dense", "ibug68"), default="dense")
     ap.add_argument("--landmark-cache", default=os.environ.get("HEADRECON_CACHE"))
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     args = ap.parse_args()
 
     import torch
 
     torch.set_num_threads(args.threads)
-    from benchmarks.fit_frl import frl_landmarks
     from headrecon.fitting import FitConfig, FitTarget, fit
-    from headrecon.io import load_model
+    from headrecon.fitting.dense import dense_map_for
+    from headrecon.fitting.image import dense_target
+    from headrecon.landmarks import IBUG68
     from headrecon.landmarks2d import load_image
     from headrecon.morphable import MorphableModel
 
-    ict = Path(args.ict) if args.ict else None
-    if ict is None:
-        c = sorted((REPO.parent / "main" / ".cache" / "tests" / "models").glob(
-            "ict-facekit-*.npz"))
-        ict = c[-1] if c else None
-    if ict is not None and ict.exists():
-        model, what = load_model(ict), "ICT-FaceKit"
-    else:
-        model, what = random_ict_size_model(), "random model of ICT size (no ICT import found)"
+    import _fitconfig
+
+    model = _data.ict_model()
+    frl = _data.shared("frl-london", "neutral_front")
+    if model is None or frl is None:
+        sys.exit("needs ../shared/data/ict-facekit and ../shared/data/frl-london")
     layer = MorphableModel(model)
-    photos = sorted((SHARED / "frl-london" / "neutral_front").glob("*_03.jpg"))
-    lms, sizes = frl_landmarks(photos, args.landmark_cache)
+    photos = sorted(frl.glob("*_03.jpg"))
+    lms, mesh, sizes = frl_detections(photos, args.landmark_cache)
     keep = [i for i in range(len(photos)) if np.isfinite(lms[i]).all()][: args.photos]
     images = [load_image(photos[i]) for i in keep]
-    cfg = FitConfig()
-    fit(layer, FitTarget(lms[keep[0]], image=images[0]), config=FitConfig(iterations=2))  # warm
+    cfg = FitConfig(**_fitconfig.overrides(args.set, ap))
+    dmap = dense_map_for(model) if args.landmarks == "dense" else None
+    extra = None if dmap is None else dmap.landmarks()
+
+    def target(i, img):
+        if dmap is not None:
+            return dense_target(mesh[i], dmap, img)
+        return FitTarget(lms[i], image=img, names=IBUG68)
+
+    fit(layer, target(keep[0], images[0]), config=cfg, landmarks=extra)  # warm-up
     secs, cpu = [], []
     for i, img in zip(keep, images, strict=True):
         t0, c0 = time.perf_counter(), time.process_time()
-        fit(layer, FitTarget(lms[i], image=img), config=cfg)
+        fit(layer, target(i, img), config=cfg, landmarks=extra)
         secs.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
-    with tempfile.TemporaryDirectory() as tmp:
-        np.savez(f"{tmp}/in.npz", landmarks=lms[keep], sizes=sizes[keep])
-        subprocess.run([args.eos_python, str(REPO / "benchmarks" / "_eos_runner.py"),
-                        str(SHARED / "sfm"), f"{tmp}/in.npz", f"{tmp}/out.npz"], check=True)
-        eos_secs = np.load(f"{tmp}/out.npz")["seconds"]
-    ours = float(np.mean(secs))
     load = os.getloadavg()[0]
-    print(f"model: {what}: {model.n_vertices} vertices, {layer.n_identity} identity, "
+    print(f"model: ICT-FaceKit: {model.n_vertices} vertices, {layer.n_identity} identity, "
           f"{layer.n_expressions} expressions; {len(keep)} FRL photos 1350x1350; "
-          f"{cfg.iterations} steps, {cfg.photometric_samples} photometric samples; "
-          f"torch threads {torch.get_num_threads()}; load average {load:.1f}")
+          f"landmarks {args.landmarks}; LM steps <= {cfg.lm_iterations}, photometric steps "
+          f"{cfg.iterations}; torch threads {torch.get_num_threads()}; load average "
+          f"{load:.1f}")
     print(f"per image (s): min {min(secs):.3f}, median {np.median(secs):.3f}, "
-          f"max {max(secs):.3f}; process CPU time per image {np.mean(cpu):.3f} (at 1 "
-          f"thread: about the wall time on an idle core); eos (SFM 3448, 5 iterations) mean "
-          f"{eos_secs.mean():.3f}")
-    print(f"seconds per image: {ours:.3f}")
-    print(f"ratio to eos: {ours / float(eos_secs.mean()):.1f}")
+          f"max {max(secs):.3f}; process CPU time per image {np.mean(cpu):.3f}")
+    print(f"seconds per image: {np.mean(secs):.3f}")
 
 
 if __name__ == "__main__":

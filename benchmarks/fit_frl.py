@@ -1,11 +1,13 @@
 """Held-out FRL London points projected from fitted meshes: headrecon's fitter vs eos.
 
 Both methods fit the Surrey Face Model (3448 vertices, 63 identity modes, 6 expression
-blendshapes) to the same iBUG-68 landmarks from headrecon's detector on the FRL London
-neutral-front photos; eos 1.5.0's ``fit_shape_and_pose`` (scaled orthographic camera,
-5 iterations, its defaults) runs in a throw-away venv holding eos-py
-(``--eos-python``, default /tmp/eosvenv/bin/python; make it with
-``python -m venv /tmp/eosvenv && /tmp/eosvenv/bin/pip install eos-py==1.5.0 numpy``).
+blendshapes) to headrecon's detector on the FRL London neutral-front photos: eos 1.5.0's
+``fit_shape_and_pose`` (scaled orthographic camera, 5 iterations, its defaults) to the
+detector's iBUG-68, headrecon to the scheme of ``--landmarks`` (default ``dense``: the
+468 face-mesh points through SFM's dense correspondence, built and refined on SFM renders
+into the cache on first use by :func:`headrecon.fitting.dense.dense_map_for` — never on
+these photos; ``ibug68``: the same iBUG-68 as eos). eos-py runs in a throw-away venv the
+benchmark creates under ``.cache/envs/eos-py-1.5.0`` (``--eos-python`` to use another).
 
 Errors are measured on FRL hand-placed points the fits never saw, normalised by the
 inter-pupil distance (FRL points 0 and 1). FRL "left" is the image's left = the
@@ -20,8 +22,10 @@ subject's right. The correspondences, defined once and used for both methods:
   nostrils, image left / right) ↔ iBUG 32 / 36.
 * mouth corners: FRL 87 / 93 (image left / right) ↔ iBUG 49 / 55.
 
-Run: ``PYTHONPATH=. python benchmarks/fit_frl.py [--limit N]``. Prints a table of mean
-and median normalised errors per group, and the per-image fit times.
+Run: ``.venv/bin/python benchmarks/fit_frl.py [--limit N] [--landmarks dense|ibug68]``.
+Prints a table of mean and median normalised errors per group (and the mean over groups
+on each half of the photos), the per-image fit times and
+``ratio to eos (same model): X`` (headrecon's fit time / eos's on the same photos).
 """
 
 from __future__ import annotations
@@ -30,20 +34,27 @@ import argparse
 import logging
 import os
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+import _data
+import _envs
+import _fitconfig
 
-from benchmarks import _fitconfig  # noqa: E402
-
-SHARED = Path(os.environ.get("HEADRECON_SHARED_DATA", REPO.parent / "shared" / "data"))
+REPO = _data.REPO
+SHARED = _data.SHARED
 CACHE = Path(os.environ.get("HEADRECON_BENCH_CACHE", REPO / ".cache" / "bench"))
+EOS_REQUIREMENTS = ["eos-py==1.5.0", "numpy"]
+
+
+def eos_python(override: str | None) -> str:
+    """The eos-py 1.5.0 interpreter (``override``, else the benchmark's own venv)."""
+    if override:
+        return override
+    return str(_envs.venv("eos-py-1.5.0", EOS_REQUIREMENTS, check=["eos"]))
 
 JAW = list(range(125, 134))
 POINTS = {  # FRL point -> iBUG vertex
@@ -62,25 +73,35 @@ def read_tem(path: Path) -> np.ndarray:
     return np.array([[float(v) for v in lines[1 + i].split()[:2]] for i in range(n)])
 
 
-def frl_landmarks(photos: list[Path], cache: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Detector iBUG-68 per photo, cached in ``cache`` (an ignored folder)."""
+def frl_detections(photos: list[Path], cache) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Detector iBUG-68 (N, 68, 2), face-mesh points (N, 468, 2) and image sizes per
+    photo (NaN where no face), cached in the benchmark cache (an ignored folder)."""
     from headrecon.landmarks2d import landmarks, load_image
 
-    out = CACHE / "frl_ibug68.npz"
+    out = CACHE / "frl_detections.npz"
     names = [p.name for p in photos]
     if out.exists():
         d = np.load(out)
         if list(d["names"]) == names:
-            return d["landmarks"], d["sizes"]
-    lms, sizes = [], []
+            return d["landmarks"], d["mesh"], d["sizes"]
+    lms, mesh, sizes = [], [], []
     for p in photos:
         img = load_image(p)
         faces = landmarks(img, cache=cache)
         lms.append(faces[0].ibug68 if faces else np.full((68, 2), np.nan))
+        mesh.append(np.asarray(faces[0].points)[:, :2] if faces else np.full((468, 2), np.nan))
         sizes.append((img.shape[1], img.shape[0]))
     out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(out, names=np.array(names), landmarks=np.stack(lms), sizes=np.array(sizes))
-    return np.stack(lms), np.array(sizes)
+    np.savez(out, names=np.array(names), landmarks=np.stack(lms), mesh=np.stack(mesh),
+             sizes=np.array(sizes))
+    return np.stack(lms), np.stack(mesh), np.array(sizes)
+
+
+def frl_landmarks(photos: list[Path], cache) -> tuple[np.ndarray, np.ndarray]:
+    """Detector iBUG-68 (N, 68, 2) and image sizes (N, 2) per photo (see
+    :func:`frl_detections`)."""
+    lms, _, sizes = frl_detections(photos, cache)
+    return lms, sizes
 
 
 def point_to_polyline(p: np.ndarray, poly: np.ndarray) -> float:
@@ -104,7 +125,9 @@ def score(projected: np.ndarray, tem: np.ndarray, outline_ids: np.ndarray,
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--limit", type=int, default=None, help="first N photos only")
-    ap.add_argument("--eos-python", default="/tmp/eosvenv/bin/python")
+    ap.add_argument("--eos-python", default=None,
+                    help="python of an env with eos-py 1.5.0 (default: made under .cache/envs)")
+    ap.add_argument("--landmarks", choices=("dense", "ibug68"), default="dense")
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help=_fitconfig.HELP)
@@ -127,10 +150,10 @@ def main() -> None:
 
     sfm_dir = SHARED / "sfm"
     photos = sorted((SHARED / "frl-london" / "neutral_front").glob("*_03.jpg"))[: args.limit]
-    lms, sizes = frl_landmarks(photos, args.landmark_cache)
+    lms, mesh468, sizes = frl_detections(photos, args.landmark_cache)
     ok = np.isfinite(lms).all((1, 2))
     photos = [p for p, k in zip(photos, ok, strict=True) if k]
-    lms, sizes = lms[ok], sizes[ok]
+    lms, mesh468, sizes = lms[ok], mesh468[ok], sizes[ok]
     tems = [read_tem(p.with_suffix(".tem")) for p in photos]
 
     model = load_sfm(sfm_dir)
@@ -147,7 +170,7 @@ def main() -> None:
     # --- eos
     with tempfile.TemporaryDirectory() as tmp:
         np.savez(f"{tmp}/in.npz", landmarks=lms, sizes=sizes)
-        subprocess.run([args.eos_python, str(REPO / "benchmarks" / "_eos_runner.py"),
+        subprocess.run([eos_python(args.eos_python), str(REPO / "benchmarks" / "_eos_runner.py"),
                         str(sfm_dir), f"{tmp}/in.npz", f"{tmp}/out.npz"], check=True)
         eos_out = dict(np.load(f"{tmp}/out.npz"))
 
@@ -167,11 +190,22 @@ def main() -> None:
         ap.error(f"--drop: not iBUG-68 names: {sorted(drop - set(IBUG68))}")
     keep = [i for i, n in enumerate(IBUG68) if n not in drop]
     names = tuple(IBUG68[i] for i in keep)
+    dmap = extra = None
+    if args.landmarks == "dense":
+        from headrecon.fitting.dense import dense_map_for
+        from headrecon.fitting.image import dense_target
+
+        dmap = dense_map_for(model)
+        extra = dmap.landmarks()
+        print(f"dense map: {dmap.source}, {len(dmap.point_ids)} of 468 points")
     ours, secs = [], []
-    for p, y in zip(photos, lms, strict=True):
+    fit(layer, FitTarget(lms[0], size=tuple(sizes[0])), config=cfg)  # warm-up
+    for p, y, y468 in zip(photos, lms, mesh468, strict=True):
         img = load_image(p)
+        target = (dense_target(y468, dmap, img) if dmap is not None
+                  else FitTarget(y[keep], image=img, names=names))
         t0 = time.perf_counter()
-        res = fit(layer, FitTarget(y[keep], image=img, names=names), config=cfg)
+        res = fit(layer, target, config=cfg, landmarks=extra)
         secs.append(time.perf_counter() - t0)
         ours.append(res.cameras[0].project(res.vertices[0])[0])
 
@@ -185,8 +219,9 @@ def main() -> None:
                  eos=eos_out["projected"], outline=outline,
                  vertex_ids=np.array([vid[ib] for _, ib in POINTS.values()]))
     keys = list(rows["headrecon"][0])
-    print(f"FRL London neutral_front, {len(photos)} photos, Surrey Face Model 3448, "
-          f"detector iBUG-68; error / inter-pupil distance (mean | median)")
+    print(f"FRL London neutral_front, {len(photos)} photos, Surrey Face Model 3448; "
+          f"headrecon: detector {args.landmarks}, eos: detector iBUG-68; error / "
+          f"inter-pupil distance (mean | median)")
     print(f"{'point(s)':<20}" + "".join(f"{m:>24}" for m in rows))
     for k in keys + ["all"]:
         cells = []
@@ -198,8 +233,14 @@ def main() -> None:
     wins = np.mean([np.mean([a[k] for k in keys]) < np.mean([b[k] for k in keys])
                     for a, b in zip(rows["headrecon"], rows["eos 1.5.0"], strict=True)])
     print(f"photos where headrecon's mean held-out error is lower: {100 * wins:.0f} %")
+    half = len(photos) // 2
+    for label, sl in (("first half", slice(0, half)), ("second half", slice(half, None))):
+        cells = [np.mean([[r[k] for k in keys] for r in rows[m][sl]]) for m in rows]
+        print(f"mean over groups, {label} ({len(rows['headrecon'][sl])} photos): "
+              + ", ".join(f"{m} {c:.4f}" for m, c in zip(rows, cells, strict=True)))
     print(f"seconds per image (SFM): headrecon {np.mean(secs):.3f} (torch threads "
           f"{torch.get_num_threads()}), eos {np.mean(eos_out['seconds']):.3f}")
+    print(f"ratio to eos (same model): {np.mean(secs) / np.mean(eos_out['seconds']):.2f}")
 
 
 if __name__ == "__main__":
