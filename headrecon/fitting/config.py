@@ -23,6 +23,8 @@ class FitConfig:
             default: it measured no better, docs/fitting.md) skips the stage.
         lm_iterations: most Levenberg-Marquardt steps of the landmark solve (pose,
             focal, identity and expression together; :mod:`headrecon.fitting.solver`).
+        lm_tolerance: the landmark solve stops for a fit once a kept step lowers its energy
+            by less than this fraction.
         learning_rate: multiplier of the per-parameter step sizes (rotation 0.004 rad,
             translation 0.2 % of the distance, identity 0.04, expression 0.03, log focal
             0.004 per step at 1.0), decayed linearly to 10 % over the iterations.
@@ -73,6 +75,7 @@ class FitConfig:
 
     iterations: int = 0
     lm_iterations: int = 30
+    lm_tolerance: float = 1e-3
     learning_rate: float = 1.0
     focal_px: float | None = None
     focal_factor: float = 1.5
@@ -109,7 +112,7 @@ class FitConfig:
         for n in ("landmark_sigma", "contour_sigma", "robust_scale", "photometric_sigma",
                   "focal_prior_sigma", "expression_sigma", "focal_factor", "contour_reach_mm",
                   "visibility_every", "learning_rate", "dense_noise_scale",
-                  "dense_covariance_floor"):
+                  "dense_covariance_floor", "lm_tolerance"):
             pos(n)
         for n in ("iterations", "lm_iterations", "photometric_weight",
                   "albedo_smoothness", "visibility_tol_mm", "photometric_samples"):

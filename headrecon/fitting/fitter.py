@@ -438,14 +438,16 @@ def fit_iter(
     targets = _check_targets(targets)
     layer = _as_layer(model, device, dtype)
     dev, dt = layer.mean.device, layer.mean.dtype
-    images = images_tensor([t.image for t in targets], [t.size for t in targets], dev, dt)
+    photo = cfg.iterations > 0 and cfg.photometric_weight > 0
+    images = images_tensor([t.image if photo else None for t in targets],
+                           [t.size for t in targets], dev, dt)
     problem = FitProblem(layer, targets[0].names, cfg, extra_landmarks=landmarks,
                          with_photo=images is not None)
     data = landmark_data(problem, targets, cfg, layer.n_identity, layer.n_expressions, dev, dt)
     sys = problem.systems(dt)
     focal_sigma = cfg.focal_prior_sigma if cfg.optimize_focal else None
     lm_cfg = LMConfig(iterations=cfg.lm_iterations, robust_scale=cfg.robust_scale,
-                      focal_sigma=focal_sigma)
+                      focal_sigma=focal_sigma, tolerance=cfg.lm_tolerance)
 
     def energies(p: FitParams) -> dict[str, torch.Tensor]:
         out = landmark_energy(sys, data, p, cfg.robust_scale, focal_sigma)

@@ -31,6 +31,7 @@ The linear algebra runs in float64 whatever the model's dtype (the systems are
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -106,13 +107,30 @@ def contour_points(sys: LandmarkSystems, theta: torch.Tensor, R: torch.Tensor,
     return sel, torch.gather(X, 1, sel[..., None].expand(-1, -1, 3))
 
 
+class _Point(NamedTuple):
+    """The solver's iterate: θ (B, P), R (B, 3, 3), t (B, 3), log f (B,)."""
+
+    theta: torch.Tensor
+    R: torch.Tensor
+    t: torch.Tensor
+    log_f: torch.Tensor
+
+    @classmethod
+    def of(cls, p: FitParams) -> _Point:
+        return cls(p.coefficients, p.rotation, p.translation, p.log_focal)
+
+
 def landmark_energy(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
                     k: float, focal_sigma: float | None) -> dict[str, torch.Tensor]:
     """Per-term energies (B,) of the objective (module docstring) at ``params``; ``sys``,
     ``data`` and ``params`` in one dtype."""
-    theta = params.coefficients
-    R, t = params.rotation, params.translation
-    K = intrinsics(params.focal, data.principal)
+    return _energies(sys, data, _Point.of(params), params.identity.shape[1], k, focal_sigma)
+
+
+def _energies(sys: LandmarkSystems, data: LandmarkData, x: _Point, n_identity: int,
+              k: float, focal_sigma: float | None) -> dict[str, torch.Tensor]:
+    theta, R, t = x.theta, x.R, x.t
+    K = intrinsics(torch.exp(x.log_f), data.principal)
     out = {}
     r = torch.einsum("blij,blj->bli", data.W_fixed,
                      project_points(sys.landmarks(theta), K, R, t).pixels - data.y_fixed)
@@ -124,19 +142,19 @@ def landmark_energy(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
         out["contour"] = 0.5 * geman_mcclure((rc ** 2).sum(-1), k).sum(-1)
     else:
         out["contour"] = torch.zeros_like(out["landmarks"])
-    kk = params.identity.shape[1]
+    kk = n_identity
     prec = data.prior_precision
-    out["identity_prior"] = 0.5 * (prec[:kk] * params.identity ** 2).sum(1)
-    out["expression_prior"] = 0.5 * (prec[kk:] * params.expression ** 2).sum(1)
+    out["identity_prior"] = 0.5 * (prec[:kk] * theta[:, :kk] ** 2).sum(1)
+    out["expression_prior"] = 0.5 * (prec[kk:] * theta[:, kk:] ** 2).sum(1)
     if focal_sigma is not None:
-        out["focal_prior"] = 0.5 * ((params.log_focal - data.log_f0) / focal_sigma) ** 2
+        out["focal_prior"] = 0.5 * ((x.log_f - data.log_f0) / focal_sigma) ** 2
     else:
         out["focal_prior"] = torch.zeros_like(out["landmarks"])
     return out
 
 
-def _total(sys, data, params, cfg) -> torch.Tensor:
-    return sum(landmark_energy(sys, data, params, cfg.robust_scale, cfg.focal_sigma).values())
+def _total(sys, data, x: _Point, n_identity: int, cfg) -> torch.Tensor:
+    return sum(_energies(sys, data, x, n_identity, cfg.robust_scale, cfg.focal_sigma).values())
 
 
 def normal_equations(sys: LandmarkSystems, data: LandmarkData, p: FitParams,
@@ -148,10 +166,15 @@ def normal_equations(sys: LandmarkSystems, data: LandmarkData, p: FitParams,
     to them (Geman-McClure IRLS: ``∂ ½ρ(|r|²) = ρ'(|r|²) Jᵀ r``; checked against autograd
     in the tests).
     """
-    B = p.batch
+    return _normal(sys, data, _Point.of(p), cfg)
+
+
+def _normal(sys: LandmarkSystems, data: LandmarkData, pt: _Point, cfg: LMConfig
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    theta, R, t = pt.theta, pt.R, pt.t
+    B = theta.shape[0]
     P = data.prior_precision.shape[0]
-    theta = p.coefficients
-    R, t, f = p.rotation, p.translation, p.focal
+    f = torch.exp(pt.log_f)
     K = intrinsics(f, data.principal)
     X = sys.landmarks(theta)  # (B, L, 3)
     A = sys.landmarks.basis.expand(B, -1, -1, -1)  # (B, L, 3, P)
@@ -191,20 +214,19 @@ def normal_equations(sys: LandmarkSystems, data: LandmarkData, p: FitParams,
     g[:, :P] -= data.prior_precision * theta
     if use_f:
         prec[-1] = 1.0 / cfg.focal_sigma ** 2
-        g[:, -1] -= (p.log_focal - data.log_f0) / cfg.focal_sigma ** 2
+        g[:, -1] -= (pt.log_f - data.log_f0) / cfg.focal_sigma ** 2
     return H + torch.diag(prec), g
 
 
-def _step(sys: LandmarkSystems, data: LandmarkData, p: FitParams, lam: torch.Tensor,
-          cfg: LMConfig) -> FitParams:
+def _step(sys: LandmarkSystems, data: LandmarkData, x: _Point, lam: torch.Tensor,
+          cfg: LMConfig) -> _Point:
     """The damped, projected Gauss-Newton step of every fit (module docstring)."""
-    B = p.batch
+    theta = x.theta
+    B = theta.shape[0]
     P = data.prior_precision.shape[0]
-    theta = p.coefficients
-    H, g = normal_equations(sys, data, p, cfg)
+    H, g = _normal(sys, data, x, cfg)
     n = H.shape[-1]
     use_f = cfg.focal_sigma is not None
-    R, t = p.rotation, p.translation
     H = H + lam[:, None, None] * torch.diag_embed(H.diagonal(dim1=1, dim2=2).clamp(min=1e-9))
     # projected step: hold variables at a bound whose descent direction leaves the box
     lo = torch.cat([data.lo, torch.full((n - P,), -torch.inf, dtype=H.dtype, device=H.device)])
@@ -222,11 +244,8 @@ def _step(sys: LandmarkSystems, data: LandmarkData, p: FitParams, lam: torch.Ten
             break
         held = held | out
     d = nxt - x0
-    R_n = axis_angle_to_matrix(d[:, P:P + 3]) @ R
-    return FitParams(
-        identity=nxt[:, : p.identity.shape[1]], expression=nxt[:, p.identity.shape[1]:P],
-        axis_angle=matrix_to_axis_angle(R_n), translation=t + d[:, P + 3:P + 6],
-        log_focal=p.log_focal + d[:, -1] if use_f else p.log_focal)
+    return _Point(nxt[:, :P], axis_angle_to_matrix(d[:, P:P + 3]) @ x.R,
+                  x.t + d[:, P + 3:P + 6], x.log_f + d[:, -1] if use_f else x.log_f)
 
 
 def solve_landmarks(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
@@ -248,27 +267,26 @@ def solve_landmarks(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
     prob = LandmarkSystems(sys.landmarks.to(f64), sys.candidates.to(f64), sys.line_index,
                            sys.n_lines, sys.contour_side.to(f64))
     data = data.to(f64)
-    p = params.to(f64)
-    e = _total(prob, data, p, cfg)
+    K = params.identity.shape[1]
+    x = _Point.of(params.to(f64))
+    e = _total(prob, data, x, K, cfg)
     lam = torch.full_like(e, cfg.damping)
     active = torch.ones_like(e, dtype=torch.bool)
     steps = 0
     for steps in range(1, cfg.iterations + 1):  # noqa: B007
-        q = _step(prob, data, p, lam, cfg)
-        e_new = _total(prob, data, q, cfg)
-        ok = torch.isfinite(e_new) & (e_new < e) & active & (q.translation[:, 2] > 0)
+        q = _step(prob, data, x, lam, cfg)
+        e_new = _total(prob, data, q, K, cfg)
+        ok = torch.isfinite(e_new) & (e_new < e) & active & (q.t[:, 2] > 0)
         rel = torch.where(ok, (e - e_new) / e.abs().clamp(min=1e-12), torch.zeros_like(e))
         m = ok[:, None]
-        p = FitParams(
-            identity=torch.where(m, q.identity, p.identity),
-            expression=torch.where(m, q.expression, p.expression),
-            axis_angle=torch.where(m, q.axis_angle, p.axis_angle),
-            translation=torch.where(m, q.translation, p.translation),
-            log_focal=torch.where(ok, q.log_focal, p.log_focal))
+        x = _Point(torch.where(m, q.theta, x.theta), torch.where(m[..., None], q.R, x.R),
+                   torch.where(m, q.t, x.t), torch.where(ok, q.log_f, x.log_f))
         e = torch.where(ok, e_new, e)
         lam = torch.where(ok, lam / 3.0, lam * 5.0).clamp(1e-9, 1e9)
         # a fit is done once a kept step gains almost nothing or λ has run away
         active = active & ~((ok & (rel < cfg.tolerance)) | (lam >= 1e9))
         if not bool(active.any()):
             break
+    p = FitParams(identity=x.theta[:, :K], expression=x.theta[:, K:],
+                  axis_angle=matrix_to_axis_angle(x.R), translation=x.t, log_focal=x.log_f)
     return p.to(dtype), steps
