@@ -20,7 +20,7 @@ from .landmarks import LandmarkSet
 from .mesh import Mesh
 from .pca import PCAModel
 
-__all__ = ["Model", "ModelInfo", "STANDARD_REGIONS"]
+__all__ = ["Model", "ModelInfo", "STANDARD_REGIONS", "model_digest"]
 
 # Region names with a fixed meaning across templates (docs/conventions.md).
 STANDARD_REGIONS = ("face", "cranium", "ears", "neck")
@@ -145,6 +145,12 @@ class Model:
             x = self.expressions.apply(x, expression)
         return x
 
+    def digest(self) -> str:
+        """A short stable digest of the shape this model describes (see
+        :func:`model_digest`); caches of derived data (regressors, dense maps) are keyed
+        by it."""
+        return model_digest(self)
+
     # ------------------------------------------------------------------ new models
     def replace(self, **changes) -> Model:
         return replace(self, **changes)
@@ -200,3 +206,27 @@ class Model:
             "has_uv": self.uv is not None,
             "provenance": self.info.provenance,
         }
+
+
+def model_digest(model: Model) -> str:
+    """16 hex digits of SHA-1 over the identity PCA (mean, basis, variances, float64),
+    the regions (names and ids) and the landmarks (names, triangles, weights).
+
+    Expressions, UVs and metadata are not part of it: what is keyed by it (the head
+    regressor, dense landmark maps) depends on the identity shape space, the regions and
+    the landmarks only.
+    """
+    import hashlib
+
+    h = hashlib.sha1()
+    s = model.shape
+    for a in (s.mean, s.basis, s.variances):
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    for name, ids in sorted(model.regions.items()):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
+    lm = model.landmarks
+    h.update("\0".join(lm.names).encode())
+    h.update(np.ascontiguousarray(lm.triangles, dtype=np.int64).tobytes())
+    h.update(np.ascontiguousarray(lm.weights, dtype=np.float64).tobytes())
+    return h.hexdigest()[:16]

@@ -277,25 +277,6 @@ def _linear_sample_pca(mean: np.ndarray, a: np.ndarray, p: np.ndarray, variance_
 _FORMAT = "headrecon-regressor/1"
 
 
-def _model_digest(model: Model) -> str:
-    """Digest of what a regressor depends on: the identity PCA, the regions' face ids and
-    the ear landmarks."""
-    import hashlib
-
-    h = hashlib.sha1()
-    s = model.shape
-    for a in (s.mean, s.basis, s.variances):
-        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
-    for name, ids in sorted(model.regions.items()):
-        h.update(name.encode())
-        h.update(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
-    lm = model.landmarks
-    h.update("\0".join(lm.names).encode())
-    h.update(np.ascontiguousarray(lm.triangles, dtype=np.int64).tobytes())
-    h.update(np.ascontiguousarray(lm.weights, dtype=np.float64).tobytes())
-    return h.hexdigest()[:16]
-
-
 def save_regressor(reg: HeadRegressor, path, *, model_digest: str = "") -> None:
     """Write everything but the head PCA (which belongs to the model) to ``path`` (.npz,
     atomic, no pickles)."""
@@ -353,10 +334,10 @@ def load_regressor(path, model: Model, *, check: bool = True) -> HeadRegressor:
         raise InvalidInputError(f"{path}: not a headrecon regressor file ({e})") from None
     if meta.get("format") != _FORMAT:
         raise InvalidInputError(f"{path}: expected format {_FORMAT}, got {meta.get('format')!r}")
-    if check and meta["model_digest"] != _model_digest(model):
+    if check and meta["model_digest"] != model.digest():
         raise InvalidInputError(
             f"{path}: built for another model than {model.info.name!r} (digest "
-            f"{meta['model_digest']} != {_model_digest(model)})"
+            f"{meta['model_digest']} != {model.digest()})"
         )
     ears = LandmarkSet(tuple(meta["ear_names"]), a["ear_triangles"], a["ear_weights"])
     face_ear = PCAModel(a["fe_mean"], a["fe_basis"], a["fe_variances"],
@@ -379,7 +360,7 @@ def cached_regressor(model: Model, config: RegressorConfig | None = None, cache=
     from ..cache import cache_dir
 
     cfg = config or RegressorConfig()
-    digest = _model_digest(model)
+    digest = model.digest()
     path = cache_dir(cache) / "regressors" / f"{digest}-{cfg.key()}.npz"
     if path.exists():
         try:

@@ -124,9 +124,8 @@ def test_view_yaws_cycle_or_cover_every_angle():
 def test_regressor_round_trip_and_checks(synth, regressor, tmp_path):
     model = synth.head_model
     path = tmp_path / "reg.npz"
-    from headrecon.reconstruct.regressor import _model_digest
 
-    save_regressor(regressor, path, model_digest=_model_digest(model))
+    save_regressor(regressor, path, model_digest=model.digest())
     back = load_regressor(path, model)
     v = synth.test_head_mesh(1, "head").vertices
     f = regressor.features_of(v)

@@ -1,0 +1,216 @@
+"""Dense correspondence maps (headrecon.fitting.dense)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from headrecon.errors import (
+    FileFormatError,
+    InvalidInputError,
+    NonFiniteError,
+    ShapeMismatchError,
+)
+from headrecon.fitting.dense import (
+    DENSE_POINTS,
+    DenseMap,
+    DenseMapConfig,
+    DenseObservations,
+    canonical_face_mesh,
+    dense_face_size,
+    dense_map_for,
+    dense_name,
+    initial_dense_map,
+    refine_dense_map,
+    robust_covariance,
+)
+from headrecon.landmarks import IBUG68, LandmarkSet
+from headrecon.mesh import Mesh
+from headrecon.model import Model, ModelInfo
+from headrecon.pca import PCAModel
+
+
+def _rotation(axis, deg):
+    a = np.radians(deg)
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(a) * kx + (1 - np.cos(a)) * kx @ kx
+
+
+def _canonical_model(n_modes: int = 0, region_mask=None, seed: int = 0) -> Model:
+    """A model whose template IS the canonical face mesh, scaled 9x (cm -> ~mm, so the
+    face-mesh cm become roughly a head's mm), rotated 12 deg and shifted; its iBUG
+    landmarks are the face-mesh -> iBUG table's points on that template. With
+    ``n_modes``, smooth random modes (std 2 mm) give it shape variation."""
+    from headrecon.landmarks2d.maps import mesh_to_ibug68_indices
+
+    can = canonical_face_mesh()
+    rot = _rotation([0.3, 1.0, 0.1], 12.0)
+    mean = 0.9 * can.vertices @ rot.T + np.array([3.0, -5.0, 20.0])
+    tri = np.zeros((68, 3), np.int64)
+    w = np.zeros((68, 3))
+    for r, ids in enumerate(mesh_to_ibug68_indices()):
+        tri[r] = ids[0]
+        tri[r, : len(ids)] = ids
+        w[r, : len(ids)] = 1.0 / len(ids)
+    lms = LandmarkSet(IBUG68, tri, w)
+    if n_modes:
+        rng = np.random.default_rng(seed)
+        c = mean.mean(0)
+        raw = []
+        for _ in range(n_modes):  # low-frequency fields: smooth over the face
+            a, f = rng.normal(size=(3, 3)), rng.normal(size=3) / 60.0
+            raw.append((np.sin((mean - c) @ f[:, None] + rng.uniform(0, 6)) * (a @ [1, 0, 0]))
+                       .reshape(-1))
+        q, _ = np.linalg.qr(np.stack(raw, 1))
+        basis, var = q, np.full(n_modes, 4.0 * len(mean))  # ~2 mm per vertex per mode
+    else:
+        basis, var = np.zeros((3 * len(mean), 0)), np.zeros(0)
+    regions = {} if region_mask is None else {"face": np.flatnonzero(region_mask)}
+    return Model(PCAModel(mean, basis, var, can.faces), landmarks=lms, regions=regions,
+                 info=ModelInfo(name="canonical-test"))
+
+
+def test_dense_name_and_face_size():
+    assert dense_name(0) == "mp000" and dense_name(467) == "mp467"
+    with pytest.raises(InvalidInputError, match="0..467"):
+        dense_name(468)
+    p = np.array([[0.0, 0.0], [40.0, 10.0], [np.nan, np.nan], [10.0, 90.0]])
+    assert dense_face_size(p) == pytest.approx(60.0)  # sqrt(40 * 90), NaN row ignored
+    with pytest.raises(ShapeMismatchError):
+        dense_face_size(np.zeros((5, 3)))
+
+
+def test_canonical_mesh_is_in_landmark_order():
+    """Face-mesh points with a known place: 1 nose tip (front-most of the midline), 152
+    chin (lowest), 33 / 263 the subject's right / left outer eye corners (x < 0 / x > 0),
+    10 the top of the forehead (highest)."""
+    v = canonical_face_mesh().vertices
+    assert v.shape == (DENSE_POINTS, 3)
+    assert np.argmin(v[:, 1]) == 152 and np.argmax(v[:, 1]) == 10
+    assert v[33, 0] < -30 and v[263, 0] > 30 and abs(v[33, 1] - v[263, 1]) < 1e-6
+    assert abs(v[1, 0]) < 1e-6 and v[1, 2] > np.percentile(v[:, 2], 99)
+
+
+def _random_map(rng, n=300):
+    ids = np.sort(rng.choice(DENSE_POINTS, n, replace=False))
+    w = rng.dirichlet(np.ones(3), n)
+    a = rng.normal(size=(n, 2, 2)) * 0.01
+    cov = a @ a.transpose(0, 2, 1) + np.eye(2) * 1e-5
+    return DenseMap(ids, rng.integers(0, 1000, (n, 3)), w, cov, "abc123", DENSE_POINTS - n,
+                    "test")
+
+
+def test_save_load_round_trip_keeps_order(tmp_path, rng):
+    m = _random_map(rng)
+    path = m.save(tmp_path / "map.npz")
+    back = DenseMap.load(path)
+    for k in ("point_ids", "triangles", "weights", "covariance"):
+        np.testing.assert_array_equal(getattr(back, k), getattr(m, k))
+    assert (back.model_digest, back.n_dropped, back.source, back.format_version) == \
+        ("abc123", m.n_dropped, "test", 1)
+    lm = back.landmarks()
+    assert lm.names == tuple(dense_name(i) for i in m.point_ids)
+    np.testing.assert_array_equal(lm.triangles, m.triangles)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(FileFormatError, match="dense map"):
+        DenseMap.load(tmp_path / "bad.npz")
+
+
+def test_map_validation_names_the_problem(rng):
+    m = _random_map(rng, 10)
+    with pytest.raises(InvalidInputError, match="point_ids: expected sorted unique"):
+        DenseMap(m.point_ids[::-1], m.triangles, m.weights, m.covariance, "x", 458, "t")
+    with pytest.raises(ShapeMismatchError, match="triangles"):
+        DenseMap(m.point_ids, m.triangles[:5], m.weights, m.covariance, "x", 458, "t")
+    with pytest.raises(InvalidInputError, match="covariance"):
+        DenseMap(m.point_ids, m.triangles, m.weights, -m.covariance, "x", 458, "t")
+    with pytest.raises(InvalidInputError, match="n_dropped"):
+        DenseMap(m.point_ids, m.triangles, m.weights, m.covariance, "x", 0, "t")
+    with pytest.raises(NonFiniteError, match="weights"):
+        DenseMap(m.point_ids, m.triangles, m.weights * np.nan, m.covariance, "x", 458, "t")
+
+
+def test_initial_map_on_the_canonical_template_is_the_identity():
+    """Known answer: registering the canonical mesh onto itself (scaled, rotated, moved)
+    maps face-mesh point i to template vertex i. Tolerance 0.5 % of the eye-corner
+    distance (~0.4 mm): NICP's final residual on an exact target is ~0.05 mm, and the
+    stiffness keeps the tangential drift below that."""
+    model = _canonical_model()
+    dm = initial_dense_map(model, canonical_face_mesh())
+    assert len(dm) == DENSE_POINTS and dm.n_dropped == 0 and dm.source == "nicp"
+    assert dm.model_digest == model.digest()
+    eye = np.linalg.norm(np.subtract(*model.landmarks.subset(["ibug37", "ibug46"])
+                                     .positions(model.shape.mean)))
+    err = np.linalg.norm(dm.positions(model.shape.mean) - model.shape.mean, axis=1)
+    assert err.max() < 0.005 * eye, err.max()
+    np.testing.assert_allclose(dm.covariance, np.tile(np.eye(2) * 0.02**2, (468, 1, 1)))
+
+
+def test_points_outside_the_face_coverage_are_dropped_and_counted():
+    """With the coverage cut to the face above the nose tip, the points well below the
+    cut (> 8 mm, beyond the border tolerance and the one-ring the coverage adds) are
+    dropped, those well above are kept, and n_dropped counts them."""
+    can = canonical_face_mesh()
+    y = can.vertices[:, 1]
+    cut = y[1]
+    model = _canonical_model(region_mask=y > cut)
+    dm = initial_dense_map(model, can)
+    kept = np.zeros(DENSE_POINTS, bool)
+    kept[dm.point_ids] = True
+    assert dm.n_dropped == DENSE_POINTS - kept.sum() > 50
+    assert kept[y > cut + 10].all()
+    assert not kept[y < cut - 25].any()
+
+
+def test_robust_covariance_ignores_outliers(rng):
+    """10 % gross outliers change a plain second moment by 100x; the trimmed estimate
+    stays within 8 % of the true covariance (2,000 samples)."""
+    cov = np.array([[4.0, 1.2], [1.2, 1.0]])
+    r = rng.multivariate_normal([0, 0], cov, 2000)
+    r[:200] = rng.uniform(-60, 60, (200, 2))
+    np.testing.assert_allclose(robust_covariance(r), cov, rtol=0.08, atol=0.08)
+
+
+def test_bad_inputs_give_clear_errors(rng):
+    model = _canonical_model()
+    can = canonical_face_mesh()
+    with pytest.raises(ShapeMismatchError, match="468-vertex face mesh"):
+        initial_dense_map(model, Mesh(can.vertices[:400], can.faces[(can.faces < 400).all(1)]))
+    with pytest.raises(InvalidInputError, match="iBUG"):
+        initial_dense_map(model.replace(landmarks=LandmarkSet.empty()), can)
+    with pytest.raises(NonFiniteError, match="mean"):
+        PCAModel(np.full((468, 3), np.nan), np.zeros((1404, 0)), np.zeros(0), can.faces)
+    with pytest.raises(InvalidInputError, match="max_distance"):
+        DenseMapConfig(max_distance=0)
+    dm = initial_dense_map(model, can)
+    v = np.tile(model.shape.mean, (2, 1, 1))
+    K, R, t = np.tile(np.eye(3), (2, 1, 1)), np.tile(np.eye(3), (2, 1, 1)), np.zeros((2, 3))
+    with pytest.raises(ShapeMismatchError, match="points"):
+        DenseObservations(v, K, R, t, np.zeros((2, 68, 2)))
+    with pytest.raises(ShapeMismatchError, match="K"):
+        DenseObservations(v, K[:1], R, t, np.zeros((2, 468, 2)))
+    bad = v.copy()
+    bad[0, 3] = np.nan
+    with pytest.raises(NonFiniteError, match="vertices"):
+        DenseObservations(bad, K, R, t, np.zeros((2, 468, 2)))
+    obs = DenseObservations(v[:, :400], K, R, t, np.zeros((2, 468, 2)))
+    with pytest.raises(ShapeMismatchError, match="468 vertices per render"):
+        refine_dense_map(model, dm, obs)
+    other = _canonical_model(n_modes=2)
+    with pytest.raises(InvalidInputError, match="digest"):
+        refine_dense_map(other, dm, DenseObservations(v, K, R, t, np.zeros((2, 468, 2))))
+
+
+def test_dense_map_for_builds_caches_and_reuses(tmp_path, caplog):
+    model = _canonical_model()
+    with caplog.at_level("WARNING", logger="headrecon.fitting.dense"):
+        a = dense_map_for(model, cache_dir=tmp_path)
+    assert "unrefined" in caplog.text
+    path = tmp_path / "dense_maps" / f"{model.digest()}.npz"
+    assert path.exists() and a.source == "nicp"
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="headrecon.fitting.dense"):
+        b = dense_map_for(model, cache_dir=tmp_path)
+    assert caplog.text == ""
+    np.testing.assert_array_equal(a.weights, b.weights)
