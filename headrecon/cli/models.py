@@ -65,8 +65,26 @@ def _import(args: argparse.Namespace) -> int:
     write_config(out.parent, f"{out.stem}.import", args, output=str(out))
     s = model.summary()
     s["output"] = str(out)
-    emit(s, args.json, _summary_text(s) + f"\n  written to   {out}")
+    emit(s, args.json, _summary_text(s) + _import_notes(model) + f"\n  written to   {out}")
     return 0
+
+
+def _import_notes(model) -> str:
+    """Lines saying how the file's conventions were applied (version, basis conversion)."""
+    x = model.info.extra
+    lines = []
+    if "statismo_version" in x:
+        lines.append(f"  statismo     version {x['statismo_version']} (from {x['version_from']})"
+                     + (f", noiseVariance {x['noise_variance_mm2']:.3g} mm^2 kept as metadata"
+                        if x.get("noise_variance_mm2") else ""))
+    if "eos_class_version" in x:
+        lines.append(f"  eos          class version {x['eos_class_version']}")
+    if x.get("basis_reorthonormalized"):
+        lines.append(f"  basis        not orthonormal in the file (max |U^T U - I| = "
+                     f"{x['basis_orthonormality_error']:.3g}): the same Gaussian re-decomposed "
+                     "by a thin SVD of U diag(sqrt(lambda)) (covariance kept, coefficients "
+                     "rotated)")
+    return "".join("\n" + line for line in lines)
 
 
 def _parse_floats(text: str | None, what: str) -> list[float] | None:
@@ -81,13 +99,52 @@ def _parse_floats(text: str | None, what: str) -> list[float] | None:
             from None
 
 
+_EXPORT_SUFFIXES = {".obj": "mesh", ".ply": "mesh", ".npz": "native", ".h5": "statismo",
+                    ".hdf5": "statismo", ".bin": "eos"}
+
+
+def _export_format(args: argparse.Namespace) -> str:
+    from ..errors import InvalidInputError
+
+    if args.format:
+        return args.format
+    suffix = Path(args.output).suffix.lower()
+    try:
+        return _EXPORT_SUFFIXES[suffix]
+    except KeyError:
+        raise InvalidInputError(
+            f"--output: cannot tell the format from the suffix {suffix or '(none)'!r} of "
+            f"{args.output}; expected one of {', '.join(sorted(_EXPORT_SUFFIXES))} or --format"
+        ) from None
+
+
 def _export(args: argparse.Namespace) -> int:
+    """``models export``: the model itself (native / statismo / eos) or one instance as a mesh."""
     import numpy as np
 
     from ..errors import InvalidInputError
-    from ..io import load_model, write_mesh
+    from ..io import export_model, write_mesh
+    from ..io.resolve import resolve_model
 
-    model = load_model(args.model)
+    fmt = _export_format(args)
+    model = resolve_model(args.model, args.cache_dir)
+    out = Path(args.output)
+    if fmt != "mesh":
+        if args.coefficients or args.expression:
+            raise InvalidInputError(f"--coefficients/--expression: only for a mesh instance "
+                                    f"(--format mesh), not for --format {fmt}")
+        written = export_model(model, fmt, out)
+        write_config(written.parent, f"{written.stem}.export", args, format=fmt)
+        s = {"output": str(written), "format": fmt, "vertices": model.n_vertices,
+             "faces": len(model.faces), "components": model.shape.n_components,
+             "expressions": len(model.expression_names)}
+        notes = {"statismo": " (identity PCA only: statismo holds no expressions/landmarks)",
+                 "eos": " (float32; vertex landmarks as landmark definitions)",
+                 "native": ""}[fmt]
+        emit(s, args.json, f"wrote {written} ({fmt}: {model.n_vertices} vertices, "
+             f"{model.shape.n_components} components, {len(model.expression_names)} "
+             f"expressions){notes}")
+        return 0
     k = model.shape.n_components
     c = np.zeros(k)
     given = _parse_floats(args.coefficients, "--coefficients")
@@ -105,9 +162,10 @@ def _export(args: argparse.Namespace) -> int:
                 raise InvalidInputError("--expression: this model has no expressions")
             w[model.expressions.index(name)] = float(val or 1.0)
     mesh = model.mesh(model.instance(c, w))
-    out = write_mesh(mesh, args.output)
-    emit({"output": str(out), "vertices": mesh.n_vertices, "faces": mesh.n_faces}, args.json,
-         f"wrote {out} ({mesh.n_vertices} vertices, {mesh.n_faces} faces)")
+    written = write_mesh(mesh, out)
+    emit({"output": str(written), "format": "mesh", "vertices": mesh.n_vertices,
+          "faces": mesh.n_faces}, args.json,
+         f"wrote {written} ({mesh.n_vertices} vertices, {mesh.n_faces} faces)")
     return 0
 
 
@@ -213,13 +271,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_json_flag(imp)
     imp.set_defaults(func=_import)
 
-    exp = msub.add_parser("export", help="write a model instance as OBJ/PLY")
-    exp.add_argument("model", help="native model (.npz)")
-    exp.add_argument("-o", "--output", required=True, help="mesh file (.obj or .ply)")
+    exp = msub.add_parser(
+        "export",
+        help="write a model as native .npz, statismo .h5 or eos .bin, or an instance as a mesh",
+        description="Write MODEL (a native .npz, a cached name, synthetic-head/face) as a "
+        "model file another tool reads (native .npz, statismo 0.9 .h5 for scalismo/statismo, "
+        "eos .bin for eos/eos-py; docs/formats.md) or one instance as OBJ/PLY. The format "
+        "comes from --format or the output suffix (.npz, .h5, .bin, .obj, .ply). Written "
+        "atomically.",
+    )
+    exp.add_argument("model", help="model: native .npz, cached name or synthetic-head/face")
+    exp.add_argument("-o", "--output", required=True, help="output file")
+    exp.add_argument("--format", choices=("native", "statismo", "eos", "mesh"), default=None,
+                     help="output format (default: from the output suffix)")
     exp.add_argument("--coefficients", default=None,
-                     help="identity coefficients, standard-normal, comma separated (missing "
-                     "trailing ones are 0)")
+                     help="mesh only: identity coefficients, standard-normal, comma separated "
+                     "(missing trailing ones are 0)")
     exp.add_argument("--expression", action="append", default=[], metavar="NAME=W",
-                     help="expression weight (repeatable)")
+                     help="mesh only: expression weight (repeatable)")
+    add_cache_flag(exp)
     add_json_flag(exp)
     exp.set_defaults(func=_export)

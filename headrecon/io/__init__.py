@@ -12,6 +12,13 @@ Model importers (all return a :class:`headrecon.Model` in millimetres)::
     import_model("statismo", "model2019.h5")       statismo / BFM HDF5     load_statismo
     import_model("flame", "generic_model.pkl")     FLAME .pkl / .npz       load_flame
     import_model("native", "model.npz")            headrecon .npz          load_model
+
+Model exporters (``headrecon models export --format``; formats and the peers that read
+them: ``docs/formats.md``)::
+
+    export_model(model, "native", "m.npz")         headrecon .npz          save_model
+    export_model(model, "statismo", "m.h5")        statismo 0.9 HDF5       save_statismo
+    export_model(model, "eos", "m.bin")            eos MorphableModel      save_eos
 """
 
 from __future__ import annotations
@@ -25,7 +32,9 @@ from .native import load_model, save_model
 from .resolve import resolve_model
 
 __all__ = [
+    "EXPORT_FORMATS",
     "FORMATS",
+    "export_model",
     "import_model",
     "load_flame",
     "load_ict_facekit",
@@ -38,12 +47,14 @@ __all__ = [
     "read_eos_model",
     "read_mesh",
     "resolve_model",
+    "save_eos",
     "save_model",
     "save_statismo",
     "write_mesh",
 ]
 
 FORMATS = ("ict-facekit", "sfm", "lsfm", "lyhm", "statismo", "flame", "native")
+EXPORT_FORMATS = ("native", "statismo", "eos")
 
 
 def load_ict_facekit(path, **kwargs) -> Model:
@@ -102,6 +113,13 @@ def save_statismo(model: Model, path, **kwargs):
     return f(model, path, **kwargs)
 
 
+def save_eos(model: Model, path, **kwargs):
+    """See :func:`headrecon.io.eos.save_eos`."""
+    from .eos import save_eos as f
+
+    return f(model, path, **kwargs)
+
+
 def load_flame(path, **kwargs) -> Model:
     """See :func:`headrecon.io.flame.load_flame`."""
     from .flame import load_flame as f
@@ -133,3 +151,18 @@ def import_model(fmt: str, path: str | os.PathLike[str], **kwargs) -> Model:
             f"format: expected one of {', '.join(FORMATS)}, got {fmt!r}"
         ) from None
     return loader(path, **kwargs)
+
+
+_SAVERS = {"native": save_model, "statismo": save_statismo, "eos": save_eos}
+
+
+def export_model(model: Model, fmt: str, path: str | os.PathLike[str], **kwargs):
+    """Write ``model`` in format ``fmt`` (one of :data:`EXPORT_FORMATS`) to ``path``,
+    atomically; returns the path. Keyword arguments go to the format's writer."""
+    try:
+        saver = _SAVERS[fmt]
+    except KeyError:
+        raise InvalidInputError(
+            f"format: expected one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}"
+        ) from None
+    return saver(model, path, **kwargs)

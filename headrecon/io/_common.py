@@ -103,6 +103,69 @@ def pca_from_orthonormal(
         raise FileFormatError(path, str(exc)) from exc
 
 
+def pca_from_basis(
+    path: Path,
+    mean: np.ndarray,
+    basis: np.ndarray,
+    variances: np.ndarray,
+    faces: np.ndarray,
+    *,
+    what: str = "basis",
+    tol: float = ORTHONORMAL_TOL,
+) -> tuple[PCAModel, dict]:
+    """A PCA model for the Gaussian ``N(mean, U diag(lambda) U^T)`` a file defines.
+
+    ``basis`` ``U`` (3N, K) and ``variances`` ``lambda`` (K,) are what the file stores,
+    already interpreted by its format's rules (e.g. statismo 0.8's scaled basis divided by
+    ``sqrt(lambda)``). Files of the peers (scalismo, statismo, eos, menpo) use ``U`` as it
+    is, orthonormal or not: their samples are ``mean + U diag(sqrt(lambda)) c``.
+
+    * ``U`` orthonormal to ``tol`` (max |U^T U - I|): kept as it is.
+    * Otherwise the same Gaussian is re-decomposed exactly: the thin SVD
+      ``U diag(sqrt(lambda)) = W S V^T`` gives the basis ``W`` (orthonormal) and variances
+      ``S^2``, so ``W diag(S^2) W^T = U diag(lambda) U^T`` (the covariance is kept; the
+      coefficients are rotated, ``c' = V^T c``; K stays, directions the file's basis
+      does not span get variance 0). Logged at INFO, never refused.
+
+    Returns:
+        the model and facts for ``ModelInfo.extra``: ``basis_orthonormality_error`` (max
+        |U^T U - I| of the file's basis) and ``basis_reorthonormalized`` (bool).
+
+    Raises:
+        FileFormatError: shapes disagree, a variance is negative, or values overflow.
+    """
+    n = len(mean)
+    if basis.ndim != 2 or basis.shape[0] != 3 * n:
+        raise FileFormatError(
+            path, f"{what}: expected shape ({3 * n}, K) for {n} vertices, got {basis.shape}"
+        )
+    k = basis.shape[1]
+    if variances.shape != (k,):
+        raise FileFormatError(
+            path, f"variances: expected shape ({k},), got {variances.shape}"
+        )
+    if (variances < 0).any():
+        raise FileFormatError(path, f"variances: expected >= 0, got min {variances.min():.3g}")
+    err = 0.0
+    if k:
+        with np.errstate(over="ignore", invalid="ignore"):
+            err = float(np.abs(basis.T @ basis - np.eye(k)).max())
+        if not np.isfinite(err):
+            raise FileFormatError(path, f"{what}: values too large (U^T U overflows)")
+    facts = {"basis_orthonormality_error": err, "basis_reorthonormalized": err > tol}
+    if err > tol:
+        log.info(
+            "%s: %s is not orthonormal (max |U^T U - I| = %.3g > %g); re-decomposing the same "
+            "Gaussian by a thin SVD of U diag(sqrt(lambda)): covariance U diag(lambda) U^T kept, "
+            "coefficients rotated", path, what, err, tol)
+        w, s, _ = np.linalg.svd(basis * np.sqrt(variances)[None, :], full_matrices=False)
+        basis, variances = w, s**2
+    try:
+        return PCAModel(mean, basis, variances, faces), facts
+    except HeadreconError as exc:
+        raise FileFormatError(path, str(exc)) from exc
+
+
 def pca_from_scaled_modes(
     path: Path,
     mean: np.ndarray,

@@ -2,7 +2,7 @@
 
 Layout (little-endian cereal ``BinaryArchive``; eos ``include/eos/morphablemodel``)::
 
-    MorphableModel  := uint32 class_version (1..4)
+    MorphableModel  := uint32 class_version (0..4)
                        PcaModel shape
                        PcaModel colour                      (empty: mean has 0 rows)
                        [v >= 2] optional<ExpressionModel>   bool is_empty; if not empty:
@@ -25,6 +25,16 @@ Layout (little-endian cereal ``BinaryArchive``; eos ``include/eos/morphablemodel
     Blendshapes     := uint64 n, n x (string name, EigenVector deformation (3N x 1))
     string          := uint64 length, bytes (UTF-8)
 
+Class version 0 (eos before 0.7, OpenCV matrices; eos itself now refuses it) stores every
+matrix as a ``cv::Mat``: int32 rows, int32 cols, int32 type (5 = CV_32F, 6 = CV_64F),
+bool continuous, then the values row by row; its ``PcaModel`` holds the mean, the
+rescaled basis ``U diag(sqrt(lambda))``, the orthonormal basis, the eigenvalues and the
+triangles, and its texture coordinates are float32 pairs.
+
+The Gaussian is ``N(mean, U diag(lambda) U^T)`` as eos uses it (``rescaled_pca_basis =
+U diag(sqrt(lambda))``); a stored ``U`` that is not orthonormal is re-decomposed exactly
+by a thin SVD on import (:func:`headrecon.io._common.pca_from_basis`, logged).
+
 Vectors are xyzxyz. ``sfm_shape_3448.bin`` is class version 1 (mm).
 ``expression_blendshapes_3448.bin`` holds a bare ``Blendshapes`` vector.
 ``ibug_to_sfm.txt`` is TOML: ``[landmark_mappings]`` iBUG index (1-based) = vertex id.
@@ -40,6 +50,7 @@ they are converted to headrecon's bottom-left origin (``v -> 1 - v``).
 from __future__ import annotations
 
 import json
+import logging
 import os
 import struct
 import tomllib
@@ -52,7 +63,8 @@ from ..blendshapes import Blendshapes
 from ..errors import FileFormatError, HeadreconError, ModelNotFoundError
 from ..landmarks import LandmarkSet, ibug_name
 from ..model import Model, ModelInfo
-from ._common import pca_from_orthonormal
+from ..pca import PCAModel
+from ._common import pca_from_basis
 from .atomic import atomic_path
 from .mesh_io import _read_bytes
 
@@ -66,7 +78,11 @@ __all__ = [
     "load_sfm",
     "write_eos_model",
     "write_eos_blendshapes",
+    "save_eos",
+    "eos_from_model",
 ]
+
+log = logging.getLogger(__name__)
 
 SFM_SHAPE = "sfm_shape_3448.bin"
 SFM_BLENDSHAPES = "expression_blendshapes_3448.bin"
@@ -181,8 +197,23 @@ class _Cereal:
         flat = self.array("<f4", rows * cols, f"{what} ({rows} x {cols} float32)")
         return flat.reshape(cols, rows).T  # column-major storage
 
-    def vector(self, what: str) -> np.ndarray:
-        m = self.matrix(what)
+    def cvmat(self, what: str) -> np.ndarray:
+        """A ``cv::Mat`` (class version 0): rows, cols, type, continuous, row-major data."""
+        rows = self.i32(f"{what} rows")
+        cols = self.i32(f"{what} cols")
+        typ = self.i32(f"{what} type")
+        self.boolean(f"{what} continuous flag")
+        if rows < 0 or cols < 0:
+            raise FileFormatError(self.path, f"{what}: negative size {rows} x {cols}")
+        dt = {5: "<f4", 6: "<f8"}.get(typ)
+        if dt is None:
+            raise FileFormatError(self.path, f"{what}: cv::Mat type {typ}: expected 5 (CV_32F) "
+                                  "or 6 (CV_64F)")
+        flat = self.array(dt, rows * cols, f"{what} ({rows} x {cols} cv::Mat)")
+        return flat.reshape(rows, cols).astype(np.float32)
+
+    def vector(self, what: str, cv: bool = False) -> np.ndarray:
+        m = self.cvmat(what) if cv else self.matrix(what)
         if m.size and m.shape[1] != 1:
             raise FileFormatError(self.path, f"{what}: expected a column vector, got {m.shape}")
         return m.reshape(-1)
@@ -199,13 +230,16 @@ class _Cereal:
             )
 
 
-def _pca(r: _Cereal, what: str) -> EosPcaModel:
-    mean = r.vector(f"{what} mean")
-    basis = r.matrix(f"{what} basis")
+def _pca(r: _Cereal, what: str, cv: bool = False) -> EosPcaModel:
+    matrix = r.cvmat if cv else r.matrix
+    mean = r.vector(f"{what} mean", cv)
+    basis = matrix(f"{what} basis")
     dims = r.peek_dims()
-    if basis.size and dims == basis.shape:  # older layout: rescaled basis, then orthonormal
-        basis = r.matrix(f"{what} orthonormal basis")
-    eig = r.vector(f"{what} eigenvalues")
+    if cv or dims == basis.shape:
+        # older layouts (class version 0 always): rescaled basis, then the orthonormal one;
+        # the next field is otherwise the eigenvalue vector (K x 1), never of the basis' size
+        basis = matrix(f"{what} orthonormal basis")
+    eig = r.vector(f"{what} eigenvalues", cv)
     tri = r.triangles(f"{what} triangles")
     n3 = mean.size
     if basis.size and basis.shape[0] != n3:
@@ -244,17 +278,18 @@ def _blendshapes(r: _Cereal, what: str) -> Blendshapes:
 
 
 def read_eos_model(path: str | os.PathLike[str]) -> EosMorphableModel:
-    """Read an eos ``MorphableModel`` cereal file (class versions 1-4), as stored."""
+    """Read an eos ``MorphableModel`` cereal file (class versions 0-4), as stored."""
     path = Path(path)
     r = _Cereal(path, _read_bytes(path))
     version = r.u32("class version")
-    if not 1 <= version <= 4:
+    if not 0 <= version <= 4:
         raise FileFormatError(
-            path, f"expected eos MorphableModel class version 1..4, got {version} "
+            path, f"expected eos MorphableModel class version 0..4, got {version} "
             "(not an eos model file?)"
         )
-    shape = _pca(r, "shape model")
-    color = _pca(r, "colour model")
+    cv = version == 0
+    shape = _pca(r, "shape model", cv)
+    color = _pca(r, "colour model", cv)
     expression = None
     if version >= 2 and not r.boolean("expression model is-empty flag"):
         index = r.i32("expression model variant index")
@@ -271,8 +306,9 @@ def read_eos_model(path: str | os.PathLike[str]) -> EosMorphableModel:
         for _ in range(n):
             key = r.string("landmark name")
             landmarks[key] = r.i32(f"landmark {key!r} vertex")
-    n_tc = r.count(16, "texture coordinates")
-    tc = r.array("<f8", 2 * n_tc, "texture coordinates").reshape(n_tc, 2)
+    tc_type = "<f4" if cv else "<f8"  # cv::Vec2f pairs in class version 0
+    n_tc = r.count(2 * np.dtype(tc_type).itemsize, "texture coordinates")
+    tc = r.array(tc_type, 2 * n_tc, "texture coordinates").reshape(n_tc, 2).astype(np.float64)
     tex_tri = r.triangles("texture triangles") if version >= 4 else None
     r.done()
     if shape.is_empty:
@@ -380,11 +416,11 @@ def load_sfm(
     mean = em.shape.mean.astype(np.float64).reshape(-1, 3)
     n = len(mean)
     faces = em.shape.triangles.astype(np.int64)
-    shape = pca_from_orthonormal(
+    shape, facts = pca_from_basis(
         bin_path, mean, em.shape.basis.astype(np.float64),
-        em.shape.eigenvalues.astype(np.float64), faces,
+        em.shape.eigenvalues.astype(np.float64), faces, what="shape model basis",
     )
-    extra: dict = {"eos_class_version": em.version}
+    extra: dict = {"eos_class_version": em.version, **facts}
     expressions = None
     if blendshapes is not None:
         expressions = read_eos_blendshapes(blendshapes)
@@ -398,11 +434,13 @@ def load_sfm(
         expressions = em.expression
     elif isinstance(em.expression, EosPcaModel):
         e = em.expression
+        if e.mean.size != 3 * n:
+            raise FileFormatError(bin_path, f"expression PCA model: expected a mean of {3 * n} "
+                                  f"values (as the shape model), got {e.mean.size}")
         scaled = e.basis.astype(np.float64) * np.sqrt(np.maximum(e.eigenvalues, 0))[None, :]
         names = tuple(f"expression_pca_{i:03d}" for i in range(scaled.shape[1]))
         expressions = Blendshapes(names, scaled.T.reshape(len(names), n, 3))
-        shape = pca_from_orthonormal(bin_path, mean + e.mean.reshape(-1, 3), shape.basis,
-                                     shape.variances, faces)
+        shape = PCAModel(mean + e.mean.reshape(-1, 3), shape.basis, shape.variances, faces)
         extra["expression_weights"] = ("standard-normal PCA coefficients (expression PCA; its "
                                        "mean is added to the identity mean)")
 
@@ -540,3 +578,71 @@ def write_eos_blendshapes(blendshapes: Blendshapes, path: str | os.PathLike[str]
     with atomic_path(path) as tmp:
         tmp.write_bytes(b"".join(o.parts))
     return Path(path)
+
+
+def _vertex_landmarks(model: Model) -> tuple[dict[str, int], list[str]]:
+    """Landmarks that sit exactly on a vertex (eos stores vertex ids), and the others."""
+    lm = model.landmarks
+    out, skipped = {}, []
+    for name, tri, w in zip(lm.names, lm.triangles, lm.weights, strict=True):
+        j = int(np.argmax(w))
+        if np.isclose(w[j], 1.0, atol=1e-12) and np.allclose(np.delete(w, j), 0.0, atol=1e-12):
+            out[name] = int(tri[j])
+        else:
+            skipped.append(name)
+    return out, skipped
+
+
+def eos_from_model(model: Model, *, version: int = 4) -> EosMorphableModel:
+    """The eos ``MorphableModel`` holding ``model`` (float32, as eos stores it).
+
+    * shape: mean, orthonormal basis, variances as eigenvalues, faces as triangles;
+    * colour: empty (headrecon models have none);
+    * expressions (version >= 2): the blendshapes, as eos ``Blendshapes``;
+    * landmark definitions (version >= 3): the landmarks that lie on a vertex (weight 1),
+      by name; landmarks inside a triangle are left out (logged: eos stores vertex ids);
+    * texture coordinates: ``uv`` with ``v -> 1 - v`` (eos' origin is top-left); per vertex
+      when ``uv_faces`` equals the faces, otherwise with ``uv_faces`` as texture triangles
+      (version 4 only; refused for older versions).
+    """
+    if not 1 <= version <= 4:
+        raise HeadreconError(f"version: expected an eos class version 1..4, got {version}")
+    s = model.shape
+    shape = EosPcaModel(
+        s.mean.reshape(-1).astype(np.float32), s.basis.astype(np.float32),
+        s.variances.astype(np.float32), s.faces.astype(np.int32),
+    )
+    expression = None
+    if model.expressions is not None:
+        if version < 2:
+            raise HeadreconError("eos class version 1 has no expression model; the model has "
+                                 f"{model.expressions.n_expressions} expressions (use >= 2)")
+        expression = Blendshapes(model.expressions.names,
+                                 model.expressions.offsets.astype(np.float32))
+    landmarks = None
+    if version >= 3 and len(model.landmarks):
+        landmarks, skipped = _vertex_landmarks(model)
+        if skipped:
+            log.info("eos landmark definitions are vertex ids: %d landmarks inside triangles "
+                     "not written (%s)", len(skipped), ", ".join(skipped[:5]))
+    tc = np.zeros((0, 2))
+    tex_tri = None
+    if model.uv is not None:
+        tc = np.stack([model.uv[:, 0], 1.0 - model.uv[:, 1]], axis=1)  # bottom- to top-left
+        same = (model.uv_faces is None or np.array_equal(model.uv_faces, s.faces))
+        if same and len(tc) != s.n_vertices:
+            raise HeadreconError(f"uv: expected one per vertex ({s.n_vertices}), got {len(tc)}")
+        if not same:
+            if version < 4:
+                raise HeadreconError("uv: per-face texture triangles need eos class version 4")
+            tex_tri = model.uv_faces.astype(np.int32)
+    if version >= 4 and tex_tri is None:
+        tex_tri = np.zeros((0, 3), np.int32)
+    return EosMorphableModel(version, shape, empty_pca(), expression, landmarks, tc, tex_tri)
+
+
+def save_eos(model: Model, path: str | os.PathLike[str], *, version: int = 4) -> Path:
+    """Write ``model`` as an eos ``MorphableModel`` ``.bin`` (see :func:`eos_from_model`),
+    atomically. eos-py loads it with ``eos.morphablemodel.load_model``; values are float32
+    (eos' storage type)."""
+    return write_eos_model(eos_from_model(model, version=version), path)

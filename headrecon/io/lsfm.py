@@ -3,9 +3,14 @@
 Layout assumed (the menpo/LSFM release; MATLAB v5 or v7.3)::
 
     mean         (3N,) or (1, 3N) or (3N, 1)  float, xyzxyz, mm
-    components   (K, 3N) or (3N, K)           float, orthonormal principal components
-    eigenvalues  (K,)                          float, variances (mm^2), descending
+    components   (K, 3N) or (3N, K)           float, principal components U (orthonormal
+                                               in the release)
+    eigenvalues  (K,)                          float, variances lambda (mm^2), descending
     trilist      (F, 3)                        int, 0-based vertex ids
+
+The file defines the Gaussian ``N(mean, U diag(lambda) U^T)`` (menpo's ``PCAModel``:
+``instance = mean + U^T (sqrt(lambda) c)``). Components that are not orthonormal are
+re-decomposed exactly by a thin SVD (logged; ``extra["basis_reorthonormalized"]``).
 
 LSFM is a face model: region ``face`` = all vertices. No landmarks are stored in the file.
 ``scale`` multiplies positions (and the standard deviations) if a release is not in mm.
@@ -22,7 +27,7 @@ import numpy as np
 
 from ..errors import FileFormatError, HeadreconError
 from ..model import Model, ModelInfo
-from ._common import checked, faces_from, flat_to_vertices, pca_from_orthonormal
+from ._common import checked, faces_from, flat_to_vertices, pca_from_basis
 from ._mat import get, read_mat
 
 __all__ = ["load_lsfm"]
@@ -54,7 +59,7 @@ def load_lsfm(path: str | os.PathLike[str], *, scale: float = 1.0, name: str = "
     mean_v = flat_to_vertices(path, mean, "mean") * scale
     faces = faces_from(path, get(path, doc, "trilist", what="the triangle list"), len(mean_v),
                        one_based=False, name="trilist")
-    shape = pca_from_orthonormal(path, mean_v, comp, eig * scale**2, faces)
+    shape, facts = pca_from_basis(path, mean_v, comp, eig * scale**2, faces, what="components")
     try:
         return Model(
             shape=shape,
@@ -62,7 +67,7 @@ def load_lsfm(path: str | os.PathLike[str], *, scale: float = 1.0, name: str = "
             info=ModelInfo(name=name, source_format="lsfm",
                            licence="LSFM (non-commercial research licence)",
                            provenance=f"LSFM .mat imported by headrecon from {path}",
-                           extra={"scale": scale}),
+                           extra={"scale": scale, **facts}),
         )
     except HeadreconError as exc:
         raise FileFormatError(path, f"inconsistent model: {exc}") from exc

@@ -3,12 +3,15 @@
 Layout assumed (MATLAB v5 via scipy, or v7.3/HDF5 via h5py)::
 
     shp.mu       (3N,) / (1, 3N) / (3N, 1)  float, xyzxyz, mm
-    shp.eigVec   (3N, K)  (or (K, 3N))       float, orthonormal eigenvectors
+    shp.eigVec   (3N, K)  (or (K, 3N))       float, eigenvectors U (orthonormal in the
+                                             release)
     shp.eigVal   (K,)                        float, eigenvalues = variances (mm^2)
     faces        (F, 3) or (3, F)            int, **1-based** vertex ids; looked up as
                  ``faces``, ``tri``, ``fcs``, ``trilist``, ``F`` at the top level or inside
                  ``shp``
 
+The Gaussian is ``N(mu, U diag(eigVal) U^T)``; eigenvectors that are not orthonormal are
+re-decomposed exactly by a thin SVD (logged; ``extra["basis_reorthonormalized"]``).
 LYHM is a full-head model; the file does not say which vertices are face, ears, ...,
 so no regions are set. ``scale`` multiplies positions if a release is not in mm.
 """
@@ -20,7 +23,7 @@ from pathlib import Path
 
 from ..errors import FileFormatError, HeadreconError
 from ..model import Model, ModelInfo
-from ._common import checked, faces_from, flat_to_vertices, pca_from_orthonormal
+from ._common import checked, faces_from, flat_to_vertices, pca_from_basis
 from ._mat import get, read_mat
 from .lsfm import _orient
 
@@ -43,14 +46,14 @@ def load_lyhm(path: str | os.PathLike[str], *, scale: float = 1.0, name: str = "
     mean_v = flat_to_vertices(path, mean, "shp.mu") * scale
     faces = faces_from(path, get(path, doc, *_FACE_KEYS, what="the triangle list"),
                        len(mean_v), one_based=True)
-    shape = pca_from_orthonormal(path, mean_v, vec, val * scale**2, faces)
+    shape, facts = pca_from_basis(path, mean_v, vec, val * scale**2, faces, what="shp.eigVec")
     try:
         return Model(
             shape=shape,
             info=ModelInfo(name=name, source_format="lyhm",
                            licence="LYHM (academic licence, University of York)",
                            provenance=f"LYHM .mat imported by headrecon from {path}",
-                           extra={"scale": scale}),
+                           extra={"scale": scale, **facts}),
         )
     except HeadreconError as exc:
         raise FileFormatError(path, f"inconsistent model: {exc}") from exc

@@ -55,12 +55,22 @@ def test_lsfm_mat(tmp_path, truth, orient):
     assert import_model("lsfm", p).shape.n_components == 4
 
 
-def test_lsfm_scaled_basis_is_refused(tmp_path, truth):
+def test_lsfm_non_orthonormal_components_keep_the_files_covariance(tmp_path, truth, caplog):
+    # The file defines N(mean, C^T diag(lambda) C) whatever C is (menpo's PCAModel); a C that
+    # is not orthonormal (here the scaled basis) is re-decomposed, not refused.
     p = tmp_path / "s.mat"
-    scipy.io.savemat(p, {"mean": truth.mean.reshape(-1), "components": truth.scaled_basis.T,
+    c = truth.scaled_basis
+    scipy.io.savemat(p, {"mean": truth.mean.reshape(-1), "components": c.T,
                          "eigenvalues": truth.variances, "trilist": truth.faces})
-    with pytest.raises(FileFormatError, match="orthonormal"):
-        load_lsfm(p)
+    with caplog.at_level("INFO", logger="headrecon.io._common"):
+        m = load_lsfm(p)
+    assert "not orthonormal" in caplog.text and "thin SVD" in caplog.text
+    assert m.info.extra["basis_reorthonormalized"] is True
+    assert m.shape.orthonormality_error() < 1e-12
+    want = c @ np.diag(truth.variances) @ c.T
+    got = m.shape.scaled_basis @ m.shape.scaled_basis.T
+    # float64 throughout: exact up to the SVD's rounding (~1e-15 of the largest entry)
+    assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max()
 
 
 def test_lsfm_missing_key_nan_and_bad_faces(tmp_path, truth):
