@@ -79,3 +79,102 @@ def test_import_headrecon_needs_only_torch_and_numpy():
             "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+# ------------------------------------------------------------------------------ export
+@pytest.fixture
+def native_model(tmp_path, rng):
+    from headrecon import Blendshapes, LandmarkSet, Model, PCAModel
+    from headrecon.io import save_model
+
+    n, k = 10, 3
+    q, _ = np.linalg.qr(rng.normal(size=(3 * n, k)))
+    faces = np.array([[i, i + 1, i + 2] for i in range(n - 2)])
+    m = Model(shape=PCAModel(rng.normal(size=(n, 3)) * 30, q, np.array([9.0, 4.0, 1.0]), faces),
+              expressions=Blendshapes(("smile",), rng.normal(size=(1, n, 3))),
+              landmarks=LandmarkSet.from_vertex_ids({"nose": 4, "chin": 9}))
+    return m, save_model(m, tmp_path / "m.npz")
+
+
+@pytest.mark.parametrize("fmt, suffix", [("native", ".npz"), ("statismo", ".h5"),
+                                         ("eos", ".bin")])
+def test_export_model_formats_by_suffix_and_flag(tmp_path, native_model, capsys, fmt, suffix):
+    from headrecon.io import import_model, load_model
+
+    m, src = native_model
+    out = tmp_path / f"out{suffix}"
+    assert main(["models", "export", str(src), "-o", str(out), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert (s["format"], s["output"], s["components"]) == (fmt, str(out), 3)
+    back = {"native": load_model, "statismo": lambda p: import_model("statismo", p),
+            "eos": lambda p: import_model("sfm", p)}[fmt](out)
+    tol = 0 if fmt == "native" else 1e-4  # statismo and eos store float32 (|x| ~ 100 mm)
+    np.testing.assert_allclose(back.shape.mean, m.shape.mean, atol=tol, rtol=0)
+    np.testing.assert_allclose(back.shape.scaled_basis, m.shape.scaled_basis, atol=tol * 10)
+    if fmt != "statismo":  # statismo holds one PCA model only
+        assert back.expression_names == ("smile",)
+    if fmt == "eos":
+        assert dict(zip(back.landmarks.names, back.landmarks.vertex_ids().tolist(),
+                        strict=True)) == {"nose": 4, "chin": 9}
+    assert (tmp_path / "out.export.config.json").exists()
+    # an explicit --format wins over the suffix (native files must be .npz)
+    other = tmp_path / "explicit.dat"
+    rc = main(["models", "export", str(src), "-o", str(other), "--format", fmt])
+    if fmt == "native":
+        assert rc == 2 and ".npz" in capsys.readouterr().err
+    else:
+        assert rc == 0 and other.stat().st_size > 0
+
+
+def test_export_resolves_cached_names(tmp_path, native_model, monkeypatch, capsys):
+    import shutil
+
+    from headrecon.io import import_model
+
+    _, src = native_model
+    monkeypatch.setenv("HEADRECON_CACHE", str(tmp_path / "cache"))
+    (tmp_path / "cache" / "models").mkdir(parents=True)
+    shutil.copy(src, tmp_path / "cache" / "models" / "mine.npz")
+    assert main(["models", "export", "mine", "-o", str(tmp_path / "mine.bin")]) == 0
+    assert import_model("sfm", tmp_path / "mine.bin").n_vertices == 10
+    assert main(["models", "export", "nosuch", "-o", str(tmp_path / "x.bin")]) == 2
+    assert "nosuch" in capsys.readouterr().err and not (tmp_path / "x.bin").exists()
+
+
+def test_export_errors_are_clear_and_leave_no_file(tmp_path, native_model, capsys):
+    _, src = native_model
+    assert main(["models", "export", str(src), "-o", str(tmp_path / "m.xyz")]) == 2
+    err = capsys.readouterr().err
+    assert "'.xyz'" in err and "--format" in err
+    assert main(["models", "export", str(src), "-o", str(tmp_path / "m.h5"),
+                 "--coefficients", "1"]) == 2
+    assert "--format mesh" in capsys.readouterr().err
+    keep = tmp_path / "keep.bin"
+    keep.write_bytes(b"old")
+    # eos class versions are fixed by the writer; a model eos cannot hold is refused
+    # before anything is written: here a model file that does not load
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a model")
+    assert main(["models", "export", str(bad), "-o", str(keep)]) == 2
+    assert "bad.npz" in capsys.readouterr().err and keep.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.npz", "keep.bin", "m.npz"]
+
+
+def test_import_says_when_the_basis_was_re_decomposed(tmp_path, rng, capsys):
+    import h5py
+
+    n = 8
+    u = rng.normal(size=(3 * n, 2))  # not orthonormal: scalismo/statismo use it as it is
+    with h5py.File(tmp_path / "s.h5", "w") as f:
+        f["version/majorVersion"], f["version/minorVersion"] = 0, 9
+        f["representer/points"] = rng.normal(size=(3, n))
+        f["representer"].attrs["datasetType"] = "POLYGON_MESH"
+        f["representer/cells"] = np.array([[0, 1, 2], [2, 3, 4], [5, 6, 7]]).T
+        f["model/mean"] = rng.normal(size=3 * n)
+        f["model/pcaBasis"], f["model/pcaVariance"] = u, [2.0, 1.0]
+        f["model/noiseVariance"] = 0.5
+    assert main(["models", "import", "statismo", str(tmp_path / "s.h5"), "-o",
+                 str(tmp_path / "s.npz")]) == 0
+    text = capsys.readouterr().out
+    assert "version 0.9" in text and "noiseVariance 0.5" in text
+    assert "not orthonormal in the file" in text and "thin SVD" in text
