@@ -10,7 +10,8 @@
   field by field against what their readers require. Each check names the rule it
   follows: [SC] scalismo ``src/main/scala/scalismo/io/statisticalmodel/StatismoIO.scala``,
   [ST] statismo ``modules/core/include/statismo/core/IO.h``, ``StatisticalModel.hxx``,
-  ``modules/core/src/ModelInfo.cxx``, ``vtkStandardMeshRepresenter.cxx``.
+  ``modules/core/src/ModelInfo.cxx``,
+  ``modules/VTK/src/vtkStandardMeshRepresenter.cxx``.
 """
 
 from __future__ import annotations
