@@ -92,14 +92,14 @@ def _random_expression(names, g) -> dict:
     return {names[i]: float(0.3 + 0.7 * u[1 + len(names) + j]) for j, i in enumerate(pick)}
 
 
-def synthetic_heads(d, n, g):
-    """(mesh, expression weights) of the first n held-out test heads on the face
-    template, each with a random expression."""
+def synthetic_heads(d, n, g, first=0):
+    """(mesh, expression weights) of held-out test heads ``first .. first + n - 1`` on the
+    face template, each with a random expression."""
     from headrecon.render.skin import face_feature_colors, sample_skin_tone, skin_colors
 
     names = d.face_expressions().names
     t = d.template("face")
-    for i in range(min(n, len(d.test_heads))):
+    for i in range(first, min(first + n, len(d.test_heads))):
         w = _random_expression(names, g)
         mesh = d.test_head_mesh(i, "face", expression_weights=w)
         c = face_feature_colors(mesh.vertices, t.landmarks,
@@ -118,25 +118,28 @@ def model_heads(model, n, g):
 
 
 def load_models(args):
-    """(name, fitting model, heads(n, g) generator function)."""
+    """(name, fitting model, heads(n, g) generator function, model of the dense map)."""
     from headrecon.io import load_model
 
     out = []
     from headrecon.synthetic import default_models
 
-    d = default_models()
-    face = d.face_model
-    if face.expressions is None:
-        face = face.replace(expressions=d.face_expressions())
-    out.append(("synthetic-face (held-out heads)", face,
-                lambda n, g, d=d: synthetic_heads(d, n, g), face))
-    full = load_model(args.ict) if args.ict else _data.ict_model()
+    if "synthetic" in args.models.split(","):
+        d = default_models()
+        face = d.face_model
+        if face.expressions is None:
+            face = face.replace(expressions=d.face_expressions())
+        out.append(("synthetic-face (held-out heads)", face,
+                    lambda n, g, d=d: synthetic_heads(d, n, g, args.first_head), face))
+    full = None
+    if "ict" in args.models.split(","):
+        full = load_model(args.ict) if args.ict else _data.ict_model()
     if full is not None:
         k = min(args.ict_fit_components, full.shape.n_components)
         fitm = full.replace(shape=full.shape.truncate(k))
         out.append((f"ICT-FaceKit (fit {k} of {full.shape.n_components} modes)", fitm,
                     lambda n, g, full=full: model_heads(full, n, g), full))
-    else:
+    elif "ict" in args.models.split(","):
         print("ICT-FaceKit: ../shared/data/ict-facekit missing (or --ict), skipped")
     return out
 
@@ -144,6 +147,8 @@ def load_models(args):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--heads", type=int, default=2, help="identities per model")
+    ap.add_argument("--first-head", type=int, default=0,
+                    help="first synthetic test head (a validation set: e.g. 4, with --seed 1)")
     ap.add_argument("--yaws", default="-20,-10,0,10,20")
     ap.add_argument("--ict", default=None, help="native ICT-FaceKit .npz")
     ap.add_argument("--iterations", type=int, default=None)
@@ -151,6 +156,8 @@ def main() -> None:
                     help="identity modes of the ICT model that is fitted (renders use all)")
     ap.add_argument("--landmark-cache", default=os.environ.get("HEADRECON_CACHE"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--models", default="synthetic,ict",
+                    help="models to run, comma-separated (synthetic, ict)")
     ap.add_argument("--landmarks", default="dense,ibug68",
                     help="landmark schemes to run, comma-separated (dense, ibug68)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
