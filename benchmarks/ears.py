@@ -103,12 +103,12 @@ def renders(args) -> None:
         ear_names,
         lift_ear_landmarks,
     )
-    from headrecon.ears.train import _background
     from headrecon.fitting import fit_image
     from headrecon.landmarks import IBUG68, IBUG_OUTER_EYE_CORNERS
     from headrecon.mesh import Mesh
     from headrecon.registration import rigid_procrustes
     from headrecon.render import Lighting, Renderer, sample_skin_tone, skin_colors
+    from headrecon.render.ear_crops import random_background
     from headrecon.render.skin import face_feature_colors
     from headrecon.rng import make_generator
 
@@ -132,7 +132,7 @@ def renders(args) -> None:
             for yaw in YAWS:
                 cam = Camera.orbit(yaw, 0.0, 900.0, target=centre, focal_px=1200.0)
                 res = r.render(mesh, cam, lighting=Lighting.random(g), background=(0, 0, 0))
-                bg = _background(480, 640, g)
+                bg = random_background(480, 640, g)
                 img = np.where(res.mask[..., None], res.color / 255.0, bg)
                 img = np.clip(np.rint(img * 255), 0, 255).astype(np.uint8)
                 vf = _perturb_ears(model, v, args.perturb, g) if args.perturb else v

@@ -42,10 +42,11 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     from headrecon.cli.ears import _ensure_ears
-    from headrecon.evaluation.reconstruction import render_test_views, synthetic_head_test_set
+    from headrecon.evaluation.reconstruction import synthetic_head_test_set
     from headrecon.io import resolve_model
     from headrecon.landmarks2d import load_image
     from headrecon.reconstruct import RegressorConfig, cached_regressor, reconstruct
+    from headrecon.render import render_test_views
 
     print(f"cpus {os.cpu_count()}, torch threads {args.threads}, load average "
           f"{os.getloadavg()[0]:.1f}", flush=True)

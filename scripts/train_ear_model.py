@@ -31,10 +31,10 @@ def main() -> None:
         RenderConfig,
         TrainConfig,
         export_onnx,
-        render_ear_crops,
         train_ear_net_iter,
     )
     from headrecon.io import load_ict_facekit, resolve_model
+    from headrecon.render.ear_crops import render_ear_crops
     from headrecon.rng import make_generator
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -93,7 +93,7 @@ def main() -> None:
     out = Path(args.out)
     export_onnx(net, out, metadata={
         "provenance": f"{len(tr)} renders of {args.parts} x {args.heads} random identities "
-                      f"of {args.model!r} (headrecon.ears.train.render_ear_crops)",
+                      f"of {args.model!r} (headrecon.render.ear_crops.render_ear_crops)",
         "seed": str(args.seed), "epochs": str(args.epochs)})
     torch.save(net.state_dict(), out.with_suffix(".pt"))
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and {out.with_suffix('.pt')}")

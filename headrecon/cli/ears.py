@@ -177,10 +177,10 @@ def _train(args: argparse.Namespace) -> int:
         export_onnx,
         frl_ear_crops,
         frl_split,
-        render_ear_crops,
         train_ear_net,
     )
     from ..io import load_ict_facekit, resolve_model
+    from ..render.ear_crops import render_ear_crops
     from ..rng import make_generator
 
     g = make_generator(args.seed)

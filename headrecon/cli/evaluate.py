@@ -250,6 +250,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     from ..evaluation.plots import plot_ced_panels
     from ..io import resolve_model
     from ..io.atomic import atomic_write_text
+    from ..render import render_test_views
     from ._common import dump_json, progress, progress_callback
     from .ears import _ensure_ears
 
@@ -277,9 +278,9 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     if args.score_region and spec == "synthetic":
         log.warning("--score-region is used with samples test heads only; ignored")
     update = progress_callback()
-    views = R.render_test_views(tests, yaws, all_yaws=args.all_yaws, size=args.size,
-                                seed=args.seed, paint_features=not args.plain_skin,
-                                progress=lambda d, t: update("rendering test heads", d, t))
+    views = render_test_views(tests, yaws, all_yaws=args.all_yaws, size=args.size,
+                              seed=args.seed, paint_features=not args.plain_skin,
+                              progress=lambda d, t: update("rendering test heads", d, t))
     scores = R.evaluate_reconstruction(list(zip(names, models, strict=True)), tests, views,
                                        modes=modes, method=args.method, ears=args.ears,
                                        cache=args.cache_dir,

@@ -22,7 +22,9 @@ region of the ground-truth template (face, cranium, ears, neck).
 A head whose image yields no face (or whose fit fails) counts as failed: every one of its
 vertices gets an infinite error, so it lowers the CED and raises the failure rate.
 
-Rendering and the pipeline are imported lazily; :func:`head_errors` is pure geometry.
+The views are rendered by :func:`headrecon.render.render_test_views` (rendering is a
+leaf the core never imports); the pipeline is imported lazily; :func:`head_errors` is pure
+geometry.
 """
 
 from __future__ import annotations
@@ -47,7 +49,6 @@ __all__ = [
     "ReconstructionScores",
     "synthetic_head_test_set",
     "model_sample_test_set",
-    "render_test_views",
     "head_errors",
     "evaluate_reconstruction",
     "MODES",
@@ -266,47 +267,6 @@ def view_yaws(n_heads: int, yaws: Sequence[float], all_yaws: bool) -> list[tuple
     if all_yaws:
         return [(i, float(y)) for i in range(n_heads) for y in yaws]
     return [(i, float(yaws[i % len(yaws)])) for i in range(n_heads)]
-
-
-def render_test_views(
-    tests: HeadTestSet,
-    yaws: Sequence[float] = (-20.0, -10.0, 0.0, 10.0, 20.0),
-    *,
-    all_yaws: bool = False,
-    size: int = 640,
-    seed: int = 0,
-    paint_features: bool = True,
-    progress: Callable[[int, int], None] | None = None,
-) -> list[TestView]:
-    """Render the test heads with pyrender: skin tone and lighting drawn per view from
-    ``seed``, the head filling 70 % of a ``size``² image, yaw around the y-axis.
-
-    ``paint_features`` draws brows, eyes and lips on the skin at the heads' iBUG
-    landmarks (:func:`headrecon.render.skin.face_feature_colors`), as the texture of a
-    real scan would show them: an untextured synthetic face defeats the face detector
-    on some views (3 of 30 in a test), a painted one did not (30 of 30)."""
-    from ..render import Lighting, Renderer, frame_mesh
-    from ..render.skin import face_feature_colors, sample_skin_tone, skin_colors
-    from ..rng import make_generator
-
-    g = make_generator(seed)
-    pairs = view_yaws(len(tests), yaws, all_yaws)
-    views = []
-    with Renderer(size, size) as r:
-        for k, (i, yaw) in enumerate(pairs):
-            mesh = tests.meshes[i]
-            skin = sample_skin_tone(g)
-            light = Lighting.random(g)
-            cam = frame_mesh(mesh.vertices, yaw, 0.0, width=size, height=size, fill=0.7)
-            colors = skin_colors(mesh.n_vertices, skin)
-            if paint_features:
-                colors = face_feature_colors(mesh.vertices, tests.landmarks, colors)
-            res = r.render(mesh.with_colors(colors), cam, lighting=light,
-                           background=(0.92, 0.93, 0.95))
-            views.append(TestView(i, yaw, res.color, cam))
-            if progress is not None:
-                progress(k + 1, len(pairs))
-    return views
 
 
 # ----------------------------------------------------------------------------- scoring

@@ -74,7 +74,7 @@ class Reconstruction:
 
 def reconstruct(
     image: np.ndarray | str | os.PathLike[str],
-    model: Model | str = "synthetic-head",
+    model: Model,
     *,
     regressor: HeadRegressor | None = None,
     fit_config=None,
@@ -88,7 +88,9 @@ def reconstruct(
 
     Args:
         model: a :class:`~headrecon.model.Model` with ear landmarks (``ear_*``) and an
-            inner-face region, or a spec for :func:`headrecon.io.resolve_model`.
+            inner-face region (a name or a path goes through
+            :func:`headrecon.io.resolve_model` first: files are read by the io leaf, not
+            here).
         regressor: a fitted regressor for ``model`` (when ``None``: from the cache, or
             built there on first use — 10,000 synthesised heads, a few seconds).
         generator: draws the regressor's heads (bypasses the cache).
@@ -114,9 +116,11 @@ def reconstruct(
         image = load_image(image)
     name = name or "image"
     if not isinstance(model, Model):
-        from ..io import resolve_model
+        from ..errors import InvalidInputError
 
-        model = resolve_model(model, cache)
+        raise InvalidInputError(
+            f"model: expected a headrecon Model (load a name or path with "
+            f"headrecon.io.resolve_model), got {type(model).__name__}")
     timings["load"] = time.perf_counter() - t
 
     t = time.perf_counter()
