@@ -192,3 +192,13 @@ def test_restrict_rejects_bad_ids(model):
         layer.restrict(np.zeros((2, 2), np.int64))
     with pytest.raises(InvalidInputError, match="at least one"):
         layer.restrict([])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_restrict_on_cuda_stays_there(model):
+    ids = _restrict_ids(model)
+    layer = MorphableModel(model, dtype=torch.float64)
+    sub = layer.to("cuda").restrict(torch.as_tensor(ids, device="cuda"))
+    assert all(b.device.type == "cuda" for b in sub.buffers())
+    c = torch.randn(2, layer.n_identity, dtype=torch.float64)
+    torch.testing.assert_close(sub(c.cuda()).cpu(), layer.to("cpu")(c)[:, ids])
