@@ -20,23 +20,17 @@ HEAVY = ("cv2", "pyrender", "onnxruntime", "h5py", "trimesh", "OpenGL", "kornia"
          "matplotlib", "ray")
 
 # (core module, optional dependency) pairs imported lazily, inside a function; each says
-# where it is used. An entry that no longer matches an import fails the test too, except
-# those in TRANSITIONAL (code being moved on another branch).
+# where it is used. An entry that no longer matches an import fails the test too.
 LAZY_OPTIONAL = {
     ("_opengl", "pyrender"): "import_pyrender, the one place that loads pyrender",
     ("camera.pinhole", "kornia"): "kornia_camera",
     ("camera.pnp", "cv2"): "solve_pnp",
     ("ears.crop", "cv2"): "warping an ear crop",
     ("evaluation.plots", "matplotlib"): "CED plots",
-    ("fitting.fitter", "kornia"): "the fitter's own kornia_camera, until it uses "
-                                  "camera.kornia_camera (then delete this entry)",
     ("landmarks2d._onnx", "onnxruntime"): "running the converted landmark networks",
     ("landmarks2d.crop", "cv2"): "warping a face crop",
     ("mesh", "trimesh"): "Mesh.to_trimesh",
 }
-
-TRANSITIONAL = {("fitting.fitter", "kornia")}
-
 
 def _modules():
     """(dotted name relative to headrecon, path, is_core) of every module."""
@@ -145,7 +139,7 @@ def test_heavy_dependencies_are_lazy_and_listed():
                 offenders.append(f"{where} imports {module}: not in LAZY_OPTIONAL")
             else:
                 used.add((name, dep))
-    stale = sorted(set(LAZY_OPTIONAL) - used - TRANSITIONAL)
+    stale = sorted(set(LAZY_OPTIONAL) - used)
     assert not offenders, "\n".join(offenders)
     assert not stale, f"LAZY_OPTIONAL entries that match no import (remove them): {stale}"
 

@@ -15,6 +15,7 @@ Example:
 kornia (the camera), OpenCV (PnP) and onnxruntime (landmarks) are imported when used.
 """
 
+from ..camera import kornia_camera
 from .config import FitConfig
 from .contour import ContourLines, contour_lines, model_landmarks_2d, select_contour
 from .fitter import (
@@ -25,7 +26,6 @@ from .fitter import (
     FitTarget,
     fit,
     fit_iter,
-    kornia_camera,
 )
 from .image import ImageFit, NoFaceError, fit_image
 from .linear import linear_landmark_fit

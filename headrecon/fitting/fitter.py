@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from .._validate import as_array
-from ..camera import Camera, axis_angle_to_matrix, kornia_camera
+from ..camera import Camera, axis_angle_to_matrix, image_center
 from ..errors import InvalidInputError, NonFiniteError, ShapeMismatchError
 from ..landmarks import IBUG68, LandmarkSet
 from ..mesh import Mesh
@@ -48,8 +48,8 @@ from .problem import FitProblem
 from .solver import LandmarkData, LMConfig, landmark_energy, solve_landmarks
 from .terms import covariance_whitening, geman_mcclure, sliding_whitening
 
-__all__ = ["FitTarget", "FitState", "FitResult", "fit", "fit_iter", "kornia_camera",
-           "TERMS", "geman_mcclure", "FIT_FORMAT_VERSION"]
+__all__ = ["FitTarget", "FitState", "FitResult", "fit", "fit_iter", "TERMS", "geman_mcclure",
+           "FIT_FORMAT_VERSION"]
 
 log = logging.getLogger(__name__)
 
@@ -377,7 +377,7 @@ def landmark_data(problem: FitProblem, targets: tuple[FitTarget, ...], config: F
     lo[n_identity:], hi[n_identity:] = float(lo_b), float(hi_b)
     fi, ci = problem.fixed_target_idx, problem.contour_target_idx
     return LandmarkData(y_fixed=y[:, fi], W_fixed=W[:, fi], y_contour=y[:, ci],
-                        W_contour=Wc[:, ci], principal=(sizes - 1.0) / 2.0,
+                        W_contour=Wc[:, ci], principal=image_center(sizes),
                         log_f0=torch.log(f(f0)), prior_precision=prec, lo=lo, hi=hi)
 
 

@@ -186,12 +186,11 @@ def _normal(sys: LandmarkSystems, data: LandmarkData, pt: _Point, cfg: LMConfig
         A = torch.cat([A, Ac], 1)
         y = torch.cat([y, data.y_contour], 1)
         W = torch.cat([W, data.W_contour], 1)
-    Xr = X @ R.transpose(1, 2)
-    Xc_ = Xr + t[:, None]
-    x, yy, z = Xc_.unbind(-1)
+    Xr = X @ R.transpose(1, 2)  # rotated points, for ∂X_c/∂δr
+    x, yy, z = (Xr + t[:, None]).unbind(-1)
     z = z.clamp(min=1e-6)
+    uv = project_points(X, K, R, t).pixels
     fz = f[:, None] / z
-    uv = torch.stack([x * fz, yy * fz], -1) + data.principal[:, None]
     r = torch.einsum("bnij,bnj->bni", W, uv - y)  # (B, N, 2) whitened
     w = geman_mcclure_weight((r ** 2).sum(-1), cfg.robust_scale)  # (B, N) IRLS weights
     zero = torch.zeros_like(fz)
