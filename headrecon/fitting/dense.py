@@ -23,9 +23,11 @@ A map is built once per model and keyed by :meth:`headrecon.Model.digest`:
    and camera (:class:`DenseObservations`), each detection is back-projected onto the
    known mesh (the front-most triangle under the pixel, perspective-correct barycentrics),
    carried to the mean shape through its (triangle, barycentric), and the per-point
-   geometric median over renders (then the mean of the inliers) is snapped back to the
-   mean surface. The detector's conventions are absorbed this way (e.g. where it puts the
-   nose-ridge points). Then the refined point is reprojected into every render and the
+   geometric median over renders (then that of the inliers, over the renders where the
+   estimate is visible) is snapped back to the mean surface; a local search then takes
+   the nearby surface point with the smallest robust reprojection error. The detector's
+   conventions are absorbed this way (e.g. where it puts the nose-ridge points). Then the
+   refined point is reprojected into every render and the
    2D residuals, divided by each render's :func:`dense_face_size`, give a robust
    covariance per point (trimmed at the 99 % χ²₂ quantile, with the consistency factor of
    a truncated Gaussian). Silhouette points (the face oval) come out elongated along the
@@ -624,6 +626,14 @@ class RefineConfig:
             eye-corner distance; 0.02 is about 2 mm).
         iterations: average -> snap rounds; from the second on, only renders where the
             current estimate is visible count.
+        search_radius: then, among the surface points within this distance of the
+            estimate (fraction of the eye-corner distance; 0.03 is about 2.7 mm; 0 turns
+            the search off), the one with the smallest robust reprojection error over the
+            renders where the estimate is visible is taken: back-projections at grazing
+            views scatter asymmetrically along the surface, the reprojection error does
+            not. Candidates: every triangle whose centroid is within the radius, sampled
+            on a barycentric grid of ``search_subdivisions`` steps per edge.
+        huber: the Huber threshold of that reprojection error, face-size units.
     """
 
     coverage_region: str | None = "face"
@@ -633,6 +643,9 @@ class RefineConfig:
     chi2: float = 9.21
     visibility_tolerance: float = 0.02
     iterations: int = 3
+    search_radius: float = 0.03
+    search_subdivisions: int = 6
+    huber: float = 0.01
 
     def __post_init__(self) -> None:
         if self.min_observations < 3:
@@ -648,6 +661,49 @@ class RefineConfig:
                                     f"{self.visibility_tolerance}")
         if self.iterations < 1:
             raise InvalidInputError(f"iterations: expected >= 1, got {self.iterations}")
+        if not self.search_radius >= 0:
+            raise InvalidInputError(f"search_radius: expected >= 0, got {self.search_radius}")
+        if self.search_subdivisions < 1:
+            raise InvalidInputError(f"search_subdivisions: expected >= 1, got "
+                                    f"{self.search_subdivisions}")
+        if not self.huber > 0:
+            raise InvalidInputError(f"huber: expected > 0, got {self.huber}")
+
+
+def _bary_grid(m: int) -> np.ndarray:
+    """(G, 3) barycentric points of a triangle's grid with ``m`` steps per edge."""
+    g = [(i / m, j / m, (m - i - j) / m) for i in range(m + 1) for j in range(m + 1 - i)]
+    return np.array(g)
+
+
+def _search(mean, faces, obs, ids, tri, bary, seen, sizes, cfg, eye) -> None:
+    """Per point, the candidate surface point near the estimate with the smallest Huber
+    reprojection cost over its visible renders; updates ``tri`` / ``bary`` in place."""
+    from scipy.spatial import cKDTree
+
+    grid = _bary_grid(cfg.search_subdivisions)  # (G, 3)
+    cen = mean[faces].mean(1)
+    tree = cKDTree(cen)
+    est = np.einsum("lk,lkd->ld", bary, mean[tri])
+    near = tree.query_ball_point(est, cfg.search_radius * eye)
+    for j in range(len(ids)):
+        rows = np.flatnonzero(seen[:, j])
+        if len(rows) < cfg.min_observations or not near[j]:
+            continue
+        cand_t = np.concatenate([tri[j][None], faces[near[j]]])  # (T, 3)
+        ct = np.repeat(cand_t, len(grid), 0)  # (C, 3)
+        cb = np.tile(grid, (len(cand_t), 1))
+        ct = np.concatenate([tri[j][None], ct])  # the estimate itself is a candidate
+        cb = np.concatenate([bary[j][None], cb])
+        v = obs.vertices[rows][:, ct]  # (R, C, 3, 3)
+        p3 = np.einsum("ck,rckd->rcd", cb, v)
+        pix, _ = _project(p3, obs.K[rows], obs.R[rows], obs.t[rows])
+        r = (pix - obs.points[rows, ids[j]][:, None]) / sizes[rows, None, None]
+        d = np.linalg.norm(r, axis=2)  # (R, C)
+        h = cfg.huber
+        cost = np.where(d <= h, 0.5 * d * d, h * (d - 0.5 * h)).sum(0)
+        best = int(np.argmin(cost))
+        tri[j], bary[j] = ct[best], cb[best]
 
 
 def _check_observations(model: Model, obs: DenseObservations) -> None:
@@ -722,6 +778,8 @@ def refine_dense_map(model: Model, dense_map: DenseMap, observations: DenseObser
         cp = index.query(target[refine])
         tri[refine] = faces[cp.face_ids]
         bary[refine] = cp.barycentric
+    if cfg.search_radius > 0 and ever.any():
+        _search(mean, faces, obs, ids, tri, bary, seen & ever, sizes, cfg, eye)
     new = DenseMap(ids, tri, bary, dense_map.covariance, dense_map.model_digest,
                    dense_map.n_dropped, dense_map.source)
     res = dense_residuals(new, obs)

@@ -163,6 +163,92 @@ def test_points_outside_the_face_coverage_are_dropped_and_counted():
     assert not kept[y < cut - 25].any()
 
 
+def _observations(model, dm_true, n, rng, cov):
+    """Renders of model samples at yaws -30..30 and pitches -10..10 (f 1000 px, 640x480):
+    the true points projected plus Gaussian noise of covariance ``cov`` (face-size units²)
+    times the face size; the points not in the map are the template vertices."""
+    from headrecon.camera import Camera
+
+    ids = dm_true.point_ids
+    chol = np.linalg.cholesky(cov)
+    verts, K, R, t, pts = [], [], [], [], []
+    for _ in range(n):
+        c = rng.normal(size=model.shape.n_components)
+        v = model.instance(c)
+        centre = v.mean(0)
+        cam = Camera.orbit(rng.uniform(-30, 30), rng.uniform(-10, 10), 600.0, centre, 1000.0,
+                           640, 480)
+        p3 = v.copy()
+        p3[ids] = dm_true.positions(v)
+        p2, _ = cam.project(p3)
+        s = dense_face_size(p2)
+        p2 = p2 + (rng.normal(size=(len(p2), 2)) @ chol.T) * s
+        verts.append(v)
+        K.append(cam.K)
+        R.append(cam.R)
+        t.append(cam.t)
+        pts.append(p2)
+    pts = np.array(pts)
+    pts[0, :20] = np.nan  # undetected points and a missed render are allowed
+    pts[1] = np.nan
+    return DenseObservations(np.array(verts), np.array(K), np.array(R), np.array(t), pts)
+
+
+def _visible_fraction(model, dm, obs):
+    """(L,) share of the renders in which each mapped point is the first surface hit of
+    the ray from the camera centre (trimesh's ray-triangle test: an independent oracle)."""
+    import trimesh
+
+    ids_vis = np.zeros(len(dm))
+    for v, R, t in zip(obs.vertices, obs.R, obs.t, strict=True):
+        mesh = trimesh.Trimesh(v, model.faces, process=False)
+        p = dm.positions(v)
+        origin = -R.T @ t
+        d = p - origin
+        dist = np.linalg.norm(d, axis=1)
+        loc, ray, _ = mesh.ray.intersects_location(np.tile(origin, (len(p), 1)),
+                                                   d / dist[:, None], multiple_hits=True)
+        first = np.full(len(p), np.inf)
+        np.minimum.at(first, ray, np.linalg.norm(loc - origin, axis=1))
+        ids_vis += first >= dist - 0.5
+    return ids_vis / obs.n_renders
+
+
+def test_refinement_recovers_a_known_shift_and_the_noise_covariance(rng):
+    """The detector's points sit at a known shift from the initial map (each moved to the
+    centroid of one of its vertex's triangles, 2-4 mm away); observations are those
+    points projected with noise of a known anisotropic covariance. Refinement must put
+    every point that is visible in at least half of the renders (by an independent ray
+    test) back: median within 0.1 mm, all within 0.45 mm (noise 0.004 face sizes ~ 0.5 mm
+    per render over ~60-120 visible renders, plus grazing views on the sides of a coarse
+    mesh; measured 0.03 / 0.34 mm), and recover the covariance: pooled within 5 %, per
+    point within 35 % at the 95th percentile (~118 samples per point: a sample
+    covariance's relative sd is ~13 %; measured 0.5 % / 28 %)."""
+    model = _canonical_model(n_modes=4)
+    mean = model.shape.mean
+    start = initial_dense_map(model, canonical_face_mesh())
+    faces = model.faces
+    owner = np.zeros(DENSE_POINTS, np.int64)
+    owner[faces[:, 0]] = np.arange(len(faces))
+    tri = faces[owner]
+    true = DenseMap(start.point_ids, tri, np.full((DENSE_POINTS, 3), 1 / 3), start.covariance,
+                    start.model_digest, 0, "truth")
+    shift = np.linalg.norm(true.positions(mean) - start.positions(mean), axis=1)
+    assert np.median(shift) > 2.0
+    cov = np.array([[0.004**2, 0.6 * 0.004 * 0.002], [0.6 * 0.004 * 0.002, 0.002**2]])
+    obs = _observations(model, true, 120, rng, cov)
+    dm = refine_dense_map(model, start, obs)
+    assert dm.source == "refined on 120 renders" and len(dm) == DENSE_POINTS
+    vis = _visible_fraction(model, true, obs) >= 0.5
+    assert vis.mean() > 0.8  # the test covers most of the face
+    err = np.linalg.norm(dm.positions(mean) - true.positions(mean), axis=1)[vis]
+    assert err.max() < 0.45 and np.median(err) < 0.1, (np.median(err), err.max())
+    c = dm.covariance[vis]
+    np.testing.assert_allclose(c.mean(0), cov, rtol=0.05, atol=0.05 * cov[1, 1])
+    rel = np.linalg.norm(c - cov, axis=(1, 2)) / np.linalg.norm(cov)
+    assert np.median(rel) < 0.2 and np.percentile(rel, 95) < 0.35
+
+
 def test_robust_covariance_ignores_outliers(rng):
     """10 % gross outliers change a plain second moment by 100x; the trimmed estimate
     stays within 8 % of the true covariance (2,000 samples)."""
