@@ -182,6 +182,133 @@ def _register_build(msub: argparse._SubParsersAction) -> None:
     b.set_defaults(func=_build)
 
 
+def _dense_stats(dm, obs) -> dict:
+    from ..fitting.dense import DENSE_GROUPS, dense_residuals
+
+    res = dense_residuals(dm, obs)
+    out = {"all": res.summary()}
+    pos = {int(p): k for k, p in enumerate(dm.point_ids)}
+    for name, ids in DENSE_GROUPS.items():
+        cols = [pos[i] for i in ids if i in pos]
+        if cols:
+            out[name] = res.summary(cols)
+    return out
+
+
+def _dense_map(args: argparse.Namespace) -> int:
+    """``models dense-map``: NICP map of the face-mesh points, refined on renders."""
+    import logging
+
+    import numpy as np
+
+    from ..cache import cache_dir
+    from ..fitting.dense import (
+        DENSE_GROUPS,
+        canonical_face_mesh,
+        initial_dense_map,
+        refine_dense_map,
+    )
+    from ..io.resolve import resolve_model
+    from ..render.calibration import (
+        CalibrationConfig,
+        calibration_iter,
+        calibration_observations,
+    )
+    from ._common import progress
+
+    log = logging.getLogger("headrecon.cli")
+    model = resolve_model(args.model, args.cache_dir)
+    if args.model == "synthetic-face" and model.expressions is None:
+        from ..synthetic import default_models
+
+        # the face expressions of the synthetic default (as benchmarks/fit_renders.py
+        # fits them); expressions are not part of the model digest
+        model = model.replace(expressions=default_models(args.cache_dir).face_expressions())
+    start = initial_dense_map(model, canonical_face_mesh())
+    cfg = CalibrationConfig(n_renders=args.renders, seed=args.seed)
+
+    def observe(config, desc):
+        it = calibration_iter(model, config, dense_map=start, cache=args.cache_dir)
+        renders = list(progress(it, desc=desc, total=config.n_renders))
+        found = sum(r.found for r in renders)
+        log.info("%s: face found in %d of %d renders", desc, found, len(renders))
+        return calibration_observations(renders), found
+
+    obs, found = observe(cfg, "calibration renders")
+    if found < 5:
+        from ..errors import HeadreconError
+
+        raise HeadreconError(f"the detector found a face in only {found} of "
+                             f"{args.renders} renders of {model.info.name!r}")
+    dm = refine_dense_map(model, start, obs)
+    out = (Path(args.output) if args.output
+           else cache_dir(args.cache_dir) / "dense_maps" / f"{model.digest()}.npz")
+    dm.save(out)
+    write_config(out.parent, f"{out.stem}.dense-map", args, output=str(out))
+    summary = {"model": model.info.name, "digest": model.digest(), "output": str(out),
+               "kept": len(dm), "dropped": dm.n_dropped, "renders": args.renders,
+               "faces_found": found, "seed": args.seed}
+    lines = [f"{model.info.name} (digest {model.digest()}): {len(dm)} of 468 face-mesh "
+             f"points kept, {dm.n_dropped} dropped; refined on {found} of {args.renders} "
+             f"renders (seed {args.seed})"]
+    ev = np.linalg.eigvalsh(dm.covariance)
+    sd = np.sqrt(ev)
+    pos = {int(p): k for k, p in enumerate(dm.point_ids)}
+    groups = {}
+    for name, ids in DENSE_GROUPS.items():
+        cols = [pos[i] for i in ids if i in pos]
+        if cols:
+            groups[name] = {"sd_major": float(np.median(sd[cols, 1])),
+                            "sd_minor": float(np.median(sd[cols, 0])),
+                            "anisotropy": float(np.median(sd[cols, 1] / sd[cols, 0]))}
+    groups["all"] = {"sd_major": float(np.median(sd[:, 1])),
+                     "sd_minor": float(np.median(sd[:, 0])),
+                     "anisotropy": float(np.median(sd[:, 1] / sd[:, 0]))}
+    summary["covariance"] = groups
+    lines.append("  covariance (face sizes; medians over the group): "
+                 + ", ".join(f"{k} {v['sd_major']:.4f}/{v['sd_minor']:.4f}"
+                             for k, v in groups.items()))
+    if args.held_out:
+        hcfg = CalibrationConfig(n_renders=args.held_out, seed=args.seed + 1)
+        hobs, hfound = observe(hcfg, "held-out renders")
+        before, after = _dense_stats(start, hobs), _dense_stats(dm, hobs)
+        summary["held_out"] = {"renders": args.held_out, "faces_found": hfound,
+                               "seed": args.seed + 1, "initial": before, "refined": after}
+        lines.append(f"  held-out error ({hfound} of {args.held_out} renders, seed "
+                     f"{args.seed + 1}): median / p90, face sizes (px)")
+        for k in before:
+            b, a = before[k], after[k]
+            if b.get("n"):
+                lines.append(f"    {k:<14} initial {b['median_face']:.4f} / {b['p90_face']:.4f}"
+                             f" ({b['median_px']:.2f} / {b['p90_px']:.2f})   refined "
+                             f"{a['median_face']:.4f} / {a['p90_face']:.4f} "
+                             f"({a['median_px']:.2f} / {a['p90_px']:.2f})")
+    lines.append(f"  written to {out}")
+    emit(summary, args.json, "\n".join(lines))
+    return 0
+
+
+def _register_dense_map(msub: argparse._SubParsersAction) -> None:
+    d = msub.add_parser(
+        "dense-map", help="map the detector's 468 face-mesh points onto a model",
+        description="Register MediaPipe's canonical face mesh onto the model's mean (NICP), "
+        "then refine the map on renders of model samples run through the detector and "
+        "measure each point's 2D error covariance. Written to <cache>/dense_maps/<model "
+        "digest>.npz (where headrecon.fitting.dense.dense_map_for looks) unless -o.")
+    d.add_argument("model", help="model: native .npz, cached name or synthetic-face")
+    d.add_argument("--renders", type=int, default=60, help="calibration renders (default 60)")
+    d.add_argument("--held-out", type=int, default=0, metavar="N",
+                   help="also render N held-out views (seed + 1) and report the error "
+                   "of the initial and the refined map on them")
+    d.add_argument("--seed", type=int, default=1217,
+                   help="seed of the calibration renders (default 1217; the benchmarks "
+                   "use 0)")
+    d.add_argument("-o", "--output", default=None, help="output .npz")
+    add_cache_flag(d)
+    add_json_flag(d)
+    d.set_defaults(func=_dense_map)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("models", help="inspect, import and preview models")
     msub = p.add_subparsers(dest="models_command", metavar="ACTION")
@@ -193,6 +320,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     info.set_defaults(func=_info)
     _register_show(msub)
     _register_build(msub)
+    _register_dense_map(msub)
 
     from ..io import FORMATS
 

@@ -66,6 +66,7 @@ from ..model import Model
 from ..registration import NICPConfig, SurfaceIndex, nricp, procrustes
 
 __all__ = [
+    "DENSE_GROUPS",
     "DENSE_POINTS",
     "DEFAULT_SIGMA",
     "DenseMap",
@@ -80,6 +81,7 @@ __all__ = [
     "dense_name",
     "dense_residuals",
     "initial_dense_map",
+    "mean_digest",
     "refine_dense_map",
     "robust_covariance",
 ]
@@ -92,6 +94,25 @@ DENSE_POINTS = 468
 DEFAULT_SIGMA = 0.02
 """Standard deviation (face-size units) of the isotropic covariance of an unrefined map:
 a prior guess of the detector's error, not a measurement (refine to measure it)."""
+
+# Point groups of the face mesh (MediaPipe's FACEMESH_* connection sets, Apache-2.0):
+# for reports, and for a fitter that treats the silhouette differently. "right"/"left"
+# are the subject's sides.
+DENSE_GROUPS: dict[str, tuple[int, ...]] = {
+    "face_oval": (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379,
+                  378, 400, 377, 152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127,
+                  162, 21, 54, 103, 67, 109),
+    "lips": (61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291, 185, 40, 39, 37, 0, 267,
+             269, 270, 409, 78, 95, 88, 178, 87, 14, 317, 402, 318, 324, 308, 191, 80, 81,
+             82, 13, 312, 311, 310, 415),
+    "right_eye": (33, 7, 163, 144, 145, 153, 154, 155, 133, 173, 157, 158, 159, 160, 161,
+                  246),
+    "left_eye": (263, 249, 390, 373, 374, 380, 381, 382, 362, 398, 384, 385, 386, 387, 388,
+                 466),
+    "right_eyebrow": (46, 53, 52, 65, 55, 70, 63, 105, 66, 107),
+    "left_eyebrow": (276, 283, 282, 295, 285, 300, 293, 334, 296, 336),
+    "nose_midline": (168, 6, 197, 195, 5, 4, 1, 19, 94, 2),
+}
 
 _FORMAT = "headrecon-dense-map"
 _CANONICAL = "data/mediapipe/canonical_face_mesh.npz"
@@ -138,6 +159,9 @@ class DenseMap:
             or too rarely detected to refine); ``L + n_dropped == 468``.
         source: how it was made (``"nicp"``, ``"refined on 40 renders"``).
         format_version: file format version.
+        mean_digest: :func:`mean_digest` of the model (its mean shape, topology, regions
+            and landmarks, not its basis): lets :func:`dense_map_for` reuse the map for a
+            model that differs only in its modes (e.g. truncated to fewer components).
     """
 
     point_ids: np.ndarray
@@ -148,6 +172,7 @@ class DenseMap:
     n_dropped: int
     source: str
     format_version: int = 1
+    mean_digest: str = ""
 
     def __post_init__(self) -> None:
         ids = as_array(self.point_ids, "point_ids", shape=(None,), dtype=np.int64)
@@ -182,6 +207,7 @@ class DenseMap:
         object.__setattr__(self, "model_digest", str(self.model_digest))
         object.__setattr__(self, "n_dropped", int(self.n_dropped))
         object.__setattr__(self, "source", str(self.source))
+        object.__setattr__(self, "mean_digest", str(self.mean_digest))
 
     def __len__(self) -> int:
         return len(self.point_ids)
@@ -218,7 +244,8 @@ class DenseMap:
 
         meta = {"format": _FORMAT, "format_version": self.format_version,
                 "model_digest": self.model_digest, "n_dropped": self.n_dropped,
-                "source": self.source, "points": DENSE_POINTS}
+                "source": self.source, "points": DENSE_POINTS,
+                "mean_digest": self.mean_digest}
         arrays = {"point_ids": self.point_ids, "triangles": self.triangles,
                   "weights": self.weights, "covariance": self.covariance,
                   "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
@@ -242,9 +269,28 @@ class DenseMap:
         try:
             return cls(a["point_ids"], a["triangles"], a["weights"], a["covariance"],
                        meta["model_digest"], meta["n_dropped"], meta["source"],
-                       meta["format_version"])
+                       meta["format_version"], meta.get("mean_digest", ""))
         except KeyError as e:
             raise FileFormatError(path, f"missing {e}") from None
+
+
+def mean_digest(model: Model) -> str:
+    """16 hex digits of SHA-1 over what a dense map's geometry depends on: the mean shape
+    and triangles (float64 / int64), the regions and the landmarks — not the modes, so a
+    model truncated to fewer components shares it."""
+    import hashlib
+
+    h = hashlib.sha1(b"dense-map-mean/1")
+    h.update(np.ascontiguousarray(model.shape.mean, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(model.faces, dtype=np.int64).tobytes())
+    for name, ids in sorted(model.regions.items()):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
+    lm = model.landmarks
+    h.update("\0".join(lm.names).encode())
+    h.update(np.ascontiguousarray(lm.triangles, dtype=np.int64).tobytes())
+    h.update(np.ascontiguousarray(lm.weights, dtype=np.float64).tobytes())
+    return h.hexdigest()[:16]
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -417,7 +463,8 @@ def initial_dense_map(model: Model, canonical: Mesh, *,
              int((border & ~far).sum()))
     cov = np.tile(np.eye(2) * cfg.default_sigma**2, (len(ids), 1, 1))
     return DenseMap(ids, faces[cp.face_ids[keep]], cp.barycentric[keep], cov,
-                    model.digest(), DENSE_POINTS - len(ids), "nicp")
+                    model.digest(), DENSE_POINTS - len(ids), "nicp",
+                    mean_digest=mean_digest(model))
 
 
 # ----------------------------------------------------------------------------- observations
@@ -627,12 +674,16 @@ class RefineConfig:
         iterations: average -> snap rounds; from the second on, only renders where the
             current estimate is visible count.
         search_radius: then, among the surface points within this distance of the
-            estimate (fraction of the eye-corner distance; 0.03 is about 2.7 mm; 0 turns
-            the search off), the one with the smallest robust reprojection error over the
-            renders where the estimate is visible is taken: back-projections at grazing
+            estimate (fraction of the eye-corner distance; 0.08 is about 7 mm; 0 turns
+            the search off) or of the point's place before refinement, the one with the
+            smallest robust reprojection error over the renders where the estimate is
+            visible is taken: back-projections at grazing
             views scatter asymmetrically along the surface, the reprojection error does
             not. Candidates: every triangle whose centroid is within the radius, sampled
-            on a barycentric grid of ``search_subdivisions`` steps per edge.
+            on a 2-step barycentric grid, then around the best, the triangles within a
+            quarter of the radius on a grid of ``search_subdivisions`` steps per edge.
+            (On the synthetic head the radius 0.03 left the nose midline's held-out error
+            above the initial map's; 0.08 brought it below; 0.12 changed little.)
         huber: the Huber threshold of that reprojection error, face-size units.
     """
 
@@ -643,7 +694,7 @@ class RefineConfig:
     chi2: float = 9.21
     visibility_tolerance: float = 0.02
     iterations: int = 3
-    search_radius: float = 0.03
+    search_radius: float = 0.08
     search_subdivisions: int = 6
     huber: float = 0.01
 
@@ -676,34 +727,43 @@ def _bary_grid(m: int) -> np.ndarray:
     return np.array(g)
 
 
-def _search(mean, faces, obs, ids, tri, bary, seen, sizes, cfg, eye) -> None:
-    """Per point, the candidate surface point near the estimate with the smallest Huber
-    reprojection cost over its visible renders; updates ``tri`` / ``bary`` in place."""
+def _search(mean, faces, obs, ids, tri, bary, seen, sizes, cfg, eye, before) -> None:
+    """Per point, the candidate surface point near the estimate or near its place
+    ``before`` (L, 3) refinement with the smallest Huber reprojection cost over its
+    visible renders; updates ``tri`` / ``bary`` in place. Coarse to fine: every triangle
+    within ``search_radius`` on a 2-step grid, then those within a quarter of it around
+    the best on a ``search_subdivisions``-step grid."""
     from scipy.spatial import cKDTree
 
-    grid = _bary_grid(cfg.search_subdivisions)  # (G, 3)
-    cen = mean[faces].mean(1)
-    tree = cKDTree(cen)
+    coarse, fine = _bary_grid(2), _bary_grid(cfg.search_subdivisions)
+    tree = cKDTree(mean[faces].mean(1))
     est = np.einsum("lk,lkd->ld", bary, mean[tri])
-    near = tree.query_ball_point(est, cfg.search_radius * eye)
+    r = cfg.search_radius * eye
+    near = tree.query_ball_point(est, r)
+    near0 = tree.query_ball_point(before, r)
+    h = cfg.huber
+
+    def best_of(j, rows, cand, grid):
+        ct = np.concatenate([tri[j][None], np.repeat(faces[cand], len(grid), 0)])
+        cb = np.concatenate([bary[j][None], np.tile(grid, (len(cand), 1))])
+        p3 = np.einsum("ck,rckd->rcd", cb, obs.vertices[rows][:, ct])  # (R, C, 3)
+        pix, _ = _project(p3, obs.K[rows], obs.R[rows], obs.t[rows])
+        d = np.linalg.norm(pix - obs.points[rows, ids[j]][:, None], axis=2)
+        d = d / sizes[rows, None]
+        cost = np.where(d <= h, 0.5 * d * d, h * (d - 0.5 * h)).sum(0)
+        k = int(np.argmin(cost))
+        return ct[k], cb[k]
+
     for j in range(len(ids)):
         rows = np.flatnonzero(seen[:, j])
-        if len(rows) < cfg.min_observations or not near[j]:
+        cand = sorted(set(near[j]) | set(near0[j]))
+        if len(rows) < cfg.min_observations or not cand:
             continue
-        cand_t = np.concatenate([tri[j][None], faces[near[j]]])  # (T, 3)
-        ct = np.repeat(cand_t, len(grid), 0)  # (C, 3)
-        cb = np.tile(grid, (len(cand_t), 1))
-        ct = np.concatenate([tri[j][None], ct])  # the estimate itself is a candidate
-        cb = np.concatenate([bary[j][None], cb])
-        v = obs.vertices[rows][:, ct]  # (R, C, 3, 3)
-        p3 = np.einsum("ck,rckd->rcd", cb, v)
-        pix, _ = _project(p3, obs.K[rows], obs.R[rows], obs.t[rows])
-        r = (pix - obs.points[rows, ids[j]][:, None]) / sizes[rows, None, None]
-        d = np.linalg.norm(r, axis=2)  # (R, C)
-        h = cfg.huber
-        cost = np.where(d <= h, 0.5 * d * d, h * (d - 0.5 * h)).sum(0)
-        best = int(np.argmin(cost))
-        tri[j], bary[j] = ct[best], cb[best]
+        tri[j], bary[j] = best_of(j, rows, cand, coarse)
+        p = bary[j] @ mean[tri[j]]
+        cand = tree.query_ball_point(p, r / 4)
+        if cand:
+            tri[j], bary[j] = best_of(j, rows, cand, fine)
 
 
 def _check_observations(model: Model, obs: DenseObservations) -> None:
@@ -779,7 +839,8 @@ def refine_dense_map(model: Model, dense_map: DenseMap, observations: DenseObser
         tri[refine] = faces[cp.face_ids]
         bary[refine] = cp.barycentric
     if cfg.search_radius > 0 and ever.any():
-        _search(mean, faces, obs, ids, tri, bary, seen & ever, sizes, cfg, eye)
+        _search(mean, faces, obs, ids, tri, bary, seen & ever, sizes, cfg, eye,
+                dense_map.positions(mean))
     new = DenseMap(ids, tri, bary, dense_map.covariance, dense_map.model_digest,
                    dense_map.n_dropped, dense_map.source)
     res = dense_residuals(new, obs)
@@ -797,7 +858,7 @@ def refine_dense_map(model: Model, dense_map: DenseMap, observations: DenseObser
              float(np.median(moved[ever])) if ever.any() else 0.0,
              int((~ever).sum()), cfg.min_observations)
     return DenseMap(ids, tri, bary, cov, dense_map.model_digest, dense_map.n_dropped,
-                    f"refined on {n} renders")
+                    f"refined on {n} renders", mean_digest=mean_digest(model))
 
 
 class DenseResiduals(NamedTuple):
@@ -816,6 +877,23 @@ class DenseResiduals(NamedTuple):
         """(N, L, 2) residuals in face-size units."""
         return self.pixels / self.face_size[:, None, None]
 
+    def summary(self, columns: object | None = None) -> dict:
+        """Median and 90th percentile of the 2D error norm over every finite (render,
+        point) pair (``columns``: optional (L,) bool mask or ids of the points to pool),
+        in face-size units and px, and the number of pairs."""
+        px = np.linalg.norm(self.pixels, axis=2)
+        fs = px / self.face_size[:, None]
+        if columns is not None:
+            px, fs = px[:, columns], fs[:, columns]
+        ok = np.isfinite(fs)
+        if not ok.any():
+            return {"n": 0}
+        return {"n": int(ok.sum()),
+                "median_face": float(np.median(fs[ok])),
+                "p90_face": float(np.percentile(fs[ok], 90)),
+                "median_px": float(np.median(px[ok])),
+                "p90_px": float(np.percentile(px[ok], 90))}
+
 
 def dense_residuals(dense_map: DenseMap, observations: DenseObservations) -> DenseResiduals:
     """The 2D error of the detector against ``dense_map`` on known renders: each mapped
@@ -831,8 +909,22 @@ def dense_residuals(dense_map: DenseMap, observations: DenseObservations) -> Den
 
 
 # ----------------------------------------------------------------------------- cache
-def _committed(digest: str):
-    return resources.files("headrecon").joinpath(f"data/dense_maps/{digest}.npz")
+def _map_files(cache_root: Path) -> list:
+    """Committed maps first (package data), then cached ones."""
+    out = []
+    ref = resources.files("headrecon").joinpath("data/dense_maps")
+    if ref.is_dir():
+        out += sorted((p for p in ref.iterdir() if p.name.endswith(".npz")),
+                      key=lambda p: p.name)
+    folder = cache_root / "dense_maps"
+    if folder.is_dir():
+        out += sorted(folder.glob("*.npz"))
+    return out
+
+
+def _load_ref(ref) -> DenseMap:
+    with resources.as_file(ref) as p:
+        return DenseMap.load(p)
 
 
 def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = None,
@@ -842,25 +934,39 @@ def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = No
     Looks up, by :meth:`headrecon.Model.digest`: ``headrecon/data/dense_maps/<digest>.npz``
     (maps refined for the synthetic default and ICT-FaceKit), then
     ``<cache>/dense_maps/<digest>.npz`` (``headrecon models dense-map`` writes there);
-    else builds :func:`initial_dense_map` from :func:`canonical_face_mesh`, caches it
-    and logs that it is unrefined (refine it with ``headrecon models dense-map MODEL``).
+    then any committed or cached map with the same :func:`mean_digest` (a model that
+    differs only in its modes, e.g. truncated: the map is returned re-labelled with this
+    model's digest, and a log line says so); else builds :func:`initial_dense_map` from
+    :func:`canonical_face_mesh`, caches it and logs that it is unrefined (refine it with
+    ``headrecon models dense-map MODEL``).
     """
+    from dataclasses import replace
+
     from ..cache import cache_dir as _cache_dir
 
     _check_model(model)
     digest = model.digest()
-    ref = _committed(digest)
-    if ref.is_file():
-        with resources.as_file(ref) as p:
-            return DenseMap.load(p)
-    path = _cache_dir(cache_dir) / "dense_maps" / f"{digest}.npz"
-    if path.exists():
+    root = _cache_dir(cache_dir)
+    files = _map_files(root)
+    for ref in files:
+        if ref.name == f"{digest}.npz":
+            try:
+                m = _load_ref(ref)
+                m.check_model(model)
+                return m
+            except (FileFormatError, InvalidInputError) as e:
+                log.warning("%s; ignoring it", e)
+    mdig = mean_digest(model)
+    for ref in files:
         try:
-            m = DenseMap.load(path)
-            m.check_model(model)
-            return m
-        except (FileFormatError, InvalidInputError) as e:
-            log.warning("%s; rebuilding the dense map", e)
+            m = _load_ref(ref)
+        except FileFormatError:
+            continue
+        if m.mean_digest == mdig and m.refined:
+            log.info("dense map for %r: reusing %s (%s, a model with the same mean shape "
+                     "and topology)", model.info.name, ref.name, m.source)
+            return replace(m, model_digest=digest)
+    path = root / "dense_maps" / f"{digest}.npz"
     m = initial_dense_map(model, canonical_face_mesh(), config=config)
     m.save(path)
     log.warning("dense map for %r is the unrefined NICP map (isotropic covariance %.3g "

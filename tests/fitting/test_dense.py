@@ -300,3 +300,46 @@ def test_dense_map_for_builds_caches_and_reuses(tmp_path, caplog):
         b = dense_map_for(model, cache_dir=tmp_path)
     assert caplog.text == ""
     np.testing.assert_array_equal(a.weights, b.weights)
+
+
+def test_dense_map_for_reuses_a_refined_map_of_a_model_with_the_same_mean(tmp_path, caplog):
+    """A model truncated to fewer modes has another digest but the same mean: the refined
+    map of the full model serves it, re-labelled with its digest; an unrefined map of
+    the full model does not (it is rebuilt for the truncated one)."""
+    from dataclasses import replace
+
+    from headrecon.fitting.dense import mean_digest
+
+    full = _canonical_model(n_modes=4)
+    part = full.replace(shape=full.shape.truncate(2))
+    assert part.digest() != full.digest() and mean_digest(part) == mean_digest(full)
+    base = initial_dense_map(full, canonical_face_mesh())
+    base.save(tmp_path / "dense_maps" / f"{full.digest()}.npz")
+    with caplog.at_level("WARNING", logger="headrecon.fitting.dense"):
+        unrefined = dense_map_for(part, cache_dir=tmp_path)
+    assert "unrefined" in caplog.text and unrefined.model_digest == part.digest()
+    (tmp_path / "dense_maps" / f"{part.digest()}.npz").unlink()
+    refined = replace(base, source="refined on 3 renders",
+                      covariance=base.covariance * 2.0)
+    refined.save(tmp_path / "dense_maps" / f"{full.digest()}.npz")
+    got = dense_map_for(part, cache_dir=tmp_path)
+    assert got.refined and got.model_digest == part.digest()
+    np.testing.assert_array_equal(got.covariance, refined.covariance)
+    got.check_model(part)
+
+
+def test_committed_synthetic_map_serves_the_synthetic_default(tmp_path):
+    """The committed map of the synthetic default's face model is found for the default
+    as built here. Its mean is bit-identical on every machine tried, while the PCA basis
+    (and so Model.digest()) changes in the last bits with the BLAS thread count; the map
+    is then found by its mean digest."""
+    from headrecon.fitting.dense import mean_digest
+    from headrecon.synthetic import default_models
+
+    face = default_models(tmp_path).face_model
+    dm = dense_map_for(face, cache_dir=tmp_path / "cache")
+    assert dm.refined, dm.source
+    assert dm.mean_digest == mean_digest(face) and dm.model_digest == face.digest()
+    assert len(dm) + dm.n_dropped == DENSE_POINTS and len(dm) >= 460
+    assert (dm.covariance[:, 0, 0] > 0).all()
+    assert not (tmp_path / "cache" / "dense_maps").exists()  # nothing had to be built

@@ -1,0 +1,41 @@
+"""``headrecon models dense-map`` end to end (renders + the landmark networks)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from headrecon.cli.main import main
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_dense_map_cli_refines_and_reports_held_out_error(tmp_path, capsys, landmark_cache):
+    """A short calibration (10 renders, 6 held out) of the synthetic face model: the map
+    is written where dense_map_for looks, refined, for this model, and on the held-out
+    renders the refined map's median error is below the initial map's (measured with 80
+    renders: 0.025 -> 0.016 face sizes; 10 renders already move the eyebrows, whose
+    initial error is the largest)."""
+    from headrecon.fitting.dense import DenseMap, dense_map_for
+    from headrecon.io.resolve import resolve_model
+
+    cache = landmark_cache
+    rc = main(["models", "dense-map", "synthetic-face", "--renders", "10", "--held-out", "6",
+               "--cache-dir", str(cache), "-o", str(tmp_path / "map.npz"), "--json"])
+    assert rc == 0
+    s = json.loads(capsys.readouterr().out)
+    model = resolve_model("synthetic-face", cache)
+    dm = DenseMap.load(tmp_path / "map.npz")
+    assert dm.refined and dm.model_digest == model.digest() == s["digest"]
+    assert s["kept"] == len(dm) and s["kept"] + s["dropped"] == 468
+    assert s["faces_found"] >= 8 and s["held_out"]["faces_found"] >= 5
+    h = s["held_out"]
+    assert h["refined"]["all"]["median_face"] < h["initial"]["all"]["median_face"]
+    assert h["refined"]["right_eyebrow"]["median_face"] < h["initial"]["right_eyebrow"][
+        "median_face"]
+    assert (tmp_path / "map.dense-map.config.json").exists()
+    # the committed map is what dense_map_for returns for this model, not the new file
+    assert dense_map_for(model, cache_dir=cache).source.startswith("refined on 80")
+    assert np.isfinite(dm.covariance).all()
