@@ -128,6 +128,11 @@ def main() -> None:
     ap.add_argument("--eos-python", default=None,
                     help="python of an env with eos-py 1.5.0 (default: made under .cache/envs)")
     ap.add_argument("--landmarks", choices=("dense", "ibug68"), default="dense")
+    ap.add_argument("--dense-map", default=None, metavar="NPZ",
+                    help="a DenseMap file for SFM (default: dense_map_for the model)")
+    ap.add_argument("--dense-points", default="all", choices=("all", "features"))
+    ap.add_argument("--dense-jaw", type=int, default=1,
+                    help="1: the face-oval points swapped for the dynamic iBUG jaw contour")
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help=_fitconfig.HELP)
@@ -192,17 +197,19 @@ def main() -> None:
     names = tuple(IBUG68[i] for i in keep)
     dmap = extra = None
     if args.landmarks == "dense":
-        from headrecon.fitting.dense import dense_map_for
+        from headrecon.fitting.dense import DenseMap, dense_map_for
         from headrecon.fitting.image import dense_target
 
-        dmap = dense_map_for(model)
+        dmap = DenseMap.load(args.dense_map) if args.dense_map else dense_map_for(model)
         extra = dmap.landmarks()
         print(f"dense map: {dmap.source}, {len(dmap.point_ids)} of 468 points")
     ours, secs = [], []
     fit(layer, FitTarget(lms[0], size=tuple(sizes[0])), config=cfg)  # warm-up
     for p, y, y468 in zip(photos, lms, mesh468, strict=True):
         img = load_image(p)
-        target = (dense_target(y468, dmap, img) if dmap is not None
+        target = (dense_target(y468, dmap, img, jaw_contour=bool(args.dense_jaw),
+                               points=args.dense_points)
+                  if dmap is not None
                   else FitTarget(y[keep], image=img, names=names))
         t0 = time.perf_counter()
         res = fit(layer, target, config=cfg, landmarks=extra)

@@ -158,6 +158,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--models", default="synthetic,ict",
                     help="models to run, comma-separated (synthetic, ict)")
+    ap.add_argument("--dense-jaw", type=int, default=1,
+                    help="1: dense targets swap the face-oval points for the dynamic iBUG jaw "
+                         "contour (headrecon.fitting.image.dense_target); 0: all mesh points")
+    ap.add_argument("--dense-points", default="all", choices=("all", "features"))
     ap.add_argument("--landmarks", default="dense,ibug68",
                     help="landmark schemes to run, comma-separated (dense, ibug68)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -234,9 +238,14 @@ def main() -> None:
                             pts_all[dmap.point_ids] = pts[dmap.point_ids]
                         else:
                             pts_all = np.where(np.isnan(pts), np.nanmean(pts, 0), pts)
-                        srcs["dense/gt"] = (dense_target(pts_all, dmap, img), dmap.landmarks())
+                        srcs["dense/gt"] = (dense_target(pts_all, dmap, img, jaw=gt68[:17],
+                                                         jaw_contour=bool(args.dense_jaw),
+                                                         points=args.dense_points),
+                                            dmap.landmarks())
                         if faces:
-                            srcs["dense/det"] = (dense_target(faces[0], dmap, img),
+                            srcs["dense/det"] = (dense_target(faces[0], dmap, img,
+                                                              jaw_contour=bool(args.dense_jaw),
+                                                         points=args.dense_points),
                                                  dmap.landmarks())
                     for src, (target, extra) in srcs.items():
                         y = target.landmarks

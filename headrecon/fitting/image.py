@@ -62,19 +62,55 @@ def check_scheme(landmarks: str) -> str:
     return landmarks
 
 
-def dense_target(face, dense_map, image: np.ndarray | None = None, *,
-                 size: tuple[int, int] | None = None) -> FitTarget:
-    """A :class:`FitTarget` of the detector's face-mesh points (``face.points``, (468, ≥2)
-    px) through ``dense_map``: its kept points, names and covariances (rescaled from the
-    468-point face size the map was measured in to the kept points' face size)."""
-    from .dense import dense_face_size
+DENSE_POINT_SETS = ("all", "features")
 
-    pts = np.asarray(face.points if hasattr(face, "points") else face, np.float64)[:, :2]
-    y = pts[dense_map.point_ids]
-    tg = FitTarget(y, image=image, size=size, names=dense_map.landmarks().names)
+
+def dense_target(face, dense_map, image: np.ndarray | None = None, *,
+                 size: tuple[int, int] | None = None, jaw_contour: bool = True,
+                 jaw_sigma: float = 0.02, jaw: np.ndarray | None = None,
+                 points: str = "all") -> FitTarget:
+    """A :class:`FitTarget` of the detector's face-mesh points through ``dense_map``.
+
+    Args:
+        face: the detector's :class:`~headrecon.landmarks2d.FaceLandmarks` (or its
+            (468, ≥2) points, px).
+        dense_map: the model's :class:`~headrecon.fitting.dense.DenseMap`: its kept points,
+            names and covariances (rescaled from the 468-point face size the map was
+            measured in to the target's face size).
+        jaw_contour: replace the face-oval points by the iBUG jaw points 1-17 derived from
+            the same mesh (:func:`headrecon.landmarks2d.mesh_to_ibug68`), which the fit
+            matches to the silhouette re-selected at every step (the dynamic contour);
+            their noise is ``FitConfig.contour_sigma`` (``jaw_sigma`` for the fixed
+            chin point).
+        jaw: (17, 2) px jaw points to use instead of those derived from the mesh (e.g.
+            exact ones on a render).
+        points: ``"all"`` the map's points; ``"features"`` only those of the lips, eyes,
+            eyebrows and nose midline (:data:`headrecon.fitting.dense.DENSE_GROUPS`), where
+            the mesh follows visible features rather than the network's shape prior.
+    """
+    from ..landmarks2d import mesh_to_ibug68
+    from .dense import DENSE_GROUPS, dense_face_size
+
+    if points not in DENSE_POINT_SETS:
+        raise InvalidInputError(f"points: expected one of {DENSE_POINT_SETS}, got {points!r}")
+    raw = np.asarray(face.points if hasattr(face, "points") else face, np.float64)
+    pts = raw[:, :2]
+    ids = np.asarray(dense_map.point_ids)
+    keep = ~np.isin(ids, DENSE_GROUPS["face_oval"]) if jaw_contour else np.ones(len(ids), bool)
+    if points == "features":
+        feats = [i for g, v in DENSE_GROUPS.items() if g != "face_oval" for i in v]
+        keep &= np.isin(ids, feats)
+    names = tuple(np.asarray(dense_map.landmarks().names)[keep])
+    y = pts[ids[keep]]
+    cov = dense_map.covariance[keep]
+    if jaw_contour:
+        jaw = mesh_to_ibug68(pts)[:17] if jaw is None else np.asarray(jaw, np.float64)
+        y = np.concatenate([y, jaw])
+        names = names + IBUG68[:17]
+        cov = np.concatenate([cov, np.broadcast_to(np.eye(2) * jaw_sigma ** 2, (17, 2, 2))])
+    tg = FitTarget(y, image=image, size=size, names=names)
     ratio = dense_face_size(pts) / tg.face_size_px
-    return FitTarget(y, image=image, size=size, names=tg.names,
-                     covariance=dense_map.covariance * ratio ** 2)
+    return FitTarget(y, image=image, size=size, names=names, covariance=cov * ratio ** 2)
 
 
 def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
