@@ -131,7 +131,7 @@ def main() -> None:
     ap.add_argument("--dense-map", default=None, metavar="NPZ",
                     help="a DenseMap file for SFM (default: dense_map_for the model)")
     ap.add_argument("--dense-points", default="all", choices=("all", "features"))
-    ap.add_argument("--dense-jaw", type=int, default=1,
+    ap.add_argument("--dense-jaw", type=int, default=0,
                     help="1: the face-oval points swapped for the dynamic iBUG jaw contour")
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",

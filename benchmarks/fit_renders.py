@@ -158,7 +158,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--models", default="synthetic,ict",
                     help="models to run, comma-separated (synthetic, ict)")
-    ap.add_argument("--dense-jaw", type=int, default=1,
+    ap.add_argument("--dense-jaw", type=int, default=0,
                     help="1: dense targets swap the face-oval points for the dynamic iBUG jaw "
                          "contour (headrecon.fitting.image.dense_target); 0: all mesh points")
     ap.add_argument("--dense-points", default="all", choices=("all", "features"))

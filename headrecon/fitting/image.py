@@ -66,7 +66,7 @@ DENSE_POINT_SETS = ("all", "features")
 
 
 def dense_target(face, dense_map, image: np.ndarray | None = None, *,
-                 size: tuple[int, int] | None = None, jaw_contour: bool = True,
+                 size: tuple[int, int] | None = None, jaw_contour: bool = False,
                  jaw_sigma: float = 0.02, jaw: np.ndarray | None = None,
                  points: str = "all") -> FitTarget:
     """A :class:`FitTarget` of the detector's face-mesh points through ``dense_map``.
@@ -81,7 +81,8 @@ def dense_target(face, dense_map, image: np.ndarray | None = None, *,
             the same mesh (:func:`headrecon.landmarks2d.mesh_to_ibug68`), which the fit
             matches to the silhouette re-selected at every step (the dynamic contour);
             their noise is ``FitConfig.contour_sigma`` (``jaw_sigma`` for the fixed
-            chin point).
+            chin point). Off by default: on validation renders it gave worse poses
+            (docs/fitting.md).
         jaw: (17, 2) px jaw points to use instead of those derived from the mesh (e.g.
             exact ones on a render).
         points: ``"all"`` the map's points; ``"features"`` only those of the lips, eyes,
