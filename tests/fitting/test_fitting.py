@@ -478,3 +478,31 @@ def test_fit_result_round_trips_through_fit_json(model, tmp_path):
     old.write_text(path.read_text().replace('"format_version": 1', '"format_version": 0'))
     with pytest.raises(FileFormatError, match="old.json.*format_version"):
         read_fit_json(old, model)
+
+
+def test_dense_target_fit_recovers_pose_and_identity_from_exact_dense_points(model):
+    # A hand-made dense map (150 random surface points of the test face, isotropic
+    # covariance) and the exact projections of those points on a known head: the dense
+    # path (dense_target -> fit with the map's landmarks) recovers the pose within 0.1 deg
+    # and the identity within 0.05 sd (σ small, so the prior's pull is tiny; measured
+    # ~0.01 deg / 0.003 sd), like the iBUG-68 path does from exact iBUG points.
+    from headrecon.fitting.dense import DenseMap
+    from headrecon.fitting.image import dense_target
+
+    rng = np.random.default_rng(11)
+    L = 150
+    tri = model.faces[rng.choice(len(model.faces), L, replace=False)]
+    w = rng.dirichlet(np.ones(3), L)
+    dmap = DenseMap(point_ids=np.arange(L), triangles=tri, weights=w,
+                    covariance=np.broadcast_to(np.eye(2) * 0.002 ** 2, (L, 2, 2)),
+                    model_digest=model.digest(), n_dropped=468 - L, source="test")
+    c, verts, cam = _truth(model, 3, -12.0)
+    pts = np.full((468, 2), np.nan)
+    pts[:L] = cam.project(dmap.positions(verts))[0]
+    target = dense_target(pts, dmap, size=(W, H))
+    assert target.names == dmap.landmarks().names and target.covariance.shape == (L, 2, 2)
+    res = fit(model, target, config=FitConfig(focal_px=F), landmarks=dmap.landmarks(),
+              dtype=torch.float64)
+    assert _rot_err_deg(res.cameras[0].R, cam.R) < 0.1
+    np.testing.assert_allclose(res.identity[0], c, atol=0.05)
+    assert res.landmark_names == dmap.landmarks().names
