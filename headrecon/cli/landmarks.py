@@ -13,9 +13,11 @@ def _setup(args: argparse.Namespace) -> int:
 
     res = setup_landmark_models(args.cache_dir, wheel=args.wheel, force=args.force)
     text = (f"{'converted' if res.converted else 'already up to date'}: {res.folder}\n"
-            f"  detector    {res.detector.name}\n  landmarker  {res.landmarker.name}")
-    emit({"folder": res.folder, "detector": res.detector, "landmarker": res.landmarker,
-          "converted": res.converted}, args.json, text)
+            f"  detector (short range)  {res.detector.name}\n"
+            f"  detector (full range)   {res.detector_full.name}\n"
+            f"  landmarker              {res.landmarker.name}")
+    emit({"folder": res.folder, "detector": res.detector, "detector_full": res.detector_full,
+          "landmarker": res.landmarker, "converted": res.converted}, args.json, text)
     return 0
 
 
@@ -41,7 +43,8 @@ def _landmarks(args: argparse.Namespace) -> int:
     from ..landmarks2d import DetectorConfig, landmarks, load_image
 
     image = load_image(args.image)
-    faces = landmarks(image, detector_config=DetectorConfig(min_score=args.min_score),
+    faces = landmarks(image, detector_config=DetectorConfig(model=args.detector,
+                                                            min_score=args.min_score),
                       cache=args.cache_dir)
     result = {
         "image": str(args.image),
@@ -75,7 +78,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("landmarks", help="detect faces and dense landmarks in a photo")
     p.add_argument("image", help="photo (JPEG, PNG, ...); EXIF orientation is applied")
     p.add_argument("-o", "--output", default=None, help="write an overlay image here")
-    p.add_argument("--min-score", type=float, default=0.5, help="detector score threshold")
+    p.add_argument("--detector", choices=("short", "full", "auto"), default="auto",
+                   help="BlazeFace short range, full range, or short then full when the "
+                        "short-range one finds no face (default)")
+    p.add_argument("--min-score", type=float, default=None,
+                   help="detector score threshold (default: MediaPipe's, 0.5 short range, "
+                        "0.6 full range)")
     add_json_flag(p)
     add_cache_flag(p)
     p.set_defaults(func=_landmarks)

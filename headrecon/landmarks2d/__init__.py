@@ -1,7 +1,7 @@
 """Face detection and dense face landmarks on photos, offline, with onnxruntime.
 
-The networks are MediaPipe 0.10.21's BlazeFace short-range detector and 468-point face
-mesh (Apache-2.0), converted once to ONNX by :func:`setup_landmark_models` (CLI:
+The networks are MediaPipe 0.10.21's BlazeFace short- and full-range detectors and the
+468-point face mesh (Apache-2.0), converted once to ONNX by :func:`setup_landmark_models` (CLI:
 ``headrecon setup-landmarks``) into ``cache_dir()/landmarks``. MediaPipe itself is never
 imported. See ``docs/landmarks.md``.
 
@@ -25,9 +25,11 @@ import numpy as np
 from .convert import ConvertedModels, find_landmark_models, setup_landmark_models
 from .crop import RotatedRect
 from .detector import (
+    DETECTOR_MODELS,
     KEYPOINT_NAMES,
     DetectionResult,
     DetectorConfig,
+    DetectorModel,
     FaceDetection,
     FaceDetector,
 )
@@ -37,8 +39,10 @@ from .maps import mesh_to_ibug68
 
 __all__ = [
     "ConvertedModels",
+    "DETECTOR_MODELS",
     "DetectionResult",
     "DetectorConfig",
+    "DetectorModel",
     "FaceDetection",
     "FaceDetector",
     "FaceLandmarker",

@@ -1,11 +1,12 @@
-"""Set-up: MediaPipe 0.10.21's face detector and face mesh, converted to ONNX, in the cache.
+"""Set-up: MediaPipe 0.10.21's face detectors and face mesh, converted to ONNX, in the cache.
 
 MediaPipe (Apache-2.0) is the only permissively licensed, offline source of face-landmark
-weights on PyPI; its 0.10.21 wheel bundles the BlazeFace short-range detector and the
-468-point face mesh as ``.tflite``. MediaPipe itself needs numpy < 2, so it is never
-imported: the wheel is a zip, the ``.tflite`` files are read out of it, checked against
-pinned SHA-256 sums, and translated to ONNX by :mod:`.tflite_graph`. The result goes to
-``cache_dir()/landmarks/`` beside MediaPipe's licence and a NOTICE naming the source.
+weights on PyPI; its 0.10.21 wheel bundles the BlazeFace short-range and full-range
+(sparse) detectors and the 468-point face mesh as ``.tflite``. MediaPipe itself needs
+numpy < 2, so it is never imported: the wheel is a zip, the ``.tflite`` files are read out
+of it, checked against pinned SHA-256 sums, and translated to ONNX by :mod:`.tflite_graph`.
+The result goes to ``cache_dir()/landmarks/`` beside MediaPipe's licence and a NOTICE
+naming the source.
 
 Conversion is idempotent: a ``manifest.json`` records the converter version and the hash
 of every output; when all outputs are present and match, nothing is done.
@@ -65,6 +66,11 @@ MODELS: dict[str, _Source] = {
         "mediapipe/modules/face_landmark/face_landmark.tflite",
         "1055cb9d4a9ca8b8c688902a3a5194311138ba256bcc94e336d8373a5f30c814",
     ),
+    # BlazeFace full range, 192x192 input, weights stored sparse (DENSIFY) in float16.
+    "face_detection_full_range_sparse": _Source(
+        "mediapipe/modules/face_detection/face_detection_full_range_sparse.tflite",
+        "2c3728e6da56f21e21a320433396fb06d40d9088f2247c05e5635a688d45dfe1",
+    ),
 }
 _LICENSE_MEMBER = f"mediapipe-{MEDIAPIPE_VERSION}.dist-info/LICENSE"
 
@@ -91,12 +97,14 @@ class ConvertedModels:
         detector: BlazeFace short-range, input ``(1, 128, 128, 3)`` in [-1, 1].
         landmarker: face mesh, input ``(1, 192, 192, 3)`` in [0, 1], 468 points.
         converted: False when the outputs were already present and nothing was done.
+        detector_full: BlazeFace full-range, input ``(1, 192, 192, 3)`` in [-1, 1].
     """
 
     folder: Path
     detector: Path
     landmarker: Path
     converted: bool
+    detector_full: Path
 
 
 def landmark_models_dir(cache: str | os.PathLike[str] | None = None) -> Path:
@@ -147,8 +155,13 @@ def find_landmark_models(cache: str | os.PathLike[str] | None = None) -> Convert
             f"`headrecon setup-landmarks` once (converts MediaPipe {MEDIAPIPE_VERSION}'s "
             "models to ONNX; needs PyPI access or --wheel)"
         )
+    return _converted(folder, False)
+
+
+def _converted(folder: Path, converted: bool) -> ConvertedModels:
+    paths = _paths(folder)
     return ConvertedModels(folder, paths["face_detection_short_range"], paths["face_landmark"],
-                           False)
+                           converted, paths["face_detection_full_range_sparse"])
 
 
 def download_mediapipe_wheel(dest: str | os.PathLike[str]) -> Path:
@@ -187,7 +200,7 @@ def setup_landmark_models(
     wheel: str | os.PathLike[str] | None = None,
     force: bool = False,
 ) -> ConvertedModels:
-    """Convert MediaPipe's face detector and face mesh to ONNX in the cache (idempotent).
+    """Convert MediaPipe's face detectors and face mesh to ONNX in the cache (idempotent).
 
     Args:
         cache: cache directory override (default :func:`headrecon.cache.cache_dir`).
@@ -206,8 +219,7 @@ def setup_landmark_models(
     folder = landmark_models_dir(cache)
     paths = _paths(folder)
     if not force and _up_to_date(folder):
-        return ConvertedModels(folder, paths["face_detection_short_range"],
-                               paths["face_landmark"], False)
+        return _converted(folder, False)
     wheel_path = Path(wheel) if wheel is not None else download_mediapipe_wheel(
         folder / "download")
     try:
@@ -241,5 +253,4 @@ def setup_landmark_models(
     members = "\n".join(f"  {s.member}  (sha256 {s.sha256})" for s in MODELS.values())
     atomic_write_text(folder / "NOTICE", _NOTICE.format(wheel=wheel_path.name, members=members))
     atomic_write_text(folder / "manifest.json", json.dumps(manifest, indent=2) + "\n")
-    return ConvertedModels(folder, paths["face_detection_short_range"], paths["face_landmark"],
-                           True)
+    return _converted(folder, True)

@@ -1,9 +1,10 @@
 """A small TensorFlow Lite graph reader, a NumPy reference evaluator and an ONNX translator.
 
-Only what MediaPipe's face detector (BlazeFace, short range) and face mesh use is supported:
-CONV_2D, DEPTHWISE_CONV_2D, MAX_POOL_2D, ADD, MUL, RELU, PRELU, PAD, RESHAPE,
-CONCATENATION and DEQUANTIZE of float16 constants (folded into float32 weights). Anything
-else raises :class:`~headrecon.errors.FileFormatError` naming the operator, never a silent
+Only what MediaPipe's face detectors (BlazeFace short and full range) and face mesh use is
+supported: CONV_2D, DEPTHWISE_CONV_2D, MAX_POOL_2D, ADD, MUL, RELU, PRELU, PAD, RESHAPE,
+CONCATENATION, RESIZE_BILINEAR, DEPTH_TO_SPACE, and DENSIFY / DEQUANTIZE of (sparse)
+float16 constants (folded into dense float32 weights). Anything else raises
+:class:`~headrecon.errors.FileFormatError` naming the operator, never a silent
 approximation.
 
 Three layers, each usable on its own:
@@ -20,7 +21,12 @@ Three layers, each usable on its own:
 TFLite semantics used (TensorFlow Lite schema ``schema.fbs`` and its kernels): conv filters
 are ``(O, KH, KW, I)``, depthwise filters ``(1, KH, KW, C·M)``; "SAME" padding gives
 ``out = ceil(in / stride)`` with ``pad_total = max((out - 1)·stride + k - in, 0)`` split as
-``pad_total // 2`` before and the rest after.
+``pad_total // 2`` before and the rest after. RESIZE_BILINEAR maps output pixel ``o`` to
+input ``(o + 0.5)·in/out − 0.5`` with ``half_pixel_centers`` (clamped to the edge),
+``o·(in − 1)/(out − 1)`` with ``align_corners``, else ``o·in/out``. DEPTH_TO_SPACE is
+TensorFlow's (NHWC): ``out[h·b + i, w·b + j, c] = in[h, w, (i·b + j)·C + c]``, ONNX's "DCR"
+mode. Sparse constants (``SparsityParameters``: per traversal level a DENSE size or CSR
+segments + indices, optional block map) are expanded as TFLite's ``FormatConverter`` does.
 """
 
 from __future__ import annotations
@@ -34,11 +40,12 @@ import numpy as np
 
 from ..errors import DependencyError, FileFormatError
 
-__all__ = ["Graph", "Op", "Tensor", "read_tflite", "evaluate_numpy", "graph_to_onnx"]
+__all__ = ["Graph", "Op", "Tensor", "read_tflite", "evaluate_numpy", "graph_to_onnx",
+           "densify"]
 
 SUPPORTED_OPS = (
     "CONV_2D", "DEPTHWISE_CONV_2D", "MAX_POOL_2D", "ADD", "MUL", "RELU", "PRELU", "PAD",
-    "RESHAPE", "CONCATENATION",
+    "RESHAPE", "CONCATENATION", "RESIZE_BILINEAR", "DEPTH_TO_SPACE",
 )
 _ACTIVATIONS = {0: None, 1: "RELU", 3: "RELU6"}
 
@@ -129,7 +136,12 @@ def read_tflite(data: bytes, source: str | os.PathLike[str] = "<bytes>") -> Grap
             if t.Type() not in np_types:
                 raise FileFormatError(source, f"tensor {t.Name().decode()!r}: unsupported "
                                               f"constant type {t.Type()}")
-            data_arr = np.frombuffer(raw.tobytes(), np_types[t.Type()]).reshape(shape).copy()
+            flat = np.frombuffer(raw.tobytes(), np_types[t.Type()])
+            sp = t.Sparsity()
+            if sp is not None:
+                data_arr = densify(flat, shape, *_sparsity(tfl, sp, source))
+            else:
+                data_arr = flat.reshape(shape).copy()
         tensors.append(Tensor(t.Name().decode(), shape, data_arr))
 
     ops: list[Op] = []
@@ -138,6 +150,13 @@ def read_tflite(data: bytes, source: str | os.PathLike[str] = "<bytes>") -> Grap
         kind = codes[op.OpcodeIndex()]
         ins = tuple(int(x) for x in op.InputsAsNumpy())
         outs = tuple(int(x) for x in op.OutputsAsNumpy())
+        if kind == "DENSIFY":  # the sparse constant was expanded when it was read
+            src = tensors[ins[0]]
+            if src.data is None:
+                raise FileFormatError(source, "DENSIFY: expected a constant input")
+            o = tensors[outs[0]]
+            tensors[outs[0]] = Tensor(o.name, o.shape, src.data)
+            continue
         if kind == "DEQUANTIZE":
             src = tensors[ins[0]]
             if src.data is None or src.data.dtype != np.float16:
@@ -151,6 +170,79 @@ def read_tflite(data: bytes, source: str | os.PathLike[str] = "<bytes>") -> Grap
         ops.append(Op(kind, ins, outs, _options(tfl, kind, op)))
     return Graph(tuple(tensors), tuple(ops), tuple(int(x) for x in g.InputsAsNumpy()),
                  tuple(int(x) for x in g.OutputsAsNumpy()))
+
+
+def _sparsity(tfl, sp, source) -> tuple[list[int], list[int], list[tuple]]:
+    """Traversal order, block map and per-level ``(format, dense_size, segments, indices)``
+    of a ``SparsityParameters`` table."""
+    vec = {tfl.SparseIndexVector.Int32Vector: tfl.Int32Vector,
+           tfl.SparseIndexVector.Uint16Vector: tfl.Uint16Vector,
+           tfl.SparseIndexVector.Uint8Vector: tfl.Uint8Vector}
+
+    def values(kind, table):
+        if kind not in vec:
+            raise FileFormatError(source, f"sparse index vector type {kind}: not supported")
+        v = vec[kind]()
+        v.Init(table.Bytes, table.Pos)
+        return v.ValuesAsNumpy().astype(np.int64)
+
+    order = [int(x) for x in sp.TraversalOrderAsNumpy()]
+    block_map = [int(x) for x in sp.BlockMapAsNumpy()] if sp.BlockMapLength() else []
+    levels = []
+    for d in range(sp.DimMetadataLength()):
+        dm = sp.DimMetadata(d)
+        if dm.Format() == tfl.DimensionType.DENSE:
+            levels.append(("dense", int(dm.DenseSize()), None, None))
+        else:
+            levels.append(("csr", 0, values(dm.ArraySegmentsType(), dm.ArraySegments()),
+                           values(dm.ArrayIndicesType(), dm.ArrayIndices())))
+    return order, block_map, levels
+
+
+def densify(values: np.ndarray, shape: tuple[int, ...], traversal_order: list[int],
+            block_map: list[int], levels: list[tuple]) -> np.ndarray:
+    """Expand a TFLite sparse tensor to a dense array of ``shape``.
+
+    Args:
+        values: (nnz,) the stored values, in traversal order.
+        shape: the dense shape (rank R).
+        traversal_order: (R + B,) dimension visited at each level; dimensions ``R + k`` are
+            the inner block dimensions of ``block_map[k]``.
+        block_map: (B,) the original dimension each block dimension splits.
+        levels: per level ``("dense", size, None, None)`` or ``("csr", 0, segments,
+            indices)`` (TFLite's ``DimensionMetadata``, in traversal order).
+    Returns:
+        The dense array (zeros where nothing is stored), dtype of ``values``.
+    """
+    rank = len(shape)
+    n = len(traversal_order)
+    if len(levels) != n or n != rank + len(block_map):
+        raise FileFormatError("<tflite>", f"sparsity: expected {rank + len(block_map)} "
+                                          f"dimension metadata, got {len(levels)}")
+    pos = np.zeros(1, np.int64)
+    coords = np.zeros((1, n), np.int64)
+    for level, (fmt, size, seg, idx) in enumerate(levels):
+        if fmt == "dense":
+            coords = np.repeat(coords, size, axis=0)
+            c = np.tile(np.arange(size), len(pos))
+            pos = (pos[:, None] * size + np.arange(size)[None]).ravel()
+        else:
+            starts, counts = seg[pos], seg[pos + 1] - seg[pos]
+            coords = np.repeat(coords, counts, axis=0)
+            pos = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(
+                counts.sum())
+            c = idx[pos]
+        coords[:, traversal_order[level]] = c
+    if len(pos) != values.size:
+        raise FileFormatError("<tflite>", f"sparsity: expected {len(pos)} stored values, "
+                                          f"got {values.size}")
+    dense_coords = coords[:, :rank].copy()
+    for k, d in enumerate(block_map):
+        block = levels[traversal_order.index(rank + k)][1]
+        dense_coords[:, d] = coords[:, d] * block + coords[:, rank + k]
+    out = np.zeros(shape, values.dtype)
+    out[tuple(dense_coords.T)] = values[pos]
+    return out
 
 
 def _options(tfl, kind: str, op) -> dict[str, object]:
@@ -184,6 +276,12 @@ def _options(tfl, kind: str, op) -> dict[str, object]:
     if kind == "CONCATENATION":
         o = load(tfl.ConcatenationOptions)
         return {"axis": o.Axis(), "activation": _activation(o.FusedActivationFunction())}
+    if kind == "RESIZE_BILINEAR":
+        o = load(tfl.ResizeBilinearOptions)
+        return {"align_corners": bool(o.AlignCorners()),
+                "half_pixel_centers": bool(o.HalfPixelCenters())}
+    if kind == "DEPTH_TO_SPACE":
+        return {"block_size": load(tfl.DepthToSpaceOptions).BlockSize()}
     return {}
 
 
@@ -222,6 +320,30 @@ def _windows(x: np.ndarray, kernel, stride) -> np.ndarray:
     # (N, H, W, C) -> (N, Ho, Wo, C, KH, KW)
     w = np.lib.stride_tricks.sliding_window_view(x, kernel, axis=(1, 2))
     return w[:, :: stride[0], :: stride[1]]
+
+
+def _source_coords(out: int, size: int, align_corners: bool, half_pixel: bool):
+    """TFLite's bilinear source positions: lower index, upper index, upper weight."""
+    o = np.arange(out, dtype=np.float64)
+    if align_corners and out > 1:
+        src = o * (size - 1) / (out - 1)
+    elif half_pixel:
+        src = np.maximum((o + 0.5) * size / out - 0.5, 0.0)
+    else:
+        src = o * size / out
+    lo = np.floor(src).astype(np.int64)
+    return np.minimum(lo, size - 1), np.minimum(lo + 1, size - 1), src - lo
+
+
+def _resize_bilinear(x: np.ndarray, out_hw, align_corners: bool, half_pixel: bool):
+    (y0, y1, wy), (x0, x1, wx) = (_source_coords(out_hw[0], x.shape[1], align_corners,
+                                                 half_pixel),
+                                  _source_coords(out_hw[1], x.shape[2], align_corners,
+                                                 half_pixel))
+    wy, wx = wy[None, :, None, None], wx[None, None, :, None]
+    top = x[:, y0][:, :, x0] * (1 - wx) + x[:, y0][:, :, x1] * wx
+    bot = x[:, y1][:, :, x0] * (1 - wx) + x[:, y1][:, :, x1] * wx
+    return top * (1 - wy) + bot * wy
 
 
 def evaluate_numpy(graph: Graph, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -273,6 +395,14 @@ def evaluate_numpy(graph: Graph, inputs: Mapping[str, np.ndarray]) -> dict[str, 
         elif op.kind == "CONCATENATION":
             y = _act(np.concatenate([vals[i] for i in op.inputs], axis=o["axis"]),
                      o["activation"])
+        elif op.kind == "RESIZE_BILINEAR":
+            y = _resize_bilinear(x, graph.tensors[op.outputs[0]].shape[1:3],
+                                 o["align_corners"], o["half_pixel_centers"])
+        elif op.kind == "DEPTH_TO_SPACE":
+            b = o["block_size"]
+            n_, h, w, c = x.shape
+            y = (x.reshape(n_, h, w, b, b, c // (b * b)).transpose(0, 1, 3, 2, 4, 5)
+                 .reshape(n_, h * b, w * b, c // (b * b)))
         else:  # pragma: no cover - read_tflite rejects these
             raise FileFormatError("<tflite>", f"operator {op.kind}: not supported")
         want = graph.tensors[op.outputs[0]].shape
@@ -429,6 +559,20 @@ def graph_to_onnx(graph: Graph, *, name: str, doc: str = "", opset: int = 17):
             nodes.append(helper.make_node("Concat", [get(i, layout) for i in op.inputs], [y],
                                           axis=axis))
             finish(out, y, o["activation"], layout)
+        elif op.kind == "RESIZE_BILINEAR":
+            n_, c = graph.tensors[out].shape[0], graph.tensors[out].shape[3]
+            oh, ow = graph.tensors[out].shape[1:3]
+            mode = ("align_corners" if o["align_corners"] else
+                    "half_pixel" if o["half_pixel_centers"] else "asymmetric")
+            sizes = const(np.array([n_, c, oh, ow], np.int64), "sizes")
+            nodes.append(helper.make_node("Resize", [get(op.inputs[0], "nchw"), "", "", sizes],
+                                          [y], mode="linear",
+                                          coordinate_transformation_mode=mode))
+            finish(out, y, None, "nchw")
+        elif op.kind == "DEPTH_TO_SPACE":
+            nodes.append(helper.make_node("DepthToSpace", [get(op.inputs[0], "nchw")], [y],
+                                          blocksize=o["block_size"], mode="DCR"))
+            finish(out, y, None, "nchw")
         else:  # pragma: no cover - read_tflite rejects these
             raise FileFormatError("<tflite>", f"operator {op.kind}: not supported")
 

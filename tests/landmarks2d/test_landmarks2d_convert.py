@@ -4,6 +4,7 @@ implementation, the MediaPipe graphs against the NumPy reference, and the set-up
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 
 import numpy as np
@@ -161,3 +162,110 @@ def test_setup_rejects_bad_wheels(tmp_path, mediapipe_wheel):
             dst.writestr(name.member, data[:-1] + bytes([data[-1] ^ 1]))
     with pytest.raises(FileFormatError, match="SHA-256"):
         setup_landmark_models(tmp_path / "c2", wheel=bad)
+
+
+def test_densify_expands_csr_and_block_sparse_tensors():
+    from headrecon.landmarks2d.tflite_graph import densify
+
+    dense = np.array([[0, 2, 0, 3], [0, 0, 0, 0], [5, 0, 0, 7]], np.float32)
+    # Rows dense, columns CSR (the layout of the full-range detector's weights).
+    seg = np.array([0, 2, 2, 4])
+    idx = np.array([1, 3, 0, 3])
+    vals = np.array([2, 3, 5, 7], np.float32)
+    got = densify(vals, dense.shape, [0, 1], [], [("dense", 3, None, None),
+                                                  ("csr", 0, seg, idx)])
+    np.testing.assert_array_equal(got, dense)
+    # Traversal column-major: dimension 1 first (dense, 4), then rows as CSR.
+    seg_c = np.array([0, 1, 2, 2, 4])
+    idx_c = np.array([2, 0, 0, 2])
+    got = densify(np.array([5, 2, 3, 7], np.float32), dense.shape, [1, 0], [],
+                  [("dense", 4, None, None), ("csr", 0, seg_c, idx_c)])
+    np.testing.assert_array_equal(got, dense)
+    # 2x2 blocks over a (2, 4) matrix: block rows dense (1), block columns CSR, then the
+    # two dense in-block dimensions; only the block holding (0, 2), (1, 3) is stored.
+    m = np.array([[0, 0, 1, 0], [0, 0, 0, 4]], np.float32)
+    got = densify(np.array([1, 0, 0, 4], np.float32), m.shape, [0, 1, 2, 3], [0, 1],
+                  [("dense", 1, None, None), ("csr", 0, np.array([0, 1]), np.array([1])),
+                   ("dense", 2, None, None), ("dense", 2, None, None)])
+    np.testing.assert_array_equal(got, m)
+    with pytest.raises(FileFormatError, match="stored values"):
+        densify(vals[:3], dense.shape, [0, 1], [], [("dense", 3, None, None),
+                                                    ("csr", 0, seg, idx)])
+
+
+def _resize_d2s_graph(rng, align_corners: bool, half_pixel: bool) -> Graph:
+    """input (1, 3, 5, 8) -> RESIZE_BILINEAR to (6, 10) -> DEPTH_TO_SPACE(2) -> (12, 20, 2)."""
+    t = [
+        Tensor("x", (1, 3, 5, 8)),
+        Tensor("size", (2,), np.array([6, 10], np.int32)),
+        Tensor("r", (1, 6, 10, 8)),
+        Tensor("out", (1, 12, 20, 2)),
+    ]
+    ops = [
+        Op("RESIZE_BILINEAR", (0, 1), (2,), {"align_corners": align_corners,
+                                             "half_pixel_centers": half_pixel}),
+        Op("DEPTH_TO_SPACE", (2,), (3,), {"block_size": 2}),
+    ]
+    return Graph(tuple(t), tuple(ops), (0,), (3,))
+
+
+def _resize_1d_reference(n_in: int, n_out: int, align_corners: bool, half_pixel: bool):
+    """(n_out, n_in) interpolation matrix written from TFLite's reference kernel
+    (``ComputeInterpolationValues``): src = (o + 0.5)·s − 0.5 (half pixel) or o·s,
+    s = (in − 1)/(out − 1) with align_corners else in/out; lower = max(floor, 0),
+    upper = min(ceil, in − 1)."""
+    s = (n_in - 1) / (n_out - 1) if align_corners else n_in / n_out
+    M = np.zeros((n_out, n_in))
+    for o in range(n_out):
+        src = (o + 0.5) * s - 0.5 if half_pixel else o * s
+        lo, hi = max(math.floor(src), 0), min(math.ceil(src), n_in - 1)
+        M[o, lo] += 1 - (src - lo)
+        M[o, hi] += src - lo
+    return M
+
+
+@pytest.mark.parametrize("align_corners,half_pixel", [(False, True), (True, False),
+                                                      (False, False)])
+def test_resize_bilinear_and_depth_to_space_match_tensorflow_rules(rng, align_corners,
+                                                                   half_pixel):
+    g = _resize_d2s_graph(rng, align_corners, half_pixel)
+    x = rng.normal(size=(1, 3, 5, 8)).astype(np.float32)
+    My = _resize_1d_reference(3, 6, align_corners, half_pixel)
+    Mx = _resize_1d_reference(5, 10, align_corners, half_pixel)
+    r = np.einsum("oh,pw,nhwc->nopc", My, Mx, x.astype(np.float64))
+    # TF depth_to_space (NHWC): out[h*2 + i, w*2 + j, c] = in[h, w, (i*2 + j)*2 + c]
+    want = np.zeros((1, 12, 20, 2))
+    for i in range(2):
+        for j in range(2):
+            for c in range(2):
+                want[0, i::2, j::2, c] = r[0, :, :, (i * 2 + j) * 2 + c]
+    ref = evaluate_numpy(g, {"x": x})["out"]
+    got = _run_onnx(graph_to_onnx(g, name="rd"), {"x": x})["out"]
+    np.testing.assert_allclose(ref, want, atol=1e-5)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_setup_adds_the_full_range_detector_to_an_older_cache(mediapipe_wheel, tmp_path,
+                                                              capsys):
+    """A cache made before the full-range model existed (its manifest and files lack it)
+    is completed by the next set-up; the other outputs come out bit-for-bit the same, and
+    a second run (here through the CLI) does nothing."""
+    from headrecon.cli.main import main
+
+    cache = tmp_path / "c"
+    first = setup_landmark_models(cache, wheel=mediapipe_wheel)
+    assert first.detector_full.name == "face_detection_full_range_sparse.onnx"
+    blobs = {p: p.read_bytes() for p in (first.detector, first.landmarker, first.detector_full)}
+    manifest_path = first.folder / "manifest.json"
+    m = json.loads(manifest_path.read_text())
+    del m["models"]["face_detection_full_range_sparse"]
+    manifest_path.write_text(json.dumps(m))
+    first.detector_full.unlink()
+    again = setup_landmark_models(cache, wheel=mediapipe_wheel)
+    assert again.converted
+    assert {p: p.read_bytes() for p in blobs} == blobs
+    assert "face_detection_full_range_sparse" in json.loads(manifest_path.read_text())["models"]
+    assert main(["setup-landmarks", "--json", "--cache-dir", str(cache),
+                 "--wheel", str(mediapipe_wheel)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["converted"] is False and out["detector_full"].endswith(".onnx")

@@ -113,3 +113,43 @@ def test_roi_rotation_follows_the_eyes():
     assert roi.rotation == pytest.approx(math.pi / 4)
     assert roi.center == pytest.approx((150.0, 150.0))
     assert roi.size == pytest.approx((300.0, 300.0))  # longer side 200 x 1.5
+
+
+def test_full_range_anchors_layout():
+    # face_detection_full_range: 192 px, one stride-4 layer, one anchor per cell
+    # (interpolated_scale_aspect_ratio 0) -> a 48x48 grid of 2304 anchors, row-major.
+    from headrecon.landmarks2d.detector import DETECTOR_MODELS
+
+    spec = DETECTOR_MODELS["full"]
+    a = ssd_anchors(spec.input_size, spec.strides, 0.5, spec.anchors_per_layer)
+    assert a.shape == (2304, 2) == (spec.num_anchors, 2)
+    np.testing.assert_allclose(a[0], [0.5 / 48, 0.5 / 48])
+    np.testing.assert_allclose(a[1], [1.5 / 48, 0.5 / 48])
+    np.testing.assert_allclose(a[48], [0.5 / 48, 1.5 / 48])
+    np.testing.assert_allclose(a[-1], [47.5 / 48, 47.5 / 48])
+    short = DETECTOR_MODELS["short"]
+    assert len(ssd_anchors(short.input_size, short.strides, 0.5,
+                           short.anchors_per_layer)) == short.num_anchors
+
+
+def test_full_range_decode_recovers_a_constructed_box():
+    from headrecon.landmarks2d.detector import DETECTOR_MODELS
+
+    spec = DETECTOR_MODELS["full"]
+    n = spec.input_size
+    anchors = ssd_anchors(n, spec.strides, 0.5, spec.anchors_per_layer)
+    raw = np.zeros((2304, 16))
+    logits = np.full(2304, -10.0)
+    k = 48 * 30 + 17  # row 30, column 17: centre (17.5/48, 30.5/48)
+    cx, cy, w, h = 0.37, 0.64, 0.12, 0.15
+    kps = np.array([[0.34, 0.62], [0.40, 0.62], [0.37, 0.65], [0.37, 0.68], [0.31, 0.63],
+                    [0.43, 0.63]])
+    raw[k, :4] = [(cx - anchors[k, 0]) * n, (cy - anchors[k, 1]) * n, w * n, h * n]
+    raw[k, 4:] = ((kps - anchors[k]) * n).ravel()
+    logits[k] = 1.0  # sigmoid 0.731: above the full-range threshold 0.6
+    logits[k + 1] = 0.2  # sigmoid 0.55: below it, dropped
+    boxes, kp, scores = decode_detections(raw, logits, anchors, n, spec.min_score)
+    assert boxes.shape == (1, 4)
+    np.testing.assert_allclose(boxes[0], [cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
+    np.testing.assert_allclose(kp[0], kps)
+    np.testing.assert_allclose(scores, [1 / (1 + math.exp(-1.0))])

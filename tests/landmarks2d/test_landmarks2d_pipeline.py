@@ -165,3 +165,48 @@ def test_importing_the_package_loads_no_runtime_libraries():
             "bad = {'onnxruntime', 'cv2', 'PIL', 'tflite'} & set(sys.modules); "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_auto_falls_back_to_full_range_only_when_short_range_finds_nothing(monkeypatch,
+                                                                          landmark_cache,
+                                                                          frl_images):
+    import cv2
+
+    # A face a twelfth of the image side: beyond the short-range model, within the
+    # full-range one (which MediaPipe trained for faces up to ~5 m away).
+    small = cv2.resize(frl_images["001_03"], (200, 200), interpolation=cv2.INTER_AREA)
+    canvas = np.full((1600, 1600, 3), 200, np.uint8)
+    canvas[700:900, 900:1100] = small
+    short = detect_faces(canvas, config=DetectorConfig(model="short"), cache=landmark_cache)
+    full = detect_faces(canvas, config=DetectorConfig(model="full"), cache=landmark_cache)
+    auto = detect_faces(canvas, config=DetectorConfig(model="auto"), cache=landmark_cache)
+    assert not short.found and full.found and auto.network == "full"
+    np.testing.assert_array_equal(auto.faces[0].box, full.faces[0].box)
+    b = auto.faces[0].box
+    assert 900 < (b[0] + b[2]) / 2 < 1100 and 700 < (b[1] + b[3]) / 2 < 900
+    faces = landmarks(canvas, detector_config=DetectorConfig(model="auto"),
+                      cache=landmark_cache)
+    assert len(faces) == 1 and faces[0].points.shape == (468, 3)
+    assert faces[0].ibug68.shape == (68, 2)
+    assert (900 < faces[0].ibug68[:, 0]).all() and (faces[0].ibug68[:, 0] < 1100).all()
+
+    # Where the short-range model finds the face, auto is the short-range result and the
+    # full-range network is never run.
+    photo = frl_images["001_03"]
+    det = FaceDetector(config=DetectorConfig(model="auto"), cache=landmark_cache)
+    calls = []
+    real = det.detect
+    monkeypatch.setattr(det, "detect", lambda img, net: calls.append(net) or real(img, net))
+    res = det(photo)
+    ref = detect_faces(photo, config=DetectorConfig(model="short"), cache=landmark_cache)
+    assert calls == ["short"] and res.network == "short"
+    np.testing.assert_array_equal(res.faces[0].box, ref.faces[0].box)
+    calls.clear()
+    assert not det(np.zeros((64, 64, 3), np.uint8)).found and calls == ["short", "full"]
+
+
+def test_detector_config_rejects_unknown_models():
+    with pytest.raises(InvalidInputError, match="short, full, auto"):
+        DetectorConfig(model="long")
+    with pytest.raises(InvalidInputError, match="min_score"):
+        DetectorConfig(min_score=1.5)
