@@ -86,12 +86,21 @@ def landmarks(image: np.ndarray, *, detector_config: DetectorConfig | None = Non
     """Detection then the 468-point mesh for every face, largest first (``[]`` if none).
 
     Faces whose mesh presence probability is below ``landmarker_config.min_presence``
-    are left out, as MediaPipe does.
+    are left out, as MediaPipe does. With ``DetectorConfig(model="auto")`` (the default)
+    the full-range detector is tried when the short-range one yields no face that passes
+    this check (none detected, or only detections the mesh rejects, as happens at ~75°
+    yaw).
     """
     image = as_rgb(image)
     key = None if cache is None else os.fspath(cache)
     lcfg = landmarker_config or LandmarkerConfig()
-    result = detect_faces(image, config=detector_config, cache=cache)
+    dcfg = detector_config or DetectorConfig()
+    det = _detector(key, dcfg)
     mesh = _landmarker(key, lcfg)
-    out = [mesh(image, face) for face in result.faces]
-    return [f for f in out if f.presence >= lcfg.min_presence]
+    out: list[FaceLandmarks] = []
+    for network in dcfg.networks:
+        faces = [mesh(image, face) for face in det.detect(image, network)]
+        out = [f for f in faces if f.presence >= lcfg.min_presence]
+        if out:
+            break
+    return out

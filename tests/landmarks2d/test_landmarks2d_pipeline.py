@@ -210,3 +210,31 @@ def test_detector_config_rejects_unknown_models():
         DetectorConfig(model="long")
     with pytest.raises(InvalidInputError, match="min_score"):
         DetectorConfig(min_score=1.5)
+
+
+def test_auto_landmarks_fall_back_when_the_mesh_rejects_the_short_range_face(
+        monkeypatch, landmark_cache, frl_images):
+    """At ~75° yaw the short-range model can return a box the face mesh then rejects
+    (presence < 0.5); ``landmarks`` with ``model="auto"`` then tries the full-range one."""
+    import cv2
+
+    import headrecon.landmarks2d as l2d
+    from headrecon.landmarks2d import FaceDetection
+
+    small = cv2.resize(frl_images["001_03"], (200, 200), interpolation=cv2.INTER_AREA)
+    canvas = np.full((1600, 1600, 3), 200, np.uint8)
+    canvas[700:900, 900:1100] = small
+    cfg = DetectorConfig(model="auto")
+    det = l2d._detector(str(landmark_cache), cfg)
+    real = det.detect
+    blank = FaceDetection(box=np.array([100.0, 100.0, 300.0, 300.0]),
+                          keypoints=np.array([[160.0, 170], [240, 170], [200, 200],
+                                              [200, 240], [120, 180], [280, 180]]),
+                          score=0.9)  # on the empty grey background
+    monkeypatch.setattr(det, "detect",
+                        lambda img, net: (blank,) if net == "short" else real(img, net))
+    faces = landmarks(canvas, detector_config=cfg, cache=landmark_cache)
+    assert len(faces) == 1 and 900 < faces[0].ibug68[:, 0].mean() < 1100
+    short_only = landmarks(canvas, detector_config=DetectorConfig(model="short"),
+                           cache=landmark_cache)
+    assert short_only == []
