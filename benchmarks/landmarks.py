@@ -7,7 +7,7 @@ onnxruntime default thread count and for one thread.
 
 Usage::
 
-    python benchmarks/landmarks.py [--frl DIR] [--repeats N]
+    .venv/bin/python benchmarks/landmarks.py [--frl DIR] [--repeats N]
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def main() -> int:

@@ -16,7 +16,7 @@ Correspondences (FRL index -> ours):
 
 Usage::
 
-    python benchmarks/landmarks_frl_accuracy.py [--frl DIR]
+    .venv/bin/python benchmarks/landmarks_frl_accuracy.py [--frl DIR]
 
 Nothing computed on the photos is written.
 """
@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def read_tem(path: Path) -> np.ndarray:

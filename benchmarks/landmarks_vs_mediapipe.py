@@ -1,20 +1,27 @@
 """Do the converted networks agree with MediaPipe's own? (FRL London photos, 1350×1350)
 
-MediaPipe 0.10.21 needs numpy < 2, so it runs in a throw-away virtual environment
-(created under /tmp on first use: ``python3 -m venv`` + ``pip install mediapipe==0.10.21
-'numpy<2' tflite-runtime``); this script talks to it through files.
+MediaPipe 0.10.21 needs numpy < 2, so it runs in its own virtual environment, created by
+this script on first use under the repository's ignored ``.cache/envs/mediapipe-0.10.21``
+(``python -m venv`` + ``pip install mediapipe==0.10.21 'numpy<2' tflite-runtime``, by
+``benchmarks/_envs.py``); the script talks to it through files.
 
-Two comparisons, so that crop-logic differences and network differences show separately:
+Comparisons, so that crop-logic differences and network differences show separately:
 
 1. end to end: MediaPipe's face mesh solution (``static_image_mode=True``,
    ``refine_landmarks=False``: the 468-point model) against ``headrecon.landmarks2d``,
    landmark distances in image px;
 2. networks alone: the same input tensors (the ones headrecon built) through the original
-   ``.tflite`` files in the TFLite interpreter and through the converted ONNX files.
+   ``.tflite`` files in the TFLite interpreter and through the converted ONNX files (face
+   mesh, short-range and full-range detectors);
+3. full-range detection end to end: ``mp.solutions.face_detection`` with
+   ``model_selection=1`` against ``DetectorConfig(model="full")``, on the photos and on
+   copies shrunk to a quarter of their size (faces the
+   full-range model is for) on a grey canvas twice the photo's size, box corners in image
+   px.
 
 Usage::
 
-    python benchmarks/landmarks_vs_mediapipe.py [--frl DIR] [--venv DIR] [--limit N]
+    .venv/bin/python benchmarks/landmarks_vs_mediapipe.py [--frl DIR] [--limit N]
 
 Nothing computed on the photos is written outside a temporary folder.
 """
@@ -29,10 +36,10 @@ import sys
 import tempfile
 from pathlib import Path
 
+import _envs
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 WORKER = r'''
 import json, sys
@@ -47,6 +54,7 @@ modules = Path(mp.__file__).parent / "modules"
 def interp(rel):
     it = Interpreter(model_path=str(modules / rel)); it.allocate_tensors(); return it
 det = interp("face_detection/face_detection_short_range.tflite")
+full = interp("face_detection/face_detection_full_range_sparse.tflite")
 mesh = interp("face_landmark/face_landmark.tflite")
 def run(it, x):
     it.set_tensor(it.get_input_details()[0]["index"], x); it.invoke()
@@ -65,34 +73,39 @@ with mp.solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=1,
         d = run(det, tensors[f"det_{i}"])
         out[f"tfl_det_boxes_{i}"] = d["regressors"]
         out[f"tfl_det_scores_{i}"] = d["classificators"]
+        d = run(full, tensors[f"full_{i}"])
+        out[f"tfl_full_boxes_{i}"] = d["Identity"]
+        out[f"tfl_full_scores_{i}"] = d["Identity_1"]
         if f"mesh_{i}" in tensors:
             m = run(mesh, tensors[f"mesh_{i}"])
             out[f"tfl_mesh_{i}"] = m["conv2d_21"]
+with mp.solutions.face_detection.FaceDetection(model_selection=1,
+                                              min_detection_confidence=0.6) as fd:
+    for key, path in args["canvases"].items():
+        img = np.asarray(Image.open(path).convert("RGB"))
+        h, w = img.shape[:2]
+        r = fd.process(img)
+        boxes = []
+        for d in r.detections or []:
+            b = d.location_data.relative_bounding_box
+            boxes.append([b.xmin * w, b.ymin * h, (b.xmin + b.width) * w,
+                          (b.ymin + b.height) * h])
+        out["mpfull_" + key] = np.array(boxes).reshape(-1, 4)
 np.savez(args["out"], **out)
 '''
 
-
-def ensure_venv(venv: Path) -> Path:
-    py = venv / "bin" / "python"
-    ok = py.exists() and subprocess.run(
-        [str(py), "-c", "import mediapipe, tflite_runtime"], capture_output=True).returncode == 0
-    if not ok:
-        print(f"creating the MediaPipe venv in {venv} (a minute or two) ...", flush=True)
-        base = getattr(sys, "_base_executable", sys.executable)
-        subprocess.run([base, "-m", "venv", str(venv)], check=True)
-        subprocess.run([str(py), "-m", "pip", "install", "-q", "mediapipe==0.10.21",
-                        "numpy<2", "tflite-runtime"], check=True)
-    return py
+SHRINK = 4  # the full-range check's canvases: photo / 4 on a canvas twice the photo's size
 
 
 def main() -> int:
-    from headrecon.landmarks2d import FaceDetector, FaceLandmarker, load_image
+    import cv2
+
+    from headrecon.landmarks2d import DetectorConfig, FaceDetector, FaceLandmarker, load_image
     from headrecon.landmarks2d.landmarker import roi_from_detection
 
     shared = Path(os.environ.get("HEADRECON_SHARED_DATA", REPO.parent / "shared" / "data"))
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frl", default=str(shared / "frl-london"), help="FRL London folder")
-    ap.add_argument("--venv", default="/tmp/headrecon-mediapipe-venv")
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--limit", type=int, default=0, help="first N photos only")
     args = ap.parse_args()
@@ -103,15 +116,34 @@ def main() -> int:
     if not images:
         print(f"no photos under {args.frl}/neutral_front", file=sys.stderr)
         return 1
-    py = ensure_venv(Path(args.venv))
-    det, lmk = FaceDetector(cache=args.cache_dir), FaceLandmarker(cache=args.cache_dir)
+    py = _envs.venv("mediapipe-0.10.21", ["mediapipe==0.10.21", "numpy<2", "tflite-runtime"],
+                    check=["mediapipe", "tflite_runtime"])
+    det = FaceDetector(config=DetectorConfig(model="short"), cache=args.cache_dir)
+    fdet = FaceDetector(config=DetectorConfig(model="full"), cache=args.cache_dir)
+    lmk = FaceLandmarker(cache=args.cache_dir)
 
-    ours, tensors, rois, mesh_onnx, det_onnx = {}, {}, {}, {}, {}
+    tmpdir = tempfile.TemporaryDirectory()
+    tmp = Path(tmpdir.name)
+    ours, tensors, rois, mesh_onnx, det_onnx, full_onnx, full_boxes = {}, {}, {}, {}, {}, {}, {}
+    canvases = {}
     for i, path in enumerate(images):
         img = load_image(path)
         x = det.preprocess(img)
         tensors[f"det_{i}"] = x
         det_onnx[i] = det.run_network(x)
+        xf = fdet.preprocess(img)
+        tensors[f"full_{i}"] = xf
+        full_onnx[i] = fdet.run_network(xf)
+        h, w = img.shape[:2]
+        canvas = np.full((2 * h, 2 * w, 3), 200, np.uint8)
+        small = cv2.resize(img, (w // SHRINK, h // SHRINK), interpolation=cv2.INTER_AREA)
+        y0, x0 = (2 * h) // 3, w
+        canvas[y0:y0 + small.shape[0], x0:x0 + small.shape[1]] = small
+        cpath = tmp / f"canvas_{i}.png"  # lossless: both sides see the same pixels
+        cv2.imwrite(str(cpath), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
+        canvases[f"{i}"], canvases[f"{i}s"] = str(path), str(cpath)
+        for tag, im in ((f"{i}", img), (f"{i}s", canvas)):
+            full_boxes[tag] = np.array([f.box for f in fdet(im).faces]).reshape(-1, 4)
         res = det(img)
         if not res.found:
             continue
@@ -123,10 +155,11 @@ def main() -> int:
         rois[i] = roi
         mesh_onnx[i] = lmk.run_network(t)[0]
 
-    with tempfile.TemporaryDirectory() as tmp:
+    with tmpdir:
         tpath, opath = Path(tmp, "tensors.npz"), Path(tmp, "mp.npz")
         np.savez(tpath, **tensors)
-        job = {"images": [str(p) for p in images], "tensors": str(tpath), "out": str(opath)}
+        job = {"images": [str(p) for p in images], "tensors": str(tpath), "out": str(opath),
+               "canvases": canvases}
         env = dict(os.environ, GLOG_minloglevel="2", TF_CPP_MIN_LOG_LEVEL="3")
         subprocess.run([str(py), "-c", WORKER, json.dumps(job)], check=True, env=env,
                        stderr=subprocess.DEVNULL)
@@ -173,6 +206,29 @@ def main() -> int:
           f"in image px: max {dm_img.max():.5f}  mean {dm_img.mean():.5f}")
     print(f"   detector raw box/keypoint outputs: max |diff| {db.max():.5f} input px (128x128); "
           f"logits: max |diff| {ds.max():.5f}")
+    fb = np.concatenate([np.abs(full_onnx[i][0] - mp_out[f"tfl_full_boxes_{i}"][0]).ravel()
+                         for i in range(n)])
+    fs = np.concatenate([np.abs(full_onnx[i][1] - mp_out[f"tfl_full_scores_{i}"][0, :, 0])
+                         for i in range(n)])
+    print(f"   full-range detector raw outputs: max |diff| {fb.max():.5f} input px (192x192); "
+          f"logits: max |diff| {fs.max():.5f}")
+
+    print("\n3. full-range detection end to end (mp.solutions.face_detection, "
+          "model_selection=1, vs DetectorConfig(model='full')):")
+    for label, suffix in (("photos", ""), (f"photos / {SHRINK} on a 2x canvas", "s")):
+        same, diffs, counts = 0, [], [0, 0]
+        for i in range(n):
+            a, b = full_boxes[f"{i}{suffix}"], mp_out[f"mpfull_{i}{suffix}"]
+            counts[0] += len(a)
+            counts[1] += len(b)
+            if len(a) == len(b):
+                same += 1
+                if len(a):
+                    diffs.append(np.abs(a[np.argsort(a[:, 0])] - b[np.argsort(b[:, 0])]).ravel())
+        d = np.concatenate(diffs) if diffs else np.zeros(1)
+        print(f"   {label}: faces found headrecon {counts[0]}, MediaPipe {counts[1]}; same "
+              f"count on {same}/{n}; box corners max |diff| {d.max():.3f} px, "
+              f"mean {d.mean():.3f} px")
     return 0
 
 
