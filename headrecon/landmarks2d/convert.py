@@ -71,7 +71,17 @@ MODELS: dict[str, _Source] = {
         "mediapipe/modules/face_detection/face_detection_full_range_sparse.tflite",
         "2c3728e6da56f21e21a320433396fb06d40d9088f2247c05e5635a688d45dfe1",
     ),
+    # Face mesh with attention (468 points with refined lips and eyes, plus 10 iris points).
+    "face_landmark_with_attention": _Source(
+        "mediapipe/modules/face_landmark/face_landmark_with_attention.tflite",
+        "e06a804e0144f9929eda782122916b35d60c697c3c9344013ca2bbe76a6ce2b4",
+    ),
 }
+# face_landmark_with_attention: which mesh points each refined output replaces, keyed by the
+# left_rotation_idx of the Landmarks2TransformMatrix op whose crop it comes from (its
+# subset_idxs are the refined points, in output order; checked against MediaPipe's
+# refine_landmarks output).
+_REFINED_OUTPUTS = {61: "output_lips", 33: "output_left_eye", 362: "output_right_eye"}
 _LICENSE_MEMBER = f"mediapipe-{MEDIAPIPE_VERSION}.dist-info/LICENSE"
 
 _NOTICE = f"""\
@@ -96,6 +106,8 @@ class ConvertedModels:
         folder: ``cache_dir()/landmarks``.
         detector: BlazeFace short-range, input ``(1, 128, 128, 3)`` in [-1, 1].
         landmarker: face mesh, input ``(1, 192, 192, 3)`` in [0, 1], 468 points.
+        landmarker_attention: face mesh with attention (same input; 468 points with
+            refined lips and eyes, and 10 iris points).
         converted: False when the outputs were already present and nothing was done.
         detector_full: BlazeFace full-range, input ``(1, 192, 192, 3)`` in [-1, 1].
     """
@@ -105,6 +117,7 @@ class ConvertedModels:
     landmarker: Path
     converted: bool
     detector_full: Path
+    landmarker_attention: Path
 
 
 def landmark_models_dir(cache: str | os.PathLike[str] | None = None) -> Path:
@@ -161,7 +174,27 @@ def find_landmark_models(cache: str | os.PathLike[str] | None = None) -> Convert
 def _converted(folder: Path, converted: bool) -> ConvertedModels:
     paths = _paths(folder)
     return ConvertedModels(folder, paths["face_detection_short_range"], paths["face_landmark"],
-                           converted, paths["face_detection_full_range_sparse"])
+                           converted, paths["face_detection_full_range_sparse"],
+                           paths["face_landmark_with_attention"])
+
+
+def _add_refinement_map(model, graph, source) -> None:
+    """Store, as ONNX metadata ``headrecon.refinement`` (JSON), the mesh indices each refined
+    output of the attention model replaces."""
+    from onnx import helper
+
+    refined = {}
+    for op in graph.ops:
+        if op.kind == "CUSTOM:Landmarks2TransformMatrix":
+            out = _REFINED_OUTPUTS.get(int(op.options["left_rotation_idx"]))
+            if out is None:
+                raise FileFormatError(source, f"attention model: unexpected crop "
+                                              f"{op.options['left_rotation_idx']}")
+            refined[out] = [int(i) for i in op.options["subset_idxs"]]
+    if set(refined) != set(_REFINED_OUTPUTS.values()):
+        raise FileFormatError(source, f"attention model: expected crops for "
+                                      f"{sorted(_REFINED_OUTPUTS.values())}, got {sorted(refined)}")
+    helper.set_model_props(model, {"headrecon.refinement": json.dumps(refined)})
 
 
 def download_mediapipe_wheel(dest: str | os.PathLike[str]) -> Path:
@@ -242,6 +275,8 @@ def setup_landmark_models(
             graph = read_tflite(data, f"{wheel_path}!{src.member}")
             model = graph_to_onnx(graph, name=name, doc=f"MediaPipe {MEDIAPIPE_VERSION} "
                                                         f"{src.member}, converted by headrecon")
+            if name == "face_landmark_with_attention":
+                _add_refinement_map(model, graph, wheel_path)
             blob = model.SerializeToString()
             atomic_write_bytes(paths[name], blob)
             manifest["models"][name] = {"member": src.member, "tflite_sha256": digest,

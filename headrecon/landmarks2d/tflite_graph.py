@@ -1,9 +1,12 @@
 """A small TensorFlow Lite graph reader, a NumPy reference evaluator and an ONNX translator.
 
-Only what MediaPipe's face detectors (BlazeFace short and full range) and face mesh use is
-supported: CONV_2D, DEPTHWISE_CONV_2D, MAX_POOL_2D, ADD, MUL, RELU, PRELU, PAD, RESHAPE,
-CONCATENATION, RESIZE_BILINEAR, DEPTH_TO_SPACE, and DENSIFY / DEQUANTIZE of (sparse)
-float16 constants (folded into dense float32 weights). Anything else raises
+Only what MediaPipe's face detectors (BlazeFace short and full range) and face meshes
+(plain and with attention) use is supported: CONV_2D, DEPTHWISE_CONV_2D, MAX_POOL_2D, ADD,
+MUL, RELU, PRELU, PAD, RESHAPE, CONCATENATION, RESIZE_BILINEAR, DEPTH_TO_SPACE,
+STRIDED_SLICE (no masks), DENSIFY / DEQUANTIZE of (sparse) float16 constants (folded into
+dense float32 weights), and MediaPipe's custom operators (version 2)
+``Landmarks2TransformMatrix``, ``TransformTensorBilinear`` and ``TransformLandmarks``
+(:func:`landmarks_to_transform_matrix`, :func:`transform_tensor_bilinear`). Anything else raises
 :class:`~headrecon.errors.FileFormatError` naming the operator, never a silent
 approximation.
 
@@ -41,11 +44,14 @@ import numpy as np
 from ..errors import DependencyError, FileFormatError
 
 __all__ = ["Graph", "Op", "Tensor", "read_tflite", "evaluate_numpy", "graph_to_onnx",
-           "densify"]
+           "densify", "landmarks_to_transform_matrix", "transform_tensor_bilinear"]
 
 SUPPORTED_OPS = (
     "CONV_2D", "DEPTHWISE_CONV_2D", "MAX_POOL_2D", "ADD", "MUL", "RELU", "PRELU", "PAD",
-    "RESHAPE", "CONCATENATION", "RESIZE_BILINEAR", "DEPTH_TO_SPACE",
+    "RESHAPE", "CONCATENATION", "RESIZE_BILINEAR", "DEPTH_TO_SPACE", "STRIDED_SLICE",
+    # MediaPipe's custom operators (version 2) of face_landmark_with_attention
+    "CUSTOM:Landmarks2TransformMatrix", "CUSTOM:TransformTensorBilinear",
+    "CUSTOM:TransformLandmarks",
 )
 _ACTIVATIONS = {0: None, 1: "RELU", 3: "RELU6"}
 
@@ -122,6 +128,9 @@ def read_tflite(data: bytes, source: str | os.PathLike[str] = "<bytes>") -> Grap
         name = builtin.get(code, str(code))
         if name == "CUSTOM":
             name = "CUSTOM:" + oc.CustomCode().decode()
+            if oc.Version() != 2:
+                raise FileFormatError(source, f"operator {name} version {oc.Version()}: "
+                                              "expected version 2")
         codes.append(name)
     g = model.Subgraphs(0)
     np_types = {tfl.TensorType.FLOAT32: np.float32, tfl.TensorType.FLOAT16: np.float16,
@@ -246,6 +255,14 @@ def densify(values: np.ndarray, shape: tuple[int, ...], traversal_order: list[in
 
 
 def _options(tfl, kind: str, op) -> dict[str, object]:
+    if kind.startswith("CUSTOM:"):
+        if not op.CustomOptionsLength():
+            return {}
+        from flatbuffers import flexbuffers
+
+        raw = flexbuffers.Loads(bytes(op.CustomOptionsAsNumpy().tobytes()))
+        return {k: (tuple(int(i) for i in v) if isinstance(v, list) else v)
+                for k, v in raw.items()}
     table = op.BuiltinOptions()
 
     def load(cls):
@@ -282,6 +299,13 @@ def _options(tfl, kind: str, op) -> dict[str, object]:
                 "half_pixel_centers": bool(o.HalfPixelCenters())}
     if kind == "DEPTH_TO_SPACE":
         return {"block_size": load(tfl.DepthToSpaceOptions).BlockSize()}
+    if kind == "STRIDED_SLICE":
+        o = load(tfl.StridedSliceOptions)
+        masks = (o.BeginMask(), o.EndMask(), o.EllipsisMask(), o.NewAxisMask(),
+                 o.ShrinkAxisMask())
+        if any(masks):
+            raise FileFormatError("<tflite>", f"STRIDED_SLICE masks {masks}: not supported")
+        return {}
     return {}
 
 
@@ -320,6 +344,72 @@ def _windows(x: np.ndarray, kernel, stride) -> np.ndarray:
     # (N, H, W, C) -> (N, Ho, Wo, C, KH, KW)
     w = np.lib.stride_tricks.sliding_window_view(x, kernel, axis=(1, 2))
     return w[:, :: stride[0], :: stride[1]]
+
+
+def landmarks_to_transform_matrix(landmarks: np.ndarray, *, left_rotation_idx: int,
+                                  right_rotation_idx: int, subset_idxs, output_width: int,
+                                  output_height: int, scale_x: float, scale_y: float,
+                                  target_rotation_radians: float = 0.0) -> np.ndarray:
+    """MediaPipe's ``Landmarks2TransformMatrix`` (v2): the (B, 4, 4) matrix taking
+    output-grid coordinates of a crop to input coordinates.
+
+    The crop is rotated so that landmark ``left → right`` points along
+    ``target_rotation_radians``, centred on the rotated bounding box of ``subset_idxs``,
+    and ``scale · box size`` wide over ``output_width × output_height`` cells:
+    ``T = shift(centre) · rot(θ − target) · diag(sx, sy) · shift(−w/2, −h/2)`` with
+    ``sx = scale_x · box_w / w``. Args: landmarks (B, N, 3).
+    """
+    xy = np.asarray(landmarks, np.float64)[..., :2]
+    d = xy[:, right_rotation_idx] - xy[:, left_rotation_idx]  # (B, 2)
+    theta = np.arctan2(d[:, 1], d[:, 0]) - target_rotation_radians
+    c, s = np.cos(theta), np.sin(theta)
+    sub = xy[:, list(subset_idxs)]
+    # into the crop's orientation: rot(−θ)
+    rx = c[:, None] * sub[..., 0] + s[:, None] * sub[..., 1]
+    ry = -s[:, None] * sub[..., 0] + c[:, None] * sub[..., 1]
+    w_box, h_box = rx.max(1) - rx.min(1), ry.max(1) - ry.min(1)
+    cx_r, cy_r = (rx.max(1) + rx.min(1)) / 2, (ry.max(1) + ry.min(1)) / 2
+    cx, cy = c * cx_r - s * cy_r, s * cx_r + c * cy_r
+    sx, sy = scale_x * w_box / output_width, scale_y * h_box / output_height
+    m = np.zeros((len(xy), 4, 4))
+    m[:, 0, 0], m[:, 0, 1] = c * sx, -s * sy
+    m[:, 1, 0], m[:, 1, 1] = s * sx, c * sy
+    m[:, 0, 3] = cx - (m[:, 0, 0] * output_width + m[:, 0, 1] * output_height) / 2
+    m[:, 1, 3] = cy - (m[:, 1, 0] * output_width + m[:, 1, 1] * output_height) / 2
+    m[:, 2, 2] = m[:, 3, 3] = 1.0
+    return m
+
+
+def transform_tensor_bilinear(x: np.ndarray, matrix: np.ndarray, out_h: int,
+                              out_w: int) -> np.ndarray:
+    """MediaPipe's ``TransformTensorBilinear`` (v2): (B, H, W, C) features sampled at
+    ``matrix · (X + ½, Y + ½, 0, 1) − ½`` (cell centres) for every output cell (X, Y),
+    bilinearly (neighbours outside the input read as 0); cells mapping outside
+    ``[0, W − 1] × [0, H − 1]`` are 0.
+
+    The half-pixel convention is not documented; it was found by comparison: with it the
+    converted attention model's eye, lip and iris points agree with MediaPipe 0.10.21's
+    ``refine_landmarks=True`` face mesh to 0.005 px on FRL photos, without it they are
+    1–6 px off."""
+    b_, h, w, _ = x.shape
+    ys, xs = np.meshgrid(np.arange(out_h, dtype=np.float64),
+                         np.arange(out_w, dtype=np.float64), indexing="ij")
+    out = np.zeros((b_, out_h, out_w, x.shape[3]))
+    pad = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))  # zero neighbours outside
+    for b in range(b_):
+        m = matrix[b]
+        px = m[0, 0] * (xs + 0.5) + m[0, 1] * (ys + 0.5) + m[0, 3] - 0.5
+        py = m[1, 0] * (xs + 0.5) + m[1, 1] * (ys + 0.5) + m[1, 3] - 0.5
+        inside = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
+        x0, y0 = np.floor(px), np.floor(py)
+        tx, ty = (px - x0)[..., None], (py - y0)[..., None]
+        xi = np.clip(x0.astype(np.int64) + 1, 0, w + 1)
+        yi = np.clip(y0.astype(np.int64) + 1, 0, h + 1)
+        xj, yj = np.clip(xi + 1, 0, w + 1), np.clip(yi + 1, 0, h + 1)
+        v = ((pad[b, yi, xi] * (1 - tx) + pad[b, yi, xj] * tx) * (1 - ty)
+             + (pad[b, yj, xi] * (1 - tx) + pad[b, yj, xj] * tx) * ty)
+        out[b] = np.where(inside[..., None], v, 0.0)
+    return out
 
 
 def _source_coords(out: int, size: int, align_corners: bool, half_pixel: bool):
@@ -398,6 +488,18 @@ def evaluate_numpy(graph: Graph, inputs: Mapping[str, np.ndarray]) -> dict[str, 
         elif op.kind == "RESIZE_BILINEAR":
             y = _resize_bilinear(x, graph.tensors[op.outputs[0]].shape[1:3],
                                  o["align_corners"], o["half_pixel_centers"])
+        elif op.kind == "STRIDED_SLICE":
+            b, e, st = (vals[i].astype(np.int64) for i in op.inputs[1:4])
+            y = x[tuple(slice(int(i), int(j), int(k)) for i, j, k in zip(b, e, st,
+                                                                        strict=True))]
+        elif op.kind == "CUSTOM:Landmarks2TransformMatrix":
+            y = landmarks_to_transform_matrix(x, **o)
+        elif op.kind == "CUSTOM:TransformTensorBilinear":
+            y = transform_tensor_bilinear(x, vals[op.inputs[1]], o["output_height"],
+                                          o["output_width"])
+        elif op.kind == "CUSTOM:TransformLandmarks":
+            m = vals[op.inputs[1]]
+            y = x[..., :2] @ np.swapaxes(m[:, :2, :2], 1, 2) + m[:, None, :2, 3]
         elif op.kind == "DEPTH_TO_SPACE":
             b = o["block_size"]
             n_, h, w, c = x.shape
@@ -417,6 +519,92 @@ def evaluate_numpy(graph: Graph, inputs: Mapping[str, np.ndarray]) -> dict[str, 
 _NHWC_TO_NCHW = (0, 3, 1, 2)
 _NCHW_TO_NHWC = (0, 2, 3, 1)
 _AXIS_NHWC_TO_NCHW = {0: 0, 1: 2, 2: 3, 3: 1}
+
+
+def _onnx_landmarks_to_matrix(nodes, fresh, const, lm: str, out: str, o) -> None:
+    """ONNX nodes computing :func:`landmarks_to_transform_matrix` of (1, N, 3) ``lm``."""
+    from onnx import helper
+
+    def n(kind, ins, **kw):
+        y = fresh(kind.lower())
+        nodes.append(helper.make_node(kind, ins, [y], **kw))
+        return y
+
+    def f(v):
+        return const(np.asarray(v, np.float32), "c")
+
+    def i64(v):
+        return const(np.asarray(v, np.int64), "i")
+
+    xy = n("Slice", [lm, i64([0]), i64([2]), i64([2])])  # (1, N, 2)
+    d = n("Sub", [n("Gather", [xy, i64([o["right_rotation_idx"]])], axis=1),
+                  n("Gather", [xy, i64([o["left_rotation_idx"]])], axis=1)])
+    d = n("Reshape", [d, i64([1, 2])])
+    u = n("Div", [d, n("Sqrt", [n("ReduceSum", [n("Mul", [d, d]), i64([1])], keepdims=1)])])
+    if o.get("target_rotation_radians", 0.0):
+        t = float(o["target_rotation_radians"])  # rotate the direction by −target
+        ct, st = math.cos(t), math.sin(t)
+        u = n("MatMul", [u, f([[ct, -st], [st, ct]])])
+    c = n("Slice", [u, i64([0]), i64([1]), i64([1])])  # (1, 1)
+    s = n("Slice", [u, i64([1]), i64([2]), i64([1])])
+    sub = n("Gather", [xy, i64(list(o["subset_idxs"]))], axis=1)  # (1, K, 2)
+    sx_ = n("Slice", [sub, i64([0]), i64([1]), i64([2])])  # (1, K, 1)
+    sy_ = n("Slice", [sub, i64([1]), i64([2]), i64([2])])
+    rx = n("Add", [n("Mul", [sx_, c]), n("Mul", [sy_, s])])
+    ry = n("Sub", [n("Mul", [sy_, c]), n("Mul", [sx_, s])])
+    # opset 17: ReduceMin / ReduceMax take their axes as an attribute
+    mn_x, mx_x = (n(k, [rx], axes=[1], keepdims=0) for k in ("ReduceMin", "ReduceMax"))
+    mn_y, mx_y = (n(k, [ry], axes=[1], keepdims=0) for k in ("ReduceMin", "ReduceMax"))
+    half = f(0.5)
+    cxr, cyr = n("Mul", [n("Add", [mn_x, mx_x]), half]), n("Mul", [n("Add", [mn_y, mx_y]), half])
+    cx = n("Sub", [n("Mul", [c, cxr]), n("Mul", [s, cyr])])  # (1, 1)
+    cy = n("Add", [n("Mul", [s, cxr]), n("Mul", [c, cyr])])
+    ow, oh = float(o["output_width"]), float(o["output_height"])
+    sx = n("Mul", [n("Sub", [mx_x, mn_x]), f(o["scale_x"] / ow)])
+    sy = n("Mul", [n("Sub", [mx_y, mn_y]), f(o["scale_y"] / oh)])
+    m00, m01 = n("Mul", [c, sx]), n("Neg", [n("Mul", [s, sy])])
+    m10, m11 = n("Mul", [s, sx]), n("Mul", [c, sy])
+    tx = n("Sub", [cx, n("Add", [n("Mul", [m00, f(ow / 2)]), n("Mul", [m01, f(oh / 2)])])])
+    ty = n("Sub", [cy, n("Add", [n("Mul", [m10, f(ow / 2)]), n("Mul", [m11, f(oh / 2)])])])
+    zero, one = f([[0.0]]), f([[1.0]])
+    flat = n("Concat", [m00, m01, zero, tx, m10, m11, zero, ty,
+                        zero, zero, one, zero, zero, zero, zero, one], axis=1)  # (1, 16)
+    nodes.append(helper.make_node("Reshape", [flat, i64([1, 4, 4])], [out]))
+
+
+def _onnx_transform_bilinear(nodes, fresh, const, x: str, matrix: str, out: str,
+                             in_hw: tuple[int, int], out_hw: tuple[int, int]) -> None:
+    """ONNX nodes computing :func:`transform_tensor_bilinear` on NCHW ``x``: GridSample
+    (align_corners, zero padding) at the mapped cell coordinates, zeroed where the point
+    itself falls outside the input."""
+    from onnx import helper
+
+    def n(kind, ins, **kw):
+        y = fresh(kind.lower())
+        nodes.append(helper.make_node(kind, ins, [y], **kw))
+        return y
+
+    (h, w), (oh, ow) = in_hw, out_hw
+    ys, xs = np.meshgrid(np.arange(oh, dtype=np.float32), np.arange(ow, dtype=np.float32),
+                         indexing="ij")
+    # cell centres (X + ½, Y + ½); ½ is taken off after the transform (see
+    # transform_tensor_bilinear)
+    grid = np.stack([xs + 0.5, ys + 0.5, np.zeros_like(xs), np.ones_like(xs)],
+                    -1).reshape(1, -1, 4)
+    m2 = n("Slice", [matrix, const(np.array([0], np.int64), "i"),
+                     const(np.array([2], np.int64), "i"), const(np.array([1], np.int64), "i")])
+    pts = n("MatMul", [const(grid, "grid"), n("Transpose", [m2], perm=[0, 2, 1])])  # (1, P, 2)
+    pts = n("Sub", [n("Reshape", [pts, const(np.array([1, oh, ow, 2], np.int64), "i")]),
+                    const(np.float32(0.5), "c")])
+    scale = const(np.array([2.0 / (w - 1), 2.0 / (h - 1)], np.float32), "c")
+    g = n("Sub", [n("Mul", [pts, scale]), const(np.float32(1.0), "c")])
+    sampled = n("GridSample", [x, g], mode="bilinear", padding_mode="zeros", align_corners=1)
+    lo = n("GreaterOrEqual", [pts, const(np.zeros(2, np.float32), "c")])
+    hi = n("LessOrEqual", [pts, const(np.array([w - 1, h - 1], np.float32), "c")])
+    ok = n("Cast", [n("And", [lo, hi])], to=1)  # (1, oh, ow, 2) float
+    mask = n("ReduceMin", [ok], axes=[3], keepdims=0)
+    nodes.append(helper.make_node("Mul", [sampled, n("Unsqueeze", [
+        mask, const(np.array([1], np.int64), "i")])], [out]))
 
 
 def graph_to_onnx(graph: Graph, *, name: str, doc: str = "", opset: int = 17):
@@ -569,6 +757,37 @@ def graph_to_onnx(graph: Graph, *, name: str, doc: str = "", opset: int = 17):
                                           [y], mode="linear",
                                           coordinate_transformation_mode=mode))
             finish(out, y, None, "nchw")
+        elif op.kind == "STRIDED_SLICE":
+            b, e, st = (graph.tensors[i].data.astype(np.int64) for i in op.inputs[1:4])
+            axes = np.arange(len(b), dtype=np.int64)
+            nodes.append(helper.make_node("Slice", [get(op.inputs[0], "nhwc"), const(b, "b"),
+                                                    const(e, "e"), const(axes, "axes"),
+                                                    const(st, "st")], [y]))
+            finish(out, y, None, "nhwc")
+        elif op.kind == "CUSTOM:Landmarks2TransformMatrix":
+            _onnx_landmarks_to_matrix(nodes, fresh, const, get(op.inputs[0], "nhwc"), y, o)
+            finish(out, y, None, "nhwc")
+        elif op.kind == "CUSTOM:TransformTensorBilinear":
+            ih, iw = graph.tensors[op.inputs[0]].shape[1:3]
+            _onnx_transform_bilinear(nodes, fresh, const, get(op.inputs[0], "nchw"),
+                                     get(op.inputs[1], "nhwc"), y, (ih, iw),
+                                     (o["output_height"], o["output_width"]))
+            finish(out, y, None, "nchw")
+        elif op.kind == "CUSTOM:TransformLandmarks":
+            m = get(op.inputs[1], "nhwc")
+            rot, tr = fresh("rot"), fresh("tr")
+            nodes.append(helper.make_node("Slice", [m, const(np.array([0, 0]), "s0"),
+                                                    const(np.array([2, 2]), "s1"),
+                                                    const(np.array([1, 2]), "ax")], [rot]))
+            nodes.append(helper.make_node("Slice", [m, const(np.array([0, 3]), "s0"),
+                                                    const(np.array([2, 4]), "s1"),
+                                                    const(np.array([1, 2]), "ax")], [tr]))
+            rot_t, trr, prod = fresh("rot_t"), fresh("tr_r"), fresh("prod")
+            nodes.append(helper.make_node("Transpose", [rot], [rot_t], perm=[0, 2, 1]))
+            nodes.append(helper.make_node("Transpose", [tr], [trr], perm=[0, 2, 1]))
+            nodes.append(helper.make_node("MatMul", [get(op.inputs[0], "nhwc"), rot_t], [prod]))
+            nodes.append(helper.make_node("Add", [prod, trr], [y]))
+            finish(out, y, None, "nhwc")
         elif op.kind == "DEPTH_TO_SPACE":
             nodes.append(helper.make_node("DepthToSpace", [get(op.inputs[0], "nchw")], [y],
                                           blocksize=o["block_size"], mode="DCR"))
