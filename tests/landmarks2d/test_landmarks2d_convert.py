@@ -269,3 +269,83 @@ def test_setup_adds_the_full_range_detector_to_an_older_cache(mediapipe_wheel, t
                  "--wheel", str(mediapipe_wheel)]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["converted"] is False and out["detector_full"].endswith(".onnx")
+
+
+def test_landmarks_to_transform_matrix_frames_the_rotated_subset():
+    from headrecon.landmarks2d.tflite_graph import landmarks_to_transform_matrix
+
+    # A 20 x 8 rectangle centred at (30, 40), rotated by 0.3 rad; the "left" and "right"
+    # landmarks lie on its long axis, so the crop is aligned with it.
+    t = 0.3
+    R = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+    local = np.array([[-10, -4], [10, -4], [10, 4], [-10, 4], [-5, 0], [5, 0], [0, 2.0]])
+    pts = local @ R.T + [30.0, 40.0]
+    lm = np.concatenate([pts, np.zeros((len(pts), 1))], 1)[None]
+    m = landmarks_to_transform_matrix(lm, left_rotation_idx=4, right_rotation_idx=5,
+                                      subset_idxs=(0, 1, 2, 3, 6), output_width=16,
+                                      output_height=16, scale_x=1.5, scale_y=2.0)[0]
+
+    def to_input(x, y):
+        return m[:2, :2] @ [x, y] + m[:2, 3]
+
+    np.testing.assert_allclose(to_input(8, 8), [30, 40], atol=1e-9)  # crop centre
+    # the crop's x axis runs along the rectangle, 1.5 x 20 long; its y axis 2 x 8
+    np.testing.assert_allclose(to_input(16, 8) - to_input(0, 8), R @ [30, 0], atol=1e-9)
+    np.testing.assert_allclose(to_input(8, 16) - to_input(8, 0), R @ [0, 16], atol=1e-9)
+    np.testing.assert_allclose(m[2:], [[0, 0, 1, 0], [0, 0, 0, 1]])
+
+
+def test_transform_tensor_bilinear_samples_cell_centres_and_zeroes_outside(rng):
+    from headrecon.landmarks2d.tflite_graph import transform_tensor_bilinear
+
+    x = rng.normal(size=(1, 6, 7, 3))
+    eye = np.eye(4)[None]
+    # identity: cell (X, Y) reads the input at (X + 1/2) - 1/2 = X exactly
+    np.testing.assert_allclose(transform_tensor_bilinear(x, eye, 6, 7), x)
+    shift = eye.copy()
+    shift[0, 0, 3], shift[0, 1, 3] = 0.5, 2.0  # half a cell right, two down
+    out = transform_tensor_bilinear(x, shift, 6, 7)
+    np.testing.assert_allclose(out[0, :4, :6], 0.5 * (x[0, 2:, :6] + x[0, 2:, 1:]))
+    assert (out[0, 4:] == 0).all() and (out[0, :, 6] == 0).all()  # mapped outside: zero
+
+
+def _attention_ops_graph(rng) -> Graph:
+    """landmarks (1, 12, 3) -> matrix -> crop of features (1, 9, 9, 4) -> (1, 5, 5, 4);
+    the matrix also moves points (1, 3, 2)."""
+    t = [
+        Tensor("lm", (1, 12, 3)),
+        Tensor("feat", (1, 9, 9, 4)),
+        Tensor("pts", (1, 3, 2)),
+        Tensor("mat", (1, 4, 4)),
+        Tensor("crop", (1, 5, 5, 4)),
+        Tensor("moved", (1, 3, 2)),
+        Tensor("b", (4,), np.array([0, 1, 1, 0], np.int32)),
+        Tensor("e", (4,), np.array([1, 5, 4, 4], np.int32)),
+        Tensor("s", (4,), np.array([1, 2, 1, 1], np.int32)),
+        Tensor("sliced", (1, 2, 3, 4)),
+    ]
+    opts = {"left_rotation_idx": 2, "right_rotation_idx": 7, "subset_idxs": (0, 3, 5, 8, 11),
+            "output_width": 5, "output_height": 5, "scale_x": 1.5, "scale_y": 1.5,
+            "target_rotation_radians": 0.0}
+    ops = [
+        Op("CUSTOM:Landmarks2TransformMatrix", (0,), (3,), opts),
+        Op("CUSTOM:TransformTensorBilinear", (1, 3), (4,), {"output_height": 5,
+                                                            "output_width": 5}),
+        Op("CUSTOM:TransformLandmarks", (2, 3), (5,), {}),
+        Op("STRIDED_SLICE", (4, 6, 7, 8), (9,)),
+    ]
+    return Graph(tuple(t), tuple(ops), (0, 1, 2), (3, 5, 9))
+
+
+def test_mediapipe_custom_ops_onnx_match_numpy(rng):
+    g = _attention_ops_graph(rng)
+    lm = np.concatenate([rng.uniform(1, 7, size=(1, 12, 2)), rng.normal(size=(1, 12, 1))],
+                        2).astype(np.float32)
+    feats = rng.normal(size=(1, 9, 9, 4)).astype(np.float32)
+    pts = rng.uniform(0, 5, size=(1, 3, 2)).astype(np.float32)
+    inputs = {"lm": lm, "feat": feats, "pts": pts}
+    ref = evaluate_numpy(g, inputs)
+    got = _run_onnx(graph_to_onnx(g, name="mp_ops"), inputs)
+    for k in ("mat", "moved", "sliced"):
+        np.testing.assert_allclose(got[k], ref[k], atol=1e-4, err_msg=k)
+    assert np.abs(ref["sliced"]).max() > 0  # the crop reads the features

@@ -238,3 +238,31 @@ def test_auto_landmarks_fall_back_when_the_mesh_rejects_the_short_range_face(
     short_only = landmarks(canvas, detector_config=DetectorConfig(model="short"),
                            cache=landmark_cache)
     assert short_only == []
+
+
+def test_attention_mesh_keeps_the_face_mesh_order_and_finds_the_pupils(frl_dir, frl_images,
+                                                                      landmark_cache):
+    from headrecon.landmarks2d import LandmarkerConfig
+
+    name = "001_03"
+    plain = landmarks(frl_images[name], cache=landmark_cache)[0]
+    att = landmarks(frl_images[name], landmarker_config=LandmarkerConfig(model="attention"),
+                    cache=landmark_cache)[0]
+    assert att.points.shape == (468, 3) and att.ibug68.shape == (68, 2)
+    assert att.iris.shape == (10, 2) and plain.iris is None
+    tem = _tem(frl_dir / "neutral_front" / f"{name}.tem")
+    ipd = np.linalg.norm(tem[0] - tem[1])  # ~200 px
+    # Same order: every point near the plain mesh's (a permutation would put points across
+    # the face, ~0.5 IPD away); the networks differ, so the points do by a few px.
+    d = np.linalg.norm(att.points[:, :2] - plain.points[:, :2], axis=1) / ipd
+    assert np.median(d) < 0.04 and d.max() < 0.12, (np.median(d), d.max())
+    # iris centres (468 and 473) on the hand-placed pupils (FRL 0 = the image's left)
+    err = np.linalg.norm(att.iris[[0, 5]] - tem[[0, 1]], axis=1) / ipd
+    assert err.max() < 0.05, err
+
+
+def test_landmarker_config_rejects_unknown_models():
+    from headrecon.landmarks2d import LandmarkerConfig
+
+    with pytest.raises(InvalidInputError, match="mesh.*attention"):
+        LandmarkerConfig(model="iris")
