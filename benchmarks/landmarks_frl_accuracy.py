@@ -8,7 +8,8 @@ right); this was checked on a photo overlay.
 Correspondences (FRL index -> ours):
     eye corners    18, 22, 23, 27  -> iBUG 37, 40, 43, 46
     pupils         0, 1            -> centroids of the mesh's eye contours (the 468-point
-                                      mesh has no iris points)
+                                      mesh has no iris points); with ``--landmarker
+                                      attention`` the iris centres (points 468, 473)
     nose tip       mean(54, 60)    -> iBUG 31 ("sides of the tip, most bulbous part")
     subnasale      55              -> iBUG 34
     mouth corners  87, 93          -> iBUG 49, 55
@@ -16,7 +17,7 @@ Correspondences (FRL index -> ours):
 
 Usage::
 
-    .venv/bin/python benchmarks/landmarks_frl_accuracy.py [--frl DIR]
+    .venv/bin/python benchmarks/landmarks_frl_accuracy.py [--frl DIR] [--landmarker attention]
 
 Nothing computed on the photos is written.
 """
@@ -53,15 +54,18 @@ def groups(tem: np.ndarray, ibug: np.ndarray, eyes: np.ndarray) -> dict[str, tup
 
 
 def main() -> int:
-    from headrecon.landmarks2d import landmarks, load_image
+    from headrecon.landmarks2d import LandmarkerConfig, landmarks, load_image
     from headrecon.landmarks2d.maps import mesh_eye_centres
 
     shared = Path(os.environ.get("HEADRECON_SHARED_DATA", REPO.parent / "shared" / "data"))
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frl", default=str(shared / "frl-london"))
     ap.add_argument("--cache-dir", default=None)
+    ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+                    help="face mesh model (LandmarkerConfig.model)")
     args = ap.parse_args()
     frl = Path(args.frl)
+    lcfg = LandmarkerConfig(model=args.landmarker)
 
     neutral = sorted((frl / "neutral_front").glob("*.jpg"))
     smiling = sorted((frl / "smiling_front").glob("*.jpg"))
@@ -70,7 +74,7 @@ def main() -> int:
     found_n = found_s = multi = 0
     ipds = []
     for path in neutral:
-        faces = landmarks(load_image(path), cache=args.cache_dir)
+        faces = landmarks(load_image(path), landmarker_config=lcfg, cache=args.cache_dir)
         multi += len(faces) > 1
         if not faces:
             continue
@@ -79,13 +83,16 @@ def main() -> int:
         tem = read_tem(path.with_suffix(".tem"))
         ipd = np.linalg.norm(tem[0] - tem[1])
         ipds.append(ipd)
-        for name, (ref, ours) in groups(tem, f.ibug68, mesh_eye_centres(f.points[:, :2])).items():
+        eyes = f.iris[[0, 5]] if f.iris is not None else mesh_eye_centres(f.points[:, :2])
+        for name, (ref, ours) in groups(tem, f.ibug68, eyes).items():
             d = np.linalg.norm(ref - ours, axis=1)
             errs.setdefault(name, []).append(d / ipd)
             px.setdefault(name, []).append(d)
     for path in smiling:
-        found_s += bool(landmarks(load_image(path), cache=args.cache_dir))
+        found_s += bool(landmarks(load_image(path), landmarker_config=lcfg,
+                                  cache=args.cache_dir))
 
+    print(f"landmarker: {args.landmarker}")
     print(f"detection rate: neutral_front {found_n}/{len(neutral)}, smiling_front "
           f"{found_s}/{len(smiling)}; photos with more than one face: {multi}")
     print(f"inter-pupil distance: mean {np.mean(ipds):.1f} px (1350x1350 photos)\n")

@@ -9,7 +9,8 @@ Comparisons, so that crop-logic differences and network differences show separat
 
 1. end to end: MediaPipe's face mesh solution (``static_image_mode=True``,
    ``refine_landmarks=False``: the 468-point model) against ``headrecon.landmarks2d``,
-   landmark distances in image px;
+   landmark distances in image px; and with ``refine_landmarks=True`` (the attention
+   model, 478 points) against ``LandmarkerConfig(model="attention")``;
 2. networks alone: the same input tensors (the ones headrecon built) through the original
    ``.tflite`` files in the TFLite interpreter and through the converted ONNX files (face
    mesh, short-range and full-range detectors);
@@ -61,24 +62,26 @@ def run(it, x):
     return {d["name"]: it.get_tensor(d["index"]) for d in it.get_output_details()}
 tensors = np.load(args["tensors"])
 out = {}
-with mp.solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=1,
-                                     refine_landmarks=False) as fm:
-    for i, path in enumerate(args["images"]):
-        img = np.asarray(Image.open(path).convert("RGB"))
-        h, w = img.shape[:2]
-        r = fm.process(img)
-        if r.multi_face_landmarks:
-            lm = r.multi_face_landmarks[0].landmark
-            out[f"mp_{i}"] = np.array([[p.x * w, p.y * h, p.z * w] for p in lm])
-        d = run(det, tensors[f"det_{i}"])
-        out[f"tfl_det_boxes_{i}"] = d["regressors"]
-        out[f"tfl_det_scores_{i}"] = d["classificators"]
-        d = run(full, tensors[f"full_{i}"])
-        out[f"tfl_full_boxes_{i}"] = d["Identity"]
-        out[f"tfl_full_scores_{i}"] = d["Identity_1"]
-        if f"mesh_{i}" in tensors:
-            m = run(mesh, tensors[f"mesh_{i}"])
-            out[f"tfl_mesh_{i}"] = m["conv2d_21"]
+for key, refine in (("mp", False), ("mpatt", True)):
+    with mp.solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=1,
+                                         refine_landmarks=refine) as fm:
+        for i, path in enumerate(args["images"]):
+            img = np.asarray(Image.open(path).convert("RGB"))
+            h, w = img.shape[:2]
+            r = fm.process(img)
+            if r.multi_face_landmarks:
+                lm = r.multi_face_landmarks[0].landmark
+                out[f"{key}_{i}"] = np.array([[p.x * w, p.y * h, p.z * w] for p in lm])
+for i, path in enumerate(args["images"]):
+    d = run(det, tensors[f"det_{i}"])
+    out[f"tfl_det_boxes_{i}"] = d["regressors"]
+    out[f"tfl_det_scores_{i}"] = d["classificators"]
+    d = run(full, tensors[f"full_{i}"])
+    out[f"tfl_full_boxes_{i}"] = d["Identity"]
+    out[f"tfl_full_scores_{i}"] = d["Identity_1"]
+    if f"mesh_{i}" in tensors:
+        m = run(mesh, tensors[f"mesh_{i}"])
+        out[f"tfl_mesh_{i}"] = m["conv2d_21"]
 with mp.solutions.face_detection.FaceDetection(model_selection=1,
                                               min_detection_confidence=0.6) as fd:
     for key, path in args["canvases"].items():
@@ -100,7 +103,13 @@ SHRINK = 4  # the full-range check's canvases: photo / 4 on a canvas twice the p
 def main() -> int:
     import cv2
 
-    from headrecon.landmarks2d import DetectorConfig, FaceDetector, FaceLandmarker, load_image
+    from headrecon.landmarks2d import (
+        DetectorConfig,
+        FaceDetector,
+        FaceLandmarker,
+        LandmarkerConfig,
+        load_image,
+    )
     from headrecon.landmarks2d.landmarker import roi_from_detection
 
     shared = Path(os.environ.get("HEADRECON_SHARED_DATA", REPO.parent / "shared" / "data"))
@@ -121,6 +130,8 @@ def main() -> int:
     det = FaceDetector(config=DetectorConfig(model="short"), cache=args.cache_dir)
     fdet = FaceDetector(config=DetectorConfig(model="full"), cache=args.cache_dir)
     lmk = FaceLandmarker(cache=args.cache_dir)
+    att = FaceLandmarker(config=LandmarkerConfig(model="attention"), cache=args.cache_dir)
+    ours_att = {}
 
     tmpdir = tempfile.TemporaryDirectory()
     tmp = Path(tmpdir.name)
@@ -149,6 +160,8 @@ def main() -> int:
             continue
         face = lmk(img, res.faces[0])
         ours[i] = face.points
+        fa = att(img, res.faces[0])
+        ours_att[i] = np.concatenate([fa.points[:, :2], fa.iris])
         roi = roi_from_detection(res.faces[0], img.shape[:2], lmk.config.roi_scale)
         t = lmk.preprocess(img, roi)
         tensors[f"mesh_{i}"] = t
@@ -185,6 +198,13 @@ def main() -> int:
           f"{images[both[int(np.argmax(per_photo_max))]].name})")
     print(f"   |z| difference: max {d_z.max():.4f}  mean {d_z.mean():.4f}")
     print(f"   target <= 0.5 px: {'met' if d_xy.max() <= 0.5 else 'NOT met'}")
+    both_att = [i for i in ours_att if f"mpatt_{i}" in mp_out]
+    if both_att:
+        da = np.stack([np.linalg.norm(ours_att[i] - mp_out[f"mpatt_{i}"][:, :2], axis=1)
+                       for i in both_att])  # (n, 478)
+        print(f"   attention model (refine_landmarks=True), {len(both_att)} photos: 468 points "
+              f"max {da[:, :468].max():.4f} mean {da[:, :468].mean():.4f} px; "
+              f"10 iris points max {da[:, 468:].max():.4f} px")
 
     # 2. networks alone, same input tensors
     dm = []

@@ -15,9 +15,11 @@ def _setup(args: argparse.Namespace) -> int:
     text = (f"{'converted' if res.converted else 'already up to date'}: {res.folder}\n"
             f"  detector (short range)  {res.detector.name}\n"
             f"  detector (full range)   {res.detector_full.name}\n"
-            f"  landmarker              {res.landmarker.name}")
+            f"  landmarker              {res.landmarker.name}\n"
+            f"  landmarker (attention)  {res.landmarker_attention.name}")
     emit({"folder": res.folder, "detector": res.detector, "detector_full": res.detector_full,
-          "landmarker": res.landmarker, "converted": res.converted}, args.json, text)
+          "landmarker": res.landmarker, "landmarker_attention": res.landmarker_attention,
+          "converted": res.converted}, args.json, text)
     return 0
 
 
@@ -40,18 +42,20 @@ def draw_overlay(image, faces) -> object:
 
 def _landmarks(args: argparse.Namespace) -> int:
     from ..io.atomic import atomic_path
-    from ..landmarks2d import DetectorConfig, landmarks, load_image
+    from ..landmarks2d import DetectorConfig, LandmarkerConfig, landmarks, load_image
 
     image = load_image(args.image)
     faces = landmarks(image, detector_config=DetectorConfig(model=args.detector,
                                                             min_score=args.min_score),
+                      landmarker_config=LandmarkerConfig(model=args.mesh),
                       cache=args.cache_dir)
     result = {
         "image": str(args.image),
         "image_size": list(image.shape[:2]),
         "found": bool(faces),
         "faces": [{"box": f.box, "score": f.score, "presence": f.presence,
-                   "ibug68": f.ibug68, "points": f.points} for f in faces],
+                   "ibug68": f.ibug68, "points": f.points,
+                   **({"iris": f.iris} if f.iris is not None else {})} for f in faces],
     }
     if args.output:
         import cv2
@@ -81,6 +85,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--detector", choices=("short", "full", "auto"), default="auto",
                    help="BlazeFace short range, full range, or short then full when the "
                         "short-range one finds no face (default)")
+    p.add_argument("--mesh", choices=("mesh", "attention"), default="mesh",
+                   help="face mesh: MediaPipe's plain 468-point one or the attention one "
+                        "(refined eyes and lips, plus 10 iris points in the JSON)")
     p.add_argument("--min-score", type=float, default=None,
                    help="detector score threshold (default: MediaPipe's, 0.5 short range, "
                         "0.6 full range)")

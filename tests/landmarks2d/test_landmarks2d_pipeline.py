@@ -266,3 +266,15 @@ def test_landmarker_config_rejects_unknown_models():
 
     with pytest.raises(InvalidInputError, match="mesh.*attention"):
         LandmarkerConfig(model="iris")
+
+
+def test_cli_landmarks_detector_and_mesh_choices(frl_dir, landmark_cache, capsys):
+    from headrecon.cli.main import main
+
+    photo = str(frl_dir / "neutral_front" / "001_03.jpg")
+    assert main(["landmarks", photo, "--json", "--mesh", "attention", "--detector", "full",
+                 "--cache-dir", str(landmark_cache)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["faces"]) == 1 and np.asarray(out["faces"][0]["iris"]).shape == (10, 2)
+    assert main(["landmarks", photo, "--json", "--cache-dir", str(landmark_cache)]) == 0
+    assert "iris" not in json.loads(capsys.readouterr().out)["faces"][0]
