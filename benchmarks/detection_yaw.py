@@ -12,12 +12,14 @@ at yaw 0, ±15, ±30, ±45, ±60, ±75, ±90 deg (pitch 0):
   and imported once into the ignored ``.cache/benchmarks/``, as the tests do): random
   identities (N(0, I)) with random expressions, painted.
 
-For each detector configuration (``DetectorConfig(model=...)``: ``short``, ``full``,
-``auto``) the script runs ``headrecon.landmarks2d.landmarks`` on each render and reports
+For each configuration (``DetectorConfig(model=...)``: ``short``, ``full``, ``auto``; and
+``auto+att``: ``auto`` with ``LandmarkerConfig(model="attention")``) the script runs
+``headrecon.landmarks2d.landmarks`` on each render and reports
 
-* detection rate: renders where the largest face returned lies on the head (its iBUG-68
-  centroid within half a face size of the true one; any other detection counts as a miss
-  and is listed as a false positive);
+* detection rate: renders where the largest face returned is the face (its iBUG-68
+  points err by less than a quarter of the face size on average; correct ones err by
+  0.02-0.09, misplaced ones, seen at ±90°, by ~0.5); any other detection counts as a
+  miss and is listed as a wrong face;
 * landmark error where detected: mean distance between the detector's iBUG-68 points and
   the ground truth (the mesh's landmarks projected with the known camera, the jaw points
   1-8 and 10-17 as the silhouette-most vertices of their contour lines, what an annotator
@@ -29,7 +31,11 @@ For each detector configuration (``DetectorConfig(model=...)``: ``short``, ``ful
 
 Usage::
 
-    .venv/bin/python benchmarks/detection_yaw.py [--heads 3] [--overlays DIR]
+    .venv/bin/python benchmarks/detection_yaw.py [--heads 5] [--mediapipe] [--overlays DIR]
+
+``--mediapipe`` adds MediaPipe 0.10.21's own face mesh solution (``mp-468``:
+``refine_landmarks=False``; ``mp-478``: ``True``, the attention model) as a reference,
+run in the venv ``benchmarks/_envs.py`` makes under ``.cache/envs``.
 
 ``--overlays DIR`` writes the renders with the detections drawn (box, 468 points, iBUG-68
 in red, ground truth in blue). Nothing is written elsewhere except the ICT import cache.
@@ -52,6 +58,9 @@ SHARED = Path(os.environ.get("HEADRECON_SHARED_DATA", REPO.parent / "shared" / "
 CACHE = REPO / ".cache" / "benchmarks"
 YAWS = (-90, -75, -60, -45, -30, -15, 0, 15, 30, 45, 60, 75, 90)
 W, H, F = 640, 480, 960.0
+# A face whose iBUG-68 points are off by this fraction of the face size on average is not
+# the face (correct detections err by 0.02-0.09 at every yaw; misplaced ones by ~0.5).
+WRONG = 0.25
 
 
 def ict_model(archive: Path):
@@ -111,6 +120,55 @@ def ict_heads(model, n: int, g):
         yield model, s.mesh.with_colors(c)
 
 
+MP_WORKER = r'''
+import json, sys
+import numpy as np
+from PIL import Image
+import mediapipe as mp
+
+job = json.loads(sys.argv[1])
+out = {}
+for key, refine in (("plain", False), ("refined", True)):
+    with mp.solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=1,
+                                         refine_landmarks=refine) as fm:
+        for i, path in enumerate(job["images"]):
+            img = np.asarray(Image.open(path).convert("RGB"))
+            h, w = img.shape[:2]
+            r = fm.process(img)
+            if r.multi_face_landmarks:
+                lm = r.multi_face_landmarks[0].landmark
+                out[f"{key}_{i}"] = np.array([[p.x * w, p.y * h, p.z * w] for p in lm])
+np.savez(job["out"], **out)
+'''
+
+
+def run_mediapipe(images: list[np.ndarray]) -> dict[str, list]:
+    """MediaPipe's face mesh solution (its short-range detector, static image mode) on
+    ``images``: {"plain": 468-point, "refined": 478-point (attention model)} lists of
+    (P, 3) px arrays or None."""
+    import json
+    import subprocess
+    import tempfile
+
+    import _envs
+    from PIL import Image
+
+    py = _envs.venv("mediapipe-0.10.21", ["mediapipe==0.10.21", "numpy<2", "tflite-runtime"],
+                    check=["mediapipe", "tflite_runtime"])
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = []
+        for i, img in enumerate(images):
+            paths.append(str(Path(tmp, f"{i}.png")))
+            Image.fromarray(img).save(paths[-1])
+        out = Path(tmp, "out.npz")
+        env = dict(os.environ, GLOG_minloglevel="2", TF_CPP_MIN_LOG_LEVEL="3")
+        subprocess.run([str(py), "-c", MP_WORKER, json.dumps({"images": paths,
+                                                              "out": str(out)})],
+                       check=True, env=env, stderr=subprocess.DEVNULL)
+        d = dict(np.load(out))
+    return {k: [d.get(f"{k}_{i}") for i in range(len(images))] for k in ("plain", "refined")}
+
+
 def draw(img: np.ndarray, faces, truth: np.ndarray, label: str) -> np.ndarray:
     import cv2
 
@@ -131,11 +189,17 @@ def draw(img: np.ndarray, faces, truth: np.ndarray, label: str) -> np.ndarray:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--heads", type=int, default=3, help="heads per model")
+    ap.add_argument("--heads", type=int, default=5, help="heads per model")
     ap.add_argument("--yaws", type=float, nargs="+", default=list(YAWS))
-    ap.add_argument("--configs", nargs="+", default=["short", "full", "auto"],
-                    choices=["short", "full", "auto"])
+    ap.add_argument("--configs", nargs="+", default=["short", "full", "auto", "auto+att"],
+                    choices=["short", "full", "auto", "auto+att", "short+att", "full+att"],
+                    help="detector model; +att: the attention face mesh "
+                         "(LandmarkerConfig(model='attention'))")
     ap.add_argument("--no-ict", action="store_true", help="synthetic default only")
+    ap.add_argument("--mediapipe", action="store_true",
+                    help="also MediaPipe 0.10.21's own face mesh, without (mp-468) and with "
+                         "(mp-478, face_landmark_with_attention) refine_landmarks, in the "
+                         "env benchmarks/_envs.py makes under .cache/envs")
     ap.add_argument("--overlays", default=None, help="write annotated renders here")
     ap.add_argument("--landmark-cache", default=os.environ.get("HEADRECON_CACHE"))
     ap.add_argument("--seed", type=int, default=0)
@@ -146,7 +210,7 @@ def main() -> int:
     from headrecon.camera import Camera, distance_to_fit
     from headrecon.fitting import model_landmarks_2d
     from headrecon.landmarks import IBUG68
-    from headrecon.landmarks2d import DetectorConfig, landmarks
+    from headrecon.landmarks2d import DetectorConfig, LandmarkerConfig, landmarks
     from headrecon.render import Lighting, Renderer
     from headrecon.rng import make_generator
 
@@ -164,14 +228,12 @@ def main() -> int:
     overlays = Path(args.overlays) if args.overlays else None
     if overlays:
         overlays.mkdir(parents=True, exist_ok=True)
-    configs = {c: DetectorConfig(model=c) for c in args.configs}
-    # results[set][config][yaw] -> list of (detected, err68, err_inner, false_positive)
-    results: dict = {}
-    secs: dict[str, list[float]] = {c: [] for c in configs}
+    # renders[set] -> list of (head, yaw, image, truth (68, 2))
+    renders: dict[str, list] = {}
     with Renderer(W, H, supersample=3) as r:
         for set_name, heads in sets:
             g = make_generator(args.seed)
-            res = results.setdefault(set_name, {c: {y: [] for y in args.yaws} for c in configs})
+            lst = renders.setdefault(set_name, [])
             for h, (model, mesh) in enumerate(heads(args.heads, g)):
                 lm = model.landmarks
                 pts = lm.subset([n for n in IBUG68 if n in lm]).positions(mesh.vertices)
@@ -182,54 +244,76 @@ def main() -> int:
                 for yaw in args.yaws:
                     cam = Camera.orbit(yaw, 0.0, dist, centre, F, W, H)
                     img = r.render(mesh, cam, lighting=Lighting.random(g)).color
-                    v = mesh.vertices
-                    truth = model_landmarks_2d(model, v, cam, IBUG68)
-                    size = face_size(truth)
-                    tc = np.nanmean(truth, 0)
-                    for c, cfg in configs.items():
-                        t0 = time.perf_counter()
-                        faces = landmarks(img, detector_config=cfg, cache=args.landmark_cache)
-                        secs[c].append(time.perf_counter() - t0)
-                        row = (False, np.nan, np.nan, False)
-                        if faces:
-                            det = np.asarray(faces[0].ibug68)
-                            on_head = np.linalg.norm(det.mean(0) - tc) < 0.5 * size
-                            if on_head:
-                                e = np.linalg.norm(det - truth, axis=1) / size
-                                row = (True, float(np.nanmean(e)), float(np.nanmean(e[17:])),
-                                       False)
-                            else:
-                                row = (False, np.nan, np.nan, True)
-                        res[c][yaw].append(row)
-                        if overlays is not None:
-                            tag = f"{set_name.split()[0]}_{h}_yaw{yaw:+04.0f}_{c}"
-                            vis = draw(img, faces, truth, f"{tag} found={row[0]}")
-                            import cv2
+                    lst.append((h, yaw, img, model_landmarks_2d(model, mesh.vertices, cam,
+                                                                IBUG68)))
 
-                            cv2.imwrite(str(overlays / f"{tag}.png"),
-                                        cv2.cvtColor(vis, cv2.COLOR_RGB2BGR))
+    def score(ibug: np.ndarray | None, truth: np.ndarray) -> tuple:
+        """(detected, error 68, error inner 51, false positive)."""
+        if ibug is None:
+            return (False, np.nan, np.nan, False)
+        size = face_size(truth)
+        e = np.linalg.norm(ibug - truth, axis=1) / size
+        if float(np.nanmean(e)) >= WRONG:
+            return (False, np.nan, np.nan, True)
+        return (True, float(np.nanmean(e)), float(np.nanmean(e[17:])), False)
+
+    names = list(args.configs) + (["mp-468", "mp-478"] if args.mediapipe else [])
+    # results[set][config][yaw] -> list of score tuples
+    results = {s: {c: {y: [] for y in args.yaws} for c in names} for s in renders}
+    secs: dict[str, list[float]] = {c: [] for c in args.configs}
+    for set_name, lst in renders.items():
+        for h, yaw, img, truth in lst:
+            for c in args.configs:
+                t0 = time.perf_counter()
+                det_model, _, att = c.partition("+")
+                faces = landmarks(img, detector_config=DetectorConfig(model=det_model),
+                                  landmarker_config=LandmarkerConfig(
+                                      model="attention" if att else "mesh"),
+                                  cache=args.landmark_cache)
+                secs[c].append(time.perf_counter() - t0)
+                row = score(np.asarray(faces[0].ibug68) if faces else None, truth)
+                results[set_name][c][yaw].append(row)
+                if overlays is not None:
+                    import cv2
+
+                    tag = f"{set_name.split()[0]}_{h}_yaw{yaw:+04.0f}_{c}"
+                    vis = draw(img, faces, truth, f"{tag} found={row[0]}")
+                    cv2.imwrite(str(overlays / f"{tag}.png"),
+                                cv2.cvtColor(vis, cv2.COLOR_RGB2BGR))
+    if args.mediapipe:
+        from headrecon.landmarks2d import mesh_to_ibug68
+
+        mp_points = run_mediapipe([x[2] for lst in renders.values() for x in lst])
+        k = 0
+        for set_name, lst in renders.items():
+            for _h, yaw, _img, truth in lst:
+                for c, key in (("mp-468", "plain"), ("mp-478", "refined")):
+                    pts = mp_points[key][k]
+                    ibug = None if pts is None else mesh_to_ibug68(pts[:468, :2])
+                    results[set_name][c][yaw].append(score(ibug, truth))
+                k += 1
     print(f"\nrenders {W}x{H}, f = {F:.0f} px, pitch 0, {args.heads} heads per model; "
           f"{os.cpu_count()} CPU cores")
     for set_name, res in results.items():
         print(f"\n{set_name}: detection rate by yaw (deg)")
-        print(f"{'config':<8}" + "".join(f"{y:>6.0f}" for y in args.yaws) + "   all")
-        for c in configs:
+        print(f"{'config':<9}" + "".join(f"{y:>6.0f}" for y in args.yaws) + "   all")
+        for c in names:
             rows = [res[c][y] for y in args.yaws]
             rates = [np.mean([x[0] for x in rr]) for rr in rows]
             allr = np.mean([x[0] for rr in rows for x in rr])
-            print(f"{c:<8}" + "".join(f"{v:>6.2f}" for v in rates) + f"{allr:>6.2f}")
+            print(f"{c:<9}" + "".join(f"{v:>6.2f}" for v in rates) + f"{allr:>6.2f}")
             fp = sum(x[3] for rr in rows for x in rr)
             if fp:
-                print(f"{'':<8}false positives (largest face off the head): {fp}")
+                print(f"{'':<9}wrong faces (largest face off the head): {fp}")
         for key, label in ((1, "all 68"), (2, "inner 18-68")):
             print(f"{set_name}: iBUG-68 error / face size where detected, {label}")
-            print(f"{'config':<8}" + "".join(f"{y:>6.0f}" for y in args.yaws) + "   all")
-            for c in configs:
+            print(f"{'config':<9}" + "".join(f"{y:>6.0f}" for y in args.yaws) + "   all")
+            for c in names:
                 rows = [res[c][y] for y in args.yaws]
                 vals = [[x[key] for x in rr if x[0]] for rr in rows]
                 cells = "".join(f"{np.mean(v):>6.3f}" if v else f"{'-':>6}" for v in vals)
                 flat = [x for v in vals for x in v]
-                print(f"{c:<8}{cells}{np.mean(flat) if flat else np.nan:>6.3f}")
+                print(f"{c:<9}{cells}{np.mean(flat) if flat else np.nan:>6.3f}")
     print("\nseconds per render (detection + landmarks, median): " + ", ".join(
         f"{c} {np.median(s):.3f}" for c, s in secs.items()))
     return 0
