@@ -389,7 +389,7 @@ def transform_tensor_bilinear(x: np.ndarray, matrix: np.ndarray, out_h: int,
 
     The half-pixel convention is not documented; it was found by comparison: with it the
     converted attention model's eye, lip and iris points agree with MediaPipe 0.10.21's
-    ``refine_landmarks=True`` face mesh to 0.005 px on FRL photos, without it they are
+    ``refine_landmarks=True`` face mesh to < 0.04 px on 70 FRL photos, without it they are
     1–6 px off."""
     b_, h, w, _ = x.shape
     ys, xs = np.meshgrid(np.arange(out_h, dtype=np.float64),
