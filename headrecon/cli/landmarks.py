@@ -13,8 +13,12 @@ def _setup(args: argparse.Namespace) -> int:
 
     res = setup_landmark_models(args.cache_dir, wheel=args.wheel, force=args.force)
     text = (f"{'converted' if res.converted else 'already up to date'}: {res.folder}\n"
-            f"  detector    {res.detector.name}\n  landmarker  {res.landmarker.name}")
-    emit({"folder": res.folder, "detector": res.detector, "landmarker": res.landmarker,
+            f"  detector (short range)  {res.detector.name}\n"
+            f"  detector (full range)   {res.detector_full.name}\n"
+            f"  landmarker              {res.landmarker.name}\n"
+            f"  landmarker (attention)  {res.landmarker_attention.name}")
+    emit({"folder": res.folder, "detector": res.detector, "detector_full": res.detector_full,
+          "landmarker": res.landmarker, "landmarker_attention": res.landmarker_attention,
           "converted": res.converted}, args.json, text)
     return 0
 
@@ -38,17 +42,20 @@ def draw_overlay(image, faces) -> object:
 
 def _landmarks(args: argparse.Namespace) -> int:
     from ..io.atomic import atomic_path
-    from ..landmarks2d import DetectorConfig, landmarks, load_image
+    from ..landmarks2d import DetectorConfig, LandmarkerConfig, landmarks, load_image
 
     image = load_image(args.image)
-    faces = landmarks(image, detector_config=DetectorConfig(min_score=args.min_score),
+    faces = landmarks(image, detector_config=DetectorConfig(model=args.detector,
+                                                            min_score=args.min_score),
+                      landmarker_config=LandmarkerConfig(model=args.mesh),
                       cache=args.cache_dir)
     result = {
         "image": str(args.image),
         "image_size": list(image.shape[:2]),
         "found": bool(faces),
         "faces": [{"box": f.box, "score": f.score, "presence": f.presence,
-                   "ibug68": f.ibug68, "points": f.points} for f in faces],
+                   "ibug68": f.ibug68, "points": f.points,
+                   **({"iris": f.iris} if f.iris is not None else {})} for f in faces],
     }
     if args.output:
         import cv2
@@ -75,7 +82,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("landmarks", help="detect faces and dense landmarks in a photo")
     p.add_argument("image", help="photo (JPEG, PNG, ...); EXIF orientation is applied")
     p.add_argument("-o", "--output", default=None, help="write an overlay image here")
-    p.add_argument("--min-score", type=float, default=0.5, help="detector score threshold")
+    p.add_argument("--detector", choices=("short", "full", "auto"), default="auto",
+                   help="BlazeFace short range, full range, or short then full when the "
+                        "short-range one finds no face (default)")
+    p.add_argument("--mesh", choices=("mesh", "attention"), default="mesh",
+                   help="face mesh: MediaPipe's plain 468-point one or the attention one "
+                        "(refined eyes and lips, plus 10 iris points in the JSON)")
+    p.add_argument("--min-score", type=float, default=None,
+                   help="detector score threshold (default: MediaPipe's, 0.5 short range, "
+                        "0.6 full range)")
     add_json_flag(p)
     add_cache_flag(p)
     p.set_defaults(func=_landmarks)

@@ -1,7 +1,7 @@
 """Face detection and dense face landmarks on photos, offline, with onnxruntime.
 
-The networks are MediaPipe 0.10.21's BlazeFace short-range detector and 468-point face
-mesh (Apache-2.0), converted once to ONNX by :func:`setup_landmark_models` (CLI:
+The networks are MediaPipe 0.10.21's BlazeFace short- and full-range detectors and the
+468-point face mesh (Apache-2.0), converted once to ONNX by :func:`setup_landmark_models` (CLI:
 ``headrecon setup-landmarks``) into ``cache_dir()/landmarks``. MediaPipe itself is never
 imported. See ``docs/landmarks.md``.
 
@@ -25,9 +25,11 @@ import numpy as np
 from .convert import ConvertedModels, find_landmark_models, setup_landmark_models
 from .crop import RotatedRect
 from .detector import (
+    DETECTOR_MODELS,
     KEYPOINT_NAMES,
     DetectionResult,
     DetectorConfig,
+    DetectorModel,
     FaceDetection,
     FaceDetector,
 )
@@ -37,8 +39,10 @@ from .maps import mesh_to_ibug68
 
 __all__ = [
     "ConvertedModels",
+    "DETECTOR_MODELS",
     "DetectionResult",
     "DetectorConfig",
+    "DetectorModel",
     "FaceDetection",
     "FaceDetector",
     "FaceLandmarker",
@@ -82,12 +86,21 @@ def landmarks(image: np.ndarray, *, detector_config: DetectorConfig | None = Non
     """Detection then the 468-point mesh for every face, largest first (``[]`` if none).
 
     Faces whose mesh presence probability is below ``landmarker_config.min_presence``
-    are left out, as MediaPipe does.
+    are left out, as MediaPipe does. With ``DetectorConfig(model="auto")`` (the default)
+    the full-range detector is tried when the short-range one yields no face that passes
+    this check (none detected, or only detections the mesh rejects, as happens at ~75°
+    yaw).
     """
     image = as_rgb(image)
     key = None if cache is None else os.fspath(cache)
     lcfg = landmarker_config or LandmarkerConfig()
-    result = detect_faces(image, config=detector_config, cache=cache)
+    dcfg = detector_config or DetectorConfig()
+    det = _detector(key, dcfg)
     mesh = _landmarker(key, lcfg)
-    out = [mesh(image, face) for face in result.faces]
-    return [f for f in out if f.presence >= lcfg.min_presence]
+    out: list[FaceLandmarks] = []
+    for network in dcfg.networks:
+        faces = [mesh(image, face) for face in det.detect(image, network)]
+        out = [f for f in faces if f.presence >= lcfg.min_presence]
+        if out:
+            break
+    return out

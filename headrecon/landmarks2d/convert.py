@@ -1,11 +1,12 @@
-"""Set-up: MediaPipe 0.10.21's face detector and face mesh, converted to ONNX, in the cache.
+"""Set-up: MediaPipe 0.10.21's face detectors and face mesh, converted to ONNX, in the cache.
 
 MediaPipe (Apache-2.0) is the only permissively licensed, offline source of face-landmark
-weights on PyPI; its 0.10.21 wheel bundles the BlazeFace short-range detector and the
-468-point face mesh as ``.tflite``. MediaPipe itself needs numpy < 2, so it is never
-imported: the wheel is a zip, the ``.tflite`` files are read out of it, checked against
-pinned SHA-256 sums, and translated to ONNX by :mod:`.tflite_graph`. The result goes to
-``cache_dir()/landmarks/`` beside MediaPipe's licence and a NOTICE naming the source.
+weights on PyPI; its 0.10.21 wheel bundles the BlazeFace short-range and full-range
+(sparse) detectors and the 468-point face mesh as ``.tflite``. MediaPipe itself needs
+numpy < 2, so it is never imported: the wheel is a zip, the ``.tflite`` files are read out
+of it, checked against pinned SHA-256 sums, and translated to ONNX by :mod:`.tflite_graph`.
+The result goes to ``cache_dir()/landmarks/`` beside MediaPipe's licence and a NOTICE
+naming the source.
 
 Conversion is idempotent: a ``manifest.json`` records the converter version and the hash
 of every output; when all outputs are present and match, nothing is done.
@@ -65,7 +66,22 @@ MODELS: dict[str, _Source] = {
         "mediapipe/modules/face_landmark/face_landmark.tflite",
         "1055cb9d4a9ca8b8c688902a3a5194311138ba256bcc94e336d8373a5f30c814",
     ),
+    # BlazeFace full range, 192x192 input, weights stored sparse (DENSIFY) in float16.
+    "face_detection_full_range_sparse": _Source(
+        "mediapipe/modules/face_detection/face_detection_full_range_sparse.tflite",
+        "2c3728e6da56f21e21a320433396fb06d40d9088f2247c05e5635a688d45dfe1",
+    ),
+    # Face mesh with attention (468 points with refined lips and eyes, plus 10 iris points).
+    "face_landmark_with_attention": _Source(
+        "mediapipe/modules/face_landmark/face_landmark_with_attention.tflite",
+        "e06a804e0144f9929eda782122916b35d60c697c3c9344013ca2bbe76a6ce2b4",
+    ),
 }
+# face_landmark_with_attention: which mesh points each refined output replaces, keyed by the
+# left_rotation_idx of the Landmarks2TransformMatrix op whose crop it comes from (its
+# subset_idxs are the refined points, in output order; checked against MediaPipe's
+# refine_landmarks output).
+_REFINED_OUTPUTS = {61: "output_lips", 33: "output_left_eye", 362: "output_right_eye"}
 _LICENSE_MEMBER = f"mediapipe-{MEDIAPIPE_VERSION}.dist-info/LICENSE"
 
 _NOTICE = f"""\
@@ -90,13 +106,18 @@ class ConvertedModels:
         folder: ``cache_dir()/landmarks``.
         detector: BlazeFace short-range, input ``(1, 128, 128, 3)`` in [-1, 1].
         landmarker: face mesh, input ``(1, 192, 192, 3)`` in [0, 1], 468 points.
+        landmarker_attention: face mesh with attention (same input; 468 points with
+            refined lips and eyes, and 10 iris points).
         converted: False when the outputs were already present and nothing was done.
+        detector_full: BlazeFace full-range, input ``(1, 192, 192, 3)`` in [-1, 1].
     """
 
     folder: Path
     detector: Path
     landmarker: Path
     converted: bool
+    detector_full: Path
+    landmarker_attention: Path
 
 
 def landmark_models_dir(cache: str | os.PathLike[str] | None = None) -> Path:
@@ -147,8 +168,33 @@ def find_landmark_models(cache: str | os.PathLike[str] | None = None) -> Convert
             f"`headrecon setup-landmarks` once (converts MediaPipe {MEDIAPIPE_VERSION}'s "
             "models to ONNX; needs PyPI access or --wheel)"
         )
+    return _converted(folder, False)
+
+
+def _converted(folder: Path, converted: bool) -> ConvertedModels:
+    paths = _paths(folder)
     return ConvertedModels(folder, paths["face_detection_short_range"], paths["face_landmark"],
-                           False)
+                           converted, paths["face_detection_full_range_sparse"],
+                           paths["face_landmark_with_attention"])
+
+
+def _add_refinement_map(model, graph, source) -> None:
+    """Store, as ONNX metadata ``headrecon.refinement`` (JSON), the mesh indices each refined
+    output of the attention model replaces."""
+    from onnx import helper
+
+    refined = {}
+    for op in graph.ops:
+        if op.kind == "CUSTOM:Landmarks2TransformMatrix":
+            out = _REFINED_OUTPUTS.get(int(op.options["left_rotation_idx"]))
+            if out is None:
+                raise FileFormatError(source, f"attention model: unexpected crop "
+                                              f"{op.options['left_rotation_idx']}")
+            refined[out] = [int(i) for i in op.options["subset_idxs"]]
+    if set(refined) != set(_REFINED_OUTPUTS.values()):
+        raise FileFormatError(source, f"attention model: expected crops for "
+                                      f"{sorted(_REFINED_OUTPUTS.values())}, got {sorted(refined)}")
+    helper.set_model_props(model, {"headrecon.refinement": json.dumps(refined)})
 
 
 def download_mediapipe_wheel(dest: str | os.PathLike[str]) -> Path:
@@ -187,7 +233,7 @@ def setup_landmark_models(
     wheel: str | os.PathLike[str] | None = None,
     force: bool = False,
 ) -> ConvertedModels:
-    """Convert MediaPipe's face detector and face mesh to ONNX in the cache (idempotent).
+    """Convert MediaPipe's face detectors and face mesh to ONNX in the cache (idempotent).
 
     Args:
         cache: cache directory override (default :func:`headrecon.cache.cache_dir`).
@@ -206,8 +252,7 @@ def setup_landmark_models(
     folder = landmark_models_dir(cache)
     paths = _paths(folder)
     if not force and _up_to_date(folder):
-        return ConvertedModels(folder, paths["face_detection_short_range"],
-                               paths["face_landmark"], False)
+        return _converted(folder, False)
     wheel_path = Path(wheel) if wheel is not None else download_mediapipe_wheel(
         folder / "download")
     try:
@@ -230,6 +275,8 @@ def setup_landmark_models(
             graph = read_tflite(data, f"{wheel_path}!{src.member}")
             model = graph_to_onnx(graph, name=name, doc=f"MediaPipe {MEDIAPIPE_VERSION} "
                                                         f"{src.member}, converted by headrecon")
+            if name == "face_landmark_with_attention":
+                _add_refinement_map(model, graph, wheel_path)
             blob = model.SerializeToString()
             atomic_write_bytes(paths[name], blob)
             manifest["models"][name] = {"member": src.member, "tflite_sha256": digest,
@@ -241,5 +288,4 @@ def setup_landmark_models(
     members = "\n".join(f"  {s.member}  (sha256 {s.sha256})" for s in MODELS.values())
     atomic_write_text(folder / "NOTICE", _NOTICE.format(wheel=wheel_path.name, members=members))
     atomic_write_text(folder / "manifest.json", json.dumps(manifest, indent=2) + "\n")
-    return ConvertedModels(folder, paths["face_detection_short_range"], paths["face_landmark"],
-                           True)
+    return _converted(folder, True)

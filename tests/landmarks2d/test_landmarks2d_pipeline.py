@@ -165,3 +165,116 @@ def test_importing_the_package_loads_no_runtime_libraries():
             "bad = {'onnxruntime', 'cv2', 'PIL', 'tflite'} & set(sys.modules); "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_auto_falls_back_to_full_range_only_when_short_range_finds_nothing(monkeypatch,
+                                                                          landmark_cache,
+                                                                          frl_images):
+    import cv2
+
+    # A face a twelfth of the image side: beyond the short-range model, within the
+    # full-range one (which MediaPipe trained for faces up to ~5 m away).
+    small = cv2.resize(frl_images["001_03"], (200, 200), interpolation=cv2.INTER_AREA)
+    canvas = np.full((1600, 1600, 3), 200, np.uint8)
+    canvas[700:900, 900:1100] = small
+    short = detect_faces(canvas, config=DetectorConfig(model="short"), cache=landmark_cache)
+    full = detect_faces(canvas, config=DetectorConfig(model="full"), cache=landmark_cache)
+    auto = detect_faces(canvas, config=DetectorConfig(model="auto"), cache=landmark_cache)
+    assert not short.found and full.found and auto.network == "full"
+    np.testing.assert_array_equal(auto.faces[0].box, full.faces[0].box)
+    b = auto.faces[0].box
+    assert 900 < (b[0] + b[2]) / 2 < 1100 and 700 < (b[1] + b[3]) / 2 < 900
+    faces = landmarks(canvas, detector_config=DetectorConfig(model="auto"),
+                      cache=landmark_cache)
+    assert len(faces) == 1 and faces[0].points.shape == (468, 3)
+    assert faces[0].ibug68.shape == (68, 2)
+    assert (900 < faces[0].ibug68[:, 0]).all() and (faces[0].ibug68[:, 0] < 1100).all()
+
+    # Where the short-range model finds the face, auto is the short-range result and the
+    # full-range network is never run.
+    photo = frl_images["001_03"]
+    det = FaceDetector(config=DetectorConfig(model="auto"), cache=landmark_cache)
+    calls = []
+    real = det.detect
+    monkeypatch.setattr(det, "detect", lambda img, net: calls.append(net) or real(img, net))
+    res = det(photo)
+    ref = detect_faces(photo, config=DetectorConfig(model="short"), cache=landmark_cache)
+    assert calls == ["short"] and res.network == "short"
+    np.testing.assert_array_equal(res.faces[0].box, ref.faces[0].box)
+    calls.clear()
+    assert not det(np.zeros((64, 64, 3), np.uint8)).found and calls == ["short", "full"]
+
+
+def test_detector_config_rejects_unknown_models():
+    with pytest.raises(InvalidInputError, match="short, full, auto"):
+        DetectorConfig(model="long")
+    with pytest.raises(InvalidInputError, match="min_score"):
+        DetectorConfig(min_score=1.5)
+
+
+def test_auto_landmarks_fall_back_when_the_mesh_rejects_the_short_range_face(
+        monkeypatch, landmark_cache, frl_images):
+    """At ~75° yaw the short-range model can return a box the face mesh then rejects
+    (presence < 0.5); ``landmarks`` with ``model="auto"`` then tries the full-range one."""
+    import cv2
+
+    import headrecon.landmarks2d as l2d
+    from headrecon.landmarks2d import FaceDetection
+
+    small = cv2.resize(frl_images["001_03"], (200, 200), interpolation=cv2.INTER_AREA)
+    canvas = np.full((1600, 1600, 3), 200, np.uint8)
+    canvas[700:900, 900:1100] = small
+    cfg = DetectorConfig(model="auto")
+    det = l2d._detector(str(landmark_cache), cfg)
+    real = det.detect
+    blank = FaceDetection(box=np.array([100.0, 100.0, 300.0, 300.0]),
+                          keypoints=np.array([[160.0, 170], [240, 170], [200, 200],
+                                              [200, 240], [120, 180], [280, 180]]),
+                          score=0.9)  # on the empty grey background
+    monkeypatch.setattr(det, "detect",
+                        lambda img, net: (blank,) if net == "short" else real(img, net))
+    faces = landmarks(canvas, detector_config=cfg, cache=landmark_cache)
+    assert len(faces) == 1 and 900 < faces[0].ibug68[:, 0].mean() < 1100
+    short_only = landmarks(canvas, detector_config=DetectorConfig(model="short"),
+                           cache=landmark_cache)
+    assert short_only == []
+
+
+def test_attention_mesh_keeps_the_face_mesh_order_and_finds_the_pupils(frl_dir, frl_images,
+                                                                      landmark_cache):
+    from headrecon.landmarks2d import LandmarkerConfig
+
+    name = "001_03"
+    plain = landmarks(frl_images[name], cache=landmark_cache)[0]
+    att = landmarks(frl_images[name], landmarker_config=LandmarkerConfig(model="attention"),
+                    cache=landmark_cache)[0]
+    assert att.points.shape == (468, 3) and att.ibug68.shape == (68, 2)
+    assert att.iris.shape == (10, 2) and plain.iris is None
+    tem = _tem(frl_dir / "neutral_front" / f"{name}.tem")
+    ipd = np.linalg.norm(tem[0] - tem[1])  # ~200 px
+    # Same order: every point near the plain mesh's (a permutation would put points across
+    # the face, ~0.5 IPD away); the networks differ, so the points do by a few px.
+    d = np.linalg.norm(att.points[:, :2] - plain.points[:, :2], axis=1) / ipd
+    assert np.median(d) < 0.04 and d.max() < 0.12, (np.median(d), d.max())
+    # iris centres (468 and 473) on the hand-placed pupils (FRL 0 = the image's left)
+    err = np.linalg.norm(att.iris[[0, 5]] - tem[[0, 1]], axis=1) / ipd
+    assert err.max() < 0.05, err
+
+
+def test_landmarker_config_rejects_unknown_models():
+    from headrecon.landmarks2d import LandmarkerConfig
+
+    with pytest.raises(InvalidInputError, match="mesh.*attention"):
+        LandmarkerConfig(model="iris")
+
+
+def test_cli_landmarks_detector_and_mesh_choices(frl_dir, landmark_cache, capsys):
+    from headrecon.cli.main import main
+
+    photo = str(frl_dir / "neutral_front" / "001_03.jpg")
+    assert main(["landmarks", photo, "--json", "--mesh", "attention", "--detector", "full",
+                 "--cache-dir", str(landmark_cache)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["faces"]) == 1 and np.asarray(out["faces"][0]["iris"]).shape == (10, 2)
+    assert main(["landmarks", photo, "--json", "--cache-dir", str(landmark_cache)]) == 0
+    assert "iris" not in json.loads(capsys.readouterr().out)["faces"][0]
