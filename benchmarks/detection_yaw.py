@@ -150,8 +150,9 @@ def run_mediapipe(images: list[np.ndarray]) -> dict[str, list]:
     import subprocess
     import tempfile
 
-    import _envs
     from PIL import Image
+
+    import _envs
 
     py = _envs.venv("mediapipe-0.10.21", ["mediapipe==0.10.21", "numpy<2", "tflite-runtime"],
                     check=["mediapipe", "tflite_runtime"])

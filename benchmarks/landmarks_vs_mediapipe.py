@@ -37,8 +37,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-import _envs
 import numpy as np
+
+import _envs
 
 REPO = Path(__file__).resolve().parents[1]
 
