@@ -30,11 +30,13 @@ A map is built once per model and keyed by :meth:`headrecon.Model.digest`:
    refined point is reprojected into every render and the
    2D residuals, divided by each render's :func:`dense_face_size`, give a robust
    covariance per point (trimmed at the 99 % χ²₂ quantile, with the consistency factor of
-   a truncated Gaussian). Silhouette points (the face oval) come out elongated along the
-   outline: the detector slides them.
+   a truncated Gaussian). Measured (docs/fitting.md): the face oval carries the largest
+   covariances, elongated along the outline on the synthetic face, ICT-FaceKit and the
+   Surrey model (the detector slides them), across it on the coarse synthetic head.
 3. :func:`dense_map_for`: a committed map in ``headrecon/data/dense_maps/<digest>.npz``,
-   else the cache's ``<cache>/dense_maps/<digest>.npz``, else the initial map (built,
-   cached and returned, with a log line saying it is unrefined).
+   else the cache's ``<cache>/dense_maps/<digest>.npz``, else a refined map with the same
+   :func:`mean_digest`, else the initial map (built, cached and returned, with a log line
+   saying it is unrefined).
 
 The render + detect side that produces :class:`DenseObservations` lives at the edge
 (:mod:`headrecon.render.calibration`, CLI ``headrecon models dense-map``).
