@@ -38,7 +38,6 @@ import numpy as np
 import _envs
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 SHARED = Path(os.environ.get("HEADRECON_SHARED_DATA", REPO.parent / "shared" / "data"))
 RUNNER = Path(__file__).resolve().parent / "_eos_formats_runner.py"
 EOS_ENV = ("eos-py-1.5.0", ["eos-py==1.5.0", "numpy"])

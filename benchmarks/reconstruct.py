@@ -10,7 +10,7 @@ written). The regressor is built once per model and cached; its build time is pr
 separately (it is not a per-image cost). The first image pays for loading the networks and
 is reported apart; ``seconds per image`` is the mean over the others.
 
-Run: ``PYOPENGL_PLATFORM=egl PYTHONPATH=. python benchmarks/reconstruct.py [--threads 2]
+Run: ``PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/reconstruct.py [--threads 2]
 [--model M] [--views 10]``. Prints ``seconds per image: X`` and the time per stage.
 """
 
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,7 +25,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def main() -> None:

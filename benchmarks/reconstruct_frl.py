@@ -21,7 +21,7 @@ Errors are normalised by the hand-placed outer-eye-corner distance (FRL points 1
 as in ``benchmarks/ears.py``); pixels are reported too. "Reconstructed without error"
 counts photos for which the pipeline returned a finite head.
 
-Run: ``OPENBLAS_NUM_THREADS=1 PYOPENGL_PLATFORM=egl PYTHONPATH=. python
+Run: ``OPENBLAS_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python
 benchmarks/reconstruct_frl.py --models M... [--photos 70] [--out DIR]``. Never commit its
 outputs (derived from ../shared/data).
 """
@@ -31,13 +31,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 FRL = Path(os.environ.get("HEADRECON_SHARED_DATA", REPO.parent / "shared" / "data")) / \
     "frl-london"
 OVAL = tuple(range(146, 157))
