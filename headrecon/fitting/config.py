@@ -25,6 +25,12 @@ class FitConfig:
             focal, identity and expression together; :mod:`headrecon.fitting.solver`).
         lm_tolerance: the landmark solve stops for a fit once a kept step lowers its energy
             by less than this fraction.
+        grazing_power: the landmark solve's σ of each fixed landmark grows as
+            ``1 / max(cos γ, 0.1) ^ grazing_power`` towards the silhouette (γ: between its
+            surface normal and the viewing ray at the current estimate); 0: off. Landmarks
+            on a vertex (most models' iBUG points) have no normal and keep their σ; dense
+            points lie on triangles (1 measured better on validation renders,
+            docs/fitting.md).
         learning_rate: multiplier of the per-parameter step sizes (rotation 0.004 rad,
             translation 0.2 % of the distance, identity 0.04, expression 0.03, log focal
             0.004 per step at 1.0), decayed linearly to 10 % over the iterations.
@@ -76,6 +82,7 @@ class FitConfig:
     iterations: int = 0
     lm_iterations: int = 30
     lm_tolerance: float = 1e-3
+    grazing_power: float = 1.0
     learning_rate: float = 1.0
     focal_px: float | None = None
     focal_factor: float = 1.5
@@ -114,7 +121,7 @@ class FitConfig:
                   "visibility_every", "learning_rate", "dense_noise_scale",
                   "dense_covariance_floor", "lm_tolerance"):
             pos(n)
-        for n in ("iterations", "lm_iterations", "photometric_weight",
+        for n in ("iterations", "lm_iterations", "photometric_weight", "grazing_power",
                   "albedo_smoothness", "visibility_tol_mm", "photometric_samples"):
             pos(n, strict=False)
         if not self.sliding_factor >= 1:

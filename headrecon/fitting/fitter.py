@@ -447,7 +447,8 @@ def fit_iter(
     sys = problem.systems(dt)
     focal_sigma = cfg.focal_prior_sigma if cfg.optimize_focal else None
     lm_cfg = LMConfig(iterations=cfg.lm_iterations, robust_scale=cfg.robust_scale,
-                      focal_sigma=focal_sigma, tolerance=cfg.lm_tolerance)
+                      focal_sigma=focal_sigma, tolerance=cfg.lm_tolerance,
+                      grazing_power=cfg.grazing_power)
 
     def energies(p: FitParams) -> dict[str, torch.Tensor]:
         out = landmark_energy(sys, data, p, cfg.robust_scale, focal_sigma)

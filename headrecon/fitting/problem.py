@@ -50,6 +50,8 @@ class LandmarkSystems:
         candidates: the jaw-contour candidates' (C points, lines concatenated).
         line_index: (C,) long, the contour line of each candidate. n_lines: J.
         contour_side: (J,) ±1, the side of the face of each line.
+        corners: the fixed landmarks' triangle corners (3 L points, corner-major per
+            landmark), for the surface normal at each landmark.
     """
 
     landmarks: PointSystem
@@ -57,6 +59,20 @@ class LandmarkSystems:
     line_index: torch.Tensor
     n_lines: int
     contour_side: torch.Tensor
+    corners: PointSystem | None = None
+
+    def to(self, dtype: torch.dtype) -> LandmarkSystems:
+        return LandmarkSystems(self.landmarks.to(dtype), self.candidates.to(dtype),
+                               self.line_index, self.n_lines, self.contour_side.to(dtype),
+                               None if self.corners is None else self.corners.to(dtype))
+
+    def landmark_normals(self, theta: torch.Tensor) -> torch.Tensor:
+        """(B, L, 3) unit normals (model frame) of the fixed landmarks' triangles; zero for
+        a landmark on a vertex (a degenerate triangle: no normal of its own)."""
+        c = self.corners(theta).unflatten(1, (-1, 3))  # (B, L, 3 corners, 3)
+        n = torch.linalg.cross(c[:, :, 1] - c[:, :, 0], c[:, :, 2] - c[:, :, 0], dim=-1)
+        norm = n.norm(dim=-1, keepdim=True)
+        return torch.where(norm > 1e-9, n / norm.clamp(min=1e-12), torch.zeros_like(n))
 
 
 class FitProblem:
@@ -153,11 +169,13 @@ class FitProblem:
                                      torch.einsum("lkdp,lk->ldp", basis[self.lm_tri],
                                                   self.lm_w))
         self.candidates = PointSystem(mean[self.cand], basis[self.cand])
+        self.corners = PointSystem(mean[self.lm_tri].reshape(-1, 3),
+                                   basis[self.lm_tri].reshape(-1, 3, P))
 
     def systems(self, dtype: torch.dtype) -> LandmarkSystems:
         """The landmark and contour systems in ``dtype``."""
-        return LandmarkSystems(self.landmarks.to(dtype), self.candidates.to(dtype),
-                               self.line_index, self.n_lines, self.contour_side.to(dtype))
+        return LandmarkSystems(self.landmarks, self.candidates, self.line_index,
+                               self.n_lines, self.contour_side, self.corners).to(dtype)
 
     def vertices(self, theta: torch.Tensor) -> torch.Tensor:
         """(B, U, 3) the used vertices for stacked coefficients (B, K + E)."""

@@ -30,7 +30,7 @@ The linear algebra runs in float64 whatever the model's dtype (the systems are
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import torch
@@ -86,6 +86,11 @@ class LMConfig:
         focal_sigma: σ_f of the log-focal prior; None keeps f fixed.
         damping: initial λ.
         tolerance: stop when every fit's relative energy decrease is below this.
+        grazing_power: down-weight each fixed landmark by ``max(cos γ, grazing_floor) ^
+            grazing_power`` (γ: the angle between its surface normal and the viewing ray
+            at the current iterate), i.e. its σ grows towards the silhouette; 0: off.
+            Landmarks defined on a vertex (degenerate triangle) are not weighted.
+        grazing_floor: see ``grazing_power``.
     """
 
     iterations: int = 30
@@ -93,6 +98,8 @@ class LMConfig:
     focal_sigma: float | None = 0.3
     damping: float = 1e-3
     tolerance: float = 1e-7
+    grazing_power: float = 0.0
+    grazing_floor: float = 0.1
 
 
 def contour_points(sys: LandmarkSystems, theta: torch.Tensor, R: torch.Tensor,
@@ -247,6 +254,20 @@ def _step(sys: LandmarkSystems, data: LandmarkData, x: _Point, lam: torch.Tensor
                   x.t + d[:, P + 3:P + 6], x.log_f + d[:, -1] if use_f else x.log_f)
 
 
+def _grazing(sys: LandmarkSystems, data: LandmarkData, x: _Point, cfg: LMConfig
+             ) -> LandmarkData:
+    """``data`` with the fixed landmarks' whitening scaled by their view-angle weights."""
+    if cfg.grazing_power <= 0 or sys.corners is None:
+        return data
+    n = sys.landmark_normals(x.theta) @ x.R.transpose(1, 2)  # camera frame
+    p = sys.landmarks(x.theta) @ x.R.transpose(1, 2) + x.t[:, None]
+    cos = -(n * p).sum(-1) / p.norm(dim=-1).clamp(min=1e-9)
+    c = cos.clamp(min=cfg.grazing_floor) ** cfg.grazing_power
+    # landmarks on a vertex (no triangle, no normal) keep their weight
+    c = torch.where(n.norm(dim=-1) > 0, c, torch.ones_like(c))
+    return replace(data, W_fixed=data.W_fixed * c[..., None, None])
+
+
 def solve_landmarks(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
                     config: LMConfig | None = None) -> tuple[FitParams, int]:
     """Minimise the landmark energy of B fits from ``params`` (module docstring).
@@ -263,16 +284,19 @@ def solve_landmarks(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
     cfg = config or LMConfig()
     f64 = torch.float64
     dtype = params.identity.dtype
-    prob = LandmarkSystems(sys.landmarks.to(f64), sys.candidates.to(f64), sys.line_index,
-                           sys.n_lines, sys.contour_side.to(f64))
-    data = data.to(f64)
+    prob = sys.to(f64)
+    base = data.to(f64)
     K = params.identity.shape[1]
     x = _Point.of(params.to(f64))
+    data = _grazing(prob, base, x, cfg)
     e = _total(prob, data, x, K, cfg)
     lam = torch.full_like(e, cfg.damping)
     active = torch.ones_like(e, dtype=torch.bool)
     steps = 0
     for steps in range(1, cfg.iterations + 1):  # noqa: B007
+        if cfg.grazing_power > 0 and steps > 1:  # weights of the current iterate
+            data = _grazing(prob, base, x, cfg)
+            e = _total(prob, data, x, K, cfg)
         q = _step(prob, data, x, lam, cfg)
         e_new = _total(prob, data, q, K, cfg)
         ok = torch.isfinite(e_new) & (e_new < e) & active & (q.t[:, 2] > 0)

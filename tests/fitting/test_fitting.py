@@ -506,3 +506,39 @@ def test_dense_target_fit_recovers_pose_and_identity_from_exact_dense_points(mod
     assert _rot_err_deg(res.cameras[0].R, cam.R) < 0.1
     np.testing.assert_allclose(res.identity[0], c, atol=0.05)
     assert res.landmark_names == dmap.landmarks().names
+
+
+def test_grazing_weights_fall_towards_the_silhouette(model):
+    # With the head turned 50 deg, the landmarks whose surface turns away from the camera
+    # (the far eye's outer corner) get a smaller weight than those facing it (the near
+    # one's); with exponent 0 every weight is 1, and they never exceed 1. The test face's
+    # iBUG points sit on vertices (no normal), so they are put on their triangles here.
+    from headrecon.fitting.init import initial_params
+    from headrecon.fitting.solver import LMConfig, _grazing, _Point
+
+    from headrecon.landmarks import LandmarkSet
+
+    lms = model.landmarks.subset(IBUG68)
+    vid = lms.vertex_ids()
+    tri = np.array([model.faces[np.flatnonzero((model.faces == v).any(1))[0]] for v in vid])
+    w = (tri == vid[:, None]).astype(float)  # the same points, now on real triangles
+    on_tri = LandmarkSet(IBUG68, tri, w)
+    c, verts, cam = _truth(model, 1, 50.0)
+    y = model_landmarks_2d(model, verts, cam, IBUG68)
+    cfg = FitConfig(use_contour=False)
+    layer = _as_layer(model, None, torch.float64)
+    prob = FitProblem(layer, IBUG68, cfg, extra_landmarks=on_tri)
+    data = landmark_data(prob, (FitTarget(y, size=(W, H)),), cfg, layer.n_identity,
+                         layer.n_expressions, "cpu", torch.float64)
+    sys = prob.systems(torch.float64)
+    x = _Point.of(initial_params(sys, data, layer.n_identity).replace(
+        axis_angle=matrix_to_axis_angle(torch.as_tensor(cam.R))[None],
+        translation=torch.as_tensor(cam.t)[None]))
+    weight = (_grazing(sys, data, x, LMConfig(grazing_power=1.0)).W_fixed[0, :, 0, 0]
+              / data.W_fixed[0, :, 0, 0])
+    names = list(prob.fixed_names)
+    a, b = weight[names.index("ibug37")], weight[names.index("ibug46")]
+    assert float(weight.max()) <= 1.0 + 1e-12 and float(weight.min()) >= 0.1 - 1e-12
+    assert abs(float(a) - float(b)) > 0.1  # one eye corner faces the camera, one turns away
+    same = _grazing(sys, data, x, LMConfig(grazing_power=0.0)).W_fixed
+    torch.testing.assert_close(same, data.W_fixed)
