@@ -222,6 +222,13 @@ def model_digest(model: Model) -> str:
     s = model.shape
     for a in (s.mean, s.basis, s.variances):
         h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    hash_regions_and_landmarks(h, model)
+    return h.hexdigest()[:16]
+
+
+def hash_regions_and_landmarks(h, model: Model) -> None:
+    """Feed a model's regions (names, ids) and landmarks (names, triangles, weights) to the
+    hashlib object ``h`` (the part every model digest shares)."""
     for name, ids in sorted(model.regions.items()):
         h.update(name.encode())
         h.update(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
@@ -229,4 +236,3 @@ def model_digest(model: Model) -> str:
     h.update("\0".join(lm.names).encode())
     h.update(np.ascontiguousarray(lm.triangles, dtype=np.int64).tobytes())
     h.update(np.ascontiguousarray(lm.weights, dtype=np.float64).tobytes())
-    return h.hexdigest()[:16]

@@ -17,7 +17,6 @@ those keys wherever they are (top level or under ``"fit"``).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -38,16 +37,10 @@ def read_fit_json(path, model_spec: str | None = None, cache_dir=None):
     from ..camera import Camera
     from ..errors import FileFormatError, HeadreconError
     from ..io import resolve_model
+    from ..io.fit import read_fit_document
 
     p = Path(path)
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise FileFormatError(p, "no such FIT.json") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FileFormatError(p, f"expected JSON ({exc})") from None
-    if not isinstance(doc, dict):
-        raise FileFormatError(p, f"expected a JSON object, got {type(doc).__name__}")
+    doc = read_fit_document(p)
     if isinstance(doc.get("fit"), dict):
         doc = {**doc, **doc["fit"]}
     cam_d = doc.get("camera")

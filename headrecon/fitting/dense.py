@@ -64,7 +64,7 @@ from .._validate import as_array
 from ..errors import FileFormatError, InvalidInputError, ShapeMismatchError
 from ..landmarks import IBUG68, LandmarkSet
 from ..mesh import Mesh
-from ..model import Model
+from ..model import Model, hash_regions_and_landmarks
 from ..registration import NICPConfig, SurfaceIndex, nricp, procrustes
 
 __all__ = [
@@ -285,13 +285,7 @@ def mean_digest(model: Model) -> str:
     h = hashlib.sha1(b"dense-map-mean/1")
     h.update(np.ascontiguousarray(model.shape.mean, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(model.faces, dtype=np.int64).tobytes())
-    for name, ids in sorted(model.regions.items()):
-        h.update(name.encode())
-        h.update(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
-    lm = model.landmarks
-    h.update("\0".join(lm.names).encode())
-    h.update(np.ascontiguousarray(lm.triangles, dtype=np.int64).tobytes())
-    h.update(np.ascontiguousarray(lm.weights, dtype=np.float64).tobytes())
+    hash_regions_and_landmarks(h, model)
     return h.hexdigest()[:16]
 
 

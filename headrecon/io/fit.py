@@ -18,7 +18,7 @@ from ..errors import FileFormatError, HeadreconError
 from ..model import Model
 from .atomic import atomic_write_text
 
-__all__ = ["write_fit_json", "read_fit_json"]
+__all__ = ["write_fit_json", "read_fit_json", "read_fit_document"]
 
 
 def write_fit_json(path: str | os.PathLike[str], result, *, index: int | None = 0,
@@ -46,6 +46,24 @@ def write_fit_json(path: str | os.PathLike[str], result, *, index: int | None = 
     return p
 
 
+def read_fit_document(path: str | os.PathLike[str]) -> dict:
+    """The JSON object in a FIT.json, unparsed beyond JSON.
+
+    Raises:
+        FileFormatError: missing, not JSON, or not a JSON object (names the file).
+    """
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise FileFormatError(p, "no such FIT.json") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FileFormatError(p, f"expected JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise FileFormatError(p, f"expected a JSON object, got {type(doc).__name__}")
+    return doc
+
+
 def read_fit_json(path: str | os.PathLike[str], model: Model):
     """The :class:`headrecon.fitting.FitResult` in a FIT.json, its vertices evaluated
     with ``model`` (the fitted model).
@@ -57,14 +75,7 @@ def read_fit_json(path: str | os.PathLike[str], model: Model):
     from ..fitting import FitResult
 
     p = Path(path)
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise FileFormatError(p, "no such FIT.json") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FileFormatError(p, f"expected JSON ({exc})") from None
-    if not isinstance(doc, dict):
-        raise FileFormatError(p, f"expected a JSON object, got {type(doc).__name__}")
+    doc = read_fit_document(p)
     try:
         return FitResult.from_dict(doc, model)
     except HeadreconError as exc:
