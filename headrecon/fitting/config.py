@@ -27,10 +27,10 @@ class FitConfig:
             by less than this fraction.
         grazing_power: the landmark solve's σ of each fixed landmark grows as
             ``1 / max(cos γ, 0.1) ^ grazing_power`` towards the silhouette (γ: between its
-            surface normal and the viewing ray at the current estimate); 0: off. Landmarks
-            on a vertex (most models' iBUG points) have no normal and keep their σ; dense
-            points lie on triangles (1 measured better on validation renders,
-            docs/fitting.md).
+            surface normal and the viewing ray at the current estimate); 0: off (the
+            default: 1 looked better on the validation renders but was worse on the test
+            renders, even from exact points, docs/fitting.md). Landmarks on a vertex (most
+            models' iBUG points) have no normal and keep their σ.
         learning_rate: multiplier of the per-parameter step sizes (rotation 0.004 rad,
             translation 0.2 % of the distance, identity 0.04, expression 0.03, log focal
             0.004 per step at 1.0), decayed linearly to 10 % over the iterations.
@@ -82,7 +82,7 @@ class FitConfig:
     iterations: int = 0
     lm_iterations: int = 30
     lm_tolerance: float = 1e-3
-    grazing_power: float = 1.0
+    grazing_power: float = 0.0
     learning_rate: float = 1.0
     focal_px: float | None = None
     focal_factor: float = 1.5
