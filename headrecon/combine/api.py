@@ -21,7 +21,13 @@ from ..pca import fit_pca
 from .expressions import transfer_blendshapes
 from .gp import gp_blend
 from .ref import RefConfig, cfhm_ref_pass_iter
-from .reg import RegConfig, cfhm_reg_iter, fit_head_from_face
+from .reg import (
+    TRANSFER_BLEND_MM,
+    RegConfig,
+    cfhm_reg_iter,
+    fit_head_from_face,
+    transfer_fade,
+)
 from .scans import FaceScan, scans_from_face_model
 from .setup import CombinationSetup, SetupConfig, prepare
 
@@ -56,13 +62,17 @@ def _finish(
     report: dict,
     head: Model,
     face: Model,
+    blend_mm: float = TRANSFER_BLEND_MM,
 ) -> Model:
     tpl = setup.template
     if head.expressions is not None:
         expressions = transfer_blendshapes(head.expressions, setup.template_to_head)
         expr_src = head.info.name
     elif face.expressions is not None:
-        expressions = transfer_blendshapes(setup.face.expressions, setup.template_to_face)
+        # The face's blendshapes end at the face region's rim: fade them into the head
+        # as stage 3 fades the identity, so no vertex pair across the rim tears apart.
+        expressions = transfer_blendshapes(setup.face.expressions, setup.template_to_face,
+                                           fade=transfer_fade(setup, blend_mm))
         expr_src = face.info.name
     else:
         expressions, expr_src = None, None
@@ -175,7 +185,7 @@ def cfhm_reg(
         "seconds_per_scan": (t2 - t1) / max(len(scans), 1),
         "seconds": time.perf_counter() - t0,
     }
-    model = _finish(setup, shape, "reg", report, head, face)
+    model = _finish(setup, shape, "reg", report, head, face, cfg.transfer_blend_mm)
     return CombinationResult(model, report, recon)
 
 

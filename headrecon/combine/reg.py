@@ -47,6 +47,10 @@ __all__ = ["RegConfig", "RegressionStage", "fit_head_from_face", "merge_scan", "
 
 log = logging.getLogger(__name__)
 
+TRANSFER_BLEND_MM = 25.0
+"""Default width (mm) over which what the face model brings (identity in stage 3 by
+transfer, and its expressions, :mod:`headrecon.combine.expressions`) fades into the head."""
+
 
 @dataclass(frozen=True, kw_only=True)
 class RegConfig:
@@ -110,7 +114,7 @@ class RegConfig:
     holdout: float = 0.2
     intercept: bool = True
     merge_fixed_share: float = 0.5
-    transfer_blend_mm: float = 25.0
+    transfer_blend_mm: float = TRANSFER_BLEND_MM
 
 
 @dataclass(frozen=True, eq=False)

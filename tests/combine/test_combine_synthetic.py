@@ -189,3 +189,42 @@ def test_stage3_transfer_fades_into_the_head_without_a_step(setup):
     inner = fade >= 1.0
     assert inner.any()
     np.testing.assert_allclose(soft[inner], hard[inner])
+
+
+def test_face_expressions_fade_into_the_head_without_a_step(setup, synth):
+    """A face model whose one blendshape moves every face vertex 6 mm forward, combined
+    with a head model without expressions: on the combined head the offset must fade to 0
+    at the face region's rim (as the identity does in stage 3, 25 mm), so across any
+    template edge between a covered and an uncovered vertex it changes by at most the
+    fade's slope times the edge length, not by the whole 6 mm."""
+    from dataclasses import replace
+
+    from headrecon.blendshapes import Blendshapes
+
+    shift = np.array([0.0, 0.0, 6.0])
+    offsets = np.broadcast_to(shift, (1, setup.face.n_vertices, 3)).copy()
+    face = setup.face.replace(expressions=Blendshapes(("forward",), offsets))
+    setup_e = replace(setup, face=face)
+    head = synth.head_model.replace(expressions=None)
+    m = cfhm_gp(head, face, setup=setup_e).model
+    assert m.info.extra["combine"]["expressions_from"] == face.info.name
+    off = m.expressions.offsets[0]
+    covered = setup.template_to_face.valid
+    f = setup.template.faces
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    cross = edges[covered[edges[:, 0]] != covered[edges[:, 1]]]
+    assert len(cross) > 0
+    jump = np.linalg.norm(off[cross[:, 0]] - off[cross[:, 1]], axis=1)
+    tpl = setup.template_on_head
+    length = np.linalg.norm(tpl[cross[:, 0]] - tpl[cross[:, 1]], axis=1)
+    print(f"max jump across the rim {jump.max():.3f} mm (step: 6 mm)")
+    # 6 mm over 25 mm: an edge of length L across the rim changes by <= 0.24 L (+ round-off)
+    assert np.all(jump <= 6.0 * length / 25.0 + 1e-9)
+    assert jump.max() < 3.0
+    # Outside the face nothing moves; deep inside the face the expression is kept whole.
+    np.testing.assert_allclose(off[~covered], 0.0)
+    from headrecon.combine.reg import transfer_fade
+
+    inner = transfer_fade(setup, 25.0) >= 1.0
+    assert inner.any()
+    np.testing.assert_allclose(off[inner], np.broadcast_to(shift, off[inner].shape), atol=1e-9)
