@@ -14,10 +14,11 @@ conversion with the same keys)::
 
 The ``.pkl`` files are Python-2 pickles whose arrays are chumpy objects. They are read
 with a restricted unpickler: it rebuilds numpy arrays and dtypes, ``scipy.sparse``
-matrices and basic containers, and maps chumpy classes to an inert placeholder that
-only keeps the pickled state dict, from which the array ``x`` is taken. Any other
-global (functions, classes, ``os.system`` ...) is refused with a ``FileFormatError``,
-so a malicious pickle cannot run code. Nothing imports chumpy.
+matrices, basic containers and a few data builtins (``set``, ``frozenset``, ``complex``,
+``slice``, ``object``: chumpy's saved state holds sets), and maps chumpy classes to an
+inert placeholder that only keeps the pickled state dict, from which the array ``x`` is
+taken. Any other global (functions, classes, ``os.system``, ``eval`` ...) is refused
+with a ``FileFormatError``, so a malicious pickle cannot run code. Nothing imports chumpy.
 
 What the importer makes of it:
 
@@ -94,6 +95,13 @@ def _reconstructor(cls, base, state):
 
 _TOLERATED_PREFIXES = ("chumpy.", "scipy.sparse.")
 
+# Builtins a pickle may call: constructors of plain data that run no code of the pickle's
+# choosing. chumpy's saved state holds sets (``_dirty_vars`` ...), which a Python-2
+# protocol-2 pickle names ``__builtin__.set``. Anything else (eval, exec, getattr,
+# __import__, open ...) stays refused.
+_SAFE_BUILTINS = {"set": set, "frozenset": frozenset, "complex": complex, "slice": slice,
+                  "object": object}
+
 
 class _Unpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str):
@@ -110,12 +118,13 @@ class _Unpickler(pickle.Unpickler):
             import codecs
 
             return codecs.encode
-        if full in ("__builtin__.object", "builtins.object"):
-            return object
+        if module in ("__builtin__", "builtins") and name in _SAFE_BUILTINS:
+            return _SAFE_BUILTINS[name]
         if module.startswith(_TOLERATED_PREFIXES) or module in ("chumpy", "scipy.sparse"):
             return _placeholder(full)
         raise pickle.UnpicklingError(f"refusing global {full!r} (only numpy arrays, scipy "
-                                     "sparse matrices and basic containers are allowed)")
+                                     "sparse matrices, basic containers and data builtins "
+                                     f"{sorted(_SAFE_BUILTINS)} are allowed)")
 
 
 def _loads(data: bytes):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import pickle
 import sys
 import types
@@ -333,6 +334,85 @@ def test_flame_pkl_with_chumpy_and_sparse_needs_neither(tmp_path, flame_arrays, 
         monkeypatch.setitem(sys.modules, "chumpy.ch", mod)
         _check_flame(m, {**flame_arrays}, 3)
         assert "J_regressor" in m.info.extra["dropped"]
+
+
+class _ChumpyLike:
+    """Pickles like a chumpy ``Ch`` of a FLAME release: class ``chumpy.ch.Ch``, state a
+    dict with the array in ``x`` beside chumpy's bookkeeping (sets, dicts, None)."""
+
+    def __getstate__(self):
+        return {"x": self.x, "_dirty_vars": {"x"}, "_depends_on_deps": {},
+                "_itr": None, "_frozen": frozenset(), "label": None}
+
+
+class _Py2Pickler(pickle.Pickler):
+    """Arrays as Python 2 numpy pickled them: the raw data a ``str`` (latin-1), which is
+    what a Python-2 ``BINSTRING`` becomes when read with ``encoding="latin1"``."""
+
+    def reducer_override(self, obj):
+        if type(obj) is np.ndarray and obj.dtype != object:
+            fn, args, (ver, shape, dt, fortran, raw) = obj.__reduce__()
+            return fn, (args[0], args[1], "b"), (ver, shape, dt, fortran, raw.decode("latin1"))
+        return NotImplemented
+
+
+def _py2_flame_pickle(arrs, monkeypatch) -> bytes:
+    """Protocol 2 with Python-2 module names (``__builtin__``, ``copy_reg``,
+    ``numpy.core.multiarray``, ``scipy.sparse.csc``), chumpy ``Ch`` for the arrays FLAME
+    keeps as chumpy objects."""
+    mod = types.ModuleType("chumpy.ch")
+    _ChumpyLike.__module__, _ChumpyLike.__qualname__ = "chumpy.ch", "Ch"
+    mod.Ch = _ChumpyLike
+    monkeypatch.setitem(sys.modules, "chumpy", types.ModuleType("chumpy"))
+    monkeypatch.setitem(sys.modules, "chumpy.ch", mod)
+    obj = dict(arrs, bs_type="lrotmin")
+    for key in ("v_template", "shapedirs", "weights"):
+        ch = _ChumpyLike()
+        ch.x = arrs[key]
+        obj[key] = ch
+    buf = io.BytesIO()
+    _Py2Pickler(buf, protocol=2).dump(obj)
+    data = buf.getvalue()
+    for new, old in ((b"cnumpy.core.multiarray\n", b"cnumpy._core.multiarray\n"),
+                     (b"cscipy.sparse.csc\ncsc_matrix\n", b"cscipy.sparse._csc\ncsc_matrix\n")):
+        data = data.replace(old, new)
+    monkeypatch.delitem(sys.modules, "chumpy.ch")  # reading must not need chumpy
+    return data
+
+
+def test_flame_pkl_shaped_like_a_release_with_chumpy_sets(tmp_path, flame_arrays, monkeypatch):
+    data = _py2_flame_pickle(flame_arrays, monkeypatch)
+    for name in (b"c__builtin__\nset\n", b"c__builtin__\nfrozenset\n", b"cchumpy.ch\nCh\n",
+                 b"cnumpy.core.multiarray\n_reconstruct\n", b"cscipy.sparse.csc\n"):
+        assert name in data, name
+    assert b"builtins" not in data and b"numpy._core" not in data
+    p = tmp_path / "generic_model.pkl"
+    p.write_bytes(data)
+    m = load_flame(p, n_shape=3)
+    _check_flame(m, flame_arrays, 3)
+    assert {"J_regressor", "weights", "posedirs"} <= set(m.info.extra["dropped"])
+    from headrecon.io.flame import read_flame_arrays
+
+    arrs = read_flame_arrays(p)
+    np.testing.assert_array_equal(arrs["weights"], flame_arrays["weights"])
+    np.testing.assert_array_equal(arrs["J_regressor"], flame_arrays["J_regressor"].toarray())
+
+
+@pytest.mark.parametrize("module, name", [
+    ("__builtin__", "eval"), ("builtins", "eval"), ("__builtin__", "exec"),
+    ("__builtin__", "execfile"), ("__builtin__", "apply"), ("builtins", "getattr"),
+    ("__builtin__", "setattr"), ("__builtin__", "__import__"), ("builtins", "open"),
+    ("builtins", "breakpoint"), ("os", "system"), ("posix", "system"),
+])
+def test_flame_pkl_still_refuses_code_under_both_builtin_names(tmp_path, module, name):
+    """``GLOBAL module name``, then ``REDUCE`` with one string argument (protocol 2)."""
+    arg = b"1 + 1"
+    data = (b"\x80\x02c" + f"{module}\n{name}\n".encode() + b"X" + len(arg).to_bytes(4, "little")
+            + arg + b"\x85R.")
+    p = tmp_path / "evil.pkl"
+    p.write_bytes(data)
+    with pytest.raises(FileFormatError, match=f"refusing global '{module}.{name}'"):
+        load_flame(p)
 
 
 class _Evil:
