@@ -228,3 +228,46 @@ def test_face_expressions_fade_into_the_head_without_a_step(setup, synth):
     inner = transfer_fade(setup, 25.0) >= 1.0
     assert inner.any()
     np.testing.assert_allclose(off[inner], np.broadcast_to(shift, off[inner].shape), atol=1e-9)
+
+
+def test_ref_second_pass_regresses_with_the_first_pass_sample_covariance(
+    setup, synth, truth_scans
+):
+    """Sec. 3.3, last paragraph: the second pass repeats the GP regression with the sample
+    covariance of the first pass's reconstructions. With no ICP updates the regression is
+    the landmark posterior, which has a closed form: for first-pass reconstructions X
+    (n, 3N) with mean m, centred Xc and their landmarks Lc = B Xc (B: the template's
+    barycentric landmarks), K = Xc^T Xc / (n - 1) and
+        x = m + K B^T (B K B^T + sigma^2 I)^-1 (y - B m).
+    Outside the face region (fixed in the final NICP) the second pass must give exactly
+    that, and differ from the first pass (which used GP_U)."""
+    scans, _ = truth_scans
+    head, face = synth.head_model, synth.face_model
+    gp_model = cfhm_gp(head, face, setup=setup).model
+    kw = dict(setup=setup, scans=scans, gp_model=gp_model)
+    cfg = dict(icp_iterations=0, gp_components=20)
+    first = cfhm_ref(head, face, config=RefConfig(passes=1, **cfg), **kw).reconstructions
+    second = cfhm_ref(head, face, config=RefConfig(passes=2, **cfg), **kw)
+    assert second.report["passes"] == 2 and len(second.report["seconds_per_pass"]) == 2
+    n = len(scans)
+    tpl = setup.template
+    out = ~setup.template_face_mask
+    names = [nm for nm in tpl.landmarks.names if nm in scans[0].landmark_names]
+    lms = tpl.landmarks.subset(names)
+    m = first.mean(0)
+    xc = (first - m).reshape(n, -1)
+    lc = lms.positions(first - m).reshape(n, -1)  # barycentric: linear in the vertices
+    s2 = RefConfig().landmark_noise_mm2
+    k_ll = lc.T @ lc / (n - 1) + s2 * np.eye(lc.shape[1])
+    for i, scan in enumerate(scans):
+        y = scan.landmark_positions(names).reshape(-1) - lms.positions(m).reshape(-1)
+        want = (m.reshape(-1) + xc.T @ (lc @ np.linalg.solve(k_ll, y)) / (n - 1)).reshape(-1, 3)
+        got = second.reconstructions[i]
+        np.testing.assert_allclose(got[out], want[out], atol=1e-4)
+        moved = np.linalg.norm(got[out] - first[i][out], axis=1).max()
+        print(f"scan {i}: second pass moved the head outside the face by up to {moved:.2f} mm")
+        assert moved > 0.1
+    # The model is the PCA of the second-pass reconstructions.
+    np.testing.assert_allclose(second.model.shape.mean, second.reconstructions.mean(0),
+                               atol=1e-9)
+    assert second.model.shape.n_components == n - 1
