@@ -515,7 +515,6 @@ def test_grazing_weights_fall_towards_the_silhouette(model):
     # iBUG points sit on vertices (no normal), so they are put on their triangles here.
     from headrecon.fitting.init import initial_params
     from headrecon.fitting.solver import LMConfig, _grazing, _Point
-
     from headrecon.landmarks import LandmarkSet
 
     lms = model.landmarks.subset(IBUG68)
