@@ -18,7 +18,7 @@ from ._validate import as_array
 from .errors import InvalidInputError, ShapeMismatchError
 
 __all__ = ["LinearMap", "fit_least_squares", "fit_ridge", "fit_ridge_cv", "fit_floored_gaussian",
-           "ConditionalGaussian"]
+           "ConditionalGaussian", "condition_gaussian"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -227,3 +227,56 @@ class ConditionalGaussian:
 
     def __call__(self, x: object) -> np.ndarray:
         return self.regression(x)
+
+
+def condition_gaussian(
+    mean_h: object,
+    mean_y: object,
+    cov_hh: object,
+    cov_hy: object,
+    cov_yy: object,
+    y: object,
+    noise: object | None = None,
+    *,
+    jitter: float = 1e-9,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``h | y`` for jointly Gaussian ``(h, y*)`` observed with additive noise ``y = y* + ε``,
+    ``ε ~ N(0, R)`` independent of ``h`` (DESIGN.md, "Regression with observation noise"):
+
+        h | y ~ N(μ_h + Σ_hy (Σ_yy + R)⁻¹ (y − μ_y),  Σ_hh − Σ_hy (Σ_yy + R)⁻¹ Σ_yh).
+
+    ``R = 0`` (``noise=None``) is the noise-free conditional (:class:`ConditionalGaussian`
+    with the same ``jitter``); ``R → ∞`` returns the prior ``(μ_h, Σ_hh)``.
+
+    Args:
+        mean_h, mean_y: (d_h,), (d_y,) prior means.
+        cov_hh, cov_hy, cov_yy: (d_h, d_h), (d_h, d_y), (d_y, d_y) prior covariances.
+        y: (d_y,) or (n, d_y) observations (a known noise mean should be subtracted first).
+        noise: (d_y, d_y) ``R`` (symmetric positive semi-definite) or ``None``.
+        jitter: added to the diagonal of ``Σ_yy + R`` (a singular ``Σ_yy``, e.g. the same
+            quantity observed twice, needs ``R`` or the jitter to be invertible).
+
+    Returns:
+        mean (d_h,) or (n, d_h), covariance (d_h, d_h).
+    """
+    mh, my = as_array(mean_h, "mean_h"), as_array(mean_y, "mean_y")
+    shh, shy, syy = (as_array(cov_hh, "cov_hh"), as_array(cov_hy, "cov_hy"),
+                     as_array(cov_yy, "cov_yy"))
+    dh, dy = len(mh), len(my)
+    for name, m, shape in (("cov_hh", shh, (dh, dh)), ("cov_hy", shy, (dh, dy)),
+                           ("cov_yy", syy, (dy, dy))):
+        if m.shape != shape:
+            raise ShapeMismatchError(f"{name}: expected {shape}, got {m.shape}")
+    yv = as_array(y, "y")
+    if yv.shape[-1] != dy:
+        raise ShapeMismatchError(f"y: expected last dimension {dy}, got {yv.shape}")
+    s = syy + jitter * np.eye(dy)
+    if noise is not None:
+        r = as_array(noise, "noise")
+        if r.shape != (dy, dy):
+            raise ShapeMismatchError(f"noise: expected {(dy, dy)}, got {r.shape}")
+        s = s + (r + r.T) / 2
+    gain = np.linalg.solve(s, shy.T).T  # Σ_hy (Σ_yy + R)⁻¹, (d_h, d_y)
+    mean = mh + (yv - my) @ gain.T
+    cov = shh - gain @ shy.T
+    return mean, (cov + cov.T) / 2

@@ -3,6 +3,7 @@ import pytest
 
 from headrecon.regression import (
     ConditionalGaussian,
+    condition_gaussian,
     fit_floored_gaussian,
     fit_least_squares,
     fit_ridge,
@@ -88,3 +89,65 @@ def test_conditional_gaussian_recovers_known_joint(rng):
     np.testing.assert_allclose(cg.regression.bias, 1.0, atol=0.01)
     np.testing.assert_allclose(cg.cov_y, noise_cov, atol=0.01)
     assert cg(np.zeros(2)) == pytest.approx(np.ones(3), abs=0.01)
+
+
+def _joint(rng, dh=3, dy=4):
+    """A known joint Gaussian of (h, y*) with y* = A h + b (noise-free), h ~ N(m, S)."""
+    a = rng.standard_normal((dy, dh))
+    m = rng.standard_normal(dh)
+    l = rng.standard_normal((dh, dh))
+    s = l @ l.T + np.eye(dh)
+    return a, m, s, {"mean_h": m, "mean_y": a @ m + 1.0, "cov_hh": s, "cov_hy": s @ a.T,
+                     "cov_yy": a @ s @ a.T}
+
+
+def test_noisy_conditional_equals_the_analytic_posterior(rng):
+    # h ~ N(m, S), y = A h + 1 + e, e ~ N(0, R): the posterior of Bayesian linear regression
+    # in information form, P = S^-1 + A^T R^-1 A, mean = P^-1 (S^-1 m + A^T R^-1 (y - 1)).
+    a, m, s, j = _joint(rng)
+    q = rng.standard_normal((4, 4))
+    r = q @ q.T + 0.5 * np.eye(4)
+    y = rng.standard_normal(4)
+    mean, cov = condition_gaussian(j["mean_h"], j["mean_y"], j["cov_hh"], j["cov_hy"],
+                                   j["cov_yy"], y, r, jitter=0.0)
+    ri, si = np.linalg.inv(r), np.linalg.inv(s)
+    p = si + a.T @ ri @ a
+    np.testing.assert_allclose(cov, np.linalg.inv(p), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(mean, np.linalg.solve(p, si @ m + a.T @ ri @ (y - 1.0)),
+                               rtol=1e-9, atol=1e-12)
+    # Batched observations give the same rows.
+    mb, _ = condition_gaussian(j["mean_h"], j["mean_y"], j["cov_hh"], j["cov_hy"],
+                               j["cov_yy"], np.stack([y, y]), r, jitter=0.0)
+    np.testing.assert_allclose(mb, [mean, mean], rtol=1e-12)
+
+
+def test_noisy_conditional_tends_to_the_prior_and_to_the_noise_free_map(rng):
+    a, m, s, j = _joint(rng, dh=5, dy=3)
+    args = (j["mean_h"], j["mean_y"], j["cov_hh"], j["cov_hy"], j["cov_yy"])
+    y = rng.standard_normal(3)
+    mean, cov = condition_gaussian(*args, y, 1e12 * np.eye(3))
+    np.testing.assert_allclose(mean, m, atol=1e-8)
+    np.testing.assert_allclose(cov, s, atol=1e-8)
+    # R -> 0: the noise-free conditional, as ConditionalGaussian fits it from samples.
+    n = 400_000
+    h = rng.multivariate_normal(m, s, n)
+    ys = h @ a.T + 1.0
+    cg = ConditionalGaussian.fit(ys, h)
+    m0, c0 = condition_gaussian(*args, y, 1e-10 * np.eye(3))
+    np.testing.assert_allclose(m0, cg(y), atol=0.02)
+    np.testing.assert_allclose(c0, cg.cov_y, atol=0.02)
+    # Exactly: noise=None is the plain conditional.
+    mn, cn = condition_gaussian(*args, y, None)
+    np.testing.assert_allclose(mn, m0, atol=1e-6)
+    np.testing.assert_allclose(cn, c0, atol=1e-6)
+
+
+def test_noisy_conditional_checks_shapes(rng):
+    from headrecon import ShapeMismatchError
+
+    _, _, _, j = _joint(rng)
+    args = (j["mean_h"], j["mean_y"], j["cov_hh"], j["cov_hy"], j["cov_yy"])
+    with pytest.raises(ShapeMismatchError, match="noise"):
+        condition_gaussian(*args, np.zeros(4), np.eye(3))
+    with pytest.raises(ShapeMismatchError, match="y"):
+        condition_gaussian(*args, np.zeros(5))

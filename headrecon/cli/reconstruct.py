@@ -26,12 +26,20 @@ def _run(args: argparse.Namespace) -> int:
     for key, mesh in (("head", rec.head), ("head_expression", rec.head_expression)):
         for ext in ("obj", "ply"):
             files[f"{key}.{ext}"] = str(write_mesh(mesh, out / f"{key}.{ext}"))
-    if args.uncertainty:
-        s = rec.std_mm / max(float(rec.std_mm.max()), 1e-9)
-        colors = np.stack([s, 0.3 * np.ones_like(s), 1 - s], 1)
-        files["uncertainty.ply"] = str(write_mesh(rec.head.with_colors(colors),
-                                                  out / "uncertainty.ply"))
+    # The per-vertex uncertainty (std, mm) goes with every reconstruction: an array and
+    # the head coloured blue (0 mm) to red (the largest std).
+    from ..atomic import atomic_path
+
+    with atomic_path(out / "std_mm.npy", suffix=".npy") as tmp:
+        np.save(tmp, rec.std_mm.astype(np.float32))
+    files["std_mm.npy"] = str(out / "std_mm.npy")
+    s = rec.std_mm / max(float(rec.std_mm.max()), 1e-9)
+    colors = np.stack([s, 0.3 * np.ones_like(s), 1 - s], 1)
+    files["uncertainty.ply"] = str(write_mesh(rec.head.with_colors(colors),
+                                              out / "uncertainty.ply"))
     params = rec.parameters()
+    params["std_mm"] = {"file": "std_mm.npy", "median": float(np.median(rec.std_mm)),
+                        "max": float(rec.std_mm.max())}
     atomic_write_text(out / "parameters.json", dump_json(params) + "\n")
     files["parameters.json"] = str(out / "parameters.json")
     from ..landmarks2d import load_image
@@ -67,7 +75,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(the paper's pipeline, default) or the fitted model's own (measured "
                    "better on synthetic renders, see docs/reconstruction.md)")
     p.add_argument("--uncertainty", action="store_true",
-                   help="also write the head with per-vertex uncertainty as colours")
+                   help="(kept for old scripts: the per-vertex uncertainty, std_mm.npy and "
+                   "uncertainty.ply, is now always written)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the regressor's synthesised heads (cached per model and seed)")
     add_json_flag(p)

@@ -44,7 +44,9 @@ class Reconstruction:
         camera: the fitted camera (model frame = world).
         identity: (K,) predicted head coefficients; ``fitted_identity`` the fit's own.
         expression: name -> fitted weight.
-        std_mm: (V,) per-vertex uncertainty of the regression (conditional Gaussian).
+        std_mm: (V,) per-vertex uncertainty of the regression, mm (root of the trace of
+            each vertex's covariance; calibrated on renders when the regressor carries an
+            observation-noise calibration, see :mod:`headrecon.reconstruct.noise`).
         ear_source: ``"lifted-left"``, ``"lifted-right"`` (the other mirrored) or
             ``"model"`` (no ear visible: the fitted model's ear landmarks).
         timings: stage -> seconds.
@@ -164,7 +166,11 @@ def reconstruct(
     timings["ears"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    pred = regressor.predict(neutral[regressor.face_ids], ear_points, method="gaussian")
+    # The regressor's default method: with a noise calibration, the conditional with the
+    # measured input noise of this ear source (the model's ears as a second observation).
+    pred = regressor.predict(neutral[regressor.face_ids], ear_points,
+                             ears="lifted" if lifted is not None else "fitted",
+                             model_ear_points=regressor.ears.positions(neutral))
     head = model.mesh(pred.vertices)
     with_expr = pred.vertices
     if model.expressions is not None and expr:

@@ -12,12 +12,18 @@ landmarks form the face+ear vectors; a PCA of those gives ``p_fe``; three maps f
 ``p_fe`` to ``p_h`` are fitted — the paper's least squares, ridge with the strength chosen
 by cross-validation, and the conditional Gaussian, whose covariance is the uncertainty of
 the head given the face and ears (largest at the back of the cranium), exposed per vertex.
+
+The training pairs are noise-free, but a face fitted to a photo and lifted ears are not:
+with an :class:`~headrecon.reconstruct.noise.ObservationNoise` measured on renders
+(:mod:`headrecon.reconstruct.noise`), method ``"noisy"`` conditions on the observation
+with that noise (DESIGN.md, "Regression with observation noise"), which shrinks unreliable
+directions towards the prior and adds the input noise to the predicted covariance.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -27,7 +33,13 @@ from ..errors import InvalidInputError
 from ..landmarks import LandmarkSet
 from ..model import Model
 from ..pca import PCAModel
-from ..regression import ConditionalGaussian, LinearMap, fit_least_squares, fit_ridge_cv
+from ..regression import (
+    ConditionalGaussian,
+    LinearMap,
+    condition_gaussian,
+    fit_least_squares,
+    fit_ridge_cv,
+)
 from ..rng import standard_normal
 
 __all__ = [
@@ -42,7 +54,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-Method = Literal["lstsq", "ridge", "gaussian"]
+Method = Literal["lstsq", "ridge", "gaussian", "noisy"]
+METHODS = ("lstsq", "ridge", "gaussian", "noisy")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -82,15 +95,24 @@ class HeadPrediction:
     Attributes:
         vertices: (V, 3) mm, in the frame of the face+ear input.
         coefficients: (K,) head-model coefficients.
-        std_mm: (V,) per-vertex standard deviation of the conditional Gaussian (the
-            root of the trace of each vertex's 3x3 covariance), mm.
+        std_mm: (V,) per-vertex standard deviation (the root of the trace of each
+            vertex's 3x3 covariance, i.e. the RMS 3D error), mm: of the noise-free
+            conditional Gaussian for methods other than ``"noisy"``; for ``"noisy"`` of the
+            conditional with the measured input noise plus the model's residual, scaled as
+            calibrated (:class:`~headrecon.reconstruct.noise.ObservationNoise`).
         method: the map used.
+        observation: for ``"noisy"``, the observation conditioned on (``"lifted"``,
+            ``"fitted"`` or ``"lifted+fitted"``); else ``""``.
+        covariance: (K, K) posterior covariance of ``coefficients`` (``"gaussian"`` and
+            ``"noisy"``), else ``None``.
     """
 
     vertices: np.ndarray
     coefficients: np.ndarray
     std_mm: np.ndarray
     method: str
+    observation: str = ""
+    covariance: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,6 +128,10 @@ class HeadRegressor:
         gaussian: the conditional Gaussian of ``p_h`` given ``p_fe``.
         std_mm: (V,) per-vertex conditional standard deviation (the same for every input).
         holdout_vertex_mm: mean per-vertex head error on held-out synthesised heads, per map.
+        joint: the sample moments of ``(p_h, p_fe)`` the conditional Gaussian is built
+            from: ``mean_h`` (K,), ``mean_y`` (k,), ``hh`` (K, K), ``hy`` (K, k),
+            ``yy`` (k, k).
+        noise: the measured observation noise (method ``"noisy"``), or ``None``.
     """
 
     head: PCAModel
@@ -117,8 +143,69 @@ class HeadRegressor:
     gaussian: ConditionalGaussian
     std_mm: np.ndarray
     holdout_vertex_mm: dict
+    joint: dict = field(default_factory=dict)
+    noise: object | None = None
+    # Per observation the calibrated per-vertex std (the posterior covariance does not
+    # depend on the input); a fresh dict for every copy (``with_noise``).
+    _std_memo: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
+    def default_method(self) -> str:
+        """``"noisy"`` when an observation-noise calibration is attached, else
+        ``"gaussian"``."""
+        return "noisy" if self.noise is not None else "gaussian"
+
+    def with_noise(self, noise) -> HeadRegressor:
+        """This regressor with ``noise`` (an
+        :class:`~headrecon.reconstruct.noise.ObservationNoise` for its features, or
+        ``None``) attached."""
+        from dataclasses import replace
+
+        if noise is not None:
+            noise.check(self)
+        return replace(self, noise=noise)
+
+    def features(self, face_vertices: object, ear_points: object) -> np.ndarray:
+        """The face+ear coefficients ``p_fe`` (k,) of an inner face (M, 3) and ear points
+        (E, 3), mm (the regressor's input space)."""
+        f = as_array(face_vertices, "face_vertices", shape=(len(self.face_ids), 3))
+        e = as_array(ear_points, "ear_points", shape=(len(self.ears), 3))
+        return self.face_ear.coefficients(np.concatenate([f, e]))
+
+    def vertex_covariance(self, coefficient_cov: np.ndarray) -> np.ndarray:
+        """(V, 3, 3) per-vertex covariance, mm², of heads whose coefficients have
+        covariance ``coefficient_cov`` (K, K)."""
+        b = self._half_basis(coefficient_cov)
+        return np.einsum("vck,vdk->vcd", b, b)
+
+    def vertex_std(self, coefficient_cov: np.ndarray) -> np.ndarray:
+        """(V,) root of the trace of :meth:`vertex_covariance`, mm."""
+        b = self._half_basis(coefficient_cov)
+        return np.sqrt((b**2).sum(axis=(1, 2)))
+
+    def _half_basis(self, cov: np.ndarray) -> np.ndarray:
+        ev, w = np.linalg.eigh((cov + cov.T) / 2)
+        half = w * np.sqrt(np.clip(ev, 0, None))
+        return (self.head.scaled_basis @ half).reshape(self.head.n_vertices, 3, -1)
+
+    def condition(self, observations: dict, noise_cov: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """``p_h`` given one or more observations of ``p_fe``: ``observations`` maps a
+        name to a (k,) or (n, k) feature vector (all of the same true ``p_fe``), stacked
+        in the given order; ``noise_cov`` ((k·m, k·m) for m observations) their joint
+        noise (``None``: noise-free). Returns the conditional mean (K,) or (n, K) and
+        covariance (K, K)."""
+        j = self.joint
+        if not j:
+            raise InvalidInputError("regressor: expected the joint moments of (p_h, p_fe) "
+                                    "(refit it; this one predates them)")
+        m = len(observations)
+        y = np.concatenate([np.asarray(v, dtype=np.float64) for v in observations.values()],
+                           axis=-1)
+        return condition_gaussian(
+            j["mean_h"], np.tile(j["mean_y"], m), j["hh"], np.tile(j["hy"], (1, m)),
+            np.tile(j["yy"], (m, m)), y, noise_cov)
+
     def n_points(self) -> int:
         return len(self.face_ids) + len(self.ears)
 
@@ -132,23 +219,38 @@ class HeadRegressor:
         face_vertices: object,
         ear_points: object,
         *,
-        method: Method = "ridge",
+        method: Method | None = None,
         align: bool = False,
+        ears: str = "lifted",
+        model_ear_points: object | None = None,
     ) -> HeadPrediction:
         """The head for an inner face and ear points.
 
         Args:
             face_vertices: (M, 3) the inner face on the head template's ``face_ids``, mm.
             ear_points: (E, 3) the ear landmarks in ``ears`` order, mm.
-            method: ``"lstsq"``, ``"ridge"`` or ``"gaussian"`` (conditional mean).
+            method: ``"lstsq"``, ``"ridge"``, ``"gaussian"`` (noise-free conditional
+                mean) or ``"noisy"`` (conditional with the measured observation noise;
+                needs :attr:`noise`); default :attr:`default_method`.
+            ears: what ``ear_points`` are, for ``"noisy"``: ``"lifted"`` from the photo or
+                ``"fitted"`` (the fitted model's own ear landmarks).
+            model_ear_points: (E, 3) the fitted model's ear landmarks besides lifted ones
+                (``"noisy"`` then uses the observation the calibration chose as its
+                default, e.g. both ear sources as two noisy observations).
             align: rigidly align the input to the face+ear mean first and map the head
                 back. Off by default: the synthesised training heads are not aligned, and
                 a rigid fit of a face+ear shape to the mean also absorbs shape (a longer
                 head moves the ears), which costs accuracy (0.29 -> 4.1 mm on a head of
                 the model in a test). Inputs should be in the head model's frame.
         """
+        method = method or self.default_method
         f = as_array(face_vertices, "face_vertices", shape=(len(self.face_ids), 3))
         e = as_array(ear_points, "ear_points", shape=(len(self.ears), 3))
+        if method == "noisy":
+            if align:
+                raise InvalidInputError("align: expected False with method 'noisy' (the "
+                                        "noise is measured in the model frame)")
+            return self._predict_noisy(f, e, ears, model_ear_points)
         x = np.concatenate([f, e])
         tf = None
         if align:
@@ -164,13 +266,41 @@ class HeadRegressor:
         elif method == "gaussian":
             p_h = self.gaussian(p_fe)
         else:
-            raise InvalidInputError(
-                f"method: expected 'lstsq', 'ridge' or 'gaussian', got {method!r}"
-            )
+            raise InvalidInputError(f"method: expected one of {METHODS}, got {method!r}")
         v = self.head.instance(p_h)
         if tf is not None:
             v = tf.inverse().apply(v)
-        return HeadPrediction(v, p_h, self.std_mm, method)
+        cov = self.gaussian.cov_y if method == "gaussian" else None
+        return HeadPrediction(v, p_h, self.std_mm, method, "", cov)
+
+    def _predict_noisy(self, f: np.ndarray, e: np.ndarray, ears: str,
+                       model_ear_points: object | None) -> HeadPrediction:
+        noise = self.noise
+        if noise is None:
+            raise InvalidInputError(
+                "method 'noisy': expected a regressor with an observation-noise calibration "
+                "(build one with benchmarks/regression_noise.py), got none")
+        if ears not in ("lifted", "fitted"):
+            raise InvalidInputError(f"ears: expected 'lifted' or 'fitted', got {ears!r}")
+        model_e = None
+        if model_ear_points is not None:
+            model_e = as_array(model_ear_points, "model_ear_points", shape=(len(self.ears), 3))
+        if ears == "fitted":
+            obs = {"fitted": self.face_ear.coefficients(np.concatenate([f, e]))}
+        else:
+            combo = noise.default if model_e is not None else "lifted"
+            obs = {}
+            for src in combo.split("+"):
+                pts = e if src == "lifted" else model_e
+                obs[src] = self.face_ear.coefficients(np.concatenate([f, pts]))
+        name = "+".join(obs)
+        bias, cov = noise.of(name)
+        y = np.concatenate(list(obs.values())) - bias
+        p_h, post = self.condition(dict(zip(obs, np.split(y, len(obs)), strict=True)), cov)
+        std = self._std_memo.get(name)
+        if std is None:
+            std = self._std_memo[name] = noise.total_std(name, self.vertex_std(post))
+        return HeadPrediction(self.head.instance(p_h), p_h, std.copy(), "noisy", name, post)
 
 
 def fit_regressor(
@@ -228,6 +358,7 @@ def fit_regressor(
     ridge = LinearMap(r.weight, r.bias, maps["ridge"].ridge, maps["ridge"].cv_errors,
                       maps["ridge"].alphas)
     gaussian = ConditionalGaussian.fit(p_fe, p_h)
+    joint = _joint_moments(p_h, p_fe)
     # Per-vertex std of A Sigma A^T: rows of A Sigma^1/2, summed per vertex.
     ev, w = np.linalg.eigh(gaussian.cov_y)
     half = w * np.sqrt(np.clip(ev, 0, None))
@@ -235,7 +366,18 @@ def fit_regressor(
     std = np.sqrt((b**2).sum(axis=(1, 2)))
     log.info("regressor: face+ear %d points, %d components; held-out error %s",
              len(m_fe), face_ear.n_components, holdout)
-    return HeadRegressor(head, face_ids, ears, face_ear, lstsq, ridge, gaussian, std, holdout)
+    return HeadRegressor(head, face_ids, ears, face_ear, lstsq, ridge, gaussian, std, holdout,
+                         joint)
+
+
+def _joint_moments(p_h: np.ndarray, p_fe: np.ndarray) -> dict:
+    """Sample means and covariances (``n − 1``) of ``(p_h, p_fe)``, as
+    :meth:`ConditionalGaussian.fit` forms them."""
+    n = len(p_h)
+    mh, my = p_h.mean(0), p_fe.mean(0)
+    hc, yc = p_h - mh, p_fe - my
+    return {"mean_h": mh, "mean_y": my, "hh": hc.T @ hc / (n - 1), "hy": hc.T @ yc / (n - 1),
+            "yy": yc.T @ yc / (n - 1)}
 
 
 def _linear_sample_pca(mean: np.ndarray, a: np.ndarray, p: np.ndarray, variance_ratio: float
@@ -274,7 +416,9 @@ def _linear_sample_pca(mean: np.ndarray, a: np.ndarray, p: np.ndarray, variance_
 
 # ----------------------------------------------------------------------------- persistence
 
-_FORMAT = "headrecon-regressor/1"
+# /2: the joint moments of (p_h, p_fe), for the conditional with observation noise.
+_FORMAT = "headrecon-regressor/2"
+_JOINT = ("mean_h", "mean_y", "hh", "hy", "yy")
 
 
 def save_regressor(reg: HeadRegressor, path, *, model_digest: str = "") -> None:
@@ -309,6 +453,7 @@ def save_regressor(reg: HeadRegressor, path, *, model_digest: str = "") -> None:
         "gauss_bias": reg.gaussian.regression.bias,
         "gauss_cov": reg.gaussian.cov_y,
         "std_mm": reg.std_mm,
+        **{f"joint_{k}": reg.joint[k] for k in _JOINT},
         "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
     }
     with atomic_path(path, suffix=".npz") as tmp:
@@ -350,25 +495,37 @@ def load_regressor(path, model: Model, *, check: bool = True) -> HeadRegressor:
         LinearMap(a["lstsq_weight"], a["lstsq_bias"]),
         LinearMap(a["ridge_weight"], a["ridge_bias"], float(meta["ridge_alpha"]), cv, alphas),
         gaussian, a["std_mm"], dict(meta["holdout_vertex_mm"]),
+        {k: a[f"joint_{k}"] for k in _JOINT},
     )
 
 
 def cached_regressor(model: Model, config: RegressorConfig | None = None, cache=None
                      ) -> HeadRegressor:
     """The regressor of ``model`` from the cache directory, fitted and stored on first use
-    (``<cache>/regressors/<model digest>-<config digest>.npz``)."""
+    (``<cache>/regressors/<model digest>-<config digest>-v<format>.npz``), with its
+    observation-noise calibration attached when one exists for this model and config
+    (:func:`headrecon.reconstruct.noise.find_noise`)."""
     from ..cache import cache_dir
+    from .noise import find_noise
 
     cfg = config or RegressorConfig()
     digest = model.digest()
-    path = cache_dir(cache) / "regressors" / f"{digest}-{cfg.key()}.npz"
+    path = cache_dir(cache) / "regressors" / f"{digest}-{cfg.key()}-v{_FORMAT[-1]}.npz"
+    reg = None
     if path.exists():
         try:
-            return load_regressor(path, model)
+            reg = load_regressor(path, model)
         except InvalidInputError as e:
             log.warning("%s; refitting", e)
-    reg = fit_regressor(model, cfg)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    save_regressor(reg, path, model_digest=digest)
-    log.info("regressor for %r cached in %s", model.info.name, path)
+    if reg is None:
+        reg = fit_regressor(model, cfg)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_regressor(reg, path, model_digest=digest)
+        log.info("regressor for %r cached in %s", model.info.name, path)
+    noise = find_noise(digest, cfg.key(), cache)
+    if noise is not None:
+        try:
+            reg = reg.with_noise(noise)
+        except InvalidInputError as e:
+            log.warning("%s; using the noise-free conditional", e)
     return reg

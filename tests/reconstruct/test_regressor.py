@@ -85,3 +85,79 @@ def test_face_ear_pca_from_the_basis_matches_an_explicit_pca():
     np.testing.assert_allclose(np.abs(got.basis.T @ ref.basis), np.eye(ref.n_components),
                                atol=1e-8)
     np.testing.assert_allclose(np.abs(coef), np.abs(ref.coefficients(x)), atol=1e-8)
+
+
+def _noise(regressor, scale_r: float, residual: float = 0.0):
+    """A synthetic ObservationNoise with R = scale_r * I for every observation."""
+    from headrecon.reconstruct.noise import OBSERVATIONS, ObservationNoise
+
+    k = regressor.face_ear.n_components
+    dims = {n: k * len(n.split("+")) for n in OBSERVATIONS}
+    return ObservationNoise("digest", "key", k, {n: np.zeros(d) for n, d in dims.items()},
+                            {n: scale_r * np.eye(d) for n, d in dims.items()},
+                            np.full(regressor.head.n_vertices, residual),
+                            {n: np.ones(regressor.head.n_vertices) for n in OBSERVATIONS},
+                            "lifted+fitted", 10)
+
+
+def test_noisy_method_spans_noise_free_to_prior(regressor, synth):
+    head = synth.head_model.shape
+    c = np.random.default_rng(1).standard_normal(head.n_components)
+    feats = regressor.features_of(head.instance(c))
+    m = len(regressor.face_ids)
+    g = regressor.predict(feats[:m], feats[m:], method="gaussian")
+    assert regressor.default_method == "gaussian"
+    # R -> 0: the noise-free conditional Gaussian, coefficients and per-vertex std.
+    small = regressor.with_noise(_noise(regressor, 1e-12))
+    assert small.default_method == "noisy"
+    for ears in ("lifted", "fitted"):
+        p = small.predict(feats[:m], feats[m:], ears=ears, model_ear_points=feats[m:])
+        np.testing.assert_allclose(p.coefficients, g.coefficients, atol=1e-5)
+        np.testing.assert_allclose(p.std_mm, regressor.std_mm, rtol=1e-4, atol=1e-5)
+    assert p.observation == "fitted"
+    # Two observations of the same quantity (lifted and the model's ears).
+    p = small.predict(feats[:m], feats[m:], model_ear_points=feats[m:])
+    assert p.observation == "lifted+fitted"
+    np.testing.assert_allclose(p.coefficients, g.coefficients, atol=1e-4)
+    # R -> infinity: the prior (mean head, prior per-vertex std), whatever the input.
+    big = regressor.with_noise(_noise(regressor, 1e12))
+    p = big.predict(feats[:m], feats[m:], ears="fitted")
+    np.testing.assert_allclose(p.coefficients, regressor.joint["mean_h"], atol=1e-6)
+    prior = regressor.vertex_std(regressor.joint["hh"])
+    np.testing.assert_allclose(p.std_mm, prior, rtol=1e-3)
+    assert (prior > regressor.std_mm).all()
+    # Moderate noise: shrunk towards the prior and more uncertain than noise-free.
+    mid = regressor.with_noise(_noise(regressor, 1.0, residual=4.0))
+    p = mid.predict(feats[:m], feats[m:], ears="fitted")
+    assert np.linalg.norm(p.coefficients) < np.linalg.norm(g.coefficients)
+    assert (p.std_mm > regressor.std_mm).all() and (p.std_mm >= 2.0).all()
+
+
+def test_noisy_method_needs_a_calibration(regressor):
+    from headrecon import InvalidInputError
+
+    m = len(regressor.face_ids)
+    with pytest.raises(InvalidInputError, match="noise"):
+        regressor.predict(np.zeros((m, 3)), np.zeros((len(regressor.ears), 3)), method="noisy")
+    bad = _noise(regressor, 1.0)
+    from dataclasses import replace
+
+    with pytest.raises(InvalidInputError, match="features"):
+        regressor.with_noise(replace(bad, n_features=bad.n_features + 1))
+
+
+def test_regressor_and_noise_round_trip(regressor, synth, tmp_path):
+    from headrecon.reconstruct import load_regressor, save_regressor
+    from headrecon.reconstruct.noise import load_noise, save_noise
+
+    save_regressor(regressor, tmp_path / "r.npz", model_digest=synth.head_model.digest())
+    back = load_regressor(tmp_path / "r.npz", synth.head_model)
+    for k, v in regressor.joint.items():
+        np.testing.assert_array_equal(back.joint[k], v)
+    n = _noise(regressor, 2.0, residual=1.5)
+    n2 = load_noise(save_noise(n, tmp_path / "n.npz"))
+    assert n2.default == n.default
+    for name in n.cov:
+        np.testing.assert_allclose(n2.variance_scale[name], n.variance_scale[name])
+        np.testing.assert_array_equal(n2.cov[name], n.cov[name])
+    np.testing.assert_allclose(n2.residual_var, n.residual_var, rtol=1e-6)

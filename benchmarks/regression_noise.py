@@ -1,0 +1,209 @@
+"""Build the regressor's observation-noise calibration on renders and check its per-vertex
+uncertainty on held-out renders (DESIGN.md, "Regression with observation noise").
+
+Heads: for the synthetic default, new individuals of its population (exact geometry with
+their idiosyncratic residual, in no model's training set and not the evaluation's test
+heads), drawn from ``--calibration-seed`` and ``--heldout-seed``; for another model, its
+own random samples from those seeds. Each head is rendered once (yaw cycling through
+``--yaws``, :func:`headrecon.render.render_test_views`), fitted (dense landmarks) and its
+ears lifted as ``headrecon reconstruct`` does (:func:`headrecon.reconstruct.noise.observe_views`).
+The calibration views give the noise (:func:`headrecon.reconstruct.noise.fit_noise`),
+written to ``<cache>/regression_noise/`` or, with ``--write package``, to
+``headrecon/data/regression_noise/`` (the synthetic default's ships there). The held-out
+views give the coverage table (3D, in correspondence on the model's template, model
+frame; χ²₃ quantiles), per region, for every observation and for the noise-free
+conditional, and a reliability plot. Two measures: ``mah`` — the squared 3D Mahalanobis
+distance of the true vertex under the predicted 3x3 covariance against the χ²₃ quantiles
+of 68.3 % / 95.4 % (what the calibration targets); ``iso`` — the same with an isotropic
+covariance ``std_mm²/3 · I`` (the written per-vertex ``std_mm``).
+
+Run: ``OMP_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/regression_noise.py
+[--model synthetic-head] [--calibration-heads 60] [--heldout-heads 30] [-o OUT]
+[--write cache|package] [--reuse]`` (``--reuse``: the observations saved in OUT by an
+earlier run). Writes ``OUT/coverage.json``, ``OUT/reliability.png``, ``OUT/*_obs.npz``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _heads(model, n: int, seed: int, cache):
+    """(HeadTestSet to render, (n, V, 3) truth on the model's template)."""
+    from headrecon.evaluation.reconstruction import EVAL_REGIONS, HeadTestSet
+    from headrecon.evaluation.testsets import synthetic_template_of
+    from headrecon.rng import make_generator
+    from headrecon.synthetic import default_models, get_template, sample_individuals
+
+    try:
+        name, _ = synthetic_template_of(model)
+    except Exception:  # noqa: BLE001 - not a synthetic model: use its own samples
+        name = None
+    if name is None:
+        from headrecon.evaluation.reconstruction import model_sample_test_set
+
+        t = model_sample_test_set(model, n, seed)
+        return t, np.stack([m.vertices for m in t.meshes])
+    d = default_models(cache)
+    ind = sample_individuals(n, make_generator(seed))
+    t = get_template("test")
+    meshes = tuple(d.population.mesh(ind.latents[i], "test", seed=int(ind.seeds[i]))
+                   for i in range(n))
+    truth = np.stack([d.population.mesh(ind.latents[i], name, seed=int(ind.seeds[i])).vertices
+                      for i in range(n)])
+    tests = HeadTestSet(meshes=meshes, landmarks=t.landmarks,
+                        regions={r: np.asarray(t.regions[r]) for r in EVAL_REGIONS
+                                 if r in t.regions},
+                        names=tuple(f"pop{seed}-{i:03d}" for i in range(n)),
+                        source=f"{n} population individuals (seed {seed})")
+    return tests, truth
+
+
+def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool):
+    from tqdm import tqdm
+
+    from headrecon.reconstruct.noise import load_observations, observe_views, save_observations
+    from headrecon.render import render_test_views
+
+    if reuse and path.exists():
+        return load_observations(path)
+    tests, truth = _heads(model, n, seed, cache)
+    views = render_test_views(tests, yaws, size=size, seed=seed)
+    with tqdm(total=len(views), desc=f"fitting {path.stem}") as bar:
+        obs = observe_views(model, reg, views, truth, cache=cache,
+                            progress=lambda d, t: bar.update(1))
+    save_observations(obs, path)
+    return obs
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--model", default="synthetic-head")
+    ap.add_argument("--calibration-heads", type=int, default=60)
+    ap.add_argument("--heldout-heads", type=int, default=30)
+    ap.add_argument("--calibration-seed", type=int, default=15001)
+    ap.add_argument("--heldout-seed", type=int, default=15002)
+    ap.add_argument("--yaws", default="-20,-10,0,10,20")
+    ap.add_argument("--size", type=int, default=640)
+    ap.add_argument("-o", "--output", default="regression_noise_out")
+    ap.add_argument("--write", choices=("cache", "package"), default="cache")
+    ap.add_argument("--reuse", action="store_true")
+    ap.add_argument("--cache-dir", default=None)
+    args = ap.parse_args()
+
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    from headrecon.cache import cache_dir
+    from headrecon.cli.ears import _ensure_ears
+    from headrecon.evaluation.reconstruction import EVAL_REGIONS
+    from headrecon.io import resolve_model
+    from headrecon.reconstruct import RegressorConfig, cached_regressor
+    from headrecon.reconstruct.noise import (
+        OBSERVATIONS,
+        SIGMA_LEVELS,
+        ObservationNoise,
+        chi2_3_quantile,
+        coverage,
+        fit_noise,
+        noise_path,
+        save_noise,
+    )
+
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    yaws = [float(y) for y in args.yaws.split(",")]
+    model = _ensure_ears(resolve_model(args.model, args.cache_dir))
+    cfg = RegressorConfig()
+    reg = cached_regressor(model, cfg, args.cache_dir).with_noise(None)
+    t0 = time.perf_counter()
+    cal = _observe(model, reg, args.calibration_heads, args.calibration_seed, yaws, args.size,
+                   args.cache_dir, out / "calibration_obs.npz", args.reuse)
+    held = _observe(model, reg, args.heldout_heads, args.heldout_seed, yaws, args.size,
+                    args.cache_dir, out / "heldout_obs.npz", args.reuse)
+    fit_seconds = time.perf_counter() - t0
+    regions = {r: model.region(r) for r in EVAL_REGIONS if r in model.regions}
+    noise = fit_noise(reg, cal, model_digest=model.digest(), regressor_key=cfg.key(),
+                      regions=regions,
+                      source=f"{args.calibration_heads} renders (seed {args.calibration_seed}, "
+                      f"yaws {yaws}, {args.size} px)")
+    directory = (REPO / "headrecon" / "data" / "regression_noise" if args.write == "package"
+                 else cache_dir(args.cache_dir) / "regression_noise")
+    path = save_noise(noise, noise_path(noise.model_digest, noise.regressor_key, directory))
+    print(f"wrote {path}")
+    noisy = reg.with_noise(noise)
+    table = {"model": model.info.name, "calibration": noise.source,
+             "heldout": f"{args.heldout_heads} renders (seed {args.heldout_seed})",
+             "default": noise.default,
+             "variance_scale": {n: {r: float(v[ids].mean()) for r, ids in regions.items()}
+                                for n, v in noise.variance_scale.items()},
+             "loo_mean_mm": noise.loo_mean_mm, "fit_seconds": fit_seconds, "coverage": {}}
+    for name in OBSERVATIONS:
+        table["coverage"][name] = coverage(noisy, held, name, regions)
+    # The noise-free conditional ("gaussian"): R = 0, no residual, no scale.
+    k = reg.face_ear.n_components
+    free = ObservationNoise(noise.model_digest, noise.regressor_key, k,
+                            {n: np.zeros(k * len(n.split("+"))) for n in OBSERVATIONS},
+                            {n: np.zeros((k * len(n.split("+")),) * 2) for n in OBSERVATIONS},
+                            np.zeros(reg.head.n_vertices),
+                            {n: np.ones(reg.head.n_vertices) for n in OBSERVATIONS},
+                            "fitted", 0)
+    table["coverage"]["gaussian (R=0), fitted ears"] = coverage(
+        reg.with_noise(free), held, "fitted", regions)
+    (out / "coverage.json").write_text(json.dumps(table, indent=2) + "\n")
+    print(f"default observation: {noise.default}; variance scales {table['variance_scale']}")
+    print(f"{'observation':<30}{'region':<9}{'mean mm':>8}{'std mm':>8}"
+          f"{'1σ iso':>8}{'2σ iso':>8}{'1σ mah':>8}{'2σ mah':>8}")
+    for name, c in table["coverage"].items():
+        for r in ("all", *regions):
+            v = c[r]
+            print(f"{name:<30}{r:<9}{v['mean_mm']:8.2f}{v['std_mm']:8.2f}"
+                  f"{100 * v['iso_1sigma']:8.1f}{100 * v['iso_2sigma']:8.1f}"
+                  f"{100 * v['mahal_1sigma']:8.1f}{100 * v['mahal_2sigma']:8.1f}")
+    _reliability(noisy, held, noise.default, regions, out / "reliability.png", chi2_3_quantile)
+    print(f"wrote {out / 'coverage.json'}, {out / 'reliability.png'}; nominal "
+          f"{[round(100 * p, 1) for p in SIGMA_LEVELS]} %")
+
+
+def _reliability(reg, obs, name, regions, path: Path, quantile) -> None:
+    """Observed against nominal coverage of the written std (3D, χ²₃), per region."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from headrecon.reconstruct.noise import _errors, _usable
+
+    noise = reg.noise
+    rows = np.flatnonzero(_usable(obs, name))
+    b, c = noise.of(name)
+    e = _errors(reg, obs, name, b, c, rows, noise.residual_var)
+    s = noise.variance_scale[name][None]
+    levels = np.linspace(0.02, 0.99, 50)
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    ax.plot([0, 1], [0, 1], "k--", lw=1, label="calibrated")
+    for r, ids in {"all": np.arange(reg.head.n_vertices), **regions}.items():
+        ratio = e["mahal"][:, ids] / s[:, ids]
+        ax.plot(levels, [np.mean(ratio <= quantile(p)) for p in levels], label=r)
+    ratio = e["iso"] / s
+    ax.plot(levels, [np.mean(ratio <= quantile(p)) for p in levels], "k:",
+            label="all, isotropic std_mm")
+    ax.set_xlabel("nominal coverage (3D Mahalanobis, χ²₃)")
+    ax.set_ylabel("observed share of true vertices")
+    ax.set_title(f"{reg.head.n_vertices}-vertex head, {len(rows)} held-out renders, {name}",
+                 fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

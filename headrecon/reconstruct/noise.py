@@ -1,0 +1,499 @@
+"""Observation noise of the face+ear regressor, measured on renders, and the calibration
+of its per-vertex uncertainty.
+
+The regressor (:mod:`.regressor`) is fitted on noise-free pairs, but at reconstruction time
+its input — the fitted face and the ear landmarks — comes from a single photo. With ``y``
+the observed face+ear coefficients ``p_fe`` (the regressor's input space), ``p_h*`` the
+true head's coefficients and ``f(p) = p_fe`` of head ``p``'s face and ears, the noise is
+``ε = y − f(p_h*)``; DESIGN.md ("Regression with observation noise") conditions on
+``y = f(p_h) + ε``, ``ε ~ N(b, R)``:
+
+    p_h | y ~ N(μ_h + Σ_hy (Σ_yy + R)⁻¹ (y − b − μ_y),  Σ_hh − Σ_hy (Σ_yy + R)⁻¹ Σ_yh).
+
+Three observations are calibrated: ``"lifted"`` (fitted face, ears lifted from the photo),
+``"fitted"`` (fitted face, the fitted model's ears) and ``"lifted+fitted"`` (both, as two
+observations of the same ``p_fe`` with a joint ``2k × 2k`` noise, so their correlation —
+the shared face — is modelled).
+
+Measured here (:func:`observe_views`, :func:`fit_noise`) on rendered heads whose truth is
+known on the model's template: ``b`` the mean and ``R`` the covariance of ``ε`` over the
+views, shrunk towards its diagonal (Schäfer & Strimmer 2005, target D: ``k`` is 41 for the
+synthetic default, against 60 views) after views with a gross error (median + 3 MAD of
+``|ε|``) are dropped. The predicted per-vertex variance adds the model's own residual
+(the truth minus its projection on the head model, per vertex, mean over the views: what
+no coefficient can explain) and is scaled by one factor per observation fitted on
+leave-one-out predictions of the calibration views, so that the 1σ and 2σ coverage
+(3D Mahalanobis distance under each vertex's 3x3 covariance, χ²₃ quantiles) match
+68.3 % and 95.4 %. Which observation is the default with lifted
+ears is chosen by the same leave-one-out head error.
+
+Rendering is a leaf the core never imports: the views come from
+:func:`headrecon.render.render_test_views` in the caller (``benchmarks/regression_noise.py``
+builds, stores and checks the calibration).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import HeadreconError, InvalidInputError
+from ..model import Model
+
+__all__ = [
+    "OBSERVATIONS",
+    "ObservationNoise",
+    "Observations",
+    "observe_views",
+    "fit_noise",
+    "shrunk_covariance",
+    "coverage",
+    "chi2_3_quantile",
+    "noise_path",
+    "find_noise",
+    "save_noise",
+    "load_noise",
+    "save_observations",
+    "load_observations",
+]
+
+log = logging.getLogger(__name__)
+
+OBSERVATIONS = ("lifted", "fitted", "lifted+fitted")
+#: Gaussian 1σ and 2σ probabilities (erf(k / √2)).
+SIGMA_LEVELS = (math.erf(1 / math.sqrt(2)), math.erf(2 / math.sqrt(2)))
+_FORMAT = "headrecon-regression-noise/1"
+
+
+# ----------------------------------------------------------------------------- the model
+
+
+@dataclass(frozen=True, eq=False)
+class ObservationNoise:
+    """The measured noise of the regressor's inputs for one model and regressor config.
+
+    Attributes:
+        model_digest, regressor_key: what it was measured for (``Model.digest()``,
+            ``RegressorConfig.key()``).
+        n_features: ``k``, the regressor's face+ear components.
+        bias: observation -> (k·m,) mean noise ``b`` (m = 1 or 2 stacked observations).
+        cov: observation -> (k·m, k·m) noise covariance ``R``.
+        residual_var: (V,) the head model's per-vertex residual variance (trace of the
+            3x3 covariance), mm².
+        variance_scale: observation -> (V,) factor on the predicted per-vertex variance
+            (one value per region).
+        default: the observation used when lifted ears are given with the model's ears.
+        n_views: calibration views used.
+        source: what the views were (for reports).
+        loo_mean_mm: observation -> leave-one-out mean per-vertex head error on the
+            calibration views, mm (how ``default`` was chosen).
+    """
+
+    model_digest: str
+    regressor_key: str
+    n_features: int
+    bias: dict
+    cov: dict
+    residual_var: np.ndarray
+    variance_scale: dict
+    default: str
+    n_views: int
+    source: str = ""
+    loo_mean_mm: dict = field(default_factory=dict)
+
+    def of(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(b, R)`` of observation ``name``."""
+        if name not in self.cov:
+            raise InvalidInputError(f"observation: expected one of {sorted(self.cov)}, "
+                                    f"got {name!r}")
+        return self.bias[name], self.cov[name]
+
+    def total_std(self, name: str, posterior_std: np.ndarray) -> np.ndarray:
+        """(V,) calibrated per-vertex std, mm, from the posterior's (V,) std."""
+        return np.sqrt(self.variance_scale[name] * (posterior_std**2 + self.residual_var))
+
+    def check(self, regressor) -> None:
+        """Raise :class:`InvalidInputError` unless this noise fits ``regressor``."""
+        k, v = regressor.face_ear.n_components, regressor.head.n_vertices
+        if self.n_features != k or len(self.residual_var) != v or any(
+                np.shape(s) != (v,) for s in self.variance_scale.values()):
+            raise InvalidInputError(
+                f"observation noise: expected {k} features and {v} vertices for this "
+                f"regressor, got {self.n_features} and {len(self.residual_var)}")
+
+
+# ----------------------------------------------------------------------------- measuring
+
+
+@dataclass(frozen=True, eq=False)
+class Observations:
+    """The regressor's inputs observed on rendered views with known heads.
+
+    Attributes:
+        y_lifted: (n, k) ``p_fe`` of the fitted face with the lifted ears (NaN rows where
+            no ear was lifted or the fit failed).
+        y_fitted: (n, k) ``p_fe`` of the fitted face with the fitted model's ears (NaN
+            rows where the fit failed).
+        p_true: (n, K) the true heads' coefficients (projection on the head model).
+        truth: (n, V, 3) the true heads on the model's template, mm.
+        names: (n,) view names.
+    """
+
+    y_lifted: np.ndarray
+    y_fitted: np.ndarray
+    p_true: np.ndarray
+    truth: np.ndarray
+    names: tuple
+
+    def __len__(self) -> int:
+        return len(self.p_true)
+
+    def y(self, name: str) -> np.ndarray:
+        """(n, k·m) the observation ``name`` (rows with any NaN unusable)."""
+        parts = {"lifted": self.y_lifted, "fitted": self.y_fitted}
+        return np.concatenate([parts[s] for s in name.split("+")], axis=1)
+
+    def take(self, idx) -> Observations:
+        idx = np.asarray(idx)
+        return Observations(self.y_lifted[idx], self.y_fitted[idx], self.p_true[idx],
+                            self.truth[idx], tuple(np.asarray(self.names)[idx]))
+
+
+def observe_views(
+    model: Model,
+    regressor,
+    views: Sequence,
+    truths: np.ndarray,
+    *,
+    fit_config=None,
+    cache: str | os.PathLike[str] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> Observations:
+    """Fit every view as :func:`headrecon.reconstruct.reconstruct` does (detect, dense
+    fit, lift the ears) and record the regressor's inputs from both ear sources.
+
+    Args:
+        views: :class:`~headrecon.evaluation.reconstruction.TestView` values (``head``
+            indexes ``truths``).
+        truths: (N_heads, V, 3) the true heads on ``model``'s template, mm.
+    """
+    from ..ears import NoVisibleEarError, ear_landmarks
+    from ..fitting import fit_image
+
+    truths = np.asarray(truths, dtype=np.float64)
+    if truths.ndim != 3 or truths.shape[1:] != (model.n_vertices, 3):
+        raise InvalidInputError(f"truths: expected (N, {model.n_vertices}, 3), "
+                                f"got {truths.shape}")
+    k = regressor.face_ear.n_components
+    n = len(views)
+    y_l, y_f = np.full((n, k), np.nan), np.full((n, k), np.nan)
+    truth = truths[[v.head for v in views]]
+    p_true = model.shape.coefficients(truth.reshape(n, -1, 3))
+    names = []
+    for i, v in enumerate(views):
+        name = f"head{v.head}@{v.yaw_deg:+.0f}"
+        names.append(name)
+        try:
+            fitted = fit_image(v.image, model, config=fit_config, cache=cache, name=name)
+            res = fitted.result
+            neutral = model.shape.instance(np.asarray(res.parameters(0)["identity"]))
+            face = neutral[regressor.face_ids]
+            y_f[i] = regressor.features(face, regressor.ears.positions(neutral))
+            try:
+                _, lifted = ear_landmarks(v.image, res, model)
+                by_name = {nm: p for side in range(2) for nm, p in
+                           zip(lifted.names[side], lifted.points[side], strict=True)}
+                y_l[i] = regressor.features(
+                    face, np.stack([by_name[nm] for nm in regressor.ears.names]))
+            except NoVisibleEarError:
+                log.warning("%s: no ear visible", name)
+        except HeadreconError as e:
+            log.warning("%s: %s", name, e)
+        if progress is not None:
+            progress(i + 1, n)
+    return Observations(y_l, y_f, np.asarray(p_true), truth, tuple(names))
+
+
+def shrunk_covariance(x: np.ndarray) -> tuple[np.ndarray, float]:
+    """Covariance of the rows of ``x`` (n, d), off-diagonal shrunk towards zero with the
+    Schäfer–Strimmer (2005) optimal intensity for target D (the diagonal). Returns the
+    covariance and the intensity λ ∈ [0, 1]."""
+    n = len(x)
+    if n < 3:
+        raise InvalidInputError(f"x: expected at least 3 samples, got {n}")
+    xc = x - x.mean(0)
+    s = xc.T @ xc / (n - 1)
+    w = xc[:, :, None] * xc[:, None, :]  # (n, d, d)
+    var_s = n / (n - 1) ** 3 * ((w - w.mean(0)) ** 2).sum(0)
+    off = ~np.eye(x.shape[1], dtype=bool)
+    denom = float((s[off] ** 2).sum())
+    lam = 1.0 if denom == 0 else float(np.clip(var_s[off].sum() / denom, 0.0, 1.0))
+    out = s.copy()
+    out[off] *= 1.0 - lam
+    return out, lam
+
+
+def _feature_truth(regressor, p_true: np.ndarray) -> np.ndarray:
+    """(n, k) ``f(p_h*)``: the face+ear coefficients of the model heads ``p_true``."""
+    x = regressor.features_of(regressor.head.instance(p_true))
+    return regressor.face_ear.coefficients(x.reshape(len(p_true), -1, 3))
+
+
+def _usable(obs: Observations, name: str) -> np.ndarray:
+    return np.isfinite(obs.y(name)).all(axis=1)
+
+
+def _robust_rows(e: np.ndarray) -> np.ndarray:
+    """Rows whose error norm is within median + 3 MAD (gross fit failures dropped)."""
+    r = np.linalg.norm(e, axis=1)
+    med = np.median(r)
+    mad = 1.4826 * np.median(np.abs(r - med))
+    return r <= med + 3 * max(mad, 1e-12)
+
+
+def _estimate(e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    keep = _robust_rows(e)
+    e = e[keep]
+    cov, _ = shrunk_covariance(e)
+    return e.mean(0), cov
+
+
+def chi2_3_quantile(p: float) -> float:
+    """The ``p`` quantile of χ² with 3 degrees of freedom (bisection on its CDF
+    ``erf(√(x/2)) − √(2x/π) e^(−x/2)``)."""
+    if not 0 < p < 1:
+        raise InvalidInputError(f"p: expected in (0, 1), got {p}")
+
+    def cdf(x: float) -> float:
+        return math.erf(math.sqrt(x / 2)) - math.sqrt(2 * x / math.pi) * math.exp(-x / 2)
+
+    lo, hi = 0.0, 100.0
+    for _ in range(100):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if cdf(mid) < p else (lo, mid)
+    return (lo + hi) / 2
+
+
+def _predict(regressor, obs: Observations, name: str, bias, cov, rows) -> tuple:
+    """Conditional means (n_rows, V, 3) and the posterior covariance (K, K) of views
+    ``rows`` under noise ``(bias, cov)``."""
+    y = obs.y(name)[rows] - bias
+    m = len(name.split("+"))
+    parts = dict(zip(name.split("+"), np.split(y, m, axis=1), strict=True))
+    p_h, post = regressor.condition(parts, cov)
+    return regressor.head.instance(p_h), post
+
+
+def _errors(regressor, obs: Observations, name: str, bias, cov, rows,
+            residual_var: np.ndarray) -> dict:
+    """Per view in ``rows`` and vertex: the 3D error (mm), its square over the per-axis
+    variance of the unscaled isotropic std (``iso``), and its squared Mahalanobis
+    distance under the unscaled 3x3 covariance (``mahal``); posterior std (V,)."""
+    pred, post = _predict(regressor, obs, name, bias, cov, rows)
+    err = pred - obs.truth[rows]
+    sd = regressor.vertex_std(post)
+    cv = regressor.vertex_covariance(post) + (residual_var[:, None, None] / 3 + 1e-9) * np.eye(3)
+    mahal = np.einsum("nvc,vcd,nvd->nv", err, np.linalg.inv(cv), err)
+    iso = (err**2).sum(-1) / ((sd**2 + residual_var) / 3)
+    return {"dist": np.linalg.norm(err, axis=-1), "iso": iso, "mahal": mahal, "std": sd}
+
+
+def fit_noise(
+    regressor,
+    obs: Observations,
+    *,
+    model_digest: str,
+    regressor_key: str,
+    regions: dict | None = None,
+    source: str = "",
+) -> ObservationNoise:
+    """Estimate ``(b, R)`` of each observation, the residual variance, the variance scales
+    and the default observation from calibration views (see the module docstring).
+
+    Args:
+        regions: name -> vertex ids; each gets its own variance scale (the rest of the
+            vertices the one fitted on all of them)."""
+    f_true = _feature_truth(regressor, obs.p_true)
+    res = obs.truth - regressor.head.instance(obs.p_true)
+    residual_var = (res**2).sum(-1).mean(0)
+    q = [chi2_3_quantile(p) for p in SIGMA_LEVELS]
+    bias, covs, scales, loo = {}, {}, {}, {}
+    for name in OBSERVATIONS:
+        ok = np.flatnonzero(_usable(obs, name))
+        if len(ok) < 5:
+            raise InvalidInputError(f"calibration views: expected at least 5 usable for "
+                                    f"{name!r}, got {len(ok)}")
+        m = len(name.split("+"))
+        e = obs.y(name)[ok] - np.tile(f_true[ok], m)
+        bias[name], covs[name] = _estimate(e)
+        # Leave-one-out: the scale and the default must not see the view they score.
+        ratio, dist = [], []
+        for j in range(len(ok)):
+            rest = np.delete(np.arange(len(ok)), j)
+            b, c = _estimate(e[rest])
+            r = _errors(regressor, obs, name, b, c, ok[j:j + 1], residual_var)
+            ratio.append(r["mahal"][0])
+            dist.append(r["dist"][0])
+        ratio = np.stack(ratio)  # (views, V)
+        scale = np.full(regressor.head.n_vertices, _best_scale(ratio, q))
+        for ids in (regions or {}).values():
+            scale[np.asarray(ids)] = _best_scale(ratio[:, ids], q)
+        scales[name] = scale
+        loo[name] = float(np.mean(dist))
+        log.info("noise %s: %d views, LOO head error %.2f mm, variance scale %.2f-%.2f",
+                 name, len(ok), loo[name], scales[name].min(), scales[name].max())
+    default = min(OBSERVATIONS, key=lambda nm: loo[nm])
+    return ObservationNoise(model_digest, regressor_key, regressor.face_ear.n_components,
+                            bias, covs, residual_var, scales, default, len(obs), source, loo)
+
+
+def _best_scale(ratio: np.ndarray, q: list) -> float:
+    """The factor ``g`` on the variance whose 1σ and 2σ coverage of the squared
+    normalised errors ``ratio`` is closest (least squares) to the nominal."""
+    grid = np.exp(np.linspace(np.log(0.05), np.log(50), 600))
+    r = np.sort(ratio.reshape(-1))
+    loss = sum((np.searchsorted(r, qq * grid, side="right") / len(r) - p) ** 2
+               for qq, p in zip(q, SIGMA_LEVELS, strict=True))
+    return float(grid[int(np.argmin(loss))])
+
+
+def coverage(regressor, obs: Observations, name: str, regions: dict) -> dict:
+    """Share of true vertices within the predicted 1σ and 2σ on views ``obs`` with
+    the attached noise, per region (ids into the model's template) and ``"all"``.
+
+    Two measures, both 3D in correspondence on the model's template (model frame, no
+    alignment): ``"iso"`` — ``|e|² ≤ q_k σ²/3`` with ``σ`` the written ``std_mm`` (the
+    root of the trace) and ``q_k`` the χ²₃ quantile of 68.3 % / 95.4 %; ``"mahal"`` —
+    ``eᵀ Σ_v⁻¹ e ≤ q_k`` with the full 3x3 posterior covariance plus the isotropic
+    residual, scaled. Also the mean per-vertex error (mm) and the mean ``std_mm``.
+    """
+    noise = regressor.noise
+    if noise is None:
+        raise InvalidInputError("regressor: expected an observation-noise calibration")
+    rows = np.flatnonzero(_usable(obs, name))
+    bias, cov = noise.of(name)
+    r = _errors(regressor, obs, name, bias, cov, rows, noise.residual_var)
+    s = noise.variance_scale[name]
+    q = [chi2_3_quantile(p) for p in SIGMA_LEVELS]
+    std = noise.total_std(name, r["std"])
+    out = {"n_views": len(rows)}
+    for reg_name, ids in {"all": np.arange(regressor.head.n_vertices), **regions}.items():
+        ids = np.asarray(ids)
+        out[reg_name] = {
+            "iso_1sigma": float(np.mean(r["iso"][:, ids] <= q[0] * s[ids])),
+            "iso_2sigma": float(np.mean(r["iso"][:, ids] <= q[1] * s[ids])),
+            "mahal_1sigma": float(np.mean(r["mahal"][:, ids] <= q[0] * s[ids])),
+            "mahal_2sigma": float(np.mean(r["mahal"][:, ids] <= q[1] * s[ids])),
+            "mean_mm": float(r["dist"][:, ids].mean()),
+            "std_mm": float(std[ids].mean()),
+        }
+    return out
+
+
+# ----------------------------------------------------------------------------- storage
+
+
+def noise_path(model_digest: str, regressor_key: str, directory) -> Path:
+    """``<directory>/<model digest>-<regressor config digest>.npz``."""
+    return Path(directory) / f"{model_digest}-{regressor_key}.npz"
+
+
+def _package_dir() -> Path:
+    return Path(__file__).resolve().parent.parent / "data" / "regression_noise"
+
+
+def find_noise(model_digest: str, regressor_key: str, cache=None) -> ObservationNoise | None:
+    """The calibration for this model and regressor config: from
+    ``<cache>/regression_noise/`` (built by ``benchmarks/regression_noise.py``), else the
+    one shipped in ``headrecon/data/regression_noise/`` (the synthetic default's), else
+    ``None``."""
+    from ..cache import cache_dir
+
+    for d in (cache_dir(cache) / "regression_noise", _package_dir()):
+        p = noise_path(model_digest, regressor_key, d)
+        if p.exists():
+            try:
+                return load_noise(p)
+            except InvalidInputError as e:
+                log.warning("%s; ignored", e)
+    return None
+
+
+def save_noise(noise: ObservationNoise, path) -> Path:
+    """Write ``noise`` to ``path`` (.npz, atomic, no pickles)."""
+    import json
+
+    from ..atomic import atomic_path
+
+    meta = {"format": _FORMAT, "model_digest": noise.model_digest,
+            "regressor_key": noise.regressor_key, "n_features": noise.n_features,
+            "default": noise.default,
+            "n_views": noise.n_views, "source": noise.source, "loo_mean_mm": noise.loo_mean_mm,
+            "observations": list(noise.cov)}
+    arrays = {"residual_var": noise.residual_var.astype(np.float32),
+              "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
+    for i, name in enumerate(noise.cov):
+        arrays[f"bias{i}"] = noise.bias[name]
+        arrays[f"cov{i}"] = noise.cov[name]
+        arrays[f"scale{i}"] = np.asarray(noise.variance_scale[name], np.float32)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path, suffix=".npz") as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+    return path
+
+
+def load_noise(path) -> ObservationNoise:
+    """Read a file written by :func:`save_noise`."""
+    import json
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            a = {k: z[k] for k in z.files}
+        meta = json.loads(bytes(a.pop("meta")).decode())
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, UnicodeDecodeError) as e:
+        raise InvalidInputError(f"{path}: not a headrecon regression-noise file ({e})") from None
+    if meta.get("format") != _FORMAT:
+        raise InvalidInputError(f"{path}: expected format {_FORMAT}, got {meta.get('format')!r}")
+    try:
+        names = meta["observations"]
+        return ObservationNoise(
+            meta["model_digest"], meta["regressor_key"], int(meta["n_features"]),
+            {n: a[f"bias{i}"] for i, n in enumerate(names)},
+            {n: a[f"cov{i}"] for i, n in enumerate(names)},
+            a["residual_var"].astype(np.float64),
+            {n: a[f"scale{i}"].astype(np.float64) for i, n in enumerate(names)},
+            meta["default"], int(meta["n_views"]), meta.get("source", ""),
+            dict(meta.get("loo_mean_mm", {})))
+    except KeyError as e:
+        raise InvalidInputError(f"{path}: expected a regression-noise entry {e}, got none"
+                                ) from None
+
+
+def save_observations(obs: Observations, path) -> Path:
+    """Write observations (.npz, atomic) so the analysis can be rerun without fitting."""
+    from ..atomic import atomic_path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path, suffix=".npz") as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, y_lifted=obs.y_lifted, y_fitted=obs.y_fitted,
+                                p_true=obs.p_true, truth=obs.truth.astype(np.float32),
+                                names=np.array(obs.names))
+    return path
+
+
+def load_observations(path) -> Observations:
+    """Read a file written by :func:`save_observations`."""
+    with np.load(path, allow_pickle=False) as z:
+        return Observations(z["y_lifted"], z["y_fitted"], z["p_true"],
+                            z["truth"].astype(np.float64), tuple(z["names"].tolist()))
