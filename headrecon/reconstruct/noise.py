@@ -297,8 +297,10 @@ def _errors(regressor, obs: Observations, name: str, bias, cov, rows,
     distance under the unscaled 3x3 covariance (``mahal``); posterior std (V,)."""
     pred, post = _predict(regressor, obs, name, bias, cov, rows)
     err = pred - obs.truth[rows]
-    sd = regressor.vertex_std(post)
-    cv = regressor.vertex_covariance(post) + (residual_var[:, None, None] / 3 + 1e-9) * np.eye(3)
+    b = regressor._half_basis(post)
+    sd = np.sqrt((b**2).sum(axis=(1, 2)))
+    cv = (np.einsum("vck,vdk->vcd", b, b)
+          + (residual_var[:, None, None] / 3 + 1e-9) * np.eye(3))
     mahal = np.einsum("nvc,vcd,nvd->nv", err, np.linalg.inv(cv), err)
     iso = (err**2).sum(-1) / ((sd**2 + residual_var) / 3)
     return {"dist": np.linalg.norm(err, axis=-1), "iso": iso, "mahal": mahal, "std": sd}

@@ -146,7 +146,8 @@ class HeadRegressor:
     joint: dict = field(default_factory=dict)
     noise: object | None = None
     # Per observation the calibrated per-vertex std (the posterior covariance does not
-    # depend on the input); a fresh dict for every copy (``with_noise``).
+    # depend on the input) and the scaled head basis; a fresh dict for every copy
+    # (``with_noise``).
     _std_memo: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
@@ -184,9 +185,13 @@ class HeadRegressor:
         return np.sqrt((b**2).sum(axis=(1, 2)))
 
     def _half_basis(self, cov: np.ndarray) -> np.ndarray:
+        """(V, 3, K) ``B_v`` with ``B_v B_vᵀ`` the vertex covariance of ``cov``."""
         ev, w = np.linalg.eigh((cov + cov.T) / 2)
         half = w * np.sqrt(np.clip(ev, 0, None))
-        return (self.head.scaled_basis @ half).reshape(self.head.n_vertices, 3, -1)
+        sb = self._std_memo.get("scaled_basis")
+        if sb is None:
+            sb = self._std_memo["scaled_basis"] = self.head.scaled_basis
+        return (sb @ half).reshape(self.head.n_vertices, 3, -1)
 
     def condition(self, observations: dict, noise_cov: np.ndarray | None = None
                   ) -> tuple[np.ndarray, np.ndarray]:

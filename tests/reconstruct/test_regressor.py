@@ -72,7 +72,7 @@ def test_face_ear_pca_from_the_basis_matches_an_explicit_pca():
     from headrecon.pca import fit_pca
     from headrecon.reconstruct.regressor import _linear_sample_pca
 
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(SEED)
     a = rng.standard_normal((3 * 40, 6)) * np.array([5.0, 4, 3, 2, 1, 0.5])
     mean = rng.standard_normal((40, 3))
     p = rng.standard_normal((300, 6))
@@ -161,3 +161,46 @@ def test_regressor_and_noise_round_trip(regressor, synth, tmp_path):
         np.testing.assert_allclose(n2.variance_scale[name], n.variance_scale[name])
         np.testing.assert_array_equal(n2.cov[name], n.cov[name])
     np.testing.assert_allclose(n2.residual_var, n.residual_var, rtol=1e-6)
+
+
+SEED = 3
+
+
+def test_noise_fitted_on_simulated_observations_is_calibrated(regressor):
+    """Ground truth in the regressor's input space: observations ``f(p) + ε`` with a known
+    bias and covariance, and heads with a known isotropic residual. The estimated bias is
+    close to the truth, the default is the observation with the least noise, and on fresh
+    views the 1σ / 2σ coverage (3D Mahalanobis) is within 7 / 4 points of 68.3 / 95.4 %."""
+    from headrecon.reconstruct.noise import Observations, coverage, fit_noise
+
+    rng = np.random.default_rng(SEED)
+    k, kh = regressor.face_ear.n_components, regressor.head.n_components
+    a = rng.standard_normal((k, k)) * 0.3
+    r_lift = a @ a.T + 0.2 * np.eye(k)
+    r_fit = 0.6 * np.eye(k)
+    bias = rng.standard_normal(k) * 0.3
+
+    def simulate(n):
+        p = rng.standard_normal((n, kh))
+        x = regressor.features_of(regressor.head.instance(p))
+        f = regressor.face_ear.coefficients(x.reshape(n, -1, 3))
+        yl = f + bias + rng.multivariate_normal(np.zeros(k), r_lift, n)
+        yf = f + rng.multivariate_normal(np.zeros(k), r_fit, n)
+        truth = regressor.head.instance(p) + 0.3 * rng.standard_normal(
+            (n, regressor.head.n_vertices, 3))
+        return Observations(yl, yf, p, truth, tuple(map(str, range(n))))
+
+    cal = simulate(150)
+    noise = fit_noise(regressor, cal, model_digest="d", regressor_key="k")
+    assert np.abs(noise.bias["lifted"] - bias).max() < 0.35
+    assert np.abs(noise.bias["fitted"]).max() < 0.3
+    np.testing.assert_allclose(noise.residual_var.mean(), 3 * 0.3**2, rtol=0.05)
+    assert noise.default in ("fitted", "lifted+fitted")
+    reg = regressor.with_noise(noise)
+    held = simulate(300)
+    for name in ("lifted", "fitted", "lifted+fitted"):
+        c = coverage(reg, held, name, {})["all"]
+        # The vertices of one view share its error: the effective sample is the 150
+        # calibration views, whose coverage has a sampling spread of a few points.
+        assert abs(c["mahal_1sigma"] - 0.683) < 0.07, (name, c)
+        assert abs(c["mahal_2sigma"] - 0.954) < 0.04, (name, c)
