@@ -528,7 +528,11 @@ def cached_regressor(model: Model, config: RegressorConfig | None = None, cache=
         save_regressor(reg, path, model_digest=digest)
         log.info("regressor for %r cached in %s", model.info.name, path)
     noise = find_noise(digest, cfg.key(), cache)
-    if noise is not None:
+    if noise is None:
+        log.info("no observation-noise calibration for %r (digest %s): regressing with the "
+                 "noise-free conditional Gaussian (benchmarks/regression_noise.py builds one)",
+                 model.info.name, digest)
+    else:
         try:
             reg = reg.with_noise(noise)
         except InvalidInputError as e:
