@@ -217,6 +217,7 @@ def _train(args: argparse.Namespace) -> int:
 
         init = EarNet()
         init.load_state_dict(torch.load(args.init, map_location="cpu", weights_only=True))
+        provenance.append(f"fine-tuned from {Path(args.init).as_posix()}")
     tcfg = TrainConfig(epochs=args.epochs, threads=args.threads)
     net = train_ear_net(data, g, tcfg, init=init)
     export_onnx(net, out, metadata={"provenance": "; ".join(provenance),
@@ -242,7 +243,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fit", required=True, help="FIT.json of the fit (camera + shape)")
     p.add_argument("--model", default=None, help="model spec (default: the FIT.json's)")
     p.add_argument("--ear-model", default=None,
-                   help="ear network: 'default' (packaged synthetic), a cache name or .onnx")
+                   help="ear network: 'default' (packaged, fine-tuned on the FRL training "
+                   "people), 'synthetic' (packaged, synthetic renders only), a cache name "
+                   "or .onnx")
     p.add_argument("-o", "--output", default=None, help="write an overlay image here")
     p.add_argument("--min-visible", type=int, default=6,
                    help="visible ear landmarks needed to detect an ear")

@@ -2,12 +2,16 @@
 
 Where the weights come from (``docs/ears.md``):
 
-* ``"default"`` — the network trained only on the project's own synthetic renders,
-  committed as ``headrecon/models/ear_landmarks_synthetic.onnx`` (package data), so it
-  works on a fresh machine; if that file is absent, ``cache_dir()/ears/default.onnx``.
+* ``"default"`` — the synthetic network fine-tuned on the FRL London training people
+  (CC BY 4.0, 50 people; the 20 of ``headrecon.ears.train.frl_split`` held out), committed
+  as ``headrecon/models/ear_landmarks_frl.onnx`` (package data; attribution in NOTICE and
+  models/README.md), so it works on a fresh machine;
+* ``"synthetic"`` — the network trained only on the project's own synthetic renders
+  (``headrecon/models/ear_landmarks_synthetic.onnx``, also package data; it has seen no
+  photo);
 * any other name — ``cache_dir()/ears/<name>.onnx``, built by ``headrecon ears-train``
-  (e.g. ``ict`` from ICT-FaceKit renders, ``frl`` fine-tuned on the FRL photos); these are
-  trained with third-party data and never committed.
+  (e.g. ``ict`` from ICT-FaceKit renders); also ``default`` / ``synthetic`` when the
+  packaged file is absent;
 * a path to an ``.onnx`` file.
 """
 
@@ -26,9 +30,14 @@ from ..landmarks2d._onnx import session as onnx_session
 from .crop import CROP_SIZE
 from .definitions import N_EAR_POINTS
 
-__all__ = ["EarLandmarker", "find_ear_model", "PACKAGED_MODEL"]
+__all__ = ["EarLandmarker", "find_ear_model", "PACKAGED_MODEL", "PACKAGED_MODELS"]
 
-PACKAGED_MODEL = "models/ear_landmarks_synthetic.onnx"
+#: package-relative files of the committed networks, by name
+PACKAGED_MODELS = {
+    "default": "models/ear_landmarks_frl.onnx",
+    "synthetic": "models/ear_landmarks_synthetic.onnx",
+}
+PACKAGED_MODEL = PACKAGED_MODELS["default"]
 
 
 def find_ear_model(spec: str | os.PathLike[str] | None = None,
@@ -40,8 +49,8 @@ def find_ear_model(spec: str | os.PathLike[str] | None = None,
         if not p.is_file():
             raise ModelNotFoundError(f"{p}: no such ear-landmark model file")
         return p
-    if text == "default":
-        packaged = resources.files("headrecon").joinpath(PACKAGED_MODEL)
+    if text in PACKAGED_MODELS:
+        packaged = resources.files("headrecon").joinpath(PACKAGED_MODELS[text])
         if packaged.is_file():
             return Path(str(packaged))
     p = _cache_dir(cache_dir) / "ears" / f"{text}.onnx"
@@ -57,7 +66,8 @@ class EarLandmarker:
     """The ONNX ear network: ``(B, S, S)`` grey crops in [0, 1] -> ``(B, 20, 2)`` crop px.
 
     Args:
-        model: a spec for :func:`find_ear_model` (default: the packaged synthetic model).
+        model: a spec for :func:`find_ear_model` (default: the packaged FRL-fine-tuned
+            network; ``"synthetic"``: the synthetic-only one).
         threads: onnxruntime intra-op threads (0 = its default).
     """
 

@@ -87,6 +87,10 @@ class EarConfig:
     # is moved onto its pixel's ray at the camera depth of that (corrected) ear landmark,
     # the ear's other points by the mean of those moves (see the module docstring)
     lift: str = "depth"
+    # the 2D ear network (a spec for headrecon.ears.find_ear_model): "default" (fine-tuned
+    # on the FRL London training people), "synthetic" (synthetic renders only), a cache
+    # name or an .onnx path; used when no landmarker is passed
+    network: str = "default"
 
 
 @dataclass(frozen=True, eq=False)
@@ -273,7 +277,7 @@ def detect_ear_landmarks(
         layer: the fitted :class:`~headrecon.model.Model` (or its MorphableModel), whose
             template carries ``ear_left_01..20`` / ``ear_right_01..20``.
         landmarker: an :class:`~headrecon.ears.landmarker.EarLandmarker` (default: the
-            packaged synthetic network).
+            network named by ``config.network``).
 
     Returns:
         :class:`EarLandmarks2D` (an image with no visible ear gives ``detected`` all
@@ -309,7 +313,7 @@ def detect_ear_landmarks(
     points = np.full((2, N_EAR_POINTS, 2), np.nan)
     crops: list[EarCrop | None] = [None, None]
     if detected.any():
-        net = landmarker if landmarker is not None else EarLandmarker()
+        net = landmarker if landmarker is not None else EarLandmarker(config.network)
         for k, side in enumerate(EAR_SIDES):
             if not detected[k]:
                 continue
