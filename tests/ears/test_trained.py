@@ -1,4 +1,5 @@
-"""The committed ear network on synthetic renders (ground-truth camera and mesh)."""
+"""The packaged ear networks on synthetic renders (ground-truth camera and mesh) and the
+default one on the held-out FRL people."""
 
 from __future__ import annotations
 
@@ -31,12 +32,22 @@ def head():
     return mesh, layer
 
 
+# Per packaged network, the mean / max 2D error bound (px) on this ~75 px ear. The
+# synthetic-only network: benchmarks/ears.py measures ~2-3 px mean on held-out heads, and
+# 6 / 15 px is a smoke bound that a broken crop, mirror or point order (errors of tens of
+# px) cannot pass. The default network is fine-tuned on real photos (FRL, 10 of the 20
+# points supervised) and is less accurate on renders: measured 2026-12-17 6.7 / 13.5 px
+# (yaw -45) and 4.3 / 8.3 px (yaw +30); its accuracy on real ears is tested below.
+BOUNDS = {"synthetic": (6.0, 15.0), "default": (8.0, 18.0)}
+
+
+@pytest.mark.parametrize("network", ["synthetic", "default"])
 @pytest.mark.parametrize("yaw", [-45.0, 30.0])
-def test_packaged_network_finds_the_ear(head, yaw):
+def test_packaged_network_finds_the_ear(head, yaw, network):
     from headrecon.render import Renderer, sample_skin_tone, skin_colors
     from headrecon.rng import make_generator
 
-    net = EarLandmarker()  # the committed synthetic-only weights
+    net = EarLandmarker(network)
     mesh, layer = head
     g = make_generator(7)
     centre = mesh.vertices.mean(0)
@@ -52,10 +63,35 @@ def test_packaged_network_finds_the_ear(head, yaw):
     truth = cam.project(layer.landmarks.subset(ear_names(side)).positions(mesh.vertices))
     vis = det.visible[k]
     err = np.linalg.norm(det.points[k, vis] - truth.pixels[vis], axis=1)
-    # the ear is ~75 px tall here; benchmarks/ears.py measures ~2-3 px mean on held-out
-    # heads; 6 px mean / 15 px max is a smoke bound that a broken crop, mirror or
-    # point order (errors of tens of px) cannot pass
-    assert err.mean() < 6.0 and err.max() < 15.0, err.round(1)
+    bound_mean, bound_max = BOUNDS[network]
+    assert err.mean() < bound_mean and err.max() < bound_max, (err.mean(), err.round(1))
     lifted = lift_ear_landmarks(det, cam, layer, vertices=mesh.vertices)
     true3d = layer.landmarks.subset(ear_names(side)).positions(mesh.vertices)
     assert np.linalg.norm(lifted.points[k] - true3d, axis=1).mean() < 6.0
+
+
+def test_default_network_on_held_out_frl_people(frl_dir):
+    """The default network on the 20 FRL people it was not fine-tuned on (the protocol of
+    benchmarks/ears.py --frl): measured 2026-12-17 0.043 / 0.041 outer-eye-corner
+    distances (subject's left / right ear) against 0.092 / 0.088 for the synthetic-only
+    network."""
+    from headrecon.ears import crop_from_points
+    from headrecon.ears.train import frl_ear_points, frl_split, read_tem
+
+    _, test = frl_split(frl_dir)
+    nets = {n: EarLandmarker(n) for n in ("default", "synthetic")}
+    errs = {n: [] for n in nets}
+    for person in test:
+        img, ears = frl_ear_points(frl_dir, person)
+        pts = read_tem(frl_dir / "neutral_front" / f"{person}_03.tem")
+        iod = np.linalg.norm(pts[18] - pts[27])
+        for name, net in nets.items():
+            for k, side in enumerate(("left", "right")):
+                crop = crop_from_points(ears[k], side, shift=(0.1, -0.1), scale=1.15)
+                for _ in range(2):
+                    pred = crop.to_image(net(crop.warp(img)[None])[0])
+                    crop = crop_from_points(pred, side)
+                errs[name].append(np.linalg.norm(pred[:10] - ears[k, :10], axis=1).mean() / iod)
+    default, synthetic = np.mean(errs["default"]), np.mean(errs["synthetic"])
+    assert default < 0.055, default
+    assert default < 0.7 * synthetic, (default, synthetic)
