@@ -1,7 +1,7 @@
 """Full head from one image (paper Sec. 5): the face+ear -> head regressor, and the
 reconstruction pipeline built on fitting and ear lifting."""
 
-from .pipeline import Reconstruction, reconstruct
+from .pipeline import Reconstruction, check_reconstruct_model, reconstruct
 from .regressor import (
     HeadPrediction,
     HeadRegressor,
@@ -18,6 +18,7 @@ __all__ = [
     "Reconstruction",
     "RegressorConfig",
     "cached_regressor",
+    "check_reconstruct_model",
     "fit_regressor",
     "load_regressor",
     "reconstruct",

@@ -28,7 +28,7 @@ from ..mesh import Mesh
 from ..model import Model
 from .regressor import HeadRegressor, RegressorConfig, cached_regressor, fit_regressor
 
-__all__ = ["Reconstruction", "reconstruct"]
+__all__ = ["Reconstruction", "reconstruct", "check_reconstruct_model"]
 
 log = logging.getLogger(__name__)
 
@@ -42,8 +42,11 @@ class Reconstruction:
         head_expression: the same with the fitted expression.
         fitted: the fitted mesh (the model's own estimate before regression).
         camera: the fitted camera (model frame = world).
-        identity: (K,) predicted head coefficients; ``fitted_identity`` the fit's own.
-        expression: name -> fitted weight.
+        identity: (K,) predicted head coefficients (standard-normal units);
+            ``fitted_identity`` (K,) the fit's own.
+        expression: (E,) fitted expression weights, in ``expression_names`` order (the
+            model's expressions; E = 0 for a model without expressions).
+        expression_names: E names.
         std_mm: (V,) per-vertex uncertainty of the regression (conditional Gaussian).
         ear_source: ``"lifted-left"``, ``"lifted-right"`` (the other mirrored) or
             ``"model"`` (no ear visible: the fitted model's ear landmarks).
@@ -56,16 +59,19 @@ class Reconstruction:
     camera: Camera
     identity: np.ndarray
     fitted_identity: np.ndarray
-    expression: dict
+    expression: np.ndarray
+    expression_names: tuple[str, ...]
     std_mm: np.ndarray
     ear_source: str
     timings: dict
 
     def parameters(self) -> dict:
+        """JSON-friendly parameters (the only place the arrays become lists)."""
         return {
             "identity": self.identity.tolist(),
             "fitted_identity": self.fitted_identity.tolist(),
-            "expression": self.expression,
+            "expression": dict(zip(self.expression_names, self.expression.tolist(),
+                                   strict=True)),
             "camera": self.camera.to_dict(),
             "ear_source": self.ear_source,
             "timings_s": self.timings,
@@ -121,12 +127,7 @@ def reconstruct(
         name = name or os.fspath(image)
         image = load_image(image)
     name = name or "image"
-    if not isinstance(model, Model):
-        from ..errors import InvalidInputError
-
-        raise InvalidInputError(
-            f"model: expected a headrecon Model (load a name or path with "
-            f"headrecon.io.resolve_model), got {type(model).__name__}")
+    check_reconstruct_model(model, regressor)
     timings["load"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -139,9 +140,9 @@ def reconstruct(
                        cache=cache, name=name)
     timings.update(fitted.seconds)
     res = fitted.result
-    params = res.parameters(0)
-    ident = np.asarray(params["identity"], dtype=np.float64)
-    expr = {k: float(v) for k, v in params["expression"].items()}
+    ident = np.asarray(res.identity[0], dtype=np.float64)            # (K,)
+    expr = _model_order(np.asarray(res.expression[0], dtype=np.float64),
+                        tuple(res.expression_names), model.expression_names)  # (E,)
     camera = res.cameras[0]
     neutral = model.shape.instance(ident)
 
@@ -154,9 +155,10 @@ def reconstruct(
         except NoVisibleEarError:
             log.warning("%s: no ear visible; regressing from the fitted model's ears", name)
     if lifted is not None:
-        by_name = {n: p for side in range(2)
-                   for n, p in zip(lifted.names[side], lifted.points[side], strict=True)}
-        ear_points = np.stack([by_name[n] for n in regressor.ears.names])
+        # (2, 20, 3) -> the regressor's ear order, by one index array
+        row = {n: i for i, n in enumerate(np.asarray(lifted.names).reshape(-1))}
+        order = np.array([row[n] for n in regressor.ears.names])
+        ear_points = np.asarray(lifted.points).reshape(-1, 3)[order]
         ear_source = f"lifted-{lifted.visible_ear}"
     else:
         ear_points = regressor.ears.positions(neutral)
@@ -167,9 +169,8 @@ def reconstruct(
     pred = regressor.predict(neutral[regressor.face_ids], ear_points, method="gaussian")
     head = model.mesh(pred.vertices)
     with_expr = pred.vertices
-    if model.expressions is not None and expr:
-        w = np.array([expr.get(n, 0.0) for n in model.expression_names])
-        with_expr = model.expressions.apply(pred.vertices, w)
+    if model.expressions is not None and expr.size:
+        with_expr = model.expressions.apply(pred.vertices, expr)
     timings["regress"] = time.perf_counter() - t
     return Reconstruction(
         head=head,
@@ -179,7 +180,57 @@ def reconstruct(
         identity=pred.coefficients,
         fitted_identity=ident,
         expression=expr,
+        expression_names=tuple(model.expression_names),
         std_mm=pred.std_mm,
         ear_source=ear_source,
         timings=timings,
     )
+
+
+def check_reconstruct_model(model: Model, regressor: HeadRegressor | None = None,
+                            config: RegressorConfig | None = None) -> None:
+    """Raise :class:`~headrecon.errors.InvalidInputError` unless ``model`` can be
+    reconstructed with: a :class:`~headrecon.model.Model` with the 40 ear landmarks
+    (``ear_left_01..20``, ``ear_right_01..20``), the iBUG-68 landmarks the fit needs and
+    the regressor's inner-face region (``config.face_region``; not needed when a
+    ``regressor`` is given). Cheap: callers run it before any work."""
+    from ..ears import ear_names
+    from ..errors import InvalidInputError
+    from ..landmarks import IBUG68
+
+    if not isinstance(model, Model):
+        raise InvalidInputError(
+            f"model: expected a headrecon Model (load a name or path with "
+            f"headrecon.io.resolve_model), got {type(model).__name__}")
+    missing = [n for side in ("left", "right") for n in ear_names(side)
+               if n not in model.landmarks]
+    if missing:
+        raise InvalidInputError(
+            f"model {model.info.name!r}: expected ear landmarks ear_left_01..20 and "
+            f"ear_right_01..20, missing {len(missing)} ({', '.join(missing[:3])}, ...); add "
+            f"them with headrecon.ears.with_ear_landmarks (`headrecon models import "
+            f"ict-facekit` does)")
+    if any(n not in model.landmarks for n in IBUG68):
+        have = sum(n in model.landmarks for n in IBUG68)
+        raise InvalidInputError(f"model {model.info.name!r}: expected the 68 iBUG landmarks "
+                                f"ibug01..ibug68 for the face fit, got {have}")
+    config = RegressorConfig() if config is None else config
+    if regressor is None and config.face_region not in model.regions:
+        have = ", ".join(sorted(model.regions)) or "none"
+        raise InvalidInputError(f"model {model.info.name!r}: expected a "
+                                f"{config.face_region!r} region (the inner face the head is "
+                                f"regressed from), have {have}")
+
+
+def _model_order(weights: np.ndarray, names: tuple[str, ...],
+                 model_names: tuple[str, ...]) -> np.ndarray:
+    """(E_fit,) fitted weights in the fit's order -> (E,) in the model's order (0 where
+    the fit had no such expression); the identity map when the orders agree."""
+    model_names = tuple(model_names)
+    if names == model_names:
+        return weights
+    pos = {n: i for i, n in enumerate(names)}
+    idx = np.array([pos.get(n, -1) for n in model_names], dtype=np.int64)
+    out = np.zeros(len(model_names))
+    out[idx >= 0] = weights[idx[idx >= 0]]
+    return out

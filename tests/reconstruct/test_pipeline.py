@@ -1,42 +1,97 @@
-"""detect -> fit -> ears -> regress on the committed example image (a synthetic person)."""
+"""detect -> fit -> ears -> regress on the committed example image (a synthetic person),
+scored against its ground truth (``assets/example_synthetic.json``)."""
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
-from headrecon.fitting import FitConfig
-from headrecon.reconstruct import RegressorConfig, fit_regressor, reconstruct
-from headrecon.synthetic import DefaultConfig, default_models
+from headrecon.reconstruct import RegressorConfig, cached_regressor, reconstruct
+from headrecon.synthetic import default_models
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "assets" / "example_synthetic.png"
+TRUTH = EXAMPLE.with_suffix(".json")
+
+pytestmark = pytest.mark.render
 
 
-@pytest.mark.render
-def test_reconstruct_example_image(tmp_path_factory, landmark_cache):
-    d = default_models(tmp_path_factory.mktemp("rec-synth"),
-                       config=DefaultConfig(n_head=80, n_face=40, n_test=2, head_components=30,
-                                            face_components=20, seed=4))
-    model = d.head_model
-    reg = fit_regressor(model, RegressorConfig(n_heads=1000), torch.Generator().manual_seed(0))
-    rec = reconstruct(EXAMPLE, model, regressor=reg, cache=landmark_cache,
-                      fit_config=FitConfig(iterations=20))
+def truth_mesh():
+    """The example's person, exact geometry on the dense ``test`` template (as
+    scripts/make_example_image.py rendered it), and that template's landmarks."""
+    from headrecon.synthetic import default_population, get_template
+
+    t = json.loads(TRUTH.read_text())
+    mesh = default_population().mesh(np.asarray(t["latent"]), t["template"],
+                                     seed=int(t["residual_seed"]))
+    return mesh, get_template(t["template"]).landmarks
+
+
+def head_error_mm(mesh, model) -> float:
+    """Mean distance (mm) of the ground truth's vertices to ``mesh`` after the
+    evaluation's similarity alignment (:func:`headrecon.evaluation.reconstruction.
+    head_errors`: landmarks, then trimmed similarity ICP)."""
+    from headrecon.evaluation.reconstruction import head_errors
+
+    truth, truth_lm = truth_mesh()
+    return float(head_errors(mesh, model.landmarks, truth, truth_lm).mm.mean())
+
+
+@pytest.fixture(scope="module")
+def example(landmark_cache):
+    """The embedded synthetic default (as `headrecon reconstruct` uses it, committed dense
+    map) and the example reconstructed with lifted and with fitted ears."""
+    model = default_models(landmark_cache).head_model
+    reg = cached_regressor(model, RegressorConfig(), landmark_cache)
+    rec = reconstruct(EXAMPLE, model, regressor=reg, cache=landmark_cache)
+    # the ablation: regress from the fitted model's own ears (same fit)
+    fe = reconstruct(EXAMPLE, model, regressor=reg, cache=landmark_cache, ears="fitted")
+    return model, reg, rec, fe
+
+
+def test_reconstruct_example_outputs(example):
+    model, _, rec, fe = example
     assert rec.head.n_vertices == model.n_vertices
-    assert np.isfinite(rec.head.vertices).all() and np.isfinite(rec.head_expression.vertices).all()
+    assert rec.identity.shape == rec.fitted_identity.shape == (model.shape.n_components,)
+    assert rec.expression.shape == (len(model.expression_names),)
+    assert rec.expression_names == tuple(model.expression_names)
+    params = rec.parameters()
+    assert list(params["expression"]) == list(model.expression_names)
+    np.testing.assert_array_equal(list(params["expression"].values()), rec.expression)
     # The example is rendered at yaw +20: the subject's right ear faces the camera.
     assert rec.ear_source == "lifted-right"
     assert set(rec.timings) >= {"detect", "fit", "ears", "regress"}
     assert (rec.std_mm >= 0).all()
-    # The ablation: regress from the fitted model's own ears; the fit is the same, so the
-    # heads differ only through the ear inputs.
-    fe = reconstruct(EXAMPLE, model, regressor=reg, cache=landmark_cache,
-                     fit_config=FitConfig(iterations=20), ears="fitted")
     assert fe.ear_source == "model"
     np.testing.assert_allclose(fe.fitted.vertices, rec.fitted.vertices)
     assert not np.allclose(fe.head.vertices, rec.head.vertices)
+
+
+def test_reconstruct_example_against_its_ground_truth(example):
+    model, _, rec, fe = example
+    err, err_fitted_ears = head_error_mm(rec.head, model), head_error_mm(fe.head, model)
+    # Measured 2026-12-17: 3.99 mm (lifted ears, the default FRL-fine-tuned ear network;
+    # 2.88 mm with the synthetic-only one) and 2.99 mm from the fitted ears. A head put
+    # in the wrong frame, a wrong ear or coefficient order, or an expression applied as
+    # identity gives errors well above these bounds.
+    assert err < 4.5, err
+    assert err_fitted_ears < 3.5, err_fitted_ears
+
+
+@pytest.mark.xfail(strict=True, reason="known (issue 15, items 1-2): the regressor treats the "
+                   "fitted face as exact; measured 2026-12-17 the example's head is 3.99 mm "
+                   "(fitted ears 2.99 mm) from its ground truth against 1.83 mm for the mean "
+                   "head. This test fails (XPASS) once the pipeline beats the mean head.")
+def test_reconstruct_example_beats_the_mean_head(example):
+    model, _, rec, fe = example
+    mean_err = head_error_mm(model.mesh(model.shape.mean), model)
+    assert head_error_mm(rec.head, model) < mean_err
+    assert head_error_mm(fe.head, model) < mean_err
+
+
+def test_reconstruct_rejects_unknown_ears(example, landmark_cache):
     from headrecon.errors import InvalidInputError
 
+    model, reg, _, _ = example
     with pytest.raises(InvalidInputError, match="ears"):
-        reconstruct(EXAMPLE, model, regressor=reg, cache=landmark_cache,
-                    fit_config=FitConfig(iterations=1), ears="both")
+        reconstruct(EXAMPLE, model, regressor=reg, cache=landmark_cache, ears="both")
