@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -25,6 +26,62 @@ def add_cache_flag(p: argparse.ArgumentParser) -> None:
         default=None,
         help="cache directory (default: $HEADRECON_CACHE or ~/.cache/headrecon)",
     )
+
+
+def _writable_parent(path: Path, flag: str) -> None:
+    """The nearest existing ancestor of ``path`` must be a writable folder (the rest of
+    the chain is created later)."""
+    from ..errors import InvalidInputError
+
+    parent = path.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise InvalidInputError(f"{flag} {path}: expected a folder at {parent}, got an "
+                                f"existing file")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InvalidInputError(f"{flag} {path}: expected a writable folder, got {parent} "
+                                f"(not writable)")
+
+
+def check_output_dir(path: str | os.PathLike[str], flag: str = "-o") -> Path:
+    """Fail early (before any work) unless ``path`` can be used as an output folder: it is
+    a writable folder, or it does not exist and can be created. Returns it as a Path."""
+    from ..errors import InvalidInputError
+
+    out = Path(path)
+    if out.exists():
+        if not out.is_dir():
+            raise InvalidInputError(f"{flag} {out}: expected a folder, got an existing file")
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise InvalidInputError(f"{flag} {out}: expected a writable folder, got a "
+                                    f"folder that is not writable")
+        return out
+    _writable_parent(out, flag)
+    return out
+
+
+def check_output_file(path: str | os.PathLike[str], flag: str = "-o") -> Path:
+    """Fail early unless ``path`` can be written as a file: not an existing folder, and
+    its folder exists writable or can be created. Returns it as a Path."""
+    from ..errors import InvalidInputError
+
+    out = Path(path)
+    if out.is_dir():
+        raise InvalidInputError(f"{flag} {out}: expected a file name, got an existing folder")
+    if out.exists():
+        if not os.access(out, os.W_OK):
+            raise InvalidInputError(f"{flag} {out}: expected a writable file, got a file "
+                                    f"that is not writable")
+        parent = out.parent
+        if not os.access(parent, os.W_OK | os.X_OK):  # atomic writes replace via the folder
+            raise InvalidInputError(f"{flag} {out}: expected a writable folder, got "
+                                    f"{parent} (not writable)")
+        return out
+    _writable_parent(out, flag)
+    return out
 
 
 def to_jsonable(obj: object) -> object:

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from ._common import add_cache_flag, add_json_flag, emit, write_config
+from ._common import add_cache_flag, add_json_flag, check_output_dir, emit, write_config
 
 
 def overlay_image(image, result, index: int = 0, alpha: float = 0.6):
@@ -42,11 +41,7 @@ def _fit(args: argparse.Namespace) -> int:
     from ..landmarks2d import load_image
 
     check_scheme(args.landmarks)
-    out = Path(args.output)
-    if out.exists() and not out.is_dir():
-        from ..errors import InvalidInputError
-
-        raise InvalidInputError(f"-o {out}: expected a folder, got an existing file")
+    out = check_output_dir(args.output)
     image = load_image(args.image)
     model = resolve_model(args.model, cache_dir=args.cache_dir)
     cfg = FitConfig(iterations=args.iterations, photometric_weight=args.photometric_weight,

@@ -6,7 +6,13 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from ._common import add_cache_flag, add_json_flag, emit, write_config
+from ._common import (
+    add_cache_flag,
+    add_json_flag,
+    check_output_file,
+    emit,
+    write_config,
+)
 
 
 def _summary_text(s: dict) -> str:
@@ -30,9 +36,9 @@ def _summary_text(s: dict) -> str:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from ..io import load_model
+    from ..io import resolve_model
 
-    s = load_model(args.file).summary()
+    s = resolve_model(args.file, args.cache_dir).summary()
     emit(s, args.json, _summary_text(s))
     return 0
 
@@ -54,11 +60,12 @@ def _import(args: argparse.Namespace) -> int:
         kwargs["scale"] = args.scale
     name = args.name or _DEFAULT_NAMES.get(args.format) or Path(args.path).stem
     out = Path(args.output) if args.output else cache_dir(args.cache_dir) / "models" / f"{name}.npz"
+    check_output_file(out)
     if args.format == "ict-facekit":
         # neutral + 100 identities + 53 expressions in the distributed folder
         bar = progress(iter(range(154)), desc="reading ICT-FaceKit OBJs", total=154)
         kwargs["on_file"] = lambda _name: next(bar, None)
-    model = import_model(args.format, args.path, **kwargs)
+    model = _ready_for_reconstruction(import_model(args.format, args.path, **kwargs))
     if args.name:
         model = model.replace(info=dataclasses.replace(model.info, name=args.name))
     save_model(model, out)
@@ -67,6 +74,27 @@ def _import(args: argparse.Namespace) -> int:
     s["output"] = str(out)
     emit(s, args.json, _summary_text(s) + _import_notes(model) + f"\n  written to   {out}")
     return 0
+
+
+def _ready_for_reconstruction(model):
+    """A head model with ears (an ``ears`` region) and the iBUG-68 landmarks, but no ear
+    landmarks (ICT-FaceKit), gets them here (:func:`headrecon.ears.with_ear_landmarks`), so
+    that ``headrecon reconstruct --model NAME`` takes the imported model as it is. The
+    importer already adds the iBUG-68 map and the ``face_inner`` region; face-only models
+    are left as they are."""
+    import logging
+
+    from ..ears import ear_names, with_ear_landmarks
+    from ..landmarks import IBUG68
+
+    names = [n for side in ("left", "right") for n in ear_names(side)]
+    if (all(n in model.landmarks for n in names) or "ears" not in model.regions
+            or not all(n in model.landmarks for n in IBUG68)):
+        return model
+    logging.getLogger("headrecon.cli").info("adding the ear landmarks to %r "
+                                            "(headrecon.ears.with_ear_landmarks)",
+                                            model.info.name)
+    return with_ear_landmarks(model)
 
 
 def _import_notes(model) -> str:
@@ -127,8 +155,8 @@ def _export(args: argparse.Namespace) -> int:
     from ..io.resolve import resolve_model
 
     fmt = _export_format(args)
+    out = check_output_file(args.output)
     model = resolve_model(args.model, args.cache_dir)
-    out = Path(args.output)
     if fmt != "mesh":
         if args.coefficients or args.expression:
             raise InvalidInputError(f"--coefficients/--expression: only for a mesh instance "
@@ -177,6 +205,7 @@ def _show(args: argparse.Namespace) -> int:
     from ..render import model_variation_sheet, save_png
     from ._common import write_config
 
+    check_output_file(args.output)
     model = resolve_model(args.file, args.cache_dir)
     yaws = {"frontal": (0.0,), "profile": (90.0,), "both": (0.0, 90.0)}[args.views]
     size = int(args.tile)
@@ -209,8 +238,8 @@ def _build(args: argparse.Namespace) -> int:
     from ..registration import build_model
     from ._common import progress
 
+    out = check_output_file(args.output)
     meshes = [read_mesh(p) for p in progress(args.meshes, desc="reading", total=len(args.meshes))]
-    out = Path(args.output)
     info = ModelInfo(name=args.name or out.stem, source_format="native",
                      provenance=f"headrecon models build from {len(meshes)} meshes")
     model = build_model(meshes, n_components=args.components, variance_ratio=args.variance,
@@ -275,6 +304,8 @@ def _dense_map(args: argparse.Namespace) -> int:
     from ._common import progress
 
     log = logging.getLogger("headrecon.cli")
+    if args.output:
+        check_output_file(args.output)
     model = resolve_model(args.model, args.cache_dir)
     if args.model == "synthetic-face" and model.expressions is None:
         from ..synthetic import default_models
@@ -373,8 +404,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     msub.required = True
 
     info = msub.add_parser("info", help="print a model's summary")
-    info.add_argument("file", help="native model (.npz)")
+    info.add_argument("file", help="model: native .npz, cached name (as written by `models "
+                      "import`) or synthetic-head / synthetic-face")
     add_json_flag(info)
+    add_cache_flag(info)
     info.set_defaults(func=_info)
     _register_show(msub)
     _register_build(msub)

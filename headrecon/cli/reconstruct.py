@@ -3,25 +3,40 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from ._common import add_cache_flag, add_json_flag, dump_json, emit, write_config
+from ._common import (
+    add_cache_flag,
+    add_json_flag,
+    check_output_dir,
+    dump_json,
+    emit,
+    write_config,
+)
 
 
 def _run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ..atomic import atomic_write_text
+    from ..ears import EarConfig, find_ear_model
     from ..io import resolve_model, write_mesh
-    from ..reconstruct import RegressorConfig, cached_regressor, reconstruct
+    from ..reconstruct import (
+        RegressorConfig,
+        cached_regressor,
+        check_reconstruct_model,
+        reconstruct,
+    )
     from ..render import Renderer, save_png, turntable
 
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(args.output)
+    find_ear_model(args.ear_model, args.cache_dir)
     model = resolve_model(args.model, args.cache_dir)
+    check_reconstruct_model(model)  # before the regressor is built
+    out.mkdir(parents=True, exist_ok=True)
     regressor = cached_regressor(model, RegressorConfig(seed=args.seed), args.cache_dir)
     rec = reconstruct(args.image, model, regressor=regressor, cache=args.cache_dir,
-                      ears=args.ears, landmarks=args.landmarks)
+                      ears=args.ears, landmarks=args.landmarks,
+                      ear_config=EarConfig(network=args.ear_model))
     files = {}
     for key, mesh in (("head", rec.head), ("head_expression", rec.head_expression)):
         for ext in ("obj", "ply"):
@@ -66,6 +81,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="ear landmarks for the regression: detected and lifted from the photo "
                    "(the paper's pipeline, default) or the fitted model's own (measured "
                    "better on synthetic renders, see docs/reconstruction.md)")
+    p.add_argument("--ear-model", default="default",
+                   help="ear network: default (fine-tuned on the FRL London training people), "
+                   "synthetic (synthetic renders only), a cache name or an .onnx file")
     p.add_argument("--uncertainty", action="store_true",
                    help="also write the head with per-vertex uncertainty as colours")
     p.add_argument("--seed", type=int, default=0,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,18 +16,27 @@ from headrecon.io import load_model, read_mesh
 
 
 def test_import_ict_then_info_json(ict_dir, tmp_path, capsys):
-    out = tmp_path / "ict.npz"
-    assert main(["models", "import", "ict-facekit", str(ict_dir), "-o", str(out)]) == 0
+    from headrecon.reconstruct import check_reconstruct_model
+
+    cache = tmp_path / "cache"
+    assert main(["models", "import", "ict-facekit", str(ict_dir), "--cache-dir",
+                 str(cache)]) == 0
+    out = cache / "models" / "ict-facekit.npz"
     text = capsys.readouterr().out
     assert "26719" in text and str(out) in text
-    assert (tmp_path / "ict.import.config.json").exists()  # resolved config beside output
-    # `models info --json` in a fresh interpreter, as a user would run it
-    r = subprocess.run([sys.executable, "-m", "headrecon.cli.main", "models", "info", str(out),
-                        "--json"], capture_output=True, text=True, check=True)
+    assert (out.parent / "ict-facekit.import.config.json").exists()  # config beside output
+    # `models info NAME --json` in a fresh interpreter, as a user would run it: the cached
+    # name resolves as `--model ict-facekit` does
+    r = subprocess.run([sys.executable, "-m", "headrecon.cli.main", "models", "info",
+                        "ict-facekit", "--cache-dir", str(cache), "--json"],
+                       capture_output=True, text=True, check=True)
     s = json.loads(r.stdout)
+    # 68 iBUG + 2 x 20 ear landmarks (added at import by headrecon.ears.with_ear_landmarks)
     assert (s["vertices"], s["components"], s["expressions"], s["landmarks"]) == (
-        26719, 100, 53, 68)
-    assert {"face", "cranium", "ears", "neck"} <= set(s["regions"])
+        26719, 100, 53, 108)
+    assert {"face", "face_inner", "cranium", "ears", "neck"} <= set(s["regions"])
+    # what `headrecon reconstruct --model ict-facekit` needs, as imported
+    check_reconstruct_model(load_model(out))
 
 
 def test_import_sfm_default_goes_to_cache(sfm_dir, tmp_path, capsys, monkeypatch):
@@ -178,3 +188,39 @@ def test_import_says_when_the_basis_was_re_decomposed(tmp_path, rng, capsys):
     text = capsys.readouterr().out
     assert "version 0.9" in text and "noiseVariance 0.5" in text
     assert "not orthonormal in the file" in text and "thin SVD" in text
+
+
+def test_models_commands_refuse_unusable_outputs_before_any_work(tmp_path, native_model,
+                                                                 capsys, monkeypatch):
+    import os
+
+    _, src = native_model
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    # the source does not exist: an error about the output proves it was checked first
+    missing = tmp_path / "no-such-model.mat"
+    cases = [
+        (["models", "import", "lsfm", str(missing), "-o", str(a_file / "m.npz")],
+         "got an existing file"),
+        (["models", "import", "lsfm", str(missing), "-o", str(tmp_path)],
+         "got an existing folder"),
+        (["models", "export", str(missing), "-o", str(a_file / "x" / "m.obj")],
+         "got an existing file"),
+        (["models", "build", str(missing), "-o", str(a_file / "m.npz")],
+         "got an existing file"),
+        (["models", "show", str(missing), "-o", str(tmp_path)], "got an existing folder"),
+        (["models", "dense-map", str(missing), "-o", str(a_file / "d.npz")],
+         "got an existing file"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and "no-such-model" not in err, (argv, err)
+    # a folder that cannot be written (simulated: the tests may run as root)
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, m, *a, **k: Path(p) != ro and real(p, m))
+    assert main(["models", "export", str(src), "-o", str(ro / "m.obj")]) == 2
+    assert "not writable" in capsys.readouterr().err
+    assert not list(ro.iterdir())
