@@ -32,13 +32,12 @@ def head():
     return mesh, layer
 
 
-# Per packaged network, the mean / max 2D error bound (px) on this ~75 px ear. The
-# synthetic-only network: benchmarks/ears.py measures ~2-3 px mean on held-out heads, and
-# 6 / 15 px is a smoke bound that a broken crop, mirror or point order (errors of tens of
-# px) cannot pass. The default network is fine-tuned on real photos (FRL, 10 of the 20
-# points supervised) and is less accurate on renders: measured 2026-12-17 6.7 / 13.5 px
-# (yaw -45) and 4.3 / 8.3 px (yaw +30); its accuracy on real ears is tested below.
-BOUNDS = {"synthetic": (6.0, 15.0), "default": (8.0, 18.0)}
+# The mean / max 2D error bound (px) of both packaged networks on this ~75 px ear: a smoke
+# bound that a broken crop, mirror or point order (errors of tens of px) cannot pass.
+# benchmarks/ears.py measures the synthetic-only network at ~2-3 px mean on held-out heads;
+# the default (fine-tuned on FRL photos together with renders) measured 2026-12-17 1.9 px
+# (yaw -45) and 3.2 px (yaw +30). Its accuracy on real ears is tested below.
+BOUND_MEAN_PX, BOUND_MAX_PX = 6.0, 15.0
 
 
 @pytest.mark.parametrize("network", ["synthetic", "default"])
@@ -63,8 +62,7 @@ def test_packaged_network_finds_the_ear(head, yaw, network):
     truth = cam.project(layer.landmarks.subset(ear_names(side)).positions(mesh.vertices))
     vis = det.visible[k]
     err = np.linalg.norm(det.points[k, vis] - truth.pixels[vis], axis=1)
-    bound_mean, bound_max = BOUNDS[network]
-    assert err.mean() < bound_mean and err.max() < bound_max, (err.mean(), err.round(1))
+    assert err.mean() < BOUND_MEAN_PX and err.max() < BOUND_MAX_PX, (err.mean(), err.round(1))
     lifted = lift_ear_landmarks(det, cam, layer, vertices=mesh.vertices)
     true3d = layer.landmarks.subset(ear_names(side)).positions(mesh.vertices)
     assert np.linalg.norm(lifted.points[k] - true3d, axis=1).mean() < 6.0
@@ -72,7 +70,7 @@ def test_packaged_network_finds_the_ear(head, yaw, network):
 
 def test_default_network_on_held_out_frl_people(frl_dir):
     """The default network on the 20 FRL people it was not fine-tuned on (the protocol of
-    benchmarks/ears.py --frl): measured 2026-12-17 0.043 / 0.041 outer-eye-corner
+    benchmarks/ears.py --frl): measured 2026-12-17 0.044 / 0.040 outer-eye-corner
     distances (subject's left / right ear) against 0.092 / 0.088 for the synthetic-only
     network."""
     from headrecon.ears import crop_from_points

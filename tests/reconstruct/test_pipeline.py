@@ -70,16 +70,16 @@ def test_reconstruct_example_outputs(example):
 def test_reconstruct_example_against_its_ground_truth(example):
     model, _, rec, fe = example
     err, err_fitted_ears = head_error_mm(rec.head, model), head_error_mm(fe.head, model)
-    # Measured 2026-12-17: 3.99 mm (lifted ears, the default FRL-fine-tuned ear network;
-    # 2.88 mm with the synthetic-only one) and 2.99 mm from the fitted ears. A head put
-    # in the wrong frame, a wrong ear or coefficient order, or an expression applied as
-    # identity gives errors well above these bounds.
-    assert err < 4.5, err
+    # Measured 2026-12-17: 2.87 mm (lifted ears, the default ear network; 2.88 mm with the
+    # synthetic-only one) and 2.99 mm from the fitted ears. A head put in the wrong frame,
+    # a wrong ear or coefficient order, or an expression applied as identity gives errors
+    # well above these bounds.
+    assert err < 3.5, err
     assert err_fitted_ears < 3.5, err_fitted_ears
 
 
 @pytest.mark.xfail(strict=True, reason="known (issue 15, items 1-2): the regressor treats the "
-                   "fitted face as exact; measured 2026-12-17 the example's head is 3.99 mm "
+                   "fitted face as exact; measured 2026-12-17 the example's head is 2.87 mm "
                    "(fitted ears 2.99 mm) from its ground truth against 1.83 mm for the mean "
                    "head. This test fails (XPASS) once the pipeline beats the mean head.")
 def test_reconstruct_example_beats_the_mean_head(example):
