@@ -4,8 +4,9 @@ head's outline and ears land on the hand-placed points (issue: full head from on
 For each neutral-front photo (70 people, ``../shared/data/frl-london``) and each model
 (``--models``, head models with ear landmarks and expressions, e.g. those written by
 ``benchmarks/combine_real.py --save-models``), :func:`headrecon.reconstruct` runs as
-``headrecon reconstruct`` does (the default, synthetic-only ear network, so no photo was
-seen in training). Then, with the fitted camera:
+``headrecon reconstruct`` does, with the ear network ``--ear-model`` (``default``: the
+packaged network fine-tuned on the FRL training people; ``synthetic``: the synthetic-only
+one, which has seen no photo). Then, with the fitted camera:
 
 * **head outline**: the predicted head with the fitted expression is rendered (mask only);
   for each hand-placed head-oval point (FRL 146–156: earlobes, beside the ears, temples,
@@ -19,10 +20,14 @@ seen in training). Then, with the fitted camera:
 
 Errors are normalised by the hand-placed outer-eye-corner distance (FRL points 18 and 27,
 as in ``benchmarks/ears.py``); pixels are reported too. "Reconstructed without error"
-counts photos for which the pipeline returned a finite head.
+counts photos for which the pipeline returned a finite head. Every figure is given over
+all photos and over the 20 people held out of the ear network's fine-tuning
+(``headrecon.ears.train.frl_split``; the other 50 photos were its training data, so only
+the held-out row measures the default network on unseen ears).
 
 Run: ``OPENBLAS_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python
-benchmarks/reconstruct_frl.py --models M... [--photos 70] [--out DIR]``. Never commit its
+benchmarks/reconstruct_frl.py --models M... [--ear-model default|synthetic] [--photos 70]
+[--out DIR]``. Never commit its
 outputs (derived from ../shared/data).
 """
 
@@ -61,11 +66,15 @@ def main() -> None:
     ap.add_argument("--photos", type=int, default=70)
     ap.add_argument("--out", default=str(REPO / ".cache" / "bench" / "reconstruct_frl"))
     ap.add_argument("--cache-dir", default=None)
+    ap.add_argument("--ear-model", default="default",
+                    help="ear network (headrecon.ears.EarConfig.network): default (fine-tuned "
+                    "on the FRL training people), synthetic, a cache name or .onnx")
     args = ap.parse_args()
 
     from headrecon.cli.ears import _ensure_ears
+    from headrecon.ears import EarConfig
     from headrecon.ears.definitions import FRL_EAR_INDICES
-    from headrecon.ears.train import read_tem
+    from headrecon.ears.train import frl_split, read_tem
     from headrecon.io import resolve_model
     from headrecon.landmarks2d import load_image
     from headrecon.reconstruct import cached_regressor, reconstruct
@@ -74,7 +83,10 @@ def main() -> None:
     photos = sorted((FRL / "neutral_front").glob("*_03.jpg"))[: args.photos]
     if not photos:
         raise SystemExit(f"no photos under {FRL / 'neutral_front'}")
+    _, held_out = frl_split(FRL)
+    ear_config = EarConfig(network=args.ear_model)
     report = {"photos": len(photos), "normaliser": "outer-eye-corner distance (FRL 18-27)",
+              "ear_model": args.ear_model, "ear_network_held_out_people": list(held_out),
               "models": {}}
     for spec in args.models:
         model = _ensure_ears(resolve_model(spec, args.cache_dir))
@@ -89,7 +101,7 @@ def main() -> None:
             img = load_image(photo)
             try:
                 rec = reconstruct(img, model, regressor=reg, cache=args.cache_dir,
-                                  name=photo.name)
+                                  name=photo.name, ear_config=ear_config)
             except Exception as e:  # noqa: BLE001 - counted and reported
                 fails.append(f"{photo.name}: {e}")
                 continue
@@ -125,32 +137,41 @@ def main() -> None:
                   f"{rec.ear_source}", flush=True)
         if renderer is not None:
             renderer.close()
-        row = {"reconstructed": len(ok), "failed": fails,
-               "fraction_reconstructed": len(ok) / len(photos)}
-        if ok:
-            oval, oval_signed, ears, ears_fit = map(np.array, (oval, oval_signed, ears, ears_fit))
-            row.update(
-                oval_mean=float(oval.mean()), oval_median=float(np.median(oval)),
-                oval_signed_mean=float(oval_signed.mean()),
-                oval_per_point=oval.mean(0).tolist(), oval_px_mean=float(np.mean(oval_px)),
-                ears_mean=float(ears.mean()),
-                ears_left_mean=float(ears[:, 0].mean()), ears_right_mean=float(ears[:, 1].mean()),
-                ears_px_mean=float(np.mean(ears_px)),
-                ears_fitted_model_mean=float(ears_fit.mean()),
-            )
-        report["models"][name] = row
+        held = np.array([p.split("_")[0] in held_out for p in ok], dtype=bool)
+        n_held = sum(p.name.split("_")[0] in held_out for p in photos)
+        arrays = [np.array(a) for a in (oval, oval_signed, ears, ears_fit, oval_px, ears_px)]
+        for key, sel, total in (("", np.ones(len(ok), bool), len(photos)),
+                                (" held-out", held, n_held)):
+            row = {"reconstructed": int(sel.sum()), "photos": total,
+                   "fraction_reconstructed": float(sel.sum()) / max(total, 1)}
+            if not key:
+                row["failed"] = fails
+            if sel.any():
+                o, osg, e, ef, opx, epx = (a[sel] for a in arrays)
+                row.update(
+                    oval_mean=float(o.mean()), oval_median=float(np.median(o)),
+                    oval_signed_mean=float(osg.mean()),
+                    oval_per_point=o.mean(0).tolist(), oval_px_mean=float(opx.mean()),
+                    ears_mean=float(e.mean()),
+                    ears_left_mean=float(e[:, 0].mean()), ears_right_mean=float(e[:, 1].mean()),
+                    ears_px_mean=float(epx.mean()),
+                    ears_fitted_model_mean=float(ef.mean()),
+                )
+            report["models"][name + key] = row
     out = Path(args.out)
     from headrecon.atomic import atomic_write_text
 
     atomic_write_text(out / "reconstruct_frl.json", json.dumps(report, indent=1) + "\n")
-    print(f"\nFRL London, {len(photos)} neutral photos; errors / outer-eye-corner distance")
-    print(f"{'model':<22}{'recon':>8}{'oval':>8}{'signed':>8}{'oval px':>9}{'ears':>8}"
+    print(f"\nFRL London, {len(photos)} neutral photos (ear network {args.ear_model!r}; "
+          f"'held-out': the {len(held_out)} people {held_out[0]}..{held_out[-1]} it was not "
+          f"fine-tuned on); errors / outer-eye-corner distance")
+    print(f"{'model':<30}{'recon':>8}{'oval':>8}{'signed':>8}{'oval px':>9}{'ears':>8}"
           f"{'ear L':>8}{'ear R':>8}{'ears px':>9}{'fit ears':>9}")
     for n, r in report["models"].items():
         if not r["reconstructed"]:
-            print(f"{n:<22}{r['fraction_reconstructed']:>8.2f}  (none)")
+            print(f"{n:<30}{r['reconstructed']:>4}/{r['photos']:<3}  (none)")
             continue
-        print(f"{n:<22}{r['fraction_reconstructed']:>8.2f}{r['oval_mean']:>8.3f}"
+        print(f"{n:<30}{r['reconstructed']:>4}/{r['photos']:<3}{r['oval_mean']:>8.3f}"
               f"{r['oval_signed_mean']:>8.3f}{r['oval_px_mean']:>9.1f}{r['ears_mean']:>8.3f}"
               f"{r['ears_left_mean']:>8.3f}{r['ears_right_mean']:>8.3f}{r['ears_px_mean']:>9.1f}"
               f"{r['ears_fitted_model_mean']:>9.3f}")

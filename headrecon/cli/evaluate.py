@@ -245,6 +245,7 @@ def _topology_error(m, model):
 
 
 def _run_reconstruction(args: argparse.Namespace) -> int:
+    from ..ears import EarConfig
     from ..errors import InvalidInputError
     from ..evaluation import reconstruction as R
     from ..evaluation.plots import plot_ced_panels
@@ -283,6 +284,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
                               progress=lambda d, t: update("rendering test heads", d, t))
     scores = R.evaluate_reconstruction(list(zip(names, models, strict=True)), tests, views,
                                        modes=modes, method=args.method, ears=args.ears,
+                                       ear_config=EarConfig(network=args.ear_model),
                                        cache=args.cache_dir,
                                        progress=update)
     out = Path(args.output)
@@ -400,6 +402,9 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
                    "(default), or the fitted model's own (ablation)")
     p.add_argument("--score-region", default="",
                    help="with samples test heads: score only this region (e.g. skin for ICT)")
+    p.add_argument("--ear-model", default="default",
+                   help="ear network of the lifted ears: default (fine-tuned on the FRL "
+                   "training people), synthetic (synthetic renders only), a cache name or .onnx")
     p.add_argument("--size", type=int, default=640, help="rendered image size, px")
     p.add_argument("--plain-skin", action="store_true",
                    help="render untextured skin (default: brows, eyes and lips painted at "

@@ -344,6 +344,7 @@ def evaluate_reconstruction(
     regressors: dict | None = None,
     method: str = "gaussian",
     ears: str = "lifted",
+    ear_config=None,
     fit_config=None,
     cache=None,
     max_error: float = DEFAULT_THRESHOLD,
@@ -359,6 +360,8 @@ def evaluate_reconstruction(
         method: the regressor's map (``"lstsq"``, ``"ridge"`` or ``"gaussian"``).
         ears: ear landmarks of mode ``"fitted"``: ``"lifted"`` from the photo, or the
             fitted model's own (see :func:`headrecon.reconstruct.reconstruct`).
+        ear_config: :class:`headrecon.ears.EarConfig` of the lifted ears (e.g. which ear
+            network, ``network="synthetic"``); default ``EarConfig()``.
     """
     from ..reconstruct import cached_regressor, reconstruct
 
@@ -383,7 +386,7 @@ def evaluate_reconstruction(
                     if mode == "fitted":
                         rec = reconstruct(v.image, model, regressor=reg, fit_config=fit_config,
                                           cache=cache, name=f"{row['head']}@{v.yaw_deg:+.0f}",
-                                          ears=ears)
+                                          ears=ears, ear_config=ear_config)
                         head = rec.head
                         row["ear_source"] = rec.ear_source
                     else:
