@@ -78,10 +78,12 @@ def test_reconstruct_example_against_its_ground_truth(example):
     assert err_fitted_ears < 3.5, err_fitted_ears
 
 
-@pytest.mark.xfail(strict=True, reason="known (issue 15, items 1-2): the regressor treats the "
-                   "fitted face as exact; measured 2026-12-17 the example's head is 2.87 mm "
-                   "(fitted ears 2.99 mm) from its ground truth against 1.83 mm for the mean "
-                   "head. This test fails (XPASS) once the pipeline beats the mean head.")
+@pytest.mark.xfail(strict=True, reason="known (issue 15): measured 2026-12-17 with the "
+                   "noise-aware regression the example's head is 2.51 mm (fitted ears "
+                   "2.21 mm) from its ground truth against 1.83 mm for the mean head (before "
+                   "it: 2.87 / 2.99 mm); over the 30 evaluation heads the pipeline beats the "
+                   "mean head (AUC 0.806 vs 0.756). This test fails (XPASS) once the "
+                   "pipeline beats the mean head on this example.")
 def test_reconstruct_example_beats_the_mean_head(example):
     model, _, rec, fe = example
     mean_err = head_error_mm(model.mesh(model.shape.mean), model)
