@@ -90,3 +90,99 @@ def progress_callback():
             bar.close()
 
     return update
+
+
+# ----------------------------------------------------------------------------- batches
+
+BATCH_ONLY = ("workers", "address", "force", "threads")
+_NOT_CONFIG = ("func", "json", "verbose", "command", "output", "inputs", "image", "images",
+               *BATCH_ONLY)
+
+
+def add_device_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default="cpu",
+                   help="torch device of the fit: cpu (default) or cuda[:N]; onnxruntime "
+                   "uses its CUDA provider on cuda when onnxruntime-gpu is installed")
+
+
+def check_device(device: str) -> str:
+    """``device`` if it is ``cpu`` or an available ``cuda[:N]``; a clear error otherwise."""
+    from ..errors import InvalidInputError
+
+    kind = str(device).split(":")[0]
+    if kind not in ("cpu", "cuda"):
+        raise InvalidInputError(f"--device: expected cpu or cuda[:N], got {device!r}")
+    if kind == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise InvalidInputError(
+                f"--device {device}: expected a CUDA GPU, got none (torch "
+                f"{torch.__version__} reports torch.cuda.is_available() False; the set-up "
+                f"installs the CPU build of torch, see docs/scale-out.md for the CUDA one)")
+    return str(device)
+
+
+def add_batch_flags(p: argparse.ArgumentParser) -> None:
+    """--workers, --address, --threads and --force (see headrecon.runner)."""
+    g = p.add_argument_group("batches (a folder, a pattern or several inputs)")
+    g.add_argument("--workers", type=int, default=0,
+                   help="start a local Ray with N workers for this command (0: in this "
+                   "process; needs pip install 'headrecon[ray]')")
+    g.add_argument("--address", default=None,
+                   help="join a running Ray cluster (e.g. auto or HOST:6379) instead")
+    g.add_argument("--threads", type=int, default=1,
+                   help="torch/BLAS/onnxruntime threads per Ray worker (default 1)")
+    g.add_argument("--force", action="store_true",
+                   help="redo inputs whose outputs are already complete")
+
+
+def batch_config(args: argparse.Namespace) -> dict:
+    """The resolved settings of a batch command (what keys its tasks): every argument
+    except the inputs, the output folder and how the batch runs."""
+    return {k: to_jsonable(v) for k, v in sorted(vars(args).items()) if k not in _NOT_CONFIG}
+
+
+def batch_progress(total: int, desc: str):
+    """A tqdm bar over the inputs with the counts of ok, failed and skipped ones; returns
+    ``(callback(record), close())``."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, file=sys.stderr, dynamic_ncols=True, unit="input")
+    counts = {"ok": 0, "failed": 0, "skipped": 0}
+
+    def update(record) -> None:
+        counts[record.status] = counts.get(record.status, 0) + 1
+        bar.set_postfix(done=counts["ok"], failed=counts["failed"], skipped=counts["skipped"],
+                        refresh=False)
+        bar.update(1)
+
+    return update, bar.close
+
+
+def run_batch_command(job, inputs, args: argparse.Namespace) -> int:
+    """Run ``job`` over ``inputs`` into ``args.output`` with the batch flags of ``args``;
+    print a summary (or JSON); exit code 0 when no input failed, 1 otherwise."""
+    from ..runner import RunnerConfig, expand_inputs, run_batch
+
+    runner = RunnerConfig(workers=args.workers, address=args.address, force=args.force,
+                          threads=args.threads)
+    total = len(expand_inputs(inputs, job.suffixes))
+    update, close = batch_progress(total, job.name)
+    try:
+        summary = run_batch(job, inputs, args.output, runner, progress=update)
+    finally:
+        close()
+    c = summary.counts
+    lines = [f"{job.name}: {c['ok']} done, {c['failed']} failed, {c['skipped']} skipped "
+             f"in {summary.seconds:.1f} s; manifest {summary.manifest}"]
+    lines += [f"  failed {r.input}: {r.error}" for r in summary.failed]
+    emit({"counts": c, "manifest": summary.manifest, "seconds": summary.seconds,
+          "failed": [{"input": r.input, "error": r.error} for r in summary.failed]},
+         args.json, "\n".join(lines))
+    return 0 if not summary.failed else 1
+
+
+def namespace(config: dict, **extra) -> argparse.Namespace:
+    """An argparse namespace from a batch config (what the one-input code reads)."""
+    return argparse.Namespace(**{**config, **extra})

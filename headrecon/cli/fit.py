@@ -1,11 +1,24 @@
-"""``headrecon fit IMAGE --model M -o DIR``: detect, landmark and fit a model to a photo."""
+"""``headrecon fit PHOTO|DIR|GLOB ... --model M -o DIR``: detect, landmark and fit a model
+to photos (several, a folder or a pattern: one folder per photo and ``manifest.jsonl``
+under DIR, in this process or on Ray; see :mod:`headrecon.runner`)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from ._common import add_cache_flag, add_json_flag, emit, write_config
+from ._common import (
+    add_batch_flags,
+    add_cache_flag,
+    add_device_flag,
+    add_json_flag,
+    batch_config,
+    check_device,
+    emit,
+    namespace,
+    run_batch_command,
+    write_config,
+)
 
 
 def overlay_image(image, result, index: int = 0, alpha: float = 0.6):
@@ -31,24 +44,24 @@ def overlay_image(image, result, index: int = 0, alpha: float = 0.6):
     return out
 
 
-def _fit(args: argparse.Namespace) -> int:
+def _fit_one(args: argparse.Namespace, model, layer, out: Path) -> tuple[dict, str]:
+    """Fit ``args.image`` and write the outputs into ``out``; (summary, text)."""
     import json
 
     import cv2
     import numpy as np
 
     from ..fitting import FitConfig, fit_image
-    from ..io import resolve_model, write_mesh
+    from ..io import write_mesh
     from ..io.atomic import atomic_path, atomic_write_text
     from ..landmarks2d import load_image
 
     image = load_image(args.image)
-    model = resolve_model(args.model, cache_dir=args.cache_dir)
     cfg = FitConfig(iterations=args.iterations, photometric_weight=args.photometric_weight,
                     focal_px=args.focal, use_contour=not args.no_contour)
-    out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    fitted = fit_image(image, model, config=cfg, cache=args.cache_dir, name=str(args.image))
+    fitted = fit_image(image, layer if layer is not None else model, config=cfg,
+                       cache=args.cache_dir, name=str(args.image))
     res = fitted.result
     mesh_path = write_mesh(res.mesh(0), out / f"fit.{args.mesh_format}")
     params = {
@@ -83,16 +96,69 @@ def _fit(args: argparse.Namespace) -> int:
             f"rotation (axis-angle, deg) {np.round(yaw_pitch, 1).tolist()}\n"
             f"  mesh {mesh_path}\n  parameters {params_path}"
             + ("" if args.no_overlay else f"\n  overlay {overlay_path}"))
+    return summary, text
+
+
+def _load(args: argparse.Namespace) -> dict:
+    """The model, and its torch layer on ``args.device`` when that is not the CPU."""
+    from ..io import resolve_model
+
+    model = resolve_model(args.model, cache_dir=args.cache_dir)
+    layer = None
+    if args.device != "cpu":
+        from ..morphable import MorphableModel
+
+        layer = MorphableModel(model).to(args.device)
+    return {"model": model, "layer": layer}
+
+
+def _setup(config: dict, shared: dict) -> dict:
+    """Once per worker: onnxruntime follows the device."""
+    from ..landmarks2d import _onnx
+
+    _onnx.configure(device=config["device"])
+    return {**shared, "args": namespace(config)}
+
+
+def _shared(config: dict) -> dict:
+    return _load(namespace(config))
+
+
+def _batch_one(path: Path, folder: Path, ctx: dict) -> dict:
+    from ..runner import final_folder
+
+    args = namespace(vars(ctx["args"]), image=str(path), output=str(final_folder(folder)))
+    summary, _ = _fit_one(args, ctx["model"], ctx["layer"], folder)
+    return summary
+
+
+def _fit(args: argparse.Namespace) -> int:
+    from ..runner import Job, is_batch
+
+    check_device(args.device)
+    if is_batch(args.images):
+        job = Job(name="fit", run=_batch_one, config=batch_config(args), shared=_shared,
+                  setup=_setup)
+        return run_batch_command(job, args.images, args)
+    args.image = args.images[0]
+    from ..landmarks2d import _onnx
+
+    _onnx.configure(device=args.device)
+    big = _load(args)
+    summary, text = _fit_one(args, big["model"], big["layer"], Path(args.output))
     emit(summary, args.json, text)
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fit", help="fit a morphable model to a face photo (analysis by synthesis)")
-    p.add_argument("image", help="photo (JPEG, PNG, ...)")
+    p.add_argument("images", nargs="+", metavar="PHOTO|DIR|GLOB",
+                   help="photo (JPEG, PNG, ...), folder of photos or pattern; several for a "
+                   "batch")
     p.add_argument("--model", required=True,
                    help="model: .npz path, synthetic-face/synthetic-head, or a cached name")
-    p.add_argument("-o", "--output", required=True, help="output folder")
+    p.add_argument("-o", "--output", required=True,
+                   help="output folder (a batch: one folder per photo and manifest.jsonl)")
     p.add_argument("--iterations", type=int, default=FitConfigDefaults.iterations,
                    help="gradient steps after the landmark initialisation")
     p.add_argument("--photometric-weight", type=float,
@@ -104,6 +170,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="fixed jaw landmarks instead of the dynamic contour")
     p.add_argument("--mesh-format", choices=("ply", "obj"), default="ply")
     p.add_argument("--no-overlay", action="store_true", help="skip the overlay render")
+    add_device_flag(p)
+    add_batch_flags(p)
     add_json_flag(p)
     add_cache_flag(p)
     p.set_defaults(func=_fit)

@@ -1,11 +1,28 @@
-"""``headrecon landmarks IMAGE`` and ``headrecon setup-landmarks``."""
+"""``headrecon landmarks PHOTO|DIR|GLOB ...`` and ``headrecon setup-landmarks``.
+
+Several photos, a folder or a pattern are a batch (:mod:`headrecon.runner`): one folder
+per photo under ``-o DIR`` with ``landmarks.json`` and ``overlay.png``, and
+``manifest.jsonl``.
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from ._common import add_cache_flag, add_json_flag, emit, write_config
+from ._common import (
+    add_batch_flags,
+    add_cache_flag,
+    add_device_flag,
+    add_json_flag,
+    batch_config,
+    check_device,
+    dump_json,
+    emit,
+    namespace,
+    run_batch_command,
+    write_config,
+)
 
 
 def _setup(args: argparse.Namespace) -> int:
@@ -36,7 +53,7 @@ def draw_overlay(image, faces) -> object:
     return out
 
 
-def _landmarks(args: argparse.Namespace) -> int:
+def _landmarks_one(args: argparse.Namespace) -> tuple[dict, str]:
     from ..io.atomic import atomic_path
     from ..landmarks2d import DetectorConfig, landmarks, load_image
 
@@ -67,15 +84,54 @@ def _landmarks(args: argparse.Namespace) -> int:
         b = f.box
         lines.append(f"  face {i}: box ({b[0]:.1f}, {b[1]:.1f})-({b[2]:.1f}, {b[3]:.1f}) px, "
                      f"score {f.score:.3f}, presence {f.presence:.3f}, {len(f.points)} points")
-    emit(result, args.json, "\n".join(lines))
+    return result, "\n".join(lines)
+
+
+def _setup(config: dict, shared) -> argparse.Namespace:
+    from ..landmarks2d import _onnx
+
+    _onnx.configure(device=config["device"])
+    return namespace(config)
+
+
+def _batch_one(path: Path, folder: Path, args: argparse.Namespace) -> dict:
+    from ..atomic import atomic_write_text
+
+    one = namespace(vars(args), image=str(path), output=str(folder / "overlay.png"))
+    result, _ = _landmarks_one(one)
+    atomic_write_text(folder / "landmarks.json", dump_json(result) + "\n")
+    return {"found": result["found"], "faces": len(result["faces"])}
+
+
+def _landmarks(args: argparse.Namespace) -> int:
+    from ..errors import InvalidInputError
+    from ..runner import Job, is_batch
+
+    check_device(args.device)
+    if is_batch(args.images):
+        if not args.output:
+            raise InvalidInputError("landmarks of several photos: expected -o DIR, got none")
+        job = Job(name="landmarks", run=_batch_one, config=batch_config(args), setup=_setup)
+        return run_batch_command(job, args.images, args)
+    args.image = args.images[0]
+    from ..landmarks2d import _onnx
+
+    _onnx.configure(device=args.device)
+    result, text = _landmarks_one(args)
+    emit(result, args.json, text)
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("landmarks", help="detect faces and dense landmarks in a photo")
-    p.add_argument("image", help="photo (JPEG, PNG, ...); EXIF orientation is applied")
-    p.add_argument("-o", "--output", default=None, help="write an overlay image here")
+    p.add_argument("images", nargs="+", metavar="PHOTO|DIR|GLOB",
+                   help="photo (JPEG, PNG, ...; EXIF orientation is applied), folder of "
+                   "photos or pattern; several for a batch")
+    p.add_argument("-o", "--output", default=None,
+                   help="write an overlay image here (a batch: the output folder)")
     p.add_argument("--min-score", type=float, default=0.5, help="detector score threshold")
+    add_device_flag(p)
+    add_batch_flags(p)
     add_json_flag(p)
     add_cache_flag(p)
     p.set_defaults(func=_landmarks)

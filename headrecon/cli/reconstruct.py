@@ -1,27 +1,51 @@
-"""``headrecon reconstruct IMAGE -o DIR``: the full head from one photo."""
+"""``headrecon reconstruct PHOTO|DIR|GLOB ... -o DIR``: the full head from photos.
+
+One photo writes its outputs into DIR; a folder, a pattern or several photos write one
+folder per photo under DIR and a ``manifest.jsonl`` (:mod:`headrecon.runner`), in this
+process or on Ray (``--workers N``, ``--address``).
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from ._common import add_cache_flag, add_json_flag, dump_json, emit, write_config
+from ._common import (
+    add_batch_flags,
+    add_cache_flag,
+    add_device_flag,
+    add_json_flag,
+    batch_config,
+    check_device,
+    dump_json,
+    emit,
+    namespace,
+    run_batch_command,
+    write_config,
+)
 
 
-def _run(args: argparse.Namespace) -> int:
+def _load(args: argparse.Namespace) -> dict:
+    """The model and its regressor (the big read-only objects of a batch)."""
+    from ..io import resolve_model
+    from ..reconstruct import RegressorConfig, cached_regressor
+
+    model = resolve_model(args.model, args.cache_dir)
+    regressor = cached_regressor(model, RegressorConfig(seed=args.seed), args.cache_dir)
+    return {"model": model, "regressor": regressor}
+
+
+def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tuple[dict, str]:
     import numpy as np
 
     from ..atomic import atomic_write_text
-    from ..io import resolve_model, write_mesh
-    from ..reconstruct import RegressorConfig, cached_regressor, reconstruct
+    from ..io import write_mesh
+    from ..reconstruct import reconstruct
     from ..render import Renderer, save_png, turntable
 
-    out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    model = resolve_model(args.model, args.cache_dir)
-    regressor = cached_regressor(model, RegressorConfig(seed=args.seed), args.cache_dir)
-    rec = reconstruct(args.image, model, regressor=regressor, cache=args.cache_dir,
-                      ears=args.ears)
+    rec = reconstruct(image, model, regressor=regressor, cache=args.cache_dir,
+                      ears=args.ears, device=None if args.device == "cpu" else args.device)
     files = {}
     for key, mesh in (("head", rec.head), ("head_expression", rec.head_expression)):
         for ext in ("obj", "ply"):
@@ -36,7 +60,7 @@ def _run(args: argparse.Namespace) -> int:
     files["parameters.json"] = str(out / "parameters.json")
     from ..landmarks2d import load_image
 
-    photo = load_image(args.image)
+    photo = load_image(image)
     h, w = photo.shape[:2]
     with Renderer(w, h) as r:
         res = r.render(rec.head_expression, rec.camera, color=(0.75, 0.6, 0.5))
@@ -46,17 +70,57 @@ def _run(args: argparse.Namespace) -> int:
     files["turntable.png"] = str(save_png(out / "turntable.png", turntable(rec.head)))
     write_config(out, "reconstruct", args)
     summary = {"files": files, "ear_source": rec.ear_source, "timings_s": rec.timings}
-    emit(summary, args.json, "\n".join([f"wrote {v}" for v in files.values()]
-                                       + [f"ears: {rec.ear_source}",
-                                          "seconds: " + ", ".join(
-                                              f"{k} {v:.2f}" for k, v in rec.timings.items())]))
+    return summary, "\n".join([f"wrote {v}" for v in files.values()]
+                              + [f"ears: {rec.ear_source}",
+                                 "seconds: " + ", ".join(
+                                     f"{k} {v:.2f}" for k, v in rec.timings.items())])
+
+
+def _setup(config: dict, shared: dict) -> dict:
+    """Once per worker: onnxruntime follows the device."""
+    from ..landmarks2d import _onnx
+
+    _onnx.configure(device=config["device"])
+    return {**shared, "args": namespace(config)}
+
+
+def _shared(config: dict) -> dict:
+    return _load(namespace(config))
+
+
+def _batch_one(path: Path, folder: Path, ctx: dict) -> dict:
+    from ..runner import final_folder
+
+    args = namespace(vars(ctx["args"]), image=str(path), output=str(final_folder(folder)))
+    summary, _ = _run_one(args, path, folder, ctx["model"], ctx["regressor"])
+    return summary
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ..runner import Job, is_batch
+
+    check_device(args.device)
+    if is_batch(args.images):
+        job = Job(name="reconstruct", run=_batch_one, config=batch_config(args),
+                  shared=_shared, setup=_setup)
+        return run_batch_command(job, args.images, args)
+    args.image = args.images[0]
+    from ..landmarks2d import _onnx
+
+    _onnx.configure(device=args.device)
+    big = _load(args)
+    summary, text = _run_one(args, args.image, Path(args.output), big["model"],
+                             big["regressor"])
+    emit(summary, args.json, text)
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("reconstruct", help="reconstruct the full head from one photo")
-    p.add_argument("image", help="photo (JPEG/PNG)")
-    p.add_argument("-o", "--output", required=True, help="output directory")
+    p = sub.add_parser("reconstruct", help="reconstruct the full head from photos")
+    p.add_argument("images", nargs="+", metavar="PHOTO|DIR|GLOB",
+                   help="photo (JPEG/PNG), folder of photos or pattern; several for a batch")
+    p.add_argument("-o", "--output", required=True,
+                   help="output directory (a batch: one folder per photo and manifest.jsonl)")
     p.add_argument("--model", default="synthetic-head",
                    help="head model with ear landmarks (default: synthetic-head)")
     p.add_argument("--ears", default="lifted", choices=("lifted", "fitted"),
@@ -67,6 +131,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also write the head with per-vertex uncertainty as colours")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the regressor's synthesised heads (cached per model and seed)")
+    add_device_flag(p)
+    add_batch_flags(p)
     add_json_flag(p)
     add_cache_flag(p)
     p.set_defaults(func=_run)

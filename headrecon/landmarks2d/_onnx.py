@@ -7,13 +7,39 @@ from pathlib import Path
 
 from ..errors import DependencyError, FileFormatError
 
-_SESSIONS: dict[tuple[str, int], object] = {}
+_SESSIONS: dict[tuple[str, int, str], object] = {}
 _LOCK = threading.Lock()
+# Process-wide defaults set by configure(): threads for sessions asked with threads=0
+# (0: onnxruntime's own default), and the device whose provider sessions use.
+_DEFAULTS = {"threads": 0, "device": "cpu"}
+
+
+def configure(*, threads: int | None = None, device: str | None = None) -> None:
+    """Set this process's defaults for new sessions: intra-op ``threads`` where a caller
+    asks for 0, and ``device`` (``"cpu"`` or ``"cuda"``: the CUDA provider first when
+    onnxruntime-gpu offers it, the CPU provider otherwise)."""
+    if threads is not None:
+        _DEFAULTS["threads"] = int(threads)
+    if device is not None:
+        if str(device).split(":")[0] not in ("cpu", "cuda"):
+            from ..errors import InvalidInputError
+
+            raise InvalidInputError(f"device: expected 'cpu' or 'cuda', got {device!r}")
+        _DEFAULTS["device"] = str(device).split(":")[0]
+
+
+def _providers(ort) -> list[str]:
+    if _DEFAULTS["device"] == "cuda" and "CUDAExecutionProvider" in \
+            ort.get_available_providers():
+        return ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    return ["CPUExecutionProvider"]
 
 
 def session(path: Path, threads: int = 0):
-    """An ``onnxruntime.InferenceSession`` on the CPU for ``path`` (cached)."""
-    key = (str(path), int(threads))
+    """An ``onnxruntime.InferenceSession`` for ``path`` (cached) on the provider of the
+    device set by :func:`configure` (CPU by default)."""
+    threads = int(threads) or int(_DEFAULTS["threads"])
+    key = (str(path), threads, str(_DEFAULTS["device"]))
     with _LOCK:
         if key in _SESSIONS:
             return _SESSIONS[key]
@@ -29,7 +55,7 @@ def session(path: Path, threads: int = 0):
         opts.log_severity_level = 3
         try:
             sess = ort.InferenceSession(str(path), sess_options=opts,
-                                        providers=["CPUExecutionProvider"])
+                                        providers=_providers(ort))
         except Exception as exc:  # onnxruntime raises its own exception types
             raise FileFormatError(path, f"expected an ONNX model onnxruntime can load: {exc}") \
                 from exc

@@ -83,6 +83,7 @@ def reconstruct(
     name: str | None = None,
     ears: str = "lifted",
     ear_config=None,
+    device: str | None = None,
 ) -> Reconstruction:
     """Reconstruct the full head in ``image`` (a path or an (H, W, 3) uint8 RGB array).
 
@@ -97,6 +98,7 @@ def reconstruct(
             skip the ear step and regress from the fitted model's own ear landmarks (an
             ablation: on synthetic renders the lifted ears were not closer to the truth
             than the fitted ones, see docs/reconstruction.md).
+        device: torch device of the fit (default: the CPU); the regression stays in numpy.
     """
     from ..ears import NoVisibleEarError, ear_landmarks
     from ..fitting import fit_image
@@ -125,7 +127,12 @@ def reconstruct(
                      else fit_regressor(model, RegressorConfig(), generator))
     timings["regressor"] = time.perf_counter() - t
 
-    fitted = fit_image(image, model, config=fit_config, cache=cache, name=name)
+    fit_model = model
+    if device is not None:
+        from ..morphable import MorphableModel
+
+        fit_model = MorphableModel(model).to(device)
+    fitted = fit_image(image, fit_model, config=fit_config, cache=cache, name=name)
     timings.update(fitted.seconds)
     res = fitted.result
     params = res.parameters(0)
