@@ -123,9 +123,10 @@ def check_device(device: str) -> str:
     return str(device)
 
 
-def add_batch_flags(p: argparse.ArgumentParser) -> None:
-    """--workers, --address, --threads and --force (see headrecon.runner)."""
-    g = p.add_argument_group("batches (a folder, a pattern or several inputs)")
+def add_batch_flags(p: argparse.ArgumentParser, force: bool = True,
+                    title: str = "batches (a folder, a pattern or several inputs)") -> None:
+    """--workers, --address, --threads and (``force``) --force (see headrecon.runner)."""
+    g = p.add_argument_group(title)
     g.add_argument("--workers", type=int, default=0,
                    help="start a local Ray with N workers for this command (0: in this "
                    "process; needs pip install 'headrecon[ray]')")
@@ -133,8 +134,17 @@ def add_batch_flags(p: argparse.ArgumentParser) -> None:
                    help="join a running Ray cluster (e.g. auto or HOST:6379) instead")
     g.add_argument("--threads", type=int, default=1,
                    help="torch/BLAS/onnxruntime threads per Ray worker (default 1)")
-    g.add_argument("--force", action="store_true",
-                   help="redo inputs whose outputs are already complete")
+    if force:
+        g.add_argument("--force", action="store_true",
+                       help="redo inputs whose outputs are already complete")
+
+
+def runner_config(args: argparse.Namespace):
+    """The :class:`headrecon.runner.RunnerConfig` of the batch flags."""
+    from ..runner import RunnerConfig
+
+    return RunnerConfig(workers=args.workers, address=args.address,
+                        force=getattr(args, "force", False), threads=args.threads)
 
 
 def batch_config(args: argparse.Namespace) -> dict:
@@ -163,10 +173,9 @@ def batch_progress(total: int, desc: str):
 def run_batch_command(job, inputs, args: argparse.Namespace) -> int:
     """Run ``job`` over ``inputs`` into ``args.output`` with the batch flags of ``args``;
     print a summary (or JSON); exit code 0 when no input failed, 1 otherwise."""
-    from ..runner import RunnerConfig, expand_inputs, run_batch
+    from ..runner import expand_inputs, run_batch
 
-    runner = RunnerConfig(workers=args.workers, address=args.address, force=args.force,
-                          threads=args.threads)
+    runner = runner_config(args)
     total = len(expand_inputs(inputs, job.suffixes))
     update, close = batch_progress(total, job.name)
     try:

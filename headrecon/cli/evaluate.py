@@ -22,7 +22,14 @@ import argparse
 import logging
 from pathlib import Path
 
-from ._common import add_cache_flag, add_json_flag, emit, write_config
+from ._common import (
+    add_batch_flags,
+    add_cache_flag,
+    add_device_flag,
+    add_json_flag,
+    emit,
+    write_config,
+)
 
 log = logging.getLogger(__name__)
 
@@ -250,9 +257,10 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     from ..evaluation.plots import plot_ced_panels
     from ..io import resolve_model
     from ..io.atomic import atomic_write_text
-    from ._common import dump_json, progress, progress_callback
+    from ._common import check_device, dump_json, progress, progress_callback, runner_config
     from .ears import _ensure_ears
 
+    check_device(args.device)
     modes = [m for m in args.modes.split(",") if m]
     bad = [m for m in modes if m not in R.MODES]
     if bad or not modes:
@@ -283,7 +291,8 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     scores = R.evaluate_reconstruction(list(zip(names, models, strict=True)), tests, views,
                                        modes=modes, method=args.method, ears=args.ears,
                                        cache=args.cache_dir,
-                                       progress=update)
+                                       progress=update, runner=runner_config(args),
+                                       device=None if args.device == "cpu" else args.device)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     result = {
@@ -405,6 +414,8 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
                    "the heads' landmarks, as a scan's texture would show them)")
     p.add_argument("--seed", type=int, default=0, help="seed of skin tones and lighting")
     p.add_argument("-o", "--output", required=True, help="output directory")
+    add_device_flag(p)
+    add_batch_flags(p, force=False, title="views in parallel (headrecon.runner)")
     add_json_flag(p)
     add_cache_flag(p)
     p.set_defaults(func=_run_reconstruction)

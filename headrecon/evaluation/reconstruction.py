@@ -375,6 +375,32 @@ def _score(model_name: str, mode: str, errors: list[HeadErrors], tests: HeadTest
                                 per_view, seconds, vmean)
 
 
+def _fitted_view(item: tuple, ctx: dict) -> tuple[HeadErrors, dict]:
+    """One view in mode ``"fitted"``: the whole pipeline, then the errors (a runner task;
+    ``ctx`` holds the models, regressors and test heads, sent to each worker once)."""
+    from ..reconstruct import reconstruct
+
+    name, head_index, yaw, image = item
+    model, reg = ctx["models"][name]
+    tests: HeadTestSet = ctx["tests"]
+    truth = tests.meshes[head_index]
+    row = {"head": tests.names[head_index], "yaw_deg": yaw}
+    t = time.perf_counter()
+    try:
+        rec = reconstruct(image, model, regressor=reg, fit_config=ctx["fit_config"],
+                          cache=ctx["cache"], name=f"{row['head']}@{yaw:+.0f}",
+                          ears=ctx["ears"], device=ctx["device"])
+        row["ear_source"] = rec.ear_source
+        e = head_errors(rec.head, model.landmarks, truth, tests.landmarks,
+                        vertices=tests.error_vertices)
+    except HeadreconError as err:
+        log.warning("%s fitted %s: %s", name, row["head"], err)
+        row["error"] = str(err)
+        e = failed_errors(truth, tests.landmarks, tests.error_vertices)
+    row["seconds"] = time.perf_counter() - t
+    return e, row
+
+
 def evaluate_reconstruction(
     models: Sequence[tuple[str, Model]],
     tests: HeadTestSet,
@@ -388,6 +414,8 @@ def evaluate_reconstruction(
     cache=None,
     max_error: float = DEFAULT_THRESHOLD,
     progress: Callable[[str, int, int], None] | None = None,
+    runner=None,
+    device: str | None = None,
 ) -> list[ReconstructionScores]:
     """Score every model on every view in every mode (see the module docstring).
 
@@ -399,8 +427,17 @@ def evaluate_reconstruction(
         method: the regressor's map (``"lstsq"``, ``"ridge"`` or ``"gaussian"``).
         ears: ear landmarks of mode ``"fitted"``: ``"lifted"`` from the photo, or the
             fitted model's own (see :func:`headrecon.reconstruct.reconstruct`).
+        runner: a :class:`headrecon.runner.RunnerConfig`: the views of mode ``"fitted"``
+            run as tasks of :func:`headrecon.runner.map_tasks` (default: in this process,
+            one after another); the models, regressors and test heads reach each worker
+            once. The scores do not depend on it. A task that fails for any reason (a
+            worker lost, say) counts as a failed view.
+        device: torch device of the fits (default: the CPU).
     """
-    from ..reconstruct import cached_regressor, reconstruct
+    import dataclasses
+
+    from ..reconstruct import cached_regressor
+    from ..runner import map_tasks
 
     bad = [m for m in modes if m not in MODES]
     if bad:
@@ -409,41 +446,60 @@ def evaluate_reconstruction(
         raise InvalidInputError("mode gt_face: these test heads are not known on the models' "
                                 "templates")
     ids = tests.error_vertices
+    regs = {name: (regressors or {}).get(name) or cached_regressor(model, cache=cache)
+            for name, model in models}
+    shared = None
+    if "fitted" in modes:
+        # on_model may close over big objects and is not needed by the fitted views
+        shared = {"models": {n: (m, regs[n]) for n, m in models},
+                  "tests": dataclasses.replace(tests, on_model=None),
+                  "fit_config": fit_config, "cache": cache, "ears": ears, "device": device}
     out = []
     for name, model in models:
-        reg = (regressors or {}).get(name) or cached_regressor(model, cache=cache)
+        reg = regs[name]
         for mode in modes:
-            errors, per_view = [], []
+            errors: list = [None] * len(views)
+            per_view: list = [None] * len(views)
             t0 = time.perf_counter()
-            for k, v in enumerate(views):
-                truth = tests.meshes[v.head]
-                row = {"head": tests.names[v.head], "yaw_deg": v.yaw_deg}
-                t = time.perf_counter()
-                try:
-                    if mode == "fitted":
-                        rec = reconstruct(v.image, model, regressor=reg, fit_config=fit_config,
-                                          cache=cache, name=f"{row['head']}@{v.yaw_deg:+.0f}",
-                                          ears=ears)
-                        head = rec.head
-                        row["ear_source"] = rec.ear_source
+            if mode == "fitted":
+                items = [(name, v.head, float(v.yaw_deg), v.image) for v in views]
+                done = 0
+                for k, outcome in map_tasks(_fitted_view, items, runner=runner,
+                                            shared=shared):
+                    if outcome.status == "ok":
+                        errors[k], per_view[k] = outcome.value
                     else:
+                        v = views[k]
+                        log.warning("%s fitted %s: %s", name, tests.names[v.head],
+                                    outcome.error)
+                        errors[k] = failed_errors(tests.meshes[v.head], tests.landmarks, ids)
+                        per_view[k] = {"head": tests.names[v.head], "yaw_deg": v.yaw_deg,
+                                       "error": outcome.error, "seconds": outcome.seconds}
+                    done += 1
+                    if progress is not None:
+                        progress(f"{name} {mode}", done, len(views))
+            else:
+                for k, v in enumerate(views):
+                    truth = tests.meshes[v.head]
+                    row = {"head": tests.names[v.head], "yaw_deg": v.yaw_deg}
+                    t = time.perf_counter()
+                    try:
                         gv = tests.on_model(model, v.head)
                         pred = reg.predict(gv[reg.face_ids], reg.ears.positions(gv),
                                            method=method)
-                        head = model.mesh(pred.vertices)
-                    e = head_errors(head, model.landmarks, truth, tests.landmarks,
-                                    vertices=ids)
-                except HeadreconError as err:
-                    log.warning("%s %s %s: %s", name, mode, row["head"], err)
-                    row["error"] = str(err)
-                    e = failed_errors(truth, tests.landmarks, ids)
-                row["seconds"] = time.perf_counter() - t
+                        e = head_errors(model.mesh(pred.vertices), model.landmarks, truth,
+                                        tests.landmarks, vertices=ids)
+                    except HeadreconError as err:
+                        log.warning("%s %s %s: %s", name, mode, row["head"], err)
+                        row["error"] = str(err)
+                        e = failed_errors(truth, tests.landmarks, ids)
+                    row["seconds"] = time.perf_counter() - t
+                    errors[k], per_view[k] = e, row
+                    if progress is not None:
+                        progress(f"{name} {mode}", k + 1, len(views))
+            for e, row in zip(errors, per_view, strict=True):
                 fin = e.mm[np.isfinite(e.mm)]
                 row["mean_mm"] = float(fin.mean()) if fin.size else float("inf")
-                errors.append(e)
-                per_view.append(row)
-                if progress is not None:
-                    progress(f"{name} {mode}", k + 1, len(views))
             out.append(_score(name, mode, errors, tests, per_view,
                               time.perf_counter() - t0, max_error))
     return out
