@@ -122,8 +122,10 @@ class TaskOutcome:
         value: ``fn``'s return value (``None`` when failed).
         error: ``"ExceptionType: message"`` when failed.
         seconds: wall time of the task in its worker.
-        worker: ``{"pid": ..., "node": ...}`` of the process that ran it (``None`` when the
-            worker died).
+        worker: the process that ran it (``None`` when the worker died): ``pid``,
+            ``node`` (host name), on Ray ``ray_node`` (node id); ``started``/``ended`` (Unix
+            time, s) and ``setup_s``, the part spent building the worker's context (its
+            first task only).
         peak_rss_mb: the worker process's peak resident memory so far, MiB.
     """
 
@@ -362,14 +364,18 @@ def _context(token, setup, config, shared_ref, threads: int | None, get) -> Any:
 
 def _execute(token, fn, item, setup, config, shared_ref, threads, get) -> TaskOutcome:
     t = time.perf_counter()
-    worker = {"pid": os.getpid(), "node": socket.gethostname()}
+    worker = {"pid": os.getpid(), "node": socket.gethostname(), "started": time.time(),
+              "setup_s": 0.0}
     try:
         ctx = _context(token, setup, config, shared_ref, threads, get)
+        worker["setup_s"] = time.perf_counter() - t
         value = fn(item, ctx)
     except Exception as exc:  # any failure of one input is recorded, never fatal
         log.debug("task failed", exc_info=True)
+        worker["ended"] = time.time()
         return TaskOutcome("failed", None, f"{type(exc).__name__}: {exc}",
                            time.perf_counter() - t, worker, _peak_rss_mb())
+    worker["ended"] = time.time()
     return TaskOutcome("ok", value, None, time.perf_counter() - t, worker, _peak_rss_mb())
 
 
@@ -378,7 +384,9 @@ def _ray_execute(token, fn, item, setup, config, boxed_ref, threads) -> TaskOutc
 
     # The shared object's reference arrives boxed in a list, so Ray does not fetch and
     # deserialise it for every task: the worker fetches it on its first task only.
-    return _execute(token, fn, item, setup, config, boxed_ref[0], threads, ray.get)
+    out = _execute(token, fn, item, setup, config, boxed_ref[0], threads, ray.get)
+    out.worker["ray_node"] = ray.get_runtime_context().get_node_id()
+    return out
 
 
 def ray_available() -> bool:
@@ -579,6 +587,10 @@ def run_batch(
             record(i, "ok", task.folder, task.key, seconds=secs, outcome=outcome,
                    summary=summ)
         else:
+            # a worker that died under its task left its temporary folder behind
+            final = Path(task.folder)
+            for stale in final.parent.glob(f".{glob.escape(final.name)}.tmp-*"):
+                shutil.rmtree(stale, ignore_errors=True)
             record(i, "failed", None, task.key, outcome.error, {"task": outcome.seconds},
                    outcome)
     ordered = tuple(records[i] for i in sorted(records))

@@ -30,6 +30,7 @@ def test_two_workers_match_serial_survive_a_dead_worker_and_resume(tmp_path):
     assert serial.counts["ok"] == 6
     # the dead worker's half-written folder never became an output folder
     assert not (tmp_path / "par" / "08").exists()
+    assert not list((tmp_path / "par").glob(".*"))  # nor left a temporary folder
     # setup ran once per worker process, not once per task
     pids = {r.worker["pid"] for r in s.records if r.worker}
     n_setup = len(list((tmp_path / "p" / "logs").glob("setup-*")))
