@@ -6,7 +6,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from ._common import add_cache_flag, add_json_flag, emit, write_config
+from ._common import add_batch_flags, add_cache_flag, add_json_flag, emit, write_config
 
 
 def _summary_text(s: dict) -> str:
@@ -144,14 +144,34 @@ def _register_show(msub: argparse._SubParsersAction) -> None:
     show.set_defaults(func=_show)
 
 
+def _read_one(path: str, _ctx):
+    """One mesh of ``models build`` (a runner task)."""
+    from ..io import read_mesh
+
+    return read_mesh(path)
+
+
 def _build(args: argparse.Namespace) -> int:
     """``models build``: GPA + PCA over registered meshes (one template)."""
-    from ..io import read_mesh, save_model
+    from ..errors import InvalidInputError
+    from ..io import save_model
     from ..model import ModelInfo
     from ..registration import build_model
-    from ._common import progress
+    from ..runner import MESH_SUFFIXES, expand_inputs, map_tasks
+    from ._common import progress, runner_config
 
-    meshes = [read_mesh(p) for p in progress(args.meshes, desc="reading", total=len(args.meshes))]
+    paths = expand_inputs(args.meshes, MESH_SUFFIXES)
+    meshes: list = [None] * len(paths)
+    errors = []
+    tasks = map_tasks(_read_one, [str(p) for p in paths], runner=runner_config(args))
+    for i, outcome in progress(tasks, desc="reading", total=len(paths)):
+        if outcome.status == "ok":
+            meshes[i] = outcome.value
+        else:
+            errors.append(f"{paths[i]}: {outcome.error}")
+    if errors:
+        raise InvalidInputError(f"models build: expected {len(paths)} readable meshes, got "
+                                f"{len(errors)} that failed:\n  " + "\n  ".join(errors))
     out = Path(args.output)
     info = ModelInfo(name=args.name or out.stem, source_format="native",
                      provenance=f"headrecon models build from {len(meshes)} meshes")
@@ -169,7 +189,9 @@ def _build(args: argparse.Namespace) -> int:
 
 def _register_build(msub: argparse._SubParsersAction) -> None:
     b = msub.add_parser("build", help="build a PCA model from registered meshes (GPA + PCA)")
-    b.add_argument("meshes", nargs="+", help="registered meshes (.obj/.ply), one template")
+    b.add_argument("meshes", nargs="+", metavar="MESH|DIR|GLOB",
+                   help="registered meshes (.obj/.ply), one template; folders and patterns "
+                   "too (read in parallel with --workers/--address)")
     b.add_argument("-o", "--output", required=True, help="output model (.npz)")
     k = b.add_mutually_exclusive_group()
     k.add_argument("--components", type=int, default=None, help="number of components")
@@ -178,6 +200,7 @@ def _register_build(msub: argparse._SubParsersAction) -> None:
     b.add_argument("--no-align", action="store_true", help="skip generalized Procrustes")
     b.add_argument("--scale", action="store_true", help="GPA also removes scale")
     b.add_argument("--name", default=None, help="model name (default: the output stem)")
+    add_batch_flags(b, force=False, title="reading the meshes (headrecon.runner)")
     add_json_flag(b)
     b.set_defaults(func=_build)
 

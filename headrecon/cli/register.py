@@ -1,6 +1,8 @@
 """``headrecon register``: non-rigid registration of a template onto a target surface.
 
     headrecon register SOURCE TARGET -o OUT.obj [--landmarks SRC.json TGT.json] [--json]
+    headrecon register SOURCE DIR|GLOB|TARGET... -o OUTDIR [--landmarks SRC.json 'lm/{stem}.json']
+        [--workers N | --address ADDR] [--force]
 
 SOURCE and TARGET are mesh files (``.obj``/``.ply``, mm) or models (a native ``.npz`` or
 any name ``headrecon.io.resolve_model`` knows), in which case the model's mean is used.
@@ -27,7 +29,17 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FileFormatError, InvalidInputError
-from ._common import add_cache_flag, add_json_flag, emit, progress, write_config
+from ._common import (
+    add_batch_flags,
+    add_cache_flag,
+    add_json_flag,
+    batch_config,
+    emit,
+    namespace,
+    progress,
+    run_batch_command,
+    write_config,
+)
 
 
 def _floats(text: str | None) -> tuple[float, ...] | None:
@@ -121,12 +133,9 @@ class _Run:
         self.result = yield from self.gen
 
 
-def _register(args: argparse.Namespace) -> int:
-    from ..landmarks import LandmarkSet
-    from ..registration import NICPConfig, nricp_iter
+def _nicp_config(args: argparse.Namespace):
+    from ..registration import NICPConfig
 
-    source, src_lm = _load_surface(args.source, args.cache_dir)
-    target, tgt_lm = _load_surface(args.target, args.cache_dir)
     kw = {}
     if args.stiffness is not None:
         kw["stiffness"] = _floats(args.stiffness)
@@ -136,7 +145,7 @@ def _register(args: argparse.Namespace) -> int:
         d = NICPConfig().landmark_weights
         n = len(kw["stiffness"])
         kw["landmark_weights"] = tuple(d[:n]) + (d[-1],) * max(0, n - len(d))
-    config = NICPConfig(
+    return NICPConfig(
         **kw,
         max_iterations=args.max_iterations,
         distance_threshold=args.distance_threshold,
@@ -145,11 +154,22 @@ def _register(args: argparse.Namespace) -> int:
         initial_alignment=args.alignment,
         solver=args.solver,
     )
+
+
+def _register_one(args: argparse.Namespace, source, src_lm, target_spec: str, out: Path,
+                  bar: bool = True) -> tuple[dict, str]:
+    """Register ``source`` onto ``target_spec`` and write ``out``; (summary, text)."""
+    from ..landmarks import LandmarkSet
+    from ..registration import nricp_iter
+
+    target, tgt_lm = _load_surface(target_spec, args.cache_dir)
+    config = _nicp_config(args)
     lm_names: list[str] = []
     source_landmarks = target_landmarks = None
     if args.landmarks:
         sp = _source_points(args.landmarks[0], source, src_lm)
-        tp = _target_points(args.landmarks[1], target, tgt_lm)
+        tgt_file = args.landmarks[1].replace("{stem}", Path(target_spec).stem)
+        tp = _target_points(tgt_file, target, tgt_lm)
         lm_names = [n for n in sp if n in tp]
         if not lm_names:
             raise InvalidInputError("--landmarks: the two files share no landmark names")
@@ -163,13 +183,12 @@ def _register(args: argparse.Namespace) -> int:
         source.vertices, source.faces, target.vertices, target.faces,
         source_landmarks=source_landmarks, target_landmarks=target_landmarks, config=config,
     ))
-    for _ in progress(run, desc="nricp"):
+    for _ in (progress(run, desc="nricp") if bar else run):
         pass
     res = run.result
 
     from ..io import write_mesh
 
-    out = Path(args.output)
     write_mesh(source.with_vertices(res.vertices), out)
     d = res.distances
     summary = {
@@ -199,8 +218,38 @@ def _register(args: argparse.Namespace) -> int:
            f"max {summary['landmark_error_max_mm']:.3f} mm\n" if lm_names else "")
         + f"  wrote {out}"
     )
+    return summary, text
+
+
+def _shared(config: dict) -> dict:
+    source, src_lm = _load_surface(config["source"], config["cache_dir"])
+    return {"source": source, "source_landmarks": src_lm, "args": namespace(config)}
+
+
+def _batch_one(path: Path, folder: Path, ctx: dict) -> dict:
+    from ..runner import final_folder
+
+    out = final_folder(folder) / f"registered.{ctx['args'].mesh_format}"
+    args = namespace(vars(ctx["args"]), target=str(path), output=str(out))
+    summary, _ = _register_one(args, ctx["source"], ctx["source_landmarks"], str(path),
+                               folder / out.name, bar=False)
+    return summary
+
+
+def _register(args: argparse.Namespace) -> int:
+    from ..runner import MESH_SUFFIXES, Job, is_batch
+
+    if is_batch(args.targets):
+        job = Job(name="register", run=_batch_one, config=batch_config(args),
+                  shared=_shared, suffixes=MESH_SUFFIXES)
+        return run_batch_command(job, args.targets, args)
+    args.target = args.targets[0]
+    source, src_lm = _load_surface(args.source, args.cache_dir)
+    summary, text = _register_one(args, source, src_lm, args.target, Path(args.output))
     emit(summary, args.json, text)
     return 0
+
+
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -211,10 +260,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("source", help="template: mesh file (.obj/.ply) or model (.npz or name)")
-    p.add_argument("target", help="target surface: mesh file or model (its mean)")
-    p.add_argument("-o", "--output", required=True, help="registered mesh (.obj or .ply)")
+    p.add_argument("targets", nargs="+", metavar="TARGET|DIR|GLOB",
+                   help="target surface: mesh file or model (its mean); a folder, a pattern "
+                   "or several for a batch")
+    p.add_argument("-o", "--output", required=True,
+                   help="registered mesh (.obj or .ply); a batch: the output folder (one "
+                   "folder per target and manifest.jsonl)")
     p.add_argument("--landmarks", nargs=2, metavar=("SRC", "TGT"), default=None,
-                   help="landmark JSON files for source and target ('-': the model's own)")
+                   help="landmark JSON files for source and target ('-': the model's own; "
+                   "in a batch, {stem} in TGT is each target's file stem)")
+    p.add_argument("--mesh-format", choices=("obj", "ply"), default="ply",
+                   help="a batch: format of each folder's registered mesh")
     p.add_argument("--stiffness", default=None,
                    help="stiffness schedule, comma separated (default 50,20,5,2,0.8,0.5,0.35,0.2)")
     p.add_argument("--landmark-weights", default=None,
@@ -229,6 +285,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--alignment", choices=("similarity", "rigid", "none"), default="similarity",
                    help="initial landmark alignment (needs >= 3 landmarks)")
     p.add_argument("--solver", choices=("auto", "cholmod", "superlu"), default="auto")
+    add_batch_flags(p)
     add_cache_flag(p)
     add_json_flag(p)
     p.set_defaults(func=_register)
