@@ -2,6 +2,10 @@
 # Set up headrecon in a virtual environment at .venv in this checkout.
 #
 #   bash scripts/setup.sh          # runtime + dev tools (idempotent; fast when done)
+#   HEADRECON_EXTRAS=ray bash scripts/setup.sh   # also Ray for batches (~250 MB; the tests
+#                                               # of the Ray path skip without it)
+#
+# torch stays the CPU build; for a GPU see docs/scale-out.md (CUDA torch, onnxruntime-gpu).
 #
 # - installs the system libraries for headless OpenGL rendering (EGL + Mesa) when they
 #   are missing and we may use apt-get;
@@ -41,7 +45,8 @@ if [ ! -x .venv/bin/python ]; then
 fi
 VPY="$ROOT/.venv/bin/python"
 stamp=.venv/.headrecon-setup
-want="$(sha1sum pyproject.toml | cut -c1-40) torch=$TORCH_VERSION"
+EXTRAS=${HEADRECON_EXTRAS:-}
+want="$(sha1sum pyproject.toml | cut -c1-40) torch=$TORCH_VERSION extras=$EXTRAS"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     "$VPY" -m pip install -q --upgrade pip 2>&1 | grep -v 'is ignored' || true
     if ! "$VPY" -c "import torch" >/dev/null 2>&1; then
@@ -53,6 +58,10 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     "$VPY" -m pip install -q -e ".[dev]" 2>&1 | grep -v 'is ignored' || true
     "$VPY" -c "import headrecon, torch, kornia, cv2, onnxruntime, trimesh, pyrender, h5py" \
         || { log "error: the install did not complete"; exit 1; }
+    if [ -n "$EXTRAS" ]; then
+        log "installing extras: $EXTRAS"
+        "$VPY" -m pip install -q -e ".[$EXTRAS]" 2>&1 | grep -v 'is ignored' || true
+    fi
     # Optional: CHOLMOD (scikit-sparse) makes NICP ~6x faster than SciPy's SuperLU. It
     # needs SuiteSparse's headers; skipped quietly where they cannot be had.
     if ! dpkg -s libsuitesparse-dev >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 \
