@@ -13,7 +13,8 @@ Sections (each prints its figures):
    (local Ray started and stopped by the command); photos per second of each from the
    command's wall time (imports, model loading and Ray's start included) and after each
    worker's first photo, ``scaling 2 workers / serial: X``, the time Ray takes to start
-   and stop (measured apart), each worker's set-up and peak resident memory (manifest).
+   and stop (measured apart), each worker's set-up and peak resident memory (manifest);
+   then 2 workers with 2 threads each (oversubscribed on 2 cores) against 2 x 1.
 2. The same photos on a two-node Ray cluster started here (``ray start --head`` with one CPU
    plus one ``ray start --address`` node with one CPU; stopped after), joined with
    ``--address``; which nodes ran tasks and the largest difference of the outputs (head
@@ -27,7 +28,7 @@ Sections (each prints its figures):
    difference of the per-view errors.
 
 Run: ``PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/batch.py [--views 10] [--frl 4]
-[--eval-heads 8] [--skip cluster,faults,evaluate]``. Needs ray (``pip install
+[--eval-heads 8] [--skip threads,cluster,faults,evaluate]``. Needs ray (``pip install
 'headrecon[ray]'``) and the landmark networks (``headrecon setup-landmarks``).
 """
 
@@ -236,8 +237,8 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=10, help="rendered synthetic heads")
     ap.add_argument("--frl", type=int, default=4, help="FRL London photos (when present)")
     ap.add_argument("--eval-heads", type=int, default=8, help="views of section 4")
-    ap.add_argument("--skip", default="", help="comma list of: scaling, cluster, faults, "
-                    "evaluate")
+    ap.add_argument("--skip", default="", help="comma list of: scaling, threads, cluster, "
+                    "faults, evaluate")
     ap.add_argument("--keep", default=None, help="keep the outputs in this folder")
     args = ap.parse_args()
     skip = set(filter(None, args.skip.split(",")))
@@ -294,6 +295,11 @@ def main() -> None:
         print(f"scaling 2 workers / 1 worker: {walls[1] / walls[2]:.2f}")
         print(f"scaling after each worker's first photo, 2 workers / serial: "
               f"{rates[2] / s_rate:.2f}")
+        if "threads" not in skip:
+            rc, t22 = _cli(["reconstruct", *photos, "-o", work / "workers2x2", "--workers", 2,
+                            "--threads", 2])
+            print(f"2 workers x 2 threads each: {t22:.1f} s, {n / t22:.3f} photos/s: "
+                  f"{t22 / walls[2]:.2f}x the time of 2 workers x 1 thread")
         d2 = _max_diff(serial, _outputs(work / "workers2"))
         print(f"max |serial - 2 workers| (head vertices mm, coefficients): {d2:.3g}")
 
