@@ -187,9 +187,12 @@ def run_batch_command(job, inputs, args: argparse.Namespace) -> int:
 
     runner = runner_config(args)
     total = len(expand_inputs(inputs, job.suffixes))
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     update, close = batch_progress(total, job.name)
     try:
-        summary = run_batch(job, inputs, args.output, runner, progress=update)
+        with logging_redirect_tqdm():  # log lines above the bar, not through it
+            summary = run_batch(job, inputs, args.output, runner, progress=update)
     finally:
         close()
     c = summary.counts
