@@ -127,3 +127,14 @@ def test_runner_config_rejects_bad_values():
         R.RunnerConfig(threads=0)
 
 
+
+
+def test_final_folder_and_is_batch(tmp_path):
+    assert R.final_folder(tmp_path / ".photo.jpg.v2.tmp-1a2b3c4d") == tmp_path / "photo.jpg.v2"
+    assert R.final_folder(tmp_path / "plain") == tmp_path / "plain"
+    (tmp_path / "a.png").write_bytes(b"x")
+    assert not R.is_batch([str(tmp_path / "a.png")])
+    assert not R.is_batch([str(tmp_path / "missing.png")])
+    assert R.is_batch([str(tmp_path)])
+    assert R.is_batch([str(tmp_path / "*.png")])
+    assert R.is_batch([str(tmp_path / "a.png"), str(tmp_path / "a.png")])
