@@ -9,7 +9,9 @@ written to a temporary folder) and, when ``../shared/data/frl-london`` is there,
 Sections (each prints its figures):
 
 1. ``headrecon reconstruct PHOTOS -o OUT``, each run a fresh process as a user runs it:
-   in-process (serial, one torch thread), with ``--workers 1`` and with ``--workers 2``
+   in-process (serial) with ``--threads 1`` (one torch, BLAS, onnxruntime and llvmpipe
+   thread, as each worker has; the baseline) and with the default threads, with
+   ``--workers 1`` and with ``--workers 2``
    (local Ray started and stopped by the command); photos per second of each from the
    command's wall time (imports, model loading and Ray's start included) and after each
    worker's first photo, ``scaling 2 workers / serial: X``, the time Ray takes to start
@@ -264,14 +266,19 @@ def main() -> None:
 
     serial = None
     if "scaling" not in skip or "cluster" not in skip:
-        rc, t_serial = _cli(["reconstruct", *photos, "-o", work / "serial"])
+        rc, t_serial = _cli(["reconstruct", *photos, "-o", work / "serial", "--threads", 1])
         recs = _records(work / "serial")
         serial = _outputs(work / "serial")
         rss = max(r["peak_rss_mb"] or 0 for r in recs)
         s_rate = _steady_rate(recs)
-        print(f"serial (in-process, 1 thread): {t_serial:.1f} s, {n / t_serial:.3f} photos/s "
-              f"({s_rate:.3f} after the first photo), {len(serial)} ok; peak RSS of the "
-              f"process {rss:.0f} MiB")
+        print(f"serial (in-process, --threads 1: torch, BLAS, onnxruntime, llvmpipe): "
+              f"{t_serial:.1f} s, {n / t_serial:.3f} photos/s ({s_rate:.3f} after the first "
+              f"photo), {len(serial)} ok; peak RSS of the process {rss:.0f} MiB")
+    if "scaling" not in skip:
+        rc, t_default = _cli(["reconstruct", *photos, "-o", work / "serial-default"])
+        print(f"serial (in-process, default threads: OMP/BLAS "
+              f"{os.environ['OMP_NUM_THREADS']}, onnxruntime and llvmpipe their own): "
+              f"{t_default:.1f} s, {n / t_default:.3f} photos/s")
     if "scaling" not in skip:
         t_start = _ray_start_seconds()
         print(f"Ray start + 2 workers' first task + stop (measured apart): {t_start:.1f} s")
@@ -293,6 +300,7 @@ def main() -> None:
         print(f"scaling 1 worker / serial: {t_serial / walls[1]:.2f}")
         print(f"scaling 2 workers / serial: {t_serial / walls[2]:.2f}")
         print(f"scaling 2 workers / 1 worker: {walls[1] / walls[2]:.2f}")
+        print(f"scaling 2 workers / serial with default threads: {t_default / walls[2]:.2f}")
         print(f"scaling after each worker's first photo, 2 workers / serial: "
               f"{rates[2] / s_rate:.2f}")
         if "threads" not in skip:

@@ -19,7 +19,8 @@ Execution (:class:`RunnerConfig`): ``workers=0`` and no ``address`` run in this 
 one item after another. ``workers=N`` starts a local Ray with N CPUs for the call and
 shuts it down after; ``address`` joins a running cluster (``ray start --head``), whose
 CPUs Ray schedules. Each task asks Ray for one CPU; each worker runs with ``threads``
-torch / BLAS / onnxruntime threads (default 1: two jobs of two threads each on two cores
+torch / BLAS / onnxruntime / llvmpipe (Mesa's software OpenGL) threads (default 1: two
+jobs of two threads each on two cores
 were measured 4-6x slower than one thread each). Ray is optional (``pip install
 'headrecon[ray]'``); without it a request for workers logs how to install it and runs
 in-process. The output folder must be on a file system every node sees.
@@ -81,7 +82,9 @@ TASK_FILE = "task.json"
 RAY_INSTALL_HINT = "pip install 'headrecon[ray]'"
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 MESH_SUFFIXES = (".obj", ".ply")
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+# LP_NUM_THREADS: Mesa's llvmpipe (software OpenGL, the renderer without a GPU), read when
+# its first context is made.
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "LP_NUM_THREADS")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -93,19 +96,20 @@ class RunnerConfig:
         address: a running Ray cluster to join (``"auto"``, ``"HOST:6379"``); overrides
             ``workers``.
         force: redo inputs whose outputs are already complete.
-        threads: torch / BLAS / onnxruntime threads per Ray worker (in-process runs keep
-            the process's settings).
+        threads: torch / BLAS / onnxruntime / llvmpipe threads per Ray worker (default 1);
+            in-process runs keep the process's settings unless it is given.
     """
 
     workers: int = 0
     address: str | None = None
     force: bool = False
-    threads: int = 1
+    threads: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.workers, int) or self.workers < 0:
             raise InvalidInputError(f"workers: expected an integer >= 0, got {self.workers!r}")
-        if not isinstance(self.threads, int) or self.threads < 1:
+        if self.threads is not None and (not isinstance(self.threads, int)
+                                         or self.threads < 1):
             raise InvalidInputError(f"threads: expected an integer >= 1, got {self.threads!r}")
 
     @property
@@ -339,6 +343,7 @@ def _peak_rss_mb() -> float | None:
 def _set_threads(threads: int) -> None:
     import torch
 
+    os.environ["LP_NUM_THREADS"] = str(threads)  # before the first OpenGL context
     torch.set_num_threads(threads)
     try:
         torch.set_num_interop_threads(threads)
@@ -416,9 +421,10 @@ def _worker_env(threads: int) -> dict:
 def _ray_map(token, fn, items, setup, config, shared, runner: RunnerConfig) -> Iterator:
     import ray
 
+    threads = runner.threads or 1
     own = not ray.is_initialized()
     if own:
-        kw: dict = {"runtime_env": {"env_vars": _worker_env(runner.threads)},
+        kw: dict = {"runtime_env": {"env_vars": _worker_env(threads)},
                     "logging_level": logging.WARNING, "log_to_driver": True}
         if runner.address:
             ray.init(address=runner.address, **kw)
@@ -427,7 +433,7 @@ def _ray_map(token, fn, items, setup, config, shared, runner: RunnerConfig) -> I
     try:
         ref = ray.put(shared)
         task = ray.remote(num_cpus=1, max_retries=0)(_ray_execute)
-        pending = {task.remote(token, fn, item, setup, config, [ref], runner.threads): i
+        pending = {task.remote(token, fn, item, setup, config, [ref], threads): i
                    for i, item in enumerate(items)}
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
@@ -475,7 +481,8 @@ def map_tasks(
     if not runner.distributed:
         try:
             for i, item in enumerate(items):
-                yield i, _execute(token, fn, item, setup, config, shared, None, lambda s: s)
+                yield i, _execute(token, fn, item, setup, config, shared, runner.threads,
+                                  lambda s: s)
         finally:
             _WORKER.clear()
         return

@@ -132,8 +132,9 @@ def add_batch_flags(p: argparse.ArgumentParser, force: bool = True,
                    "process; needs pip install 'headrecon[ray]')")
     g.add_argument("--address", default=None,
                    help="join a running Ray cluster (e.g. auto or HOST:6379) instead")
-    g.add_argument("--threads", type=int, default=1,
-                   help="torch/BLAS/onnxruntime threads per Ray worker (default 1)")
+    g.add_argument("--threads", type=int, default=None,
+                   help="torch/BLAS/onnxruntime/llvmpipe threads per worker (default: 1 per "
+                   "Ray worker; in-process: the process's own settings)")
     if force:
         g.add_argument("--force", action="store_true",
                        help="redo inputs whose outputs are already complete")
