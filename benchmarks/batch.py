@@ -144,7 +144,7 @@ def _ray_start_seconds() -> float:
 
     t = time.perf_counter()
     ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING",
-             runtime_env={"env_vars": _worker_env(1)})
+             runtime_env={"env_vars": _worker_env(1)}, _system_config={"worker_niceness": 0})
 
     @ray.remote(num_cpus=1)
     def noop() -> int:
@@ -169,11 +169,13 @@ def _two_node_cluster(tmp: Path):
     port = _free_port()
     common = ["--num-cpus", "1", "--block", "--disable-usage-stats",
               "--object-store-memory", str(400 * 2**20)]
+    # workers at nice 0 as the local Ray of --workers (docs/scale-out.md)
+    env = {**os.environ, "RAY_worker_niceness": "0"}
     logs = [open(tmp / "ray-head.log", "w"), open(tmp / "ray-node.log", "w")]
     procs = [subprocess.Popen([str(ray_bin), "start", "--head", "--port", str(port),
                                "--include-dashboard", "false", "--temp-dir",
                                str(tmp / "ray"), *common], stdout=logs[0],
-                              stderr=subprocess.STDOUT, start_new_session=True)]
+                              stderr=subprocess.STDOUT, start_new_session=True, env=env)]
     address = f"127.0.0.1:{port}"
     try:
         import ray
@@ -189,7 +191,7 @@ def _two_node_cluster(tmp: Path):
             raise RuntimeError(f"the Ray head did not start: {tmp / 'ray-head.log'}")
         procs.append(subprocess.Popen([str(ray_bin), "start", "--address", address,
                                        *common], stdout=logs[1], stderr=subprocess.STDOUT,
-                                      start_new_session=True))
+                                      start_new_session=True, env=env))
         for _ in range(60):
             if sum(n["Alive"] for n in ray.nodes()) >= 2:
                 break
@@ -317,8 +319,10 @@ def main() -> None:
                              address])
             recs = _records(work / "cluster")
         used = {r["worker"].get("ray_node") for r in recs if r.get("worker")}
+        nice = sorted({r["worker"].get("nice") for r in recs if r.get("worker")})
         dc = _max_diff(serial, _outputs(work / "cluster"))
-        print(f"two-node cluster ({nodes} nodes alive, tasks ran on {len(used)}): "
+        print(f"two-node cluster ({nodes} nodes alive, tasks ran on {len(used)}, worker "
+              f"niceness {nice}): "
               f"{t_cl:.1f} s, {n / t_cl:.3f} photos/s, "
               f"{sum(r['status'] == 'ok' for r in recs)} ok; "
               f"max |serial - cluster|: {dc:.3g} ({'identical' if dc == 0 else 'differs'})")

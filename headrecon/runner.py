@@ -128,8 +128,8 @@ class TaskOutcome:
         seconds: wall time of the task in its worker.
         worker: the process that ran it (``None`` when the worker died): ``pid``,
             ``node`` (host name), on Ray ``ray_node`` (node id); ``started``/``ended`` (Unix
-            time, s) and ``setup_s``, the part spent building the worker's context (its
-            first task only).
+            time, s), ``setup_s`` (the part spent building the worker's context: its first
+            task only) and ``nice`` (the process's scheduling niceness).
         peak_rss_mb: the worker process's peak resident memory so far, MiB.
     """
 
@@ -370,7 +370,7 @@ def _context(token, setup, config, shared_ref, threads: int | None, get) -> Any:
 def _execute(token, fn, item, setup, config, shared_ref, threads, get) -> TaskOutcome:
     t = time.perf_counter()
     worker = {"pid": os.getpid(), "node": socket.gethostname(), "started": time.time(),
-              "setup_s": 0.0}
+              "setup_s": 0.0, "nice": os.nice(0) if hasattr(os, "nice") else None}
     try:
         ctx = _context(token, setup, config, shared_ref, threads, get)
         worker["setup_s"] = time.perf_counter() - t
@@ -429,7 +429,11 @@ def _ray_map(token, fn, items, setup, config, shared, runner: RunnerConfig) -> I
         if runner.address:
             ray.init(address=runner.address, **kw)
         else:
-            ray.init(num_cpus=runner.workers, include_dashboard=False, **kw)
+            # Ray runs its workers at nice 15 by default: on a machine shared with other
+            # work they then get a sliver of a core (measured: one worker at half the
+            # speed of the same work in-process). Our workers are the job.
+            ray.init(num_cpus=runner.workers, include_dashboard=False,
+                     _system_config={"worker_niceness": 0}, **kw)
     try:
         ref = ray.put(shared)
         task = ray.remote(num_cpus=1, max_retries=0)(_ray_execute)
