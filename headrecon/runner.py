@@ -424,16 +424,29 @@ def _ray_map(token, fn, items, setup, config, shared, runner: RunnerConfig) -> I
     threads = runner.threads or 1
     own = not ray.is_initialized()
     if own:
-        kw: dict = {"runtime_env": {"env_vars": _worker_env(threads)},
-                    "logging_level": logging.WARNING, "log_to_driver": True}
+        env = _worker_env(threads)
+        kw: dict = {"logging_level": logging.WARNING, "log_to_driver": True}
         if runner.address:
-            ray.init(address=runner.address, **kw)
+            # a cluster's workers get the settings through the job's runtime environment
+            ray.init(address=runner.address, runtime_env={"env_vars": env}, **kw)
         else:
-            # Ray runs its workers at nice 15 by default: on a machine shared with other
-            # work they then get a sliver of a core (measured: one worker at half the
-            # speed of the same work in-process). Our workers are the job.
-            ray.init(num_cpus=runner.workers, include_dashboard=False,
-                     _system_config={"worker_niceness": 0}, **kw)
+            # A local Ray inherits this process's environment: its prestarted workers
+            # then serve the tasks (a runtime environment would start new ones, paying
+            # for the imports twice on a small machine).
+            saved = {k: os.environ.get(k) for k in env}
+            os.environ.update(env)
+            try:
+                # Ray runs its workers at nice 15 by default: on a machine shared with
+                # other work they then get a sliver of a core (measured: one worker at
+                # half the speed of the same work in-process). Our workers are the job.
+                ray.init(num_cpus=runner.workers, include_dashboard=False,
+                         _system_config={"worker_niceness": 0}, **kw)
+            finally:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
     try:
         ref = ray.put(shared)
         task = ray.remote(num_cpus=1, max_retries=0)(_ray_execute)
