@@ -21,7 +21,8 @@ Sections (each prints its figures):
    plus one ``ray start --address`` node with one CPU; stopped after), joined with
    ``--address``; which nodes ran tasks and the largest difference of the outputs (head
    vertices, coefficients) from the serial run, and the same for 2 workers.
-3. Faults: the photos plus two truncated files and a photo without a face, on 2 workers, one
+3. Faults: the first ``--fault-photos`` photos plus a truncated file, a file that is no
+   image and a photo without a face, on 2 workers, one
    worker process killed (SIGKILL) as soon as it has finished its first photo (it dies in
    its second); the manifest's failures, that every other photo finished with complete
    outputs, and that a rerun finishes only what is missing.
@@ -241,6 +242,8 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=10, help="rendered synthetic heads")
     ap.add_argument("--frl", type=int, default=4, help="FRL London photos (when present)")
     ap.add_argument("--eval-heads", type=int, default=8, help="views of section 4")
+    ap.add_argument("--fault-photos", type=int, default=12,
+                    help="good photos in the batch of section 3")
     ap.add_argument("--skip", default="", help="comma list of: scaling, threads, cluster, "
                     "faults, evaluate")
     ap.add_argument("--keep", default=None, help="keep the outputs in this folder")
@@ -336,7 +339,7 @@ def main() -> None:
         from PIL import Image
 
         Image.fromarray(np.full((300, 300, 3), 180, np.uint8)).save(bad / "noface.png")
-        inputs = [*photos, *sorted(bad.iterdir())]
+        inputs = [*photos[: args.fault_photos], *sorted(bad.iterdir())]
         out = work / "faults"
         killed: list[int] = []
         watcher = _kill_after_first(out, killed)
