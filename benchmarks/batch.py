@@ -27,7 +27,7 @@ Sections (each prints its figures):
    its second); the manifest's failures, that every other photo finished with complete
    outputs, and that a rerun finishes only what is missing.
 4. ``evaluate_reconstruction`` (mode fitted) on ``--eval-heads`` rendered test heads,
-   in-process and on 2 workers in the same run: wall time of each and the largest
+   in this process (one thread) and on 2 workers in the same run: wall time of each and the largest
    difference of the per-view errors.
 
 Run: ``PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/batch.py [--views 10] [--frl 4]
@@ -382,7 +382,8 @@ def main() -> None:
         tests = synthetic_head_test_set(args.eval_heads)
         views = render_test_views(tests, (-20.0, -10.0, 0.0, 10.0, 20.0))
         res, walls = {}, {}
-        for label, runner in (("serial", None), ("2 workers", RunnerConfig(workers=2))):
+        for label, runner in (("serial", RunnerConfig(threads=1)),
+                              ("2 workers", RunnerConfig(workers=2))):
             t = time.perf_counter()
             (res[label],) = evaluate_reconstruction([("synthetic-head", model)], tests, views,
                                                     modes=("fitted",),
