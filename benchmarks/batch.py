@@ -11,8 +11,8 @@ Sections (each prints its figures):
 1. ``headrecon reconstruct PHOTOS -o OUT``, each run a fresh process as a user runs it:
    in-process (serial) with ``--threads 1`` (one torch, BLAS, onnxruntime and llvmpipe
    thread, as each worker has; the baseline) and with the default threads, with
-   ``--workers 1`` and with ``--workers 2``
-   (local Ray started and stopped by the command); photos per second of each from the
+   ``--workers 1`` and with ``--workers 2`` (local Ray started and stopped by the
+   command); photos per second of each from the
    command's wall time (imports, model loading and Ray's start included) and after each
    worker's first photo, ``scaling 2 workers / serial: X``, the time Ray takes to start
    and stop (measured apart), each worker's set-up and peak resident memory (manifest);
@@ -22,16 +22,18 @@ Sections (each prints its figures):
    ``--address``; which nodes ran tasks and the largest difference of the outputs (head
    vertices, coefficients) from the serial run, and the same for 2 workers.
 3. Faults: the first ``--fault-photos`` photos plus a truncated file, a file that is no
-   image and a photo without a face, on 2 workers, one
-   worker process killed (SIGKILL) as soon as it has finished its first photo (it dies in
-   its second); the manifest's failures, that every other photo finished with complete
-   outputs, and that a rerun finishes only what is missing.
+   image and a photo without a face, on 2 workers, one worker process killed (SIGKILL) as
+   soon as it has finished its first photo (it dies in its second); the manifest's
+   failures, that every other photo finished with complete outputs, and that a rerun
+   finishes only what is missing.
 4. ``evaluate_reconstruction`` (mode fitted) on ``--eval-heads`` rendered test heads,
-   in this process (one thread) and on 2 workers in the same run: wall time of each and the largest
-   difference of the per-view errors.
+   in this process (one thread) and on 2 workers in the same run: wall time of each and
+   the largest difference of the per-view errors.
 
 Run: ``PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/batch.py [--views 10] [--frl 4]
-[--eval-heads 8] [--skip threads,cluster,faults,evaluate]``. Needs ray (``pip install
+[--eval-heads 8] [--fault-photos 12] [--skip threads,cluster,faults,evaluate]``. The
+command's fixed costs (Ray's start, each worker's imports and first photo: about 13 s here)
+are amortised over the batch: use a few dozen photos for a scaling figure. Needs ray (``pip install
 'headrecon[ray]'``) and the landmark networks (``headrecon setup-landmarks``).
 """
 
