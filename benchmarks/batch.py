@@ -296,8 +296,13 @@ def main() -> None:
             recs = _records(work / f"workers{w}")
             mem = _worker_memory(recs)
             rates[w] = _steady_rate(recs)
-            setup = [r["worker"]["setup_s"] for r in recs if r.get("worker")
-                     and r["worker"]["setup_s"] > 0]
+            first: dict[int, dict] = {}
+            for r in recs:
+                if r.get("worker"):
+                    pid = r["worker"]["pid"]
+                    if pid not in first or r["worker"]["started"] < first[pid]["started"]:
+                        first[pid] = r["worker"]
+            setup = [w["setup_s"] for w in first.values()]
             print(f"{w} worker(s): {walls[w]:.1f} s, {n / walls[w]:.3f} photos/s "
                   f"({rates[w]:.3f} after each worker's first photo), "
                   f"{sum(r['status'] == 'ok' for r in recs)} ok; peak RSS per worker "
