@@ -92,6 +92,7 @@ def reconstruct(
     ears: str = "lifted",
     ear_config=None,
     landmarks: str | None = None,
+    device: str | None = None,
 ) -> Reconstruction:
     """Reconstruct the full head in ``image`` (a path or an (H, W, 3) uint8 RGB array).
 
@@ -111,6 +112,7 @@ def reconstruct(
             skip the ear step and regress from the fitted model's own ear landmarks (an
             ablation: on synthetic renders the lifted ears were not closer to the truth
             than the fitted ones, see docs/reconstruction.md).
+        device: torch device of the fit (default: the CPU); the regression stays in numpy.
     """
     from ..ears import NoVisibleEarError, ear_landmarks
     from ..fitting import fit_image
@@ -138,8 +140,13 @@ def reconstruct(
                      else fit_regressor(model, RegressorConfig(), generator))
     timings["regressor"] = time.perf_counter() - t
 
-    fitted = fit_image(image, model, config=fit_config, landmarks=landmarks or DEFAULT_LANDMARKS,
-                       cache=cache, name=name)
+    fit_model = model
+    if device is not None:
+        from ..morphable import MorphableModel
+
+        fit_model = MorphableModel(model).to(device)
+    fitted = fit_image(image, fit_model, config=fit_config,
+                       landmarks=landmarks or DEFAULT_LANDMARKS, cache=cache, name=name)
     timings.update(fitted.seconds)
     res = fitted.result
     ident = np.asarray(res.identity[0], dtype=np.float64)            # (K,)
