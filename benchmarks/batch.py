@@ -62,8 +62,8 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 
 def _photos(work: Path, views: int, frl: int) -> list[Path]:
-    from headrecon.evaluation.reconstruction import render_test_views, synthetic_head_test_set
-    from headrecon.render import save_png
+    from headrecon.evaluation.reconstruction import synthetic_head_test_set
+    from headrecon.render import render_test_views, save_png
 
     out = [REPO / "assets" / "example_synthetic.png"]
     if views:
@@ -377,11 +377,11 @@ def main() -> None:
     if "evaluate" not in skip and args.eval_heads:
         from headrecon.evaluation.reconstruction import (
             evaluate_reconstruction,
-            render_test_views,
             synthetic_head_test_set,
         )
         from headrecon.io import resolve_model
         from headrecon.reconstruct import cached_regressor
+        from headrecon.render import render_test_views
         from headrecon.runner import RunnerConfig
 
         model = resolve_model("synthetic-head")

@@ -10,11 +10,11 @@ import torch
 from headrecon.evaluation.reconstruction import (
     TestView,
     evaluate_reconstruction,
-    render_test_views,
     synthetic_head_test_set,
 )
 from headrecon.fitting import FitConfig
 from headrecon.reconstruct import RegressorConfig, fit_regressor
+from headrecon.render import render_test_views
 from headrecon.runner import RunnerConfig
 from headrecon.synthetic import DefaultConfig, default_models
 
