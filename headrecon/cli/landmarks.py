@@ -25,7 +25,7 @@ from ._common import (
 )
 
 
-def _setup(args: argparse.Namespace) -> int:
+def _setup_landmarks(args: argparse.Namespace) -> int:
     from ..landmarks2d import setup_landmark_models
 
     res = setup_landmark_models(args.cache_dir, wheel=args.wheel, force=args.force)
@@ -158,4 +158,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--force", action="store_true", help="convert even if up to date")
     add_json_flag(s)
     add_cache_flag(s)
-    s.set_defaults(func=_setup)
+    s.set_defaults(func=_setup_landmarks)
