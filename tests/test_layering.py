@@ -30,6 +30,7 @@ LAZY_OPTIONAL = {
     ("landmarks2d._onnx", "onnxruntime"): "running the converted landmark networks",
     ("landmarks2d.crop", "cv2"): "warping a face crop",
     ("mesh", "trimesh"): "Mesh.to_trimesh",
+    ("runner", "ray"): "batches on a local Ray or a cluster (the optional ray extra)",
 }
 
 def _modules():
