@@ -263,6 +263,16 @@ def run_batch_command(job, inputs, args: argparse.Namespace) -> int:
     return 0 if not summary.failed else 1
 
 
+def worker_setup(config: dict, shared: dict) -> dict:
+    """A batch worker's once-only set-up (:class:`headrecon.runner.Job` ``setup``):
+    onnxruntime follows the device; the context is the shared objects plus the resolved
+    arguments."""
+    from ..landmarks2d import _onnx
+
+    _onnx.configure(device=config["device"])
+    return {**shared, "args": namespace(config)}
+
+
 def namespace(config: dict, **extra) -> argparse.Namespace:
     """An argparse namespace from a batch config (what the one-input code reads)."""
     return argparse.Namespace(**{**config, **extra})

@@ -18,6 +18,7 @@ from ._common import (
     emit,
     namespace,
     run_batch_command,
+    worker_setup,
     write_config,
 )
 
@@ -109,14 +110,6 @@ def _load(args: argparse.Namespace) -> dict:
     return {"model": model, "layer": layer}
 
 
-def _setup(config: dict, shared: dict) -> dict:
-    """Once per worker: onnxruntime follows the device."""
-    from ..landmarks2d import _onnx
-
-    _onnx.configure(device=config["device"])
-    return {**shared, "args": namespace(config)}
-
-
 def _shared(config: dict) -> dict:
     return _load(namespace(config))
 
@@ -137,7 +130,7 @@ def _fit(args: argparse.Namespace) -> int:
     check_scheme(args.landmarks)
     if is_batch(args.images):
         job = Job(name="fit", run=_batch_one, config=batch_config(args), shared=_shared,
-                  setup=_setup)
+                  setup=worker_setup)
         return run_batch_command(job, args.images, args)
     args.image = args.images[0]
     check_output_dir(args.output)

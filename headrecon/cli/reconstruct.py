@@ -22,6 +22,7 @@ from ._common import (
     emit,
     namespace,
     run_batch_command,
+    worker_setup,
     write_config,
 )
 
@@ -89,14 +90,6 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
                                      f"{k} {v:.2f}" for k, v in rec.timings.items())])
 
 
-def _setup(config: dict, shared: dict) -> dict:
-    """Once per worker: onnxruntime follows the device."""
-    from ..landmarks2d import _onnx
-
-    _onnx.configure(device=config["device"])
-    return {**shared, "args": namespace(config)}
-
-
 def _shared(config: dict) -> dict:
     return _load(namespace(config))
 
@@ -115,7 +108,7 @@ def _run(args: argparse.Namespace) -> int:
     check_device(args.device)
     if is_batch(args.images):
         job = Job(name="reconstruct", run=_batch_one, config=batch_config(args),
-                  shared=_shared, setup=_setup)
+                  shared=_shared, setup=worker_setup)
         return run_batch_command(job, args.images, args)
     args.image = args.images[0]
     check_output_dir(args.output)
