@@ -41,6 +41,16 @@ def ict_dir() -> Path | None:
     return out / "FaceXModel"
 
 
+def require_ict_dir(override: str | None = None) -> Path:
+    """``override``, else the unpacked ICT-FaceKit folder; exits with a message without it."""
+    if override:
+        return Path(override)
+    d = ict_dir()
+    if d is None:
+        raise SystemExit(f"needs {SHARED / 'ict-facekit' / 'FaceXModel.tar.xz'} (or --ict)")
+    return d
+
+
 def ict_model():
     """ICT-FaceKit as a native :class:`headrecon.Model` (imported once, cached by the
     importer's source), or None without the data."""

@@ -17,7 +17,7 @@ resident, ``traced`` = Python-tracked allocations above the start):
   face-model sample, with stage 3 by transfer (the default for face-topology scans) and by
   NICP onto the merged mesh (the paper's; ``--stage3-nicp``).
 
-Run: ``OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/combine.py [--ict DIR]
+Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/combine.py [--ict DIR]
 [--sfm DIR] [--n-random-heads 500] [--stage3-nicp]``. Prints ``gp seconds: X`` and
 ``gp peak memory MB: Y`` (Y = the RSS high-water mark during the GP step).
 """
@@ -28,22 +28,21 @@ import argparse
 import json
 import logging
 import os
-import sys
-from pathlib import Path
 
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-from benchmarks._memory import measure  # noqa: E402
+import _data
+from _memory import measure
 
-ICT = Path("/work/main/.cache/tests/ict-facekit/FaceXModel")
-SFM = REPO.parent / "shared" / "data" / "sfm"
+REPO = _data.REPO
+SFM = _data.SHARED / "sfm"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--ict", default=os.environ.get("HEADRECON_ICT", str(ICT)))
+    ap.add_argument("--ict", default=os.environ.get("HEADRECON_ICT"),
+                    help="unpacked ICT-FaceKit FaceXModel/ folder (default: unpacked from "
+                         "../shared/data into .cache/benchmarks)")
     ap.add_argument("--sfm", default=str(SFM))
     ap.add_argument("--n-random-heads", type=int, default=500)
     ap.add_argument("--stage3-nicp", action="store_true",
@@ -58,7 +57,7 @@ def main() -> None:
     print(f"cpus {os.cpu_count()}, load average {os.getloadavg()[0]:.1f}, "
           f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}, "
           f"torch threads {torch.get_num_threads()}", flush=True)
-    head = load_ict_facekit(args.ict)
+    head = load_ict_facekit(_data.require_ict_dir(args.ict))
     face = load_sfm(args.sfm)
     print(f"head {head.info.name}: {head.n_vertices} vertices, {head.shape.n_components} "
           f"modes; face {face.info.name}: {face.n_vertices} vertices, "

@@ -22,7 +22,7 @@ over its own region:
 Both source models are scored beside the combinations (each is exact on its own samples
 with all its modes: a check of the protocol, not a result).
 
-Run: ``OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/combine_real.py
+Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/combine_real.py
 [--n-scans 20] [--n-test 50] [--save-models DIR]``; writes
 ``.cache/bench/combine_real/combine_real.json``. ``--save-models`` also writes the head
 model and the three combinations (with the ICT ear landmarks and expressions) as native
@@ -36,19 +36,17 @@ import argparse
 import json
 import logging
 import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-from benchmarks._memory import measure  # noqa: E402
+import _data
+from _memory import measure
 
-ICT = Path("/work/main/.cache/tests/ict-facekit/FaceXModel")
-SFM = REPO.parent / "shared" / "data" / "sfm"
+REPO = _data.REPO
+SFM = _data.SHARED / "sfm"
 KS = (5, 10, 15, 20, 40, 60, 80, 100)
 
 
@@ -75,7 +73,9 @@ def partial_generalization(shape, targets: np.ndarray, ids: np.ndarray, ks) -> l
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--ict", default=os.environ.get("HEADRECON_ICT", str(ICT)))
+    ap.add_argument("--ict", default=os.environ.get("HEADRECON_ICT"),
+                    help="unpacked ICT-FaceKit FaceXModel/ folder (default: unpacked from "
+                         "../shared/data into .cache/benchmarks)")
     ap.add_argument("--sfm", default=str(SFM))
     ap.add_argument("--n-scans", type=int, default=20)
     ap.add_argument("--n-random-heads", type=int, default=500)
@@ -109,7 +109,7 @@ def main() -> None:
     t_all = time.perf_counter()
     print(f"cpus {os.cpu_count()}, load average {os.getloadavg()[0]:.1f}, "
           f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}", flush=True)
-    ict = load_ict_facekit(args.ict)
+    ict = load_ict_facekit(_data.require_ict_dir(args.ict))
     from headrecon.ears import with_ear_landmarks
 
     head = with_ear_landmarks(ict.marginal(ict.region("skin"), name="ict-facekit-skin"))
