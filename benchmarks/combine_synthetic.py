@@ -25,7 +25,7 @@ Bespoke models (Fig. 5b): CFHM-ref rebuilt from the scans of one population grou
 from a random subset of the same size (so sample size is not mistaken for specialisation),
 on the test heads of that group.
 
-Run: ``OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/combine_synthetic.py
+Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/combine_synthetic.py
 [--n-scans 100] [--samples 5000] [--out .cache/bench/combine_synthetic]``. Writes
 ``intrinsic.json``, ``intrinsic.png``, ``bespoke.json``, ``bespoke.png`` there.
 """
@@ -36,7 +36,6 @@ import argparse
 import json
 import logging
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -44,7 +43,6 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 TABLE_KS = (20, 40, 60)
 REGIONS = ("face_inner", "face", "cranium")

@@ -27,9 +27,9 @@ detection; error = mean distance of the 10 FRL points / the outer-eye-corner dis
 
 Usage::
 
-    PYTHONPATH=. python benchmarks/ears.py --model ict-facekit:FaceXModel --ear-model ict
-    PYTHONPATH=. python benchmarks/ears.py --model synthetic-head --fitted --heads 4
-    PYTHONPATH=. python benchmarks/ears.py --frl ../shared/data/frl-london --ear-model frl
+    .venv/bin/python benchmarks/ears.py --model ict-facekit:FaceXModel --ear-model ict
+    .venv/bin/python benchmarks/ears.py --model synthetic-head --fitted --heads 4
+    .venv/bin/python benchmarks/ears.py --frl ../shared/data/frl-london --ear-model frl
 """
 
 from __future__ import annotations

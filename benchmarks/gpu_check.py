@@ -38,7 +38,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def _sync(device: str) -> None:
@@ -95,10 +94,11 @@ def layer_section(dev: str, repeats: int) -> bool:
 
 def _targets(n: int, size: int):
     """n FitTargets from renders of the synthetic default's held-out heads."""
-    from headrecon.evaluation.reconstruction import render_test_views, synthetic_head_test_set
+    from headrecon.evaluation.reconstruction import synthetic_head_test_set
     from headrecon.fitting import FitTarget
     from headrecon.landmarks import IBUG68
     from headrecon.landmarks2d import landmarks
+    from headrecon.render import render_test_views
 
     tests = synthetic_head_test_set(min(n, 30))
     views = render_test_views(tests, (-20.0, -10.0, 0.0, 10.0, 20.0), size=size)
@@ -120,7 +120,7 @@ def fit_section(dev: str, n: int, n_cpu: int, iterations: int, size: int) -> boo
     model = resolve_model("synthetic-head")
     targets, _ = _targets(n, size)
     cfg = FitConfig(iterations=iterations)
-    fit(model, targets[:2], config=FitConfig(iterations=2), device=dev)  # warm-up
+    fit(model, targets[:2], config=FitConfig(lm_iterations=2), device=dev)  # warm-up
     t = time.perf_counter()
     res_gpu = fit(model, targets, config=cfg, device=dev)
     _sync(dev)
@@ -131,7 +131,8 @@ def fit_section(dev: str, n: int, n_cpu: int, iterations: int, size: int) -> boo
     dv = float(np.abs(res_cpu.vertices - res_gpu.vertices[:n_cpu]).max())
     dl = float(np.abs(res_cpu.landmarks_fitted - res_gpu.landmarks_fitted[:n_cpu]).max())
     good = dv < 0.5 and dl < 0.5
-    print(f"batched fit ({iterations} steps, {size} px): {dev} {n} photos in one batch "
+    print(f"batched fit (Levenberg-Marquardt, {iterations} photometric steps, {size} px): "
+          f"{dev} {n} photos in one batch "
           f"{t_gpu:.3f} s/photo, cpu {n_cpu} photos in one batch {t_cpu:.3f} s/photo, "
           f"ratio cpu/{dev} {t_cpu / t_gpu:.2f}")
     print(f"fit cpu vs {dev} on {n_cpu} photos: max vertex difference {dv:.3g} mm, max "
@@ -167,7 +168,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--photos", type=int, default=64, help="photos in the GPU's fit batch")
     ap.add_argument("--cpu-photos", type=int, default=16, help="photos in the CPU's batch")
-    ap.add_argument("--iterations", type=int, default=60, help="fit steps")
+    ap.add_argument("--iterations", type=int, default=0,
+                    help="photometric steps after the landmark solve (default 0, as the fitter)")
     ap.add_argument("--size", type=int, default=480, help="render size, px")
     ap.add_argument("--reconstruct", type=int, default=8, help="photos reconstructed")
     ap.add_argument("--repeats", type=int, default=50, help="layer timing repeats")

@@ -18,7 +18,7 @@ Writes ``DIR/hybridNNN.obj`` (ICT skin topology, mm); evaluate with
 ``headrecon evaluate reconstruction --models ict-skin.npz ... --test-heads DIR``.
 Never commit the output (derived from ../shared/data).
 
-Run: ``OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/hybrid_test_heads.py
+Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/hybrid_test_heads.py
 --head-model ict-skin.npz --out DIR [--n 30]``.
 """
 
@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -34,7 +33,6 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 SFM = Path(os.environ.get("HEADRECON_SHARED_DATA", REPO.parent / "shared" / "data")) / "sfm"
 
 

@@ -1,6 +1,6 @@
 """Time the embedded synthetic default: cold build (empty cache) and warm load.
 
-Run: ``PYTHONPATH=. python benchmarks/synthetic_build.py``. Prints seconds; the cold
+Run: ``.venv/bin/python benchmarks/synthetic_build.py``. Prints seconds; the cold
 build must stay under 60 s on 2 CPU cores (issue 3). Each measurement runs in a fresh
 process so that in-process template caches do not flatter the warm load.
 """

@@ -92,3 +92,22 @@ def test_reconstruct_on_cuda_agrees_with_the_cpu(landmark_cache):
     a = reconstruct(EXAMPLE, model, **kw)
     b = reconstruct(EXAMPLE, model, device="cuda", **kw)
     assert np.abs(a.head.vertices - b.head.vertices).max() < 0.5  # mm, as above
+
+
+def test_gpu_check_script_runs_with_the_cpu_on_both_sides():
+    """``benchmarks/gpu_check.py --cpu-only``: the GPU machine's ready check runs end to end
+    (it had rotted once: an import moved while no GPU was there to run it)."""
+    import os
+    import subprocess
+    import sys
+
+    repo = EXAMPLE.parents[1]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYOPENGL_PLATFORM": "egl"}
+    out = subprocess.run(
+        [sys.executable, "benchmarks/gpu_check.py", "--cpu-only", "--photos", "2",
+         "--cpu-photos", "1", "--reconstruct", "1", "--repeats", "1", "--size", "320"],
+        cwd=repo, env=env, capture_output=True, text=True, timeout=600,
+    )
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert "gpu_check: PASS" in out.stdout
+    assert out.stdout.count("PASS") >= 4  # two layer batches, the fit, the total
