@@ -362,6 +362,31 @@ def _fitted_view(item: tuple, ctx: dict) -> tuple[HeadErrors, dict]:
     return e, row
 
 
+def _fitted_views(models, tests: HeadTestSet, views, shared, runner, progress) -> dict:
+    """Mode ``"fitted"`` of every model in one :func:`headrecon.runner.map_tasks` call (one
+    Ray start for all models, not one per model): name -> (errors, per_view rows)."""
+    from ..runner import map_tasks
+
+    ids = tests.error_vertices
+    items = [(name, v.head, float(v.yaw_deg), v.image) for name, _ in models for v in views]
+    out = {name: ([None] * len(views), [None] * len(views)) for name, _ in models}
+    tasks = map_tasks(_fitted_view, items, runner=runner, shared=shared)
+    for done, (i, outcome) in enumerate(tasks, start=1):
+        name, k = items[i][0], i % len(views)
+        errors, per_view = out[name]
+        if outcome.status == "ok":
+            errors[k], per_view[k] = outcome.value
+        else:
+            v = views[k]
+            log.warning("%s fitted %s: %s", name, tests.names[v.head], outcome.error)
+            errors[k] = failed_errors(tests.meshes[v.head], tests.landmarks, ids)
+            per_view[k] = {"head": tests.names[v.head], "yaw_deg": v.yaw_deg,
+                           "error": outcome.error, "seconds": outcome.seconds}
+        if progress is not None:
+            progress("fitted views", done, len(items))
+    return out
+
+
 def evaluate_reconstruction(
     models: Sequence[tuple[str, Model]],
     tests: HeadTestSet,
@@ -392,7 +417,7 @@ def evaluate_reconstruction(
         ear_config: :class:`headrecon.ears.EarConfig` of the lifted ears (e.g. which ear
             network, ``network="synthetic"``); default ``EarConfig()``.
         runner: a :class:`headrecon.runner.RunnerConfig`: the views of mode ``"fitted"``
-            run as tasks of :func:`headrecon.runner.map_tasks` (default: in this process,
+            of every model run as the tasks of one :func:`headrecon.runner.map_tasks` call (default: in this process,
             one after another); the models, regressors and test heads reach each worker
             once. The scores do not depend on it. A task that fails for any reason (a
             worker lost, say) counts as a failed view.
@@ -401,7 +426,6 @@ def evaluate_reconstruction(
     import dataclasses
 
     from ..reconstruct import cached_regressor
-    from ..runner import map_tasks
 
     bad = [m for m in modes if m not in MODES]
     if bad:
@@ -419,6 +443,8 @@ def evaluate_reconstruction(
                   "tests": dataclasses.replace(tests, on_model=None),
                   "fit_config": fit_config, "cache": cache, "ears": ears,
                   "ear_config": ear_config, "device": device}
+    fitted = _fitted_views(models, tests, views, shared, runner, progress) \
+        if "fitted" in modes else {}
     out = []
     for name, model in models:
         reg = regs[name]
@@ -427,22 +453,7 @@ def evaluate_reconstruction(
             per_view: list = [None] * len(views)
             t0 = time.perf_counter()
             if mode == "fitted":
-                items = [(name, v.head, float(v.yaw_deg), v.image) for v in views]
-                done = 0
-                for k, outcome in map_tasks(_fitted_view, items, runner=runner,
-                                            shared=shared):
-                    if outcome.status == "ok":
-                        errors[k], per_view[k] = outcome.value
-                    else:
-                        v = views[k]
-                        log.warning("%s fitted %s: %s", name, tests.names[v.head],
-                                    outcome.error)
-                        errors[k] = failed_errors(tests.meshes[v.head], tests.landmarks, ids)
-                        per_view[k] = {"head": tests.names[v.head], "yaw_deg": v.yaw_deg,
-                                       "error": outcome.error, "seconds": outcome.seconds}
-                    done += 1
-                    if progress is not None:
-                        progress(f"{name} {mode}", done, len(views))
+                errors, per_view = fitted[name]
             else:
                 for k, v in enumerate(views):
                     truth = tests.meshes[v.head]
@@ -465,6 +476,7 @@ def evaluate_reconstruction(
             for e, row in zip(errors, per_view, strict=True):
                 fin = e.mm[np.isfinite(e.mm)]
                 row["mean_mm"] = float(fin.mean()) if fin.size else float("inf")
-            out.append(_score(name, mode, errors, tests, per_view,
-                              time.perf_counter() - t0, max_error))
+            seconds = (sum(row.get("seconds") or 0.0 for row in per_view)
+                       if mode == "fitted" else time.perf_counter() - t0)
+            out.append(_score(name, mode, errors, tests, per_view, seconds, max_error))
     return out
