@@ -304,7 +304,9 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
                     "on [0, 0.105]; AUC = integral / 0.105 (Simpson 0.01 and exact); failure "
                     "rate = 1 - CED(0.105); Ploumpis et al. CVPR 2019 Tables 1-2",
         "test_heads": tests.source, "n_heads": len(tests), "n_views": len(views),
-        "yaws_deg": yaws, "all_yaws": args.all_yaws, "method": args.method,
+        "yaws_deg": yaws, "all_yaws": args.all_yaws,
+        "method": {f"{sc.model} {sc.mode}": sc.methods() for sc in scores},
+        "method_option": args.method or "default",
         "painted_features": not args.plain_skin, "ears": args.ears,
         "models": [{"name": n, "model": s, "vertices": m.n_vertices,
                     "components": m.shape.n_components}
@@ -404,8 +406,11 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--all-yaws", action="store_true", help="render every head at every yaw")
     p.add_argument("--modes", default="fitted,gt_face",
                    help="fitted (a: the whole pipeline) and/or gt_face (b)")
-    p.add_argument("--method", default="gaussian", choices=("lstsq", "ridge", "gaussian"),
-                   help="regression map (default: the conditional Gaussian's mean)")
+    p.add_argument("--method", default=None, choices=("lstsq", "ridge", "gaussian", "noisy"),
+                   help="regression map (default: as headrecon reconstruct does — 'noisy', "
+                   "the conditional with the measured observation noise, for a model with a "
+                   "calibration, else 'gaussian', the noise-free conditional mean; mode "
+                   "gt_face: 'gaussian'); the JSON records the one each view used")
     p.add_argument("--ears", default="lifted", choices=("lifted", "fitted"),
                    help="mode fitted: ear landmarks detected in the image and lifted "
                    "(default), or the fitted model's own (ablation)")

@@ -282,7 +282,8 @@ class ReconstructionScores:
         regions: region -> CED of that region's normalised errors.
         mm: summary of the errors in mm: mean / median over finite errors, per region.
         n_views, n_failed: views scored and views that failed (no face, fit error).
-        per_view: one dict per view (head, yaw, mean mm, ear source, seconds, error).
+        per_view: one dict per view (head, yaw, mean mm, ear source, regression method
+            and observation, seconds, error).
         seconds: total time of the pipeline for these views.
         vertex_mean_mm: (V_scored,) mean error of each scored ground-truth vertex over the
             views that did not fail (the test heads share one template), mm.
@@ -307,8 +308,15 @@ class ReconstructionScores:
             "regions": {r: {"auc": c.auc_simpson, "auc_fine": c.auc_fine,
                             "failure_rate": c.failure_rate} for r, c in self.regions.items()},
             "mm": self.mm, "n_views": self.n_views, "n_failed": self.n_failed,
-            "seconds": self.seconds,
+            "seconds": self.seconds, "method": self.methods(),
         }
+
+    def methods(self) -> str:
+        """The regression method(s) the views used, as recorded per view (``"noisy
+        (lifted+fitted)"``; several joined by ``", "``; ``""`` when no view got that far)."""
+        used = {f"{v['method']} ({v['observation']})" if v.get("observation") else v["method"]
+                for v in self.per_view if v.get("method")}
+        return ", ".join(sorted(used))
 
 
 def _score(model_name: str, mode: str, errors: list[HeadErrors], tests: HeadTestSet,
@@ -350,8 +358,9 @@ def _fitted_view(item: tuple, ctx: dict) -> tuple[HeadErrors, dict]:
         rec = reconstruct(image, model, regressor=reg, fit_config=ctx["fit_config"],
                           cache=ctx["cache"], name=f"{row['head']}@{yaw:+.0f}",
                           ears=ctx["ears"], ear_config=ctx["ear_config"],
-                          device=ctx["device"])
+                          device=ctx["device"], method=ctx.get("method"))
         row["ear_source"] = rec.ear_source
+        row["method"], row["observation"] = rec.method, rec.observation
         e = head_errors(rec.head, model.landmarks, truth, tests.landmarks,
                         vertices=tests.error_vertices)
     except HeadreconError as err:
@@ -394,7 +403,7 @@ def evaluate_reconstruction(
     *,
     modes: Sequence[str] = MODES,
     regressors: dict | None = None,
-    method: str = "gaussian",
+    method: str | None = None,
     ears: str = "lifted",
     ear_config=None,
     fit_config=None,
@@ -411,7 +420,14 @@ def evaluate_reconstruction(
             regressor's face region.
         regressors: name -> :class:`~headrecon.reconstruct.HeadRegressor` (default: the
             cached regressor of each model).
-        method: the regressor's map (``"lstsq"``, ``"ridge"`` or ``"gaussian"``).
+        method: the regressor's map (``"lstsq"``, ``"ridge"``, ``"gaussian"`` or
+            ``"noisy"``). Default: in mode ``"fitted"`` the pipeline's (each regressor's
+            :attr:`~headrecon.reconstruct.HeadRegressor.default_method`: ``"noisy"`` with
+            an observation-noise calibration, else ``"gaussian"``); in mode ``"gt_face"``
+            ``"gaussian"`` (its inputs are exact: the measured noise of a fitted face does
+            not apply). ``"noisy"`` in mode ``"gt_face"`` conditions on the exact input as
+            if it were the fitted face with the fitted model's ears. The method used is
+            recorded per view and in :meth:`ReconstructionScores.summary`.
         ears: ear landmarks of mode ``"fitted"``: ``"lifted"`` from the photo, or the
             fitted model's own (see :func:`headrecon.reconstruct.reconstruct`).
         ear_config: :class:`headrecon.ears.EarConfig` of the lifted ears (e.g. which ear
@@ -426,23 +442,32 @@ def evaluate_reconstruction(
     import dataclasses
 
     from ..reconstruct import cached_regressor
+    from ..reconstruct.regressor import METHODS
 
     bad = [m for m in modes if m not in MODES]
     if bad:
         raise InvalidInputError(f"modes: expected some of {MODES}, got {bad}")
+    if method is not None and method not in METHODS:
+        raise InvalidInputError(f"method: expected one of {METHODS}, got {method!r}")
     if "gt_face" in modes and tests.on_model is None:
         raise InvalidInputError("mode gt_face: these test heads are not known on the models' "
                                 "templates")
     ids = tests.error_vertices
     regs = {name: (regressors or {}).get(name) or cached_regressor(model, cache=cache)
             for name, model in models}
+    if method == "noisy":
+        bare = [name for name, r in regs.items() if r.noise is None]
+        if bare:
+            raise InvalidInputError(
+                f"method 'noisy': expected an observation-noise calibration for every model "
+                f"(benchmarks/regression_noise.py), got none for {bare}")
     shared = None
     if "fitted" in modes:
         # on_model may close over big objects and is not needed by the fitted views
         shared = {"models": {n: (m, regs[n]) for n, m in models},
                   "tests": dataclasses.replace(tests, on_model=None),
                   "fit_config": fit_config, "cache": cache, "ears": ears,
-                  "ear_config": ear_config, "device": device}
+                  "ear_config": ear_config, "device": device, "method": method}
     fitted = _fitted_views(models, tests, views, shared, runner, progress) \
         if "fitted" in modes else {}
     out = []
@@ -462,7 +487,8 @@ def evaluate_reconstruction(
                     try:
                         gv = tests.on_model(model, v.head)
                         pred = reg.predict(gv[reg.face_ids], reg.ears.positions(gv),
-                                           method=method)
+                                           method=method or "gaussian", ears="fitted")
+                        row["method"], row["observation"] = pred.method, pred.observation
                         e = head_errors(model.mesh(pred.vertices), model.landmarks, truth,
                                         tests.landmarks, vertices=ids)
                     except HeadreconError as err:

@@ -53,6 +53,10 @@ class Reconstruction:
         ear_source: ``"lifted-left"``, ``"lifted-right"`` (the other mirrored) or
             ``"model"`` (no ear visible: the fitted model's ear landmarks).
         timings: stage -> seconds.
+        method: the regression map used (:attr:`HeadPrediction.method`: ``"noisy"``,
+            ``"gaussian"``, ``"ridge"`` or ``"lstsq"``).
+        observation: for ``"noisy"`` the observation conditioned on (``"lifted"``,
+            ``"fitted"`` or ``"lifted+fitted"``), else ``""``.
     """
 
     head: Mesh
@@ -66,6 +70,8 @@ class Reconstruction:
     std_mm: np.ndarray
     ear_source: str
     timings: dict
+    method: str = ""
+    observation: str = ""
 
     def parameters(self) -> dict:
         """JSON-friendly parameters (the only place the arrays become lists)."""
@@ -76,6 +82,7 @@ class Reconstruction:
                                    strict=True)),
             "camera": self.camera.to_dict(),
             "ear_source": self.ear_source,
+            "regression": {"method": self.method, "observation": self.observation},
             "timings_s": self.timings,
         }
 
@@ -93,6 +100,7 @@ def reconstruct(
     ear_config=None,
     landmarks: str | None = None,
     device: str | None = None,
+    method: str | None = None,
 ) -> Reconstruction:
     """Reconstruct the full head in ``image`` (a path or an (H, W, 3) uint8 RGB array).
 
@@ -113,15 +121,21 @@ def reconstruct(
             ablation: on synthetic renders the lifted ears were not closer to the truth
             than the fitted ones, see docs/reconstruction.md).
         device: torch device of the fit (default: the CPU); the regression stays in numpy.
+        method: the regression map (:meth:`HeadRegressor.predict`): ``"noisy"``,
+            ``"gaussian"``, ``"ridge"`` or ``"lstsq"``; default the regressor's
+            :attr:`~HeadRegressor.default_method` (``"noisy"`` when it carries an
+            observation-noise calibration). ``"noisy"`` without one is refused.
     """
     from ..ears import NoVisibleEarError, ear_landmarks
+    from ..errors import InvalidInputError
     from ..fitting import fit_image
     from ..fitting.image import DEFAULT_LANDMARKS, check_scheme
+    from .regressor import METHODS
 
     if ears not in ("lifted", "fitted"):
-        from ..errors import InvalidInputError
-
         raise InvalidInputError(f"ears: expected 'lifted' or 'fitted', got {ears!r}")
+    if method is not None and method not in METHODS:
+        raise InvalidInputError(f"method: expected one of {METHODS}, got {method!r}")
     check_scheme(landmarks or DEFAULT_LANDMARKS)
     timings: dict[str, float] = {}
     t = time.perf_counter()
@@ -139,6 +153,11 @@ def reconstruct(
         regressor = (cached_regressor(model, RegressorConfig(), cache) if generator is None
                      else fit_regressor(model, RegressorConfig(), generator))
     timings["regressor"] = time.perf_counter() - t
+    if method == "noisy" and regressor.noise is None:
+        raise InvalidInputError(
+            f"method 'noisy': expected a regressor with an observation-noise calibration for "
+            f"model {model.info.name!r} (build one with benchmarks/regression_noise.py), "
+            f"got none")
 
     fit_model = model
     if device is not None:
@@ -177,7 +196,7 @@ def reconstruct(
     t = time.perf_counter()
     # The regressor's default method: with a noise calibration, the conditional with the
     # measured input noise of this ear source (the model's ears as a second observation).
-    pred = regressor.predict(neutral[regressor.face_ids], ear_points,
+    pred = regressor.predict(neutral[regressor.face_ids], ear_points, method=method,
                              ears="lifted" if lifted is not None else "fitted",
                              model_ear_points=regressor.ears.positions(neutral))
     head = model.mesh(pred.vertices)
@@ -197,6 +216,8 @@ def reconstruct(
         std_mm=pred.std_mm,
         ear_source=ear_source,
         timings=timings,
+        method=pred.method,
+        observation=pred.observation,
     )
 
 

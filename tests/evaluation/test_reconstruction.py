@@ -103,6 +103,24 @@ def test_ground_truth_face_beats_the_mean_head(synth, tests_set, regressor):
     assert sc.mm["all"]["mean"] < 0.7 * base
     assert 0.5 < sc.curve.auc_simpson <= 1.0
     assert sc.vertex_mean_mm.shape == (tests_set.meshes[0].n_vertices,)
+    # Exact inputs: the noise-free conditional, and the record says so.
+    assert sc.methods() == "gaussian" and sc.summary()["method"] == "gaussian"
+    assert {v["method"] for v in sc.per_view} == {"gaussian"}
+
+
+def test_method_noisy_needs_a_calibration(synth, tests_set, regressor):
+    from headrecon.errors import InvalidInputError
+
+    views = [TestView(0, 0.0, None, None)]
+    assert regressor.noise is None
+    with pytest.raises(InvalidInputError, match="observation-noise calibration.*'head'"):
+        evaluate_reconstruction([("head", synth.head_model)], tests_set, views,
+                                modes=("gt_face",), regressors={"head": regressor},
+                                method="noisy")
+    with pytest.raises(InvalidInputError, match="method: expected one of"):
+        evaluate_reconstruction([("head", synth.head_model)], tests_set, views,
+                                modes=("gt_face",), regressors={"head": regressor},
+                                method="bogus")
 
 
 def test_a_photo_without_a_face_counts_as_failed(synth, tests_set, regressor, landmark_cache):
@@ -165,6 +183,8 @@ def test_cli_evaluate_reconstruction_takes_negative_yaws_either_way():
         args = build_parser().parse_args(base + form)
         assert ",".join(args.yaws).split(",") == ["-20", "-10", "0", "20"], form
     assert build_parser().parse_args(base).yaws == ["-20,-10,0,10,20"]
+    assert build_parser().parse_args(base).method is None
+    assert build_parser().parse_args(base + ["--method", "noisy"]).method == "noisy"
 
 
 @pytest.mark.render
@@ -184,6 +204,14 @@ def test_cli_evaluate_reconstruction(tmp_path, landmark_cache):
     assert set(modes) == {"fitted", "gt_face"}
     for s in modes.values():
         assert 0.0 <= s["auc"] <= 1.0 and 0.0 <= s["failure_rate"] <= 1.0
+    # The fitted views use the shipped calibration's noisy regression and record it; the
+    # ground-truth face the noise-free conditional.
+    assert modes["fitted"]["method"].startswith("noisy (")
+    assert {v["method"] for v in modes["fitted"]["per_view"]} == {"noisy"}
+    assert modes["gt_face"]["method"] == "gaussian"
+    assert res["method"] == {"synthetic-head fitted": modes["fitted"]["method"],
+                             "synthetic-head gt_face": "gaussian"}
+    assert res["method_option"] == "default"
     # The ground-truth face is a better regressor input than a fit from a photo.
     assert modes["gt_face"]["mm"]["all"]["mean"] < modes["fitted"]["mm"]["all"]["mean"]
     for f in ("reconstruction.json", "ced.png", "ced_regions.png", "error_maps.png"):
