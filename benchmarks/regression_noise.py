@@ -15,7 +15,9 @@ frame; χ²₃ quantiles), per region, for every observation and for the noise-f
 conditional, and a reliability plot. Two measures: ``mah`` — the squared 3D Mahalanobis
 distance of the true vertex under the predicted 3x3 covariance against the χ²₃ quantiles
 of 68.3 % / 95.4 % (what the calibration targets); ``iso`` — the same with an isotropic
-covariance ``std_mm²/3 · I`` (the written per-vertex ``std_mm``).
+covariance ``std_mm²/3 · I`` (the written per-vertex ``std_mm``); ``ball`` — the 3D
+distance against the written radii ``radius_mm`` of the 1σ / 2σ balls of the same 3x3
+covariance (:func:`headrecon.reconstruct.noise.ball_radii`, the distance reading).
 
 Run: ``OMP_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/regression_noise.py
 [--model synthetic-head] [--calibration-heads 60] [--heldout-heads 30] [-o OUT]
@@ -160,13 +162,14 @@ def main() -> None:
     (out / "coverage.json").write_text(json.dumps(table, indent=2) + "\n")
     print(f"default observation: {noise.default}; variance scales {table['variance_scale']}")
     print(f"{'observation':<30}{'region':<9}{'mean mm':>8}{'std mm':>8}"
-          f"{'1σ iso':>8}{'2σ iso':>8}{'1σ mah':>8}{'2σ mah':>8}")
+          f"{'1σ iso':>8}{'2σ iso':>8}{'1σ mah':>8}{'2σ mah':>8}{'1σ ball':>8}{'2σ ball':>8}")
     for name, c in table["coverage"].items():
         for r in ("all", *regions):
             v = c[r]
             print(f"{name:<30}{r:<9}{v['mean_mm']:8.2f}{v['std_mm']:8.2f}"
                   f"{100 * v['iso_1sigma']:8.1f}{100 * v['iso_2sigma']:8.1f}"
-                  f"{100 * v['mahal_1sigma']:8.1f}{100 * v['mahal_2sigma']:8.1f}")
+                  f"{100 * v['mahal_1sigma']:8.1f}{100 * v['mahal_2sigma']:8.1f}"
+                  f"{100 * v['ball_1sigma']:8.1f}{100 * v['ball_2sigma']:8.1f}")
     _reliability(noisy, held, noise.default, regions, out / "reliability.png", chi2_3_quantile)
     print(f"wrote {out / 'coverage.json'}, {out / 'reliability.png'}; nominal "
           f"{[round(100 * p, 1) for p in SIGMA_LEVELS]} %")

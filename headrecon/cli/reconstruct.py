@@ -70,6 +70,14 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
     params = rec.parameters()
     params["std_mm"] = {"file": "std_mm.npy", "median": float(np.median(rec.std_mm)),
                         "max": float(rec.std_mm.max())}
+    if rec.radius_mm is not None:
+        # The distance reading: per vertex the radii of the 1σ / 2σ (68.3 / 95.4 %) balls
+        # of the calibrated 3x3 covariance (std_mm read as isotropic under-covers at 2σ).
+        with atomic_path(out / "radius_mm.npy", suffix=".npy") as tmp:
+            np.save(tmp, rec.radius_mm.astype(np.float32))
+        files["radius_mm.npy"] = str(out / "radius_mm.npy")
+        params["radius_mm"] = {"file": "radius_mm.npy", "levels": [0.683, 0.954],
+                               "median": np.median(rec.radius_mm, axis=0).tolist()}
     atomic_write_text(out / "parameters.json", dump_json(params) + "\n")
     files["parameters.json"] = str(out / "parameters.json")
     from ..landmarks2d import load_image

@@ -21,11 +21,16 @@ views, shrunk towards its diagonal (Schäfer & Strimmer 2005, target D: ``k`` is
 synthetic default, against 60 views) after views with a gross error (median + 3 MAD of
 ``|ε|``) are dropped. The predicted per-vertex variance adds the model's own residual
 (the truth minus its projection on the head model, per vertex, mean over the views: what
-no coefficient can explain) and is scaled by one factor per observation fitted on
-leave-one-out predictions of the calibration views, so that the 1σ and 2σ coverage
+no coefficient can explain) and is scaled by one factor per observation and region
+(face, cranium, ears, neck) fitted on leave-one-out predictions of the calibration views
+(the noise and the residual both without the scored view), so that the 1σ and 2σ coverage
 (3D Mahalanobis distance under each vertex's 3x3 covariance, χ²₃ quantiles) match
-68.3 % and 95.4 %. Which observation is the default with lifted
-ears is chosen by the same leave-one-out head error.
+68.3 % and 95.4 %, each level weighted by its binomial variance (:func:`_best_scale`).
+Besides the std (the root of the trace), the radii of the 1σ and 2σ balls of each
+vertex's calibrated 3x3 covariance (:func:`ball_radii`) give the distance reading: an
+isotropic reading of the std under-covers at 2σ because the errors are anisotropic.
+Which observation is the default with lifted ears is chosen by the same leave-one-out
+head error.
 
 Rendering is a leaf the core never imports: the views come from
 :func:`headrecon.render.render_test_views` in the caller (``benchmarks/regression_noise.py``
@@ -55,6 +60,7 @@ __all__ = [
     "shrunk_covariance",
     "coverage",
     "chi2_3_quantile",
+    "ball_radii",
     "noise_path",
     "find_noise",
     "save_noise",
@@ -117,6 +123,12 @@ class ObservationNoise:
     def total_std(self, name: str, posterior_std: np.ndarray) -> np.ndarray:
         """(V,) calibrated per-vertex std, mm, from the posterior's (V,) std."""
         return np.sqrt(self.variance_scale[name] * (posterior_std**2 + self.residual_var))
+
+    def total_covariance(self, name: str, posterior_cov: np.ndarray) -> np.ndarray:
+        """(V, 3, 3) calibrated per-vertex covariance, mm², from the posterior's
+        (V, 3, 3): plus the residual (isotropic), times the region's variance scale."""
+        iso = (self.residual_var[:, None, None] / 3 + 1e-9) * np.eye(3)
+        return self.variance_scale[name][:, None, None] * (posterior_cov + iso)
 
     def check(self, regressor) -> None:
         """Raise :class:`InvalidInputError` unless this noise fits ``regressor``."""
@@ -280,6 +292,30 @@ def chi2_3_quantile(p: float) -> float:
     return (lo + hi) / 2
 
 
+def ball_radii(cov: np.ndarray, levels: Sequence[float] = SIGMA_LEVELS, *,
+               n_draws: int = 4096, seed: int = 0, chunk: int = 2048) -> np.ndarray:
+    """(V, L) radius, mm, of the ball around each vertex that holds ``levels`` (default
+    the 1σ and 2σ probabilities, 68.3 / 95.4 %) of a 3D Gaussian error with covariance
+    ``cov`` (V, 3, 3), mm².
+
+    The 3D distance of such an error is a weighted sum of χ²₁ (weights the covariance's
+    eigenvalues): for an anisotropic covariance its quantiles are not those of the
+    isotropic ``std²/3 · χ²₃`` that a single ``std_mm`` suggests (mostly one direction
+    per vertex: the 2σ ball is wider, the 1σ narrower). Quantiles of ``n_draws`` fixed
+    standard-normal draws (``seed``), the same for every vertex, so the radii are smooth
+    over the mesh and reproducible."""
+    cov = np.asarray(cov, dtype=np.float64)
+    if cov.ndim != 3 or cov.shape[1:] != (3, 3):
+        raise InvalidInputError(f"cov: expected (V, 3, 3), got {cov.shape}")
+    z2 = np.random.default_rng(seed).standard_normal((n_draws, 3)) ** 2  # (D, 3)
+    lam = np.clip(np.linalg.eigvalsh((cov + cov.transpose(0, 2, 1)) / 2), 0, None)
+    out = np.empty((len(cov), len(levels)))
+    for a in range(0, len(cov), chunk):
+        r2 = lam[a:a + chunk] @ z2.T  # (c, D)
+        out[a:a + chunk] = np.sqrt(np.quantile(r2, list(levels), axis=1).T)
+    return out
+
+
 def _predict(regressor, obs: Observations, name: str, bias, cov, rows) -> tuple:
     """Conditional means (n_rows, V, 3) and the posterior covariance (K, K) of views
     ``rows`` under noise ``(bias, cov)``."""
@@ -294,7 +330,8 @@ def _errors(regressor, obs: Observations, name: str, bias, cov, rows,
             residual_var: np.ndarray) -> dict:
     """Per view in ``rows`` and vertex: the 3D error (mm), its square over the per-axis
     variance of the unscaled isotropic std (``iso``), and its squared Mahalanobis
-    distance under the unscaled 3x3 covariance (``mahal``); posterior std (V,)."""
+    distance under the unscaled 3x3 covariance (``mahal``); posterior std (V,) and the
+    unscaled 3x3 covariance with the residual (``cov``, (V, 3, 3))."""
     pred, post = _predict(regressor, obs, name, bias, cov, rows)
     err = pred - obs.truth[rows]
     b = regressor._half_basis(post)
@@ -303,7 +340,8 @@ def _errors(regressor, obs: Observations, name: str, bias, cov, rows,
           + (residual_var[:, None, None] / 3 + 1e-9) * np.eye(3))
     mahal = np.einsum("nvc,vcd,nvd->nv", err, np.linalg.inv(cv), err)
     iso = (err**2).sum(-1) / ((sd**2 + residual_var) / 3)
-    return {"dist": np.linalg.norm(err, axis=-1), "iso": iso, "mahal": mahal, "std": sd}
+    return {"dist": np.linalg.norm(err, axis=-1), "iso": iso, "mahal": mahal, "std": sd,
+            "cov": cv}
 
 
 def fit_noise(
@@ -322,8 +360,9 @@ def fit_noise(
         regions: name -> vertex ids; each gets its own variance scale (the rest of the
             vertices the one fitted on all of them)."""
     f_true = _feature_truth(regressor, obs.p_true)
-    res = obs.truth - regressor.head.instance(obs.p_true)
-    residual_var = (res**2).sum(-1).mean(0)
+    res2 = ((obs.truth - regressor.head.instance(obs.p_true)) ** 2).sum(-1)  # (n, V)
+    residual_var = res2.mean(0)
+    n_all = len(res2)
     q = [chi2_3_quantile(p) for p in SIGMA_LEVELS]
     bias, covs, scales, loo = {}, {}, {}, {}
     for name in OBSERVATIONS:
@@ -339,7 +378,9 @@ def fit_noise(
         for j in range(len(ok)):
             rest = np.delete(np.arange(len(ok)), j)
             b, c = _estimate(e[rest])
-            r = _errors(regressor, obs, name, b, c, ok[j:j + 1], residual_var)
+            # the residual variance without the scored view as well
+            rv = (residual_var * n_all - res2[ok[j]]) / max(n_all - 1, 1)
+            r = _errors(regressor, obs, name, b, c, ok[j:j + 1], rv)
             ratio.append(r["mahal"][0])
             dist.append(r["dist"][0])
         ratio = np.stack(ratio)  # (views, V)
@@ -357,10 +398,14 @@ def fit_noise(
 
 def _best_scale(ratio: np.ndarray, q: list) -> float:
     """The factor ``g`` on the variance whose 1σ and 2σ coverage of the squared
-    normalised errors ``ratio`` is closest (least squares) to the nominal."""
+    normalised errors ``ratio`` is closest to the nominal ``p``, each level's squared
+    deviation weighted by ``1 / (p (1 − p))`` (a coverage's binomial variance: a point at
+    2σ, p = 0.954, weighs 4.9× one at 1σ). With heavier tails than a Gaussian's no single
+    factor meets both; unweighted least squares split the miss evenly, which left the 2σ
+    coverage of the neck several points short (docs/reconstruction.md)."""
     grid = np.exp(np.linspace(np.log(0.05), np.log(50), 600))
     r = np.sort(ratio.reshape(-1))
-    loss = sum((np.searchsorted(r, qq * grid, side="right") / len(r) - p) ** 2
+    loss = sum((np.searchsorted(r, qq * grid, side="right") / len(r) - p) ** 2 / (p * (1 - p))
                for qq, p in zip(q, SIGMA_LEVELS, strict=True))
     return float(grid[int(np.argmin(loss))])
 
@@ -369,11 +414,13 @@ def coverage(regressor, obs: Observations, name: str, regions: dict) -> dict:
     """Share of true vertices within the predicted 1σ and 2σ on views ``obs`` with
     the attached noise, per region (ids into the model's template) and ``"all"``.
 
-    Two measures, both 3D in correspondence on the model's template (model frame, no
+    Three measures, all 3D in correspondence on the model's template (model frame, no
     alignment): ``"iso"`` — ``|e|² ≤ q_k σ²/3`` with ``σ`` the written ``std_mm`` (the
-    root of the trace) and ``q_k`` the χ²₃ quantile of 68.3 % / 95.4 %; ``"mahal"`` —
-    ``eᵀ Σ_v⁻¹ e ≤ q_k`` with the full 3x3 posterior covariance plus the isotropic
-    residual, scaled. Also the mean per-vertex error (mm) and the mean ``std_mm``.
+    root of the trace) and ``q_k`` the χ²₃ quantile of 68.3 % / 95.4 % (reading the std
+    as isotropic); ``"mahal"`` — ``eᵀ Σ_v⁻¹ e ≤ q_k`` with the full 3x3 posterior
+    covariance plus the isotropic residual, scaled; ``"ball"`` — ``|e| ≤ r_k`` with
+    ``r_k`` the written radius (:func:`ball_radii` of the same covariance, the
+    distance-only reading). Also the mean per-vertex error (mm) and the mean ``std_mm``.
     """
     noise = regressor.noise
     if noise is None:
@@ -384,6 +431,8 @@ def coverage(regressor, obs: Observations, name: str, regions: dict) -> dict:
     s = noise.variance_scale[name]
     q = [chi2_3_quantile(p) for p in SIGMA_LEVELS]
     std = noise.total_std(name, r["std"])
+    radii = ball_radii(s[:, None, None] * r["cov"])
+    inside = r["dist"][..., None] <= radii[None]  # (n, V, 2)
     out = {"n_views": len(rows)}
     for reg_name, ids in {"all": np.arange(regressor.head.n_vertices), **regions}.items():
         ids = np.asarray(ids)
@@ -392,6 +441,8 @@ def coverage(regressor, obs: Observations, name: str, regions: dict) -> dict:
             "iso_2sigma": float(np.mean(r["iso"][:, ids] <= q[1] * s[ids])),
             "mahal_1sigma": float(np.mean(r["mahal"][:, ids] <= q[0] * s[ids])),
             "mahal_2sigma": float(np.mean(r["mahal"][:, ids] <= q[1] * s[ids])),
+            "ball_1sigma": float(np.mean(inside[:, ids, 0])),
+            "ball_2sigma": float(np.mean(inside[:, ids, 1])),
             "mean_mm": float(r["dist"][:, ids].mean()),
             "std_mm": float(std[ids].mean()),
         }

@@ -57,6 +57,10 @@ class Reconstruction:
             ``"gaussian"``, ``"ridge"`` or ``"lstsq"``).
         observation: for ``"noisy"`` the observation conditioned on (``"lifted"``,
             ``"fitted"`` or ``"lifted+fitted"``), else ``""``.
+        radius_mm: for ``"noisy"``, (V, 2) radii of the balls around each vertex that
+            hold the true vertex with 68.3 % (1σ) and 95.4 % (2σ) probability under the
+            calibrated 3x3 covariance, mm (the distance reading of the uncertainty:
+            ``std_mm`` read as an isotropic std under-covers at 2σ); else ``None``.
     """
 
     head: Mesh
@@ -72,6 +76,7 @@ class Reconstruction:
     timings: dict
     method: str = ""
     observation: str = ""
+    radius_mm: np.ndarray | None = None
 
     def parameters(self) -> dict:
         """JSON-friendly parameters (the only place the arrays become lists)."""
@@ -218,6 +223,7 @@ def reconstruct(
         timings=timings,
         method=pred.method,
         observation=pred.observation,
+        radius_mm=pred.radius_mm,
     )
 
 

@@ -105,6 +105,10 @@ class HeadPrediction:
             ``"fitted"`` or ``"lifted+fitted"``); else ``""``.
         covariance: (K, K) posterior covariance of ``coefficients`` (``"gaussian"`` and
             ``"noisy"``), else ``None``.
+        radius_mm: for ``"noisy"``, (V, 2) the radius of the ball around each vertex
+            that holds the true vertex with probability 68.3 % (1σ) and 95.4 % (2σ)
+            under the calibrated 3x3 covariance
+            (:func:`~headrecon.reconstruct.noise.ball_radii`), mm; else ``None``.
     """
 
     vertices: np.ndarray
@@ -113,6 +117,7 @@ class HeadPrediction:
     method: str
     observation: str = ""
     covariance: np.ndarray | None = None
+    radius_mm: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -302,10 +307,16 @@ class HeadRegressor:
         bias, cov = noise.of(name)
         y = np.concatenate(list(obs.values())) - bias
         p_h, post = self.condition(dict(zip(obs, np.split(y, len(obs)), strict=True)), cov)
-        std = self._std_memo.get(name)
-        if std is None:
-            std = self._std_memo[name] = noise.total_std(name, self.vertex_std(post))
-        return HeadPrediction(self.head.instance(p_h), p_h, std.copy(), "noisy", name, post)
+        memo = self._std_memo.get(name)
+        if memo is None:
+            from .noise import ball_radii
+
+            cov3 = noise.total_covariance(name, self.vertex_covariance(post))
+            memo = self._std_memo[name] = (
+                noise.total_std(name, self.vertex_std(post)), ball_radii(cov3))
+        std, radius = memo
+        return HeadPrediction(self.head.instance(p_h), p_h, std.copy(), "noisy", name, post,
+                              radius.copy())
 
 
 def fit_regressor(

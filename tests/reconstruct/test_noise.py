@@ -6,7 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from headrecon.reconstruct.noise import chi2_3_quantile, shrunk_covariance
+from headrecon.reconstruct.noise import (
+    SIGMA_LEVELS,
+    _best_scale,
+    ball_radii,
+    chi2_3_quantile,
+    shrunk_covariance,
+)
 
 
 def test_chi2_3_quantiles():
@@ -27,6 +33,44 @@ def test_shrunk_covariance_recovers_a_diagonal_and_keeps_strong_correlation(rng)
     y = np.concatenate([z, z + 0.05 * rng.standard_normal((500, 1))], axis=1)
     c, lam = shrunk_covariance(y)
     assert lam < 0.05 and c[0, 1] == pytest.approx(1.0, abs=0.15)
+
+
+def test_ball_radii_of_isotropic_and_one_directional_errors(rng):
+    """Isotropic σ²/3·I: the radii are √(q σ²/3) with the χ²₃ quantiles; all variance
+    along one direction: the 1σ/2σ radii are 1σ and 2σ of that direction (χ²₁ quantiles
+    1 and 4); a rotated copy has the same radii. Tolerance 3 % (4,096 fixed draws)."""
+    iso = np.eye(3) * 9.0 / 3  # trace 9: std 3 mm
+    line = np.diag([4.0, 0.0, 0.0])
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    r = ball_radii(np.stack([iso, line, q @ line @ q.T]))
+    assert r.shape == (3, 2)
+    np.testing.assert_allclose(r[0], [math.sqrt(chi2_3_quantile(p) * 3) for p in SIGMA_LEVELS],
+                               rtol=0.03)
+    np.testing.assert_allclose(r[1], [2.0, 4.0], rtol=0.03)
+    np.testing.assert_allclose(r[2], r[1], rtol=1e-6)
+    # Empirically: Gaussian errors of these covariances fall inside at the nominal rates.
+    for c, rr in zip((iso, line), r[:2], strict=True):
+        e = rng.multivariate_normal(np.zeros(3), c, size=20000)
+        d = np.linalg.norm(e, axis=1)
+        np.testing.assert_allclose([np.mean(d <= x) for x in rr], SIGMA_LEVELS, atol=0.015)
+    with pytest.raises(Exception, match="expected \\(V, 3, 3\\)"):
+        ball_radii(np.eye(3))
+
+
+def test_variance_scale_recovers_a_gaussian_scale_and_favours_2sigma_on_heavy_tails(rng):
+    q = [chi2_3_quantile(p) for p in SIGMA_LEVELS]
+    # Gaussian errors with 2.5x the modelled variance: the scale is found.
+    ratio = 2.5 * (rng.standard_normal((4000, 3)) ** 2).sum(1)
+    assert _best_scale(ratio, q) == pytest.approx(2.5, rel=0.06)
+    # Heavy tails (a scale mixture: 20 % of the errors 3x larger): no single scale meets
+    # both levels; the binomially weighted fit misses 2σ by less than 1σ, in standard
+    # errors and in points.
+    big = rng.random(4000) < 0.2
+    ratio = (rng.standard_normal((4000, 3)) ** 2).sum(1) * np.where(big, 9.0, 1.0)
+    g = _best_scale(ratio, q)
+    c1, c2 = (np.mean(ratio <= qq * g) for qq in q)
+    assert abs(c2 - SIGMA_LEVELS[1]) < abs(c1 - SIGMA_LEVELS[0])
+    assert abs(c2 - SIGMA_LEVELS[1]) < 0.03
 
 
 @pytest.mark.slow

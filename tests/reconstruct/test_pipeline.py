@@ -62,6 +62,12 @@ def test_reconstruct_example_outputs(example):
     assert rec.ear_source == "lifted-right"
     assert set(rec.timings) >= {"detect", "fit", "ears", "regress"}
     assert (rec.std_mm >= 0).all()
+    # The shipped calibration: the noisy regression, both ear sources; its ball radii.
+    assert rec.method == "noisy" and rec.observation == "lifted+fitted"
+    assert params["regression"] == {"method": "noisy", "observation": "lifted+fitted"}
+    assert fe.method == "noisy" and fe.observation == "fitted"
+    assert rec.radius_mm.shape == (model.n_vertices, 2)
+    assert (rec.radius_mm[:, 0] < rec.radius_mm[:, 1]).all()
     assert fe.ear_source == "model"
     np.testing.assert_allclose(fe.fitted.vertices, rec.fitted.vertices)
     assert not np.allclose(fe.head.vertices, rec.head.vertices)

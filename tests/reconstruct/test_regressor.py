@@ -131,6 +131,13 @@ def test_noisy_method_spans_noise_free_to_prior(regressor, synth):
     p = mid.predict(feats[:m], feats[m:], ears="fitted")
     assert np.linalg.norm(p.coefficients) < np.linalg.norm(g.coefficients)
     assert (p.std_mm > regressor.std_mm).all() and (p.std_mm >= 2.0).all()
+    # The 1σ / 2σ ball radii of the same covariance: ordered, and within the bounds any
+    # 3D Gaussian allows for its RMS (the std): 2σ between 1.63 σ (isotropic, √(8.02/3))
+    # and 2 σ (one direction).
+    r = p.radius_mm
+    assert r.shape == (regressor.head.n_vertices, 2) and (r[:, 0] < r[:, 1]).all()
+    assert (r[:, 1] > 1.55 * p.std_mm).all() and (r[:, 1] < 2.05 * p.std_mm).all()
+    assert g.radius_mm is None
 
 
 def test_noisy_method_needs_a_calibration(regressor):
@@ -204,3 +211,6 @@ def test_noise_fitted_on_simulated_observations_is_calibrated(regressor):
         # calibration views, whose coverage has a sampling spread of a few points.
         assert abs(c["mahal_1sigma"] - 0.683) < 0.07, (name, c)
         assert abs(c["mahal_2sigma"] - 0.954) < 0.04, (name, c)
+        # The written radii (the distance reading) cover as the Mahalanobis balls do.
+        assert abs(c["ball_1sigma"] - 0.683) < 0.07, (name, c)
+        assert abs(c["ball_2sigma"] - 0.954) < 0.04, (name, c)
