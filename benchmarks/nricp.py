@@ -1,7 +1,8 @@
 """headrecon's optimal-step NICP against ``trimesh.registration.nricp_amberg``.
 
 The same registration problem, solved by both in one run: the synthetic ground-truth
-problem of the tests (``tests/registration/synthetic.py``: an open head-shaped patch
+problem of the tests (:func:`headrecon.registration.testing.registration_problem`: an open
+head-shaped patch
 registered onto a different, finer meshing of the same surface under a smooth
 non-rigid deformation and a similarity), with the same landmarks and the same start
 (the source pre-aligned to the target landmarks by a similarity Procrustes fit, so both
@@ -12,7 +13,7 @@ Residuals are measured identically for both results, by exact closest points: th
 distance to the target surface over the source vertices whose true position lies on the
 target (``surface``), and the mean distance to the known true positions (``truth``).
 
-    PYTHONPATH=. .venv/bin/python benchmarks/nricp.py [--size small|medium|large] [--superlu]
+    .venv/bin/python benchmarks/nricp.py [--size small|medium|large] [--superlu]
 
 BLAS runs single-threaded (``OPENBLAS_NUM_THREADS=1`` unless already set) for both: on a
 busy 2-core machine the two OpenBLAS thread pools (numpy's and the system one CHOLMOD
@@ -38,7 +39,7 @@ from headrecon.registration import (  # noqa: E402
     nricp,
     procrustes,
 )
-from tests.registration.synthetic import registration_problem  # noqa: E402
+from headrecon.registration.testing import registration_problem  # noqa: E402
 
 SIZES = {"small": (3, 4), "medium": (4, 5), "large": (5, 6)}
 

@@ -308,6 +308,29 @@ def cholmod_available() -> bool:
     return True
 
 
+_SIMPLICIAL_MAX_UNKNOWNS = 40_000
+"""Up to this many unknowns CHOLMOD's simplicial factorisation is used, beyond it the
+supernodal one: on the NICP systems of ``benchmarks/nricp.py`` (2-core machine, one BLAS
+thread) simplicial was 0.09 s against 0.12 s at 6,204 unknowns and on a par at 24,600."""
+
+
+def _analyze(analyze, a):
+    """CHOLMOD symbolic analysis with a METIS nested-dissection ordering.
+
+    The normal equations have the pattern of the source mesh's vertex graph (4 × 4 blocks),
+    a planar-like graph, for which nested dissection gives 20-40 % less fill than AMD
+    (CHOLMOD's default pick here) and halves the numeric factorisation (measured on
+    ``benchmarks/nricp.py``: 0.17 -> 0.09 s at 6,204 unknowns, 2.0 -> 0.84 s at 24,600).
+    Falls back to CHOLMOD's default ordering where it was built without METIS.
+    """
+    mode = "simplicial" if a.shape[0] <= _SIMPLICIAL_MAX_UNKNOWNS else "supernodal"
+    try:
+        return analyze(a, mode=mode, ordering_method="metis")
+    except Exception as exc:  # CholmodError when METIS is not compiled in
+        log.debug("CHOLMOD METIS ordering unavailable (%s); using the default", exc)
+        return analyze(a, mode=mode)
+
+
 class _SPDSolver:
     """Repeated solves with SPD matrices that share one sparsity pattern.
 
@@ -339,8 +362,8 @@ class _SPDSolver:
         if self.kind == "cholmod":
             from sksparse.cholmod import analyze
 
-            if self._symbolic is None:
-                self._symbolic = analyze(a)  # once: the pattern is fixed
+            if self._symbolic is None:  # once: the pattern is fixed
+                self._symbolic = _analyze(analyze, a)
             self._symbolic.cholesky_inplace(a)
             f = self._symbolic
             self._solve = lambda r: np.asarray(f(r))

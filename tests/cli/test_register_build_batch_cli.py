@@ -9,8 +9,8 @@ import pytest
 
 from headrecon.cli.main import main
 from headrecon.io import load_model, read_mesh, write_mesh
+from headrecon.registration.testing import registration_problem
 from headrecon.runner import MANIFEST, read_manifest
-from tests.registration.synthetic import registration_problem
 
 
 @pytest.fixture(scope="module")

@@ -8,9 +8,9 @@ import torch
 from headrecon import Mesh, PCAModel
 from headrecon.cli.main import main
 from headrecon.io import load_model, read_mesh, write_mesh
+from headrecon.registration.testing import registration_problem
 
 from ..helpers import grid_faces
-from .synthetic import registration_problem
 
 
 def test_register_command_recovers_the_synthetic_truth(tmp_path, capsys):

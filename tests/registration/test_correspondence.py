@@ -10,8 +10,7 @@ from headrecon.registration import (
     closest_points_on_triangles,
     transfer_vertex_data,
 )
-
-from .synthetic import face_patch, head_surface
+from headrecon.registration.testing import face_patch, head_surface
 
 
 @pytest.fixture(scope="module")

@@ -16,8 +16,7 @@ from headrecon.registration import (
     stiffness_from_distance,
     surface_centroid,
 )
-
-from .synthetic import face_patch, head_surface, registration_problem
+from headrecon.registration.testing import face_patch, head_surface, registration_problem
 
 log = logging.getLogger(__name__)
 

@@ -9,8 +9,7 @@ from headrecon.registration import (
     procrustes,
     rigid_procrustes,
 )
-
-from .synthetic import known_similarity
+from headrecon.registration.testing import known_similarity
 
 
 def random_rotation(rng):
