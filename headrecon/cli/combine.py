@@ -18,7 +18,7 @@ log = logging.getLogger(__name__)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..combine import RefConfig, RegConfig, combine
+    from ..combine import RefConfig, combine
     from ..combine.setup import prepare
     from ..errors import InvalidInputError
     from ..io import resolve_model, save_model
@@ -50,13 +50,10 @@ def _run(args: argparse.Namespace) -> int:
             scans = _load_scans(args.scans, setup)
         kwargs.update(scans=scans, n_scans=args.n_scans, generator=gen)
         kwargs["progress"] = progress_callback()
+    resolved: dict = {}
     if args.method == "reg":
-        kwargs["config"] = RegConfig(
-            n_random_heads=args.n_random_heads,
-            registration=args.registration,
-            regression=args.regression,
-            n_components=args.components,
-        )
+        kwargs["config"] = reg_config(args)
+        resolved = {"stage1": kwargs["config"].stage1}
     elif args.method == "ref":
         kwargs["config"] = RefConfig(n_components=args.components)
     else:
@@ -64,7 +61,7 @@ def _run(args: argparse.Namespace) -> int:
     result = combine(args.method, head, face, **kwargs)
     path = out if out.suffix == ".npz" else out / f"cfhm-{args.method}.npz"
     save_model(result.model, path)
-    write_config(path.parent, f"combine-{args.method}", args)
+    write_config(path.parent, f"combine-{args.method}", args, **resolved)
     summary = {"output": str(path), **result.report, "model": result.model.summary()}
     text = f"wrote {path}\n" + _text(result.report)
     if args.bespoke:
@@ -73,6 +70,30 @@ def _run(args: argparse.Namespace) -> int:
                         f"components)" for b in summary["bespoke"].values())
     emit(summary, args.json, text)
     return 0
+
+
+def reg_config(args: argparse.Namespace):
+    """The :class:`~headrecon.combine.RegConfig` of the parsed options (``--stage1``,
+    ``--stage3``, and ``--registration``, the deprecated name of ``--stage1``)."""
+    from ..combine import RegConfig
+    from ..errors import InvalidInputError
+
+    stage1 = args.stage1
+    if args.registration is not None:
+        log.warning("--registration is deprecated: use --stage1 %s", args.registration)
+        if stage1 is not None and stage1 != args.registration:
+            raise InvalidInputError(
+                f"--registration (deprecated) and --stage1: expected the same value, got "
+                f"{args.registration!r} and {stage1!r}"
+            )
+        stage1 = args.registration
+    return RegConfig(
+        n_random_heads=args.n_random_heads,
+        stage1=stage1 or "transfer",
+        stage3=args.stage3,
+        regression=args.regression,
+        n_components=args.components,
+    )
 
 
 _LABEL_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.+-")
@@ -211,7 +232,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scans", help="directory of face scans (face-model topology, OBJ/PLY)")
     p.add_argument("--n-scans", type=int, default=200, help="face-model samples as scans")
     p.add_argument("--n-random-heads", type=int, default=500, help="CFHM-reg stage 1 n_r")
-    p.add_argument("--registration", choices=["transfer", "nicp"], default="transfer")
+    p.add_argument("--stage1", choices=["transfer", "nicp"], default=None,
+                   help="CFHM-reg stage 1, the face template on each head sample: by its "
+                        "barycentric coordinates on the head mean (transfer, default) or "
+                        "by NICP (the paper's; slower, see docs/evaluation.md)")
+    p.add_argument("--stage3", choices=["transfer", "nicp"], default="transfer",
+                   help="CFHM-reg stage 3, the template onto each merged mesh: by "
+                        "barycentric coordinates (transfer, default) or by the paper's "
+                        "NICP with centre-of-mass stiffness weights and ear landmarks")
+    p.add_argument("--registration", choices=["transfer", "nicp"], default=None,
+                   help="deprecated name of --stage1")
     p.add_argument("--regression", choices=["lstsq", "ridge", "gaussian"], default="gaussian",
                    help="CFHM-reg stage-1 map: the paper's least squares, ridge (CV), or the "
                         "MMSE map with the face covariance floored at the face prior "

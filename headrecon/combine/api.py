@@ -161,7 +161,10 @@ def cfhm_reg(
     cfg = config or RegConfig()
     t0 = time.perf_counter()
     setup = setup or prepare(head, face, template=template, config=setup_config)
-    stage1 = fit_head_from_face(setup, cfg, generator)
+    stage1 = fit_head_from_face(
+        setup, cfg, generator,
+        progress=(lambda i, n: progress("reg stage 1", i, n)) if progress else None,
+    )
     t1 = time.perf_counter()
     scans = _scans(setup, scans, n_scans, generator)
     recon = np.empty((len(scans), setup.template.n_vertices, 3))
@@ -174,7 +177,8 @@ def cfhm_reg(
     report = {
         "method": "reg",
         "n_random_heads": cfg.n_random_heads,
-        "registration": cfg.registration,
+        "stage1": cfg.stage1,
+        "stage3": cfg.stage3,
         "regression_used": cfg.regression,
         "ridge_alpha": stage1.ridge.ridge,
         "stage1_holdout": stage1.holdout_rmse,

@@ -20,11 +20,22 @@ Stage 3 — registration to the head template. NICP of the combined template ont
 merged mesh, with stiffness weights from the distance to the head's centre of mass and the
 ear landmarks controlling the ears; PCA of the results gives the model.
 
-Face registration in stage 1: ``registration="nicp"`` runs an NICP per head as the paper
-does; ``"transfer"`` (default) moves the face mean registered once onto the head *mean*
-with each head sample through its barycentric coordinates. Because all heads share the
-head template's correspondence, the transferred face is exactly where that registration
-would put it, without the NICP's residual; it is also two orders of magnitude faster.
+Face registration in stage 1 (``RegConfig.stage1``): ``"nicp"`` registers the face
+template onto every head sample by NICP with the shared landmarks, as the paper does;
+``"transfer"`` (default) moves the face mean registered once onto the head *mean* with
+each head sample through its barycentric coordinates. Because all heads share the head
+template's correspondence, the transferred face is exactly where a perfect registration
+would put it. The NICP starts from that one registration onto the head mean (a warm
+start, the same source for every head), so all ``n_r`` runs share their factorisations
+(:class:`~headrecon.registration.NICPFactorCache`) and need only a short schedule
+(``RegConfig.stage1_nicp``); what remains is the closest-point search and a few
+preconditioned solves per iteration.
+
+Stage 3 (``RegConfig.stage3``): ``"nicp"`` is :func:`register_template`, the paper's
+NICP of the combined template onto the merged mesh with stiffness rising with distance
+from the head's centre of mass and the ear landmarks; it works for merged meshes of any
+topology. ``"transfer"`` places the template by barycentric coordinates (exact for scans in
+the face model's topology, as every merged mesh here is).
 """
 
 from __future__ import annotations
@@ -38,12 +49,29 @@ import numpy as np
 
 from ..errors import InvalidInputError
 from ..mesh import Mesh
-from ..registration import NICPConfig, nricp, stiffness_from_distance, surface_centroid
+from ..registration import (
+    NICPConfig,
+    NICPFactorCache,
+    nricp,
+    stiffness_from_distance,
+    surface_centroid,
+)
 from ..regression import LinearMap, fit_floored_gaussian, fit_least_squares, fit_ridge_cv
 from .scans import FaceScan
 from .setup import NOSE_TIP, CombinationSetup, shared_landmarks
 
-__all__ = ["RegConfig", "RegressionStage", "fit_head_from_face", "merge_scan", "cfhm_reg_iter"]
+__all__ = [
+    "RegConfig",
+    "RegressionStage",
+    "fit_head_from_face",
+    "transfer_faces",
+    "register_faces",
+    "merge_scan",
+    "register_template",
+    "template_landmark_targets",
+    "transfer_to_template",
+    "cfhm_reg_iter",
+]
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +86,21 @@ class RegConfig:
 
     Attributes:
         n_random_heads: ``n_r``, head samples for the regression (stage 1).
-        registration: ``"transfer"`` or ``"nicp"`` (see the module docstring).
+        stage1: how the face template is registered onto each head sample in stage 1:
+            ``"transfer"`` (default) or ``"nicp"`` (the paper's; see the module docstring).
+        stage1_nicp: NICP settings of stage 1 (``stage1="nicp"``). The source starts on
+            the head mean, so the default schedule is short (three stiffness steps of up to
+            two iterations), chosen on four validation heads of the synthetic default
+            against the exact transfer (``docs/evaluation.md``). A stiff first step
+            matters: without it the face slides along the head (2.2-2.9 mm from the
+            transfer against 1.3 mm). No correspondence is dropped (the face lies inside a
+            whole head: no boundary or normal test), so every head's normal equations
+            are the same matrix and one factorisation per step serves all ``n_r`` heads.
+        stage1_data_spacing_mm: in stage 1 by NICP, only one face vertex per cube of
+            this side (mm) carries a data term (:func:`register_faces`): the face
+            template is denser than the head it is registered onto (synthetic default:
+            13,618 vertices onto 5,761), and the closest-point search is most of an
+            iteration's cost. 0: every vertex.
         regression: which ``W_hf`` drives stage 2: ``"lstsq"`` (the paper's),
             ``"ridge"`` (strength by 5-fold CV on the pairs) or ``"gaussian"`` (default:
             the linear MMSE map with the face covariance floored at the face model's
@@ -91,7 +133,14 @@ class RegConfig:
     """
 
     n_random_heads: int = 500
-    registration: Literal["transfer", "nicp"] = "transfer"
+    stage1: Literal["transfer", "nicp"] = "transfer"
+    stage1_nicp: NICPConfig = field(
+        default_factory=lambda: NICPConfig(
+            stiffness=(50.0, 5.0, 0.5), landmark_weights=(10.0, 2.0, 2.0), max_iterations=2,
+            initial_alignment="none", drop_boundary=False, normal_threshold_deg=None,
+        )
+    )
+    stage1_data_spacing_mm: float = 3.0
     regression: Literal["lstsq", "ridge", "gaussian"] = "gaussian"
     merge_nicp: NICPConfig = field(
         default_factory=lambda: NICPConfig(
@@ -115,6 +164,17 @@ class RegConfig:
     intercept: bool = True
     merge_fixed_share: float = 0.5
     transfer_blend_mm: float = TRANSFER_BLEND_MM
+
+    def __post_init__(self) -> None:
+        if self.stage1 not in ("transfer", "nicp"):
+            raise InvalidInputError(
+                f"RegConfig.stage1: expected 'transfer' or 'nicp', got {self.stage1!r}")
+        if self.stage3 not in ("auto", "nicp", "transfer"):
+            raise InvalidInputError(
+                f"RegConfig.stage3: expected 'auto', 'nicp' or 'transfer', got {self.stage3!r}")
+        if self.n_random_heads < 2:
+            raise InvalidInputError(
+                f"RegConfig.n_random_heads: expected >= 2, got {self.n_random_heads}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -140,36 +200,95 @@ class RegressionStage:
     p_f: np.ndarray
 
 
-def _face_on_heads(setup: CombinationSetup, heads: np.ndarray, registration: str) -> np.ndarray:
-    """(n, N_f, 3) the face template registered onto each head (n, N_h, 3)."""
+def transfer_faces(setup: CombinationSetup, heads: np.ndarray) -> np.ndarray:
+    """(n, N_f, 3) mm: the face template on each head (n, N_h, 3) by the barycentric
+    coordinates of its registration onto the head mean (``setup.face_to_head``)."""
     fmap = setup.face_to_head
     # heads[:, tri] is (n, N_f, 3, 3): sample, face vertex, triangle corner, xyz
-    transferred = np.einsum("fk,nfkd->nfd", fmap.weights, heads[:, fmap.triangles])
-    if registration == "transfer":
-        return transferred
-    if registration != "nicp":
-        raise InvalidInputError(
-            f"registration: expected 'transfer' or 'nicp', got {registration!r}"
-        )
+    return np.einsum("fk,nfkd->nfd", fmap.weights, heads[:, fmap.triangles])
+
+
+def spread_subset(vertices: np.ndarray, spacing_mm: float) -> np.ndarray:
+    """(V,) bool: one vertex per ``spacing_mm`` cube of a grid (the first in vertex order),
+    a well-spread subset of a dense mesh; every vertex for ``spacing_mm <= 0``."""
+    v = np.asarray(vertices, np.float64)
+    if spacing_mm <= 0:
+        return np.ones(len(v), bool)
+    keys = np.floor((v - v.min(0)) / spacing_mm).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    mask = np.zeros(len(v), bool)
+    mask[first] = True
+    return mask
+
+
+def register_faces(
+    setup: CombinationSetup, heads: np.ndarray, config: NICPConfig,
+    progress: Callable[[int, int], None] | None = None, data_spacing_mm: float = 0.0,
+) -> np.ndarray:
+    """Stage 1 by NICP: the face template registered onto each head, (n, N_f, 3) mm.
+
+    Source: the face mean as registered onto the head mean (``setup.face_on_head``), the
+    same for every head, so one :class:`~headrecon.registration.NICPFactorCache` serves
+    all runs; landmarks: those the face and head models share (face points -> the head
+    sample's points); ``config.initial_alignment`` should be ``"none"`` (the source is
+    already in the head frame; a per-head alignment would change the source per run and
+    defeat the cache).
+
+    Args:
+        heads: (n, N_h, 3) head samples, mm, head frame.
+        config: the NICP settings (``RegConfig.stage1_nicp``).
+        progress: optional ``(done, total)`` callback after each head.
+        data_spacing_mm: only a spread subset of the face vertices, one per cube of
+            this side (:func:`spread_subset`), carries a data term; the others follow by
+            stiffness and need no closest point (0: every vertex).
+    """
     face, head = setup.face, setup.head
+    heads = np.asarray(heads, np.float64)
+    if heads.ndim != 3 or heads.shape[1:] != (head.n_vertices, 3):
+        raise InvalidInputError(
+            f"heads: expected (n, {head.n_vertices}, 3), got {tuple(heads.shape)}"
+        )
     names = shared_landmarks(face.landmarks, head.landmarks)
-    head_lm = head.landmarks.subset(names)
-    cfg = NICPConfig(initial_alignment="similarity")
-    out = np.empty_like(transferred)
+    src_lm, head_lm = face.landmarks.subset(names), head.landmarks.subset(names)
+    cache = NICPFactorCache()
+    data_w = spread_subset(setup.face_on_head, data_spacing_mm).astype(np.float64)
+    out = np.empty((len(heads), face.n_vertices, 3))
+    residual = np.empty(len(heads))
     for i, h in enumerate(heads):
         res = nricp(
-            face.shape.mean, face.faces, h, head.faces,
-            source_landmarks=face.landmarks.subset(names),
-            target_landmarks=head_lm.positions(h), config=cfg,
+            setup.face_on_head, face.faces, h, head.faces,
+            source_landmarks=src_lm, target_landmarks=head_lm.positions(h),
+            data_weights=data_w, config=config, cache=cache,
         )
         out[i] = np.asarray(res.vertices)
+        residual[i] = res.residual
+        if progress:
+            progress(i + 1, len(heads))
+    log.info("stage 1 NICP: %d heads, mean residual %.3f mm, %d factorisations",
+             len(heads), float(residual.mean()), cache.n_factorizations)
     return out
 
 
+def _face_on_heads(setup: CombinationSetup, heads: np.ndarray, config: RegConfig,
+                   progress=None) -> np.ndarray:
+    """(n, N_f, 3) the face template registered onto each head (n, N_h, 3)."""
+    if config.stage1 == "transfer":
+        return transfer_faces(setup, heads)
+    if config.stage1 != "nicp":
+        raise InvalidInputError(
+            f"RegConfig.stage1: expected 'transfer' or 'nicp', got {config.stage1!r}"
+        )
+    return register_faces(setup, heads, config.stage1_nicp, progress,
+                          config.stage1_data_spacing_mm)
+
+
 def fit_head_from_face(
-    setup: CombinationSetup, config: RegConfig, generator=None
+    setup: CombinationSetup, config: RegConfig, generator=None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> RegressionStage:
-    """Stage 1: pairs (p_h, p_f) from random heads and the regression ``W_hf``."""
+    """Stage 1: pairs (p_h, p_f) from random heads and the regression ``W_hf``.
+
+    ``progress(done, total)`` is called per head when stage 1 registers by NICP."""
     head, face = setup.head, setup.face
     n = config.n_random_heads
     if n < 2 * face.shape.n_components:
@@ -181,7 +300,7 @@ def fit_head_from_face(
 
     p_h = standard_normal((n, head.shape.n_components), generator)
     heads = head.shape.instance(p_h)
-    faces = _face_on_heads(setup, heads, config.registration)
+    faces = _face_on_heads(setup, heads, config, progress)
     p_f = face.shape.coefficients(faces)
     n_val = max(1, int(round(config.holdout * n)))
     tr, va = slice(n_val, None), slice(0, n_val)
@@ -256,13 +375,40 @@ def merge_scan(
     return mesh, merged_face
 
 
+def template_landmark_targets(
+    setup: CombinationSetup, head_vertices: np.ndarray, merged_face: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Stage-3 landmark targets, name -> (3,) mm: the face landmarks read off the merged
+    face (the outer face moved in the merge) and the ear landmarks off the predicted
+    head (the face scan has no ears)."""
+    face, head, tpl = setup.face, setup.head, setup.template
+    lm = face.landmarks.positions(merged_face)
+    targets = dict(zip(face.landmarks.names, lm, strict=True))
+    ear_names = [n for n in tpl.landmarks.names if n.startswith("ear_") and n in head.landmarks]
+    if ear_names:
+        ear_pos = head.landmarks.subset(ear_names).positions(head_vertices)
+        targets.update(dict(zip(ear_names, ear_pos, strict=True)))
+    return targets
+
+
 def register_template(
     setup: CombinationSetup,
     merged: Mesh,
     landmark_targets: dict[str, np.ndarray],
     config: RegConfig,
+    cache: NICPFactorCache | None = None,
 ) -> np.ndarray:
-    """Stage 3: NICP of the combined template onto a merged mesh, (N_t, 3)."""
+    """Stage 3: NICP of the combined template onto a merged mesh, (N_t, 3) mm.
+
+    The paper's stage 3 (Sec. 3.1): the template as registered onto the head mean is the
+    source; its stiffness weights rise from ``centre_inner_stiffness`` at the head's
+    centre of mass (:func:`~headrecon.registration.surface_centroid`) to
+    ``centre_outer_stiffness`` at the farthest vertex; the template landmarks found in
+    ``landmark_targets`` (:func:`template_landmark_targets`: face points and ears) are
+    tied to their targets. ``merged`` may have any topology (two surfaces joined at the
+    face rim, as :func:`merge_scan` makes, or a scan). The source is the same for every
+    scan: pass one ``cache`` to all calls to share the factorisations.
+    """
     tpl = setup.template
     names = [n for n in tpl.landmarks.names if n in landmark_targets]
     src = setup.template_on_head
@@ -274,7 +420,7 @@ def register_template(
         src, tpl.faces, merged.vertices, merged.faces,
         source_landmarks=tpl.landmarks.subset(names),
         target_landmarks=np.stack([landmark_targets[n] for n in names]),
-        stiffness_weights=stiff, config=config.final_nicp,
+        stiffness_weights=stiff, config=config.final_nicp, cache=cache,
     )
     return np.asarray(res.vertices)
 
@@ -327,9 +473,9 @@ def cfhm_reg_iter(
     config: RegConfig,
 ) -> Iterator[RegProgress]:
     """Stages 2–3 over the scans, one state per scan (the caller builds the PCA)."""
-    head, face, tpl = setup.head, setup.face, setup.template
-    ear_names = [n for n in tpl.landmarks.names if n.startswith("ear_") and n in head.landmarks]
+    head, face = setup.head, setup.face
     fade = transfer_fade(setup, config.transfer_blend_mm)
+    cache = NICPFactorCache()  # stage 3 by NICP: one source for every scan
     for i, scan in enumerate(scans):
         scan_v = scan.mesh.vertices
         if scan.mesh.n_vertices == face.n_vertices:
@@ -347,13 +493,8 @@ def cfhm_reg_iter(
             v = transfer_to_template(setup, head_v, merged_face, fade)
             yield RegProgress(i, len(scans), scan.name, v)
             continue
-        # The outer face moved in the merge: read the landmarks off the merged face.
-        lm = face.landmarks.positions(merged_face)
-        targets = dict(zip(face.landmarks.names, lm, strict=True))
-        if ear_names:
-            ear_pos = head.landmarks.subset(ear_names).positions(head_v)
-            targets.update(dict(zip(ear_names, ear_pos, strict=True)))
-        v = register_template(setup, merged, targets, config)
+        targets = template_landmark_targets(setup, head_v, merged_face)
+        v = register_template(setup, merged, targets, config, cache)
         yield RegProgress(i, len(scans), scan.name, v)
 
 

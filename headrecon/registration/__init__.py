@@ -16,6 +16,7 @@ from .correspondence import (
 from .gpa import GPAResult, generalized_procrustes
 from .nricp import (
     NICPConfig,
+    NICPFactorCache,
     NICPResult,
     NICPState,
     cholmod_available,
@@ -30,6 +31,7 @@ __all__ = [
     "ClosestPoints",
     "GPAResult",
     "NICPConfig",
+    "NICPFactorCache",
     "NICPResult",
     "NICPState",
     "SimilarityTransform",

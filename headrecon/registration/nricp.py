@@ -32,7 +32,8 @@ centroid and scaled by its bounding-box diagonal, as trimesh does), so the stiff
 schedule does not depend on units. The normal equations ``(A^T A) X = A^T B`` are
 symmetric positive definite and always have the same sparsity pattern; they are factored
 by CHOLMOD (``scikit-sparse``, optional) re-using one symbolic analysis for all
-iterations, or else by SuperLU (scipy) re-using one fill-reducing ordering.
+iterations, or else by SuperLU (scipy) re-using one fill-reducing ordering. Runs of one
+source onto many targets can share the numeric factors too (:class:`NICPFactorCache`).
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ from .procrustes import SimilarityTransform, procrustes
 
 __all__ = [
     "NICPConfig",
+    "NICPFactorCache",
     "NICPState",
     "NICPResult",
     "nricp",
@@ -413,6 +415,56 @@ class _SPDSolver:
         return x, bool((np.linalg.norm(r, axis=0) <= rtol * bnorm).all())
 
 
+class NICPFactorCache:
+    """Factorisations shared by NICP runs of one source onto many targets.
+
+    With the same source (vertices, faces, stiffness and data weights, landmarks, fixed
+    set) and the same schedule, the normal equations of stiffness step ``k`` differ from
+    one target to the next only by the data weights of the correspondences that are
+    dropped (boundary, normals, distance): a few rows. Pass one cache to every
+    :func:`nricp` call of such a batch (e.g. CFHM-reg stage 1: the face template onto
+    each of ``n_r`` heads) and step ``k`` re-uses the factor of the first run's step ``k``
+    — directly where the matrix is identical, else as the preconditioner of the block CG
+    solve of :class:`_SPDSolver`, re-factoring only if that does not converge. The
+    answer is that of an uncached run to the CG tolerance (relative residual 1e-7).
+
+    A run whose source or settings differ resets the cache (so a wrong reuse is not
+    possible, only a wasted one). Not thread-safe: one cache per worker.
+
+    Attributes:
+        n_runs: runs that used the cache; n_reused: of those, runs that found its factors.
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._system = None
+        self._solvers: dict[int, _SPDSolver] = {}
+        self.n_runs = 0
+        self.n_reused = 0
+
+    @property
+    def n_factorizations(self) -> int:
+        """Numeric factorisations done by all runs that used the cache."""
+        return sum(s.n_factorizations for s in self._solvers.values())
+
+    def _bind(self, key: tuple, build) -> tuple:
+        """The cached ``(system, solvers)`` for ``key`` (arrays and scalars), rebuilt if
+        the key differs from the stored one."""
+        self.n_runs += 1
+        same = self._key is not None and len(key) == len(self._key) and all(
+            (np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b)
+            for a, b in zip(key, self._key, strict=True)
+        )
+        if same:
+            self.n_reused += 1
+        else:
+            self._key = tuple(np.array(k, copy=True) if isinstance(k, np.ndarray) else k
+                              for k in key)
+            self._system = build()
+            self._solvers = {}
+        return self._system, self._solvers
+
+
 class _NormalEquations:
     """``N = alpha^2 K_s + K_D(w) + beta^2 K_L + mu I`` on a fixed CSC pattern.
 
@@ -593,6 +645,7 @@ def nricp_iter(
     data_weights=None,
     fixed_vertices=None,
     config: NICPConfig | None = None,
+    cache: NICPFactorCache | None = None,
 ) -> Generator[NICPState, None, NICPResult]:
     """Run optimal-step NICP, yielding a :class:`NICPState` after every linear solve.
 
@@ -612,6 +665,8 @@ def nricp_iter(
         fixed_vertices: optional (K,) vertex ids, or a (V,) bool mask, of source vertices
             that keep their (initially aligned) position.
         config: :class:`NICPConfig` (default settings when ``None``).
+        cache: optional :class:`NICPFactorCache` shared by runs of this same source
+            onto other targets (the factorisations are re-used across runs).
 
     Yields:
         :class:`NICPState` per iteration.
@@ -700,8 +755,17 @@ def nricp_iter(
     d = np.hstack([v0, np.ones((nv, 1))])  # (V, 4) rows of D (Eq. 8)
     e = mesh_edges(sf)
     ew = 0.5 * (sw[e[:, 0]] + sw[e[:, 1]])
-    system = _NormalEquations(d, e, ew, cfg.gamma, (lm_tri, lm_w, None), ~fixed)
-    solver = _SPDSolver(cfg.solver)
+    def build_system():
+        return _NormalEquations(d, e, ew, cfg.gamma, (lm_tri, lm_w, None), ~fixed)
+
+    if cache is None:
+        system, step_solvers = build_system(), None
+        solver = _SPDSolver(cfg.solver)
+    else:
+        key = (d, sf, ew, lm_tri, lm_w, fixed, cfg.gamma, cfg.damping, cfg.solver,
+               cfg.stiffness, cfg.landmark_weights if n_lm else None)
+        system, step_solvers = cache._bind(key, build_system)
+        solver = step_solvers.setdefault(0, _SPDSolver(cfg.solver))
     index = SurfaceIndex(tn, tf)
     t_vnormals = vertex_normals(tn, tf)
     bkeys, bverts = _boundary_edge_keys(tf, len(tn))
@@ -714,9 +778,24 @@ def nricp_iter(
     log.info("NICP: %d source vertices, %d target faces, %d landmarks, solver %s",
              nv, len(tf), n_lm, solver.kind)
 
-    def correspondences(vn: np.ndarray, hint_faces):
-        cp = index.query(vn, hint_faces=hint_faces)
-        valid = dw > 0
+    active = dw > 0
+    n_active = int(active.sum())
+
+    def correspondences(vn: np.ndarray, hint_faces, every_vertex: bool = False):
+        if every_vertex or n_active == nv:
+            cp = index.query(vn, hint_faces=hint_faces)
+        else:
+            # A vertex of data weight 0 follows its neighbours only: it needs no closest
+            # point (placeholders: itself, face 0), except in the final evaluation.
+            sub = index.query(vn[active],
+                              hint_faces=None if hint_faces is None else hint_faces[active])
+            pts, fid = vn.copy(), np.zeros(nv, np.int64)
+            bary, dist = np.zeros((nv, 3)), np.zeros(nv)
+            bary[:, 0] = 1.0
+            pts[active], fid[active] = sub.points, sub.face_ids
+            bary[active], dist[active] = sub.barycentric, sub.distances
+            cp = ClosestPoints(pts, fid, bary, dist)
+        valid = active.copy()
         if cfg.drop_boundary:
             valid &= ~_on_boundary(cp, tf, bkeys, bverts, len(tn))
         if dist_thr is not None:
@@ -730,6 +809,10 @@ def nricp_iter(
 
     for step, (alpha, beta) in enumerate(zip(cfg.stiffness, cfg.landmark_weights, strict=True)):
         beta_eff = beta if n_lm else 0.0
+        fresh = True  # factor at the step's first solve (unless the cache has a factor)
+        if step_solvers is not None:
+            fresh = step not in step_solvers or step_solvers[step].n_factorizations == 0
+            solver = step_solvers.setdefault(step, _SPDSolver(cfg.solver))
         for it in range(cfg.max_iterations):
             cp, valid = correspondences(verts, hint)
             hint = cp.face_ids
@@ -739,7 +822,7 @@ def nricp_iter(
             b = system.rhs(d, w2, cp.points, beta_eff, u_l_n, cfg.damping, x)
             rhs = b[free4] - coupling
             x_new = x.copy()
-            x_new[free4] = solver.solve(a, rhs, refactor=it == 0, x0=x[free4])
+            x_new[free4] = solver.solve(a, rhs, refactor=fresh and it == 0, x0=x[free4])
             change = float(np.linalg.norm(x_new - x) / math.sqrt(nv))
             x = x_new
             verts = np.einsum("va,vad->vd", d, x.reshape(nv, 4, 3))
@@ -762,7 +845,7 @@ def nricp_iter(
             if change < cfg.tolerance:
                 break
 
-    cp, valid = correspondences(verts, hint)
+    cp, valid = correspondences(verts, hint, every_vertex=True)
     out = verts * scale + centre
     cp_mm = ClosestPoints(cp.points * scale + centre, cp.face_ids, cp.barycentric,
                           cp.distances * scale)
@@ -795,6 +878,7 @@ def nricp(
     data_weights=None,
     fixed_vertices=None,
     config: NICPConfig | None = None,
+    cache: NICPFactorCache | None = None,
 ) -> NICPResult:
     """Register a source mesh onto a target surface by optimal-step NICP.
 
@@ -819,6 +903,7 @@ def nricp(
         data_weights=data_weights,
         fixed_vertices=fixed_vertices,
         config=config,
+        cache=cache,
     )
     while True:
         try:

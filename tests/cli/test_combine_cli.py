@@ -90,3 +90,44 @@ def test_bespoke_bad_labels_fail_before_the_setup(inputs, tmp_path, capsys, text
 
     assert re.search(message, capsys.readouterr().err)
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("extra", "stage1", "stage3"),
+    [((), "transfer", "transfer"),
+     (("--stage1", "nicp"), "nicp", "transfer"),
+     (("--stage3", "nicp"), "transfer", "nicp"),
+     (("--stage1", "nicp", "--stage3", "nicp"), "nicp", "nicp"),
+     (("--registration", "nicp"), "nicp", "transfer")],  # the deprecated name
+)
+def test_stage_options_reach_the_reg_config(extra, stage1, stage3):
+    from headrecon.cli.combine import reg_config
+    from headrecon.cli.main import build_parser
+
+    args = build_parser().parse_args(
+        ["combine", "--method", "reg", "--head", "h", "--face", "f", "-o", "o", *extra])
+    cfg = reg_config(args)
+    assert (cfg.stage1, cfg.stage3) == (stage1, stage3)
+
+
+def test_deprecated_registration_must_agree_with_stage1():
+    from headrecon.cli.combine import reg_config
+    from headrecon.cli.main import build_parser
+    from headrecon.errors import InvalidInputError
+
+    args = build_parser().parse_args(
+        ["combine", "--method", "reg", "--head", "h", "--face", "f", "-o", "o",
+         "--registration", "nicp", "--stage1", "transfer"])
+    with pytest.raises(InvalidInputError, match="--registration"):
+        reg_config(args)
+
+
+def test_stage3_nicp_runs_from_the_command_line(inputs, tmp_path, capsys):
+    out = tmp_path / "out3"
+    rc = main(_args(inputs, out, "--stage3", "nicp"))
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["stage3"] == "nicp" and summary["stage1"] == "transfer"
+    cfg = json.loads((out / "combine-reg.config.json").read_text())["config"]
+    assert cfg["stage3"] == "nicp" and cfg["stage1"] == "transfer"
+    assert load_model(out / "cfhm-reg.npz").shape.n_components >= 1

@@ -271,3 +271,76 @@ def test_ref_second_pass_regresses_with_the_first_pass_sample_covariance(
     np.testing.assert_allclose(second.model.shape.mean, second.reconstructions.mean(0),
                                atol=1e-9)
     assert second.model.shape.n_components == n - 1
+
+
+def _subdivide(mesh):
+    """Midpoint subdivision (each triangle into four): the same surface, another
+    topology (a vertex per edge added, vertex order changed for the new ones)."""
+    from headrecon import Mesh
+
+    f = np.asarray(mesh.faces)
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    uniq, inv = np.unique(e, axis=0, return_inverse=True)
+    v = np.vstack([mesh.vertices, mesh.vertices[uniq].mean(1)])
+    ab, bc, ca = (len(mesh.vertices) + inv.reshape(3, -1)).reshape(3, -1)
+    a, b, c = f.T
+    faces = np.concatenate([np.stack([a, ab, ca], 1), np.stack([b, bc, ab], 1),
+                            np.stack([c, ca, bc], 1), np.stack([ab, bc, ca], 1)])
+    return Mesh(v, faces)
+
+
+def test_stage1_nicp_recovers_the_transferred_face(setup):
+    """Stage 1 by NICP (the paper's) against transfer, which is exact here: every head
+    sample shares the head template's correspondence, so the face registered onto the head
+    mean and carried along by barycentric coordinates is where a perfect registration puts
+    it. Three head samples, the default short schedule from the warm start on the head
+    mean, one shared factor cache, data on a 3 mm subset of the face vertices."""
+    from headrecon.combine.reg import register_faces, transfer_faces
+    from headrecon.rng import standard_normal
+
+    head, cfg = setup.head, RegConfig()
+    p_h = standard_normal((3, head.shape.n_components), torch.Generator().manual_seed(5))
+    heads = head.shape.instance(p_h)
+    truth = transfer_faces(setup, heads)
+    start = np.linalg.norm(setup.face_on_head - truth, axis=-1).mean()
+    got = register_faces(setup, heads, cfg.stage1_nicp, data_spacing_mm=cfg.stage1_data_spacing_mm)
+    err = np.linalg.norm(got - truth, axis=-1)
+    print(f"stage 1 NICP vs transfer: mean {err.mean():.2f} mm, p95 "
+          f"{np.percentile(err, 95):.2f} mm (start {start:.2f} mm)")
+    # NICP lands on the head surface but slides along it where only landmarks and
+    # stiffness fix the tangential position: measured 1.30 mm mean (p95 2.55 mm) from a
+    # 6.4 mm start on four heads of the full synthetic default.
+    assert err.mean() < 2.0
+    assert err.mean() < 0.4 * start
+
+
+def test_stage3_nicp_onto_another_topology_recovers_the_transfer(setup, truth_scans):
+    """Stage 3 by the paper's NICP (centre-of-mass stiffness, ear landmarks) onto a
+    merged mesh subdivided into another topology (4x the triangles, new vertices) lands
+    where stage 3 by transfer puts the template (the barycentric placement on the same
+    merged surface, without the fade)."""
+    from headrecon.combine.reg import (
+        merge_scan,
+        register_template,
+        template_landmark_targets,
+        transfer_to_template,
+    )
+
+    scans, heads = truth_scans
+    cfg = RegConfig()
+    head_v = heads[0]
+    merged, merged_face = merge_scan(setup, scans[0], head_v, cfg)
+    remeshed = _subdivide(merged)
+    assert remeshed.n_vertices > 2 * merged.n_vertices
+    want = transfer_to_template(setup, head_v, merged_face)
+    targets = template_landmark_targets(setup, head_v, merged_face)
+    assert any(n.startswith("ear_") for n in targets)  # the ears are tied
+    got = register_template(setup, remeshed, targets, cfg)
+    err = np.linalg.norm(got - want, axis=-1)
+    start = np.linalg.norm(setup.template_on_head - want, axis=-1).mean()
+    print(f"stage 3 NICP vs transfer: mean {err.mean():.2f} mm, p95 "
+          f"{np.percentile(err, 95):.2f} mm (start {start:.2f} mm)")
+    # Measured 1.01 mm mean, 1.98 mm p95 from a 5.46 mm start: the rest is NICP sliding
+    # along the surface where only stiffness fixes the tangential position.
+    assert err.mean() < 1.5
+    assert err.mean() < 0.3 * start

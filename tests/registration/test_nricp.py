@@ -10,6 +10,7 @@ from headrecon import Mesh
 from headrecon.errors import InvalidInputError
 from headrecon.registration import (
     NICPConfig,
+    NICPFactorCache,
     cholmod_available,
     nricp,
     nricp_iter,
@@ -191,6 +192,43 @@ def test_cholmod_and_superlu_agree(small_problem):
     b = _run(small_problem, config=NICPConfig(solver="superlu"))
     # Same equations, two factorisations (CG refinements to rtol 1e-7): equal to ~1e-6 mm.
     np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-4)
+
+
+@pytest.mark.parametrize("solver", ["superlu", "cholmod"])
+def test_factor_cache_reuses_factors_across_targets_and_keeps_the_answer(small_problem, solver):
+    """One source onto three targets (the problem's target, and it moved 3 mm and
+    scaled 1.02) with a shared cache: each answer equals the uncached run's to 1e-4 mm
+    (the cached factor only preconditions a CG solve to a 1e-7 relative residual; measured
+    1.3e-5 mm), and after the first run few or no factorisations are done. A different
+    source resets the cache rather than re-using a factor that does not fit."""
+    if solver == "cholmod" and not cholmod_available():
+        pytest.skip("scikit-sparse (CHOLMOD) not installed")
+    s, t = small_problem["source"], small_problem["target"]
+    cfg = NICPConfig(solver=solver, initial_alignment="none")
+    lm, lm_pos = small_problem["source_landmarks"], small_problem["target_landmarks"]
+    start = s.vertices + np.array([0.0, -25.0, 40.0])  # a common start for every target
+    c = t.vertices.mean(0)
+    moves = [lambda x: x, lambda x: x + np.array([3.0, 0.0, 0.0]),
+             lambda x: 1.02 * (x - c) + c]
+    cache = NICPFactorCache()
+    factors = []
+    for move in moves:
+        tv, lm_t = move(t.vertices), move(lm_pos)
+        plain = nricp(start, s.faces, tv, t.faces, source_landmarks=lm,
+                      target_landmarks=lm_t, config=cfg)
+        before = cache.n_factorizations
+        cached = nricp(start, s.faces, tv, t.faces, source_landmarks=lm,
+                       target_landmarks=lm_t, config=cfg, cache=cache)
+        factors.append(cache.n_factorizations - before)
+        np.testing.assert_allclose(cached.vertices, plain.vertices, atol=1e-4)
+        assert cached.n_iterations == plain.n_iterations
+    steps = len(cfg.stiffness)
+    assert factors[0] == steps  # the first run factors once per stiffness step
+    assert sum(factors[1:]) <= steps // 2, factors
+    assert cache.n_runs == 3 and cache.n_reused == 2
+    nricp(start + 1.0, s.faces, t.vertices, t.faces, source_landmarks=lm,
+          target_landmarks=lm_pos, config=cfg, cache=cache)
+    assert cache.n_reused == 2 and cache.n_factorizations == steps
 
 
 def test_config_and_input_validation(small_problem):
