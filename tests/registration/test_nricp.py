@@ -194,6 +194,32 @@ def test_cholmod_and_superlu_agree(small_problem):
     np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-4)
 
 
+def test_vertices_without_data_weight_follow_their_neighbours(small_problem):
+    """Data weight 0 on every other vertex: those get no correspondence during the
+    iterations (no closest-point query) and follow by stiffness; the fit still recovers
+    the truth nearly as well as with every vertex (measured mean 0.93 vs 0.84 mm; bound
+    1.5x + 0.2 mm), and the result's closest points cover every vertex."""
+    s, t = small_problem["source"], small_problem["target"]
+    dw = np.zeros(s.n_vertices)
+    dw[::2] = 1.0
+    full = _run(small_problem)
+    half = _run(small_problem, data_weights=dw)
+    truth = small_problem["truth"]
+    e_full = np.linalg.norm(full.vertices - truth, axis=1).mean()
+    e_half = np.linalg.norm(half.vertices - truth, axis=1).mean()
+    log.info("data on half the vertices: %.3f mm (all: %.3f mm)", e_half, e_full)
+    assert e_half < 1.5 * e_full + 0.2
+    assert not half.valid[dw == 0].any()
+    assert half.valid[dw > 0].mean() > 0.8
+    # Final correspondences are real for every vertex (not the placeholders).
+    inside = small_problem["source_sphere"][:, 2] > -0.07
+    assert np.median(half.distances[(dw == 0) & inside]) < 0.5
+    np.testing.assert_allclose(
+        half.correspondence.points,
+        np.einsum("pk,pkd->pd", half.correspondence.barycentric,
+                  t.vertices[t.faces[half.correspondence.face_ids]]), atol=1e-9)
+
+
 @pytest.mark.parametrize("solver", ["superlu", "cholmod"])
 def test_factor_cache_reuses_factors_across_targets_and_keeps_the_answer(small_problem, solver):
     """One source onto three targets (the problem's target, and it moved 3 mm and
