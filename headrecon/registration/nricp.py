@@ -32,7 +32,8 @@ centroid and scaled by its bounding-box diagonal, as trimesh does), so the stiff
 schedule does not depend on units. The normal equations ``(A^T A) X = A^T B`` are
 symmetric positive definite and always have the same sparsity pattern; they are factored
 by CHOLMOD (``scikit-sparse``, optional) re-using one symbolic analysis for all
-iterations, or else by SuperLU (scipy) re-using one fill-reducing ordering.
+iterations, or else by SuperLU (scipy) re-using one fill-reducing ordering. Runs of one
+source onto many targets can share the numeric factors too (:class:`NICPFactorCache`).
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ from .procrustes import SimilarityTransform, procrustes
 
 __all__ = [
     "NICPConfig",
+    "NICPFactorCache",
     "NICPState",
     "NICPResult",
     "nricp",
@@ -308,6 +310,29 @@ def cholmod_available() -> bool:
     return True
 
 
+_SIMPLICIAL_MAX_UNKNOWNS = 40_000
+"""Up to this many unknowns CHOLMOD's simplicial factorisation is used, beyond it the
+supernodal one: on the NICP systems of ``benchmarks/nricp.py`` (2-core machine, one BLAS
+thread) simplicial was 0.09 s against 0.12 s at 6,204 unknowns and on a par at 24,600."""
+
+
+def _analyze(analyze, a):
+    """CHOLMOD symbolic analysis with a METIS nested-dissection ordering.
+
+    The normal equations have the pattern of the source mesh's vertex graph (4 × 4 blocks),
+    a planar-like graph, for which nested dissection gives 20-40 % less fill than AMD
+    (CHOLMOD's default pick here) and halves the numeric factorisation (measured on
+    ``benchmarks/nricp.py``: 0.17 -> 0.09 s at 6,204 unknowns, 2.0 -> 0.84 s at 24,600).
+    Falls back to CHOLMOD's default ordering where it was built without METIS.
+    """
+    mode = "simplicial" if a.shape[0] <= _SIMPLICIAL_MAX_UNKNOWNS else "supernodal"
+    try:
+        return analyze(a, mode=mode, ordering_method="metis")
+    except Exception as exc:  # CholmodError when METIS is not compiled in
+        log.debug("CHOLMOD METIS ordering unavailable (%s); using the default", exc)
+        return analyze(a, mode=mode)
+
+
 class _SPDSolver:
     """Repeated solves with SPD matrices that share one sparsity pattern.
 
@@ -339,8 +364,8 @@ class _SPDSolver:
         if self.kind == "cholmod":
             from sksparse.cholmod import analyze
 
-            if self._symbolic is None:
-                self._symbolic = analyze(a)  # once: the pattern is fixed
+            if self._symbolic is None:  # once: the pattern is fixed
+                self._symbolic = _analyze(analyze, a)
             self._symbolic.cholesky_inplace(a)
             f = self._symbolic
             self._solve = lambda r: np.asarray(f(r))
@@ -388,6 +413,56 @@ class _SPDSolver:
             p = z + beta * p
             rz = rz_new
         return x, bool((np.linalg.norm(r, axis=0) <= rtol * bnorm).all())
+
+
+class NICPFactorCache:
+    """Factorisations shared by NICP runs of one source onto many targets.
+
+    With the same source (vertices, faces, stiffness and data weights, landmarks, fixed
+    set) and the same schedule, the normal equations of stiffness step ``k`` differ from
+    one target to the next only by the data weights of the correspondences that are
+    dropped (boundary, normals, distance): a few rows. Pass one cache to every
+    :func:`nricp` call of such a batch (e.g. CFHM-reg stage 1: the face template onto
+    each of ``n_r`` heads) and step ``k`` re-uses the factor of the first run's step ``k``
+    — directly where the matrix is identical, else as the preconditioner of the block CG
+    solve of :class:`_SPDSolver`, re-factoring only if that does not converge. The
+    answer is that of an uncached run to the CG tolerance (relative residual 1e-7).
+
+    A run whose source or settings differ resets the cache (so a wrong reuse is not
+    possible, only a wasted one). Not thread-safe: one cache per worker.
+
+    Attributes:
+        n_runs: runs that used the cache; n_reused: of those, runs that found its factors.
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._system = None
+        self._solvers: dict[int, _SPDSolver] = {}
+        self.n_runs = 0
+        self.n_reused = 0
+
+    @property
+    def n_factorizations(self) -> int:
+        """Numeric factorisations done by all runs that used the cache."""
+        return sum(s.n_factorizations for s in self._solvers.values())
+
+    def _bind(self, key: tuple, build) -> tuple:
+        """The cached ``(system, solvers)`` for ``key`` (arrays and scalars), rebuilt if
+        the key differs from the stored one."""
+        self.n_runs += 1
+        same = self._key is not None and len(key) == len(self._key) and all(
+            (np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b)
+            for a, b in zip(key, self._key, strict=True)
+        )
+        if same:
+            self.n_reused += 1
+        else:
+            self._key = tuple(np.array(k, copy=True) if isinstance(k, np.ndarray) else k
+                              for k in key)
+            self._system = build()
+            self._solvers = {}
+        return self._system, self._solvers
 
 
 class _NormalEquations:
@@ -570,6 +645,7 @@ def nricp_iter(
     data_weights=None,
     fixed_vertices=None,
     config: NICPConfig | None = None,
+    cache: NICPFactorCache | None = None,
 ) -> Generator[NICPState, None, NICPResult]:
     """Run optimal-step NICP, yielding a :class:`NICPState` after every linear solve.
 
@@ -589,6 +665,8 @@ def nricp_iter(
         fixed_vertices: optional (K,) vertex ids, or a (V,) bool mask, of source vertices
             that keep their (initially aligned) position.
         config: :class:`NICPConfig` (default settings when ``None``).
+        cache: optional :class:`NICPFactorCache` shared by runs of this same source
+            onto other targets (the factorisations are re-used across runs).
 
     Yields:
         :class:`NICPState` per iteration.
@@ -677,8 +755,17 @@ def nricp_iter(
     d = np.hstack([v0, np.ones((nv, 1))])  # (V, 4) rows of D (Eq. 8)
     e = mesh_edges(sf)
     ew = 0.5 * (sw[e[:, 0]] + sw[e[:, 1]])
-    system = _NormalEquations(d, e, ew, cfg.gamma, (lm_tri, lm_w, None), ~fixed)
-    solver = _SPDSolver(cfg.solver)
+    def build_system():
+        return _NormalEquations(d, e, ew, cfg.gamma, (lm_tri, lm_w, None), ~fixed)
+
+    if cache is None:
+        system, step_solvers = build_system(), None
+        solver = _SPDSolver(cfg.solver)
+    else:
+        key = (d, sf, ew, lm_tri, lm_w, fixed, cfg.gamma, cfg.damping, cfg.solver,
+               cfg.stiffness, cfg.landmark_weights if n_lm else None)
+        system, step_solvers = cache._bind(key, build_system)
+        solver = step_solvers.setdefault(0, _SPDSolver(cfg.solver))
     index = SurfaceIndex(tn, tf)
     t_vnormals = vertex_normals(tn, tf)
     bkeys, bverts = _boundary_edge_keys(tf, len(tn))
@@ -691,9 +778,24 @@ def nricp_iter(
     log.info("NICP: %d source vertices, %d target faces, %d landmarks, solver %s",
              nv, len(tf), n_lm, solver.kind)
 
-    def correspondences(vn: np.ndarray, hint_faces):
-        cp = index.query(vn, hint_faces=hint_faces)
-        valid = dw > 0
+    active = dw > 0
+    n_active = int(active.sum())
+
+    def correspondences(vn: np.ndarray, hint_faces, every_vertex: bool = False):
+        if every_vertex or n_active == nv:
+            cp = index.query(vn, hint_faces=hint_faces)
+        else:
+            # A vertex of data weight 0 follows its neighbours only: it needs no closest
+            # point (placeholders: itself, face 0), except in the final evaluation.
+            sub = index.query(vn[active],
+                              hint_faces=None if hint_faces is None else hint_faces[active])
+            pts, fid = vn.copy(), np.zeros(nv, np.int64)
+            bary, dist = np.zeros((nv, 3)), np.zeros(nv)
+            bary[:, 0] = 1.0
+            pts[active], fid[active] = sub.points, sub.face_ids
+            bary[active], dist[active] = sub.barycentric, sub.distances
+            cp = ClosestPoints(pts, fid, bary, dist)
+        valid = active.copy()
         if cfg.drop_boundary:
             valid &= ~_on_boundary(cp, tf, bkeys, bverts, len(tn))
         if dist_thr is not None:
@@ -707,6 +809,10 @@ def nricp_iter(
 
     for step, (alpha, beta) in enumerate(zip(cfg.stiffness, cfg.landmark_weights, strict=True)):
         beta_eff = beta if n_lm else 0.0
+        fresh = True  # factor at the step's first solve (unless the cache has a factor)
+        if step_solvers is not None:
+            fresh = step not in step_solvers or step_solvers[step].n_factorizations == 0
+            solver = step_solvers.setdefault(step, _SPDSolver(cfg.solver))
         for it in range(cfg.max_iterations):
             cp, valid = correspondences(verts, hint)
             hint = cp.face_ids
@@ -716,7 +822,7 @@ def nricp_iter(
             b = system.rhs(d, w2, cp.points, beta_eff, u_l_n, cfg.damping, x)
             rhs = b[free4] - coupling
             x_new = x.copy()
-            x_new[free4] = solver.solve(a, rhs, refactor=it == 0, x0=x[free4])
+            x_new[free4] = solver.solve(a, rhs, refactor=fresh and it == 0, x0=x[free4])
             change = float(np.linalg.norm(x_new - x) / math.sqrt(nv))
             x = x_new
             verts = np.einsum("va,vad->vd", d, x.reshape(nv, 4, 3))
@@ -739,7 +845,7 @@ def nricp_iter(
             if change < cfg.tolerance:
                 break
 
-    cp, valid = correspondences(verts, hint)
+    cp, valid = correspondences(verts, hint, every_vertex=True)
     out = verts * scale + centre
     cp_mm = ClosestPoints(cp.points * scale + centre, cp.face_ids, cp.barycentric,
                           cp.distances * scale)
@@ -772,6 +878,7 @@ def nricp(
     data_weights=None,
     fixed_vertices=None,
     config: NICPConfig | None = None,
+    cache: NICPFactorCache | None = None,
 ) -> NICPResult:
     """Register a source mesh onto a target surface by optimal-step NICP.
 
@@ -796,6 +903,7 @@ def nricp(
         data_weights=data_weights,
         fixed_vertices=fixed_vertices,
         config=config,
+        cache=cache,
     )
     while True:
         try:

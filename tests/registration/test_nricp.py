@@ -10,14 +10,14 @@ from headrecon import Mesh
 from headrecon.errors import InvalidInputError
 from headrecon.registration import (
     NICPConfig,
+    NICPFactorCache,
     cholmod_available,
     nricp,
     nricp_iter,
     stiffness_from_distance,
     surface_centroid,
 )
-
-from .synthetic import face_patch, head_surface, registration_problem
+from headrecon.registration.testing import face_patch, head_surface, registration_problem
 
 log = logging.getLogger(__name__)
 
@@ -192,6 +192,69 @@ def test_cholmod_and_superlu_agree(small_problem):
     b = _run(small_problem, config=NICPConfig(solver="superlu"))
     # Same equations, two factorisations (CG refinements to rtol 1e-7): equal to ~1e-6 mm.
     np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-4)
+
+
+def test_vertices_without_data_weight_follow_their_neighbours(small_problem):
+    """Data weight 0 on every other vertex: those get no correspondence during the
+    iterations (no closest-point query) and follow by stiffness; the fit still recovers
+    the truth nearly as well as with every vertex (measured mean 0.93 vs 0.84 mm; bound
+    1.5x + 0.2 mm), and the result's closest points cover every vertex."""
+    s, t = small_problem["source"], small_problem["target"]
+    dw = np.zeros(s.n_vertices)
+    dw[::2] = 1.0
+    full = _run(small_problem)
+    half = _run(small_problem, data_weights=dw)
+    truth = small_problem["truth"]
+    e_full = np.linalg.norm(full.vertices - truth, axis=1).mean()
+    e_half = np.linalg.norm(half.vertices - truth, axis=1).mean()
+    log.info("data on half the vertices: %.3f mm (all: %.3f mm)", e_half, e_full)
+    assert e_half < 1.5 * e_full + 0.2
+    assert not half.valid[dw == 0].any()
+    assert half.valid[dw > 0].mean() > 0.8
+    # Final correspondences are real for every vertex (not the placeholders).
+    inside = small_problem["source_sphere"][:, 2] > -0.07
+    assert np.median(half.distances[(dw == 0) & inside]) < 0.5
+    np.testing.assert_allclose(
+        half.correspondence.points,
+        np.einsum("pk,pkd->pd", half.correspondence.barycentric,
+                  t.vertices[t.faces[half.correspondence.face_ids]]), atol=1e-9)
+
+
+@pytest.mark.parametrize("solver", ["superlu", "cholmod"])
+def test_factor_cache_reuses_factors_across_targets_and_keeps_the_answer(small_problem, solver):
+    """One source onto three targets (the problem's target, and it moved 3 mm and
+    scaled 1.02) with a shared cache: each answer equals the uncached run's to 1e-4 mm
+    (the cached factor only preconditions a CG solve to a 1e-7 relative residual; measured
+    1.3e-5 mm), and after the first run few or no factorisations are done. A different
+    source resets the cache rather than re-using a factor that does not fit."""
+    if solver == "cholmod" and not cholmod_available():
+        pytest.skip("scikit-sparse (CHOLMOD) not installed")
+    s, t = small_problem["source"], small_problem["target"]
+    cfg = NICPConfig(solver=solver, initial_alignment="none")
+    lm, lm_pos = small_problem["source_landmarks"], small_problem["target_landmarks"]
+    start = s.vertices + np.array([0.0, -25.0, 40.0])  # a common start for every target
+    c = t.vertices.mean(0)
+    moves = [lambda x: x, lambda x: x + np.array([3.0, 0.0, 0.0]),
+             lambda x: 1.02 * (x - c) + c]
+    cache = NICPFactorCache()
+    factors = []
+    for move in moves:
+        tv, lm_t = move(t.vertices), move(lm_pos)
+        plain = nricp(start, s.faces, tv, t.faces, source_landmarks=lm,
+                      target_landmarks=lm_t, config=cfg)
+        before = cache.n_factorizations
+        cached = nricp(start, s.faces, tv, t.faces, source_landmarks=lm,
+                       target_landmarks=lm_t, config=cfg, cache=cache)
+        factors.append(cache.n_factorizations - before)
+        np.testing.assert_allclose(cached.vertices, plain.vertices, atol=1e-4)
+        assert cached.n_iterations == plain.n_iterations
+    steps = len(cfg.stiffness)
+    assert factors[0] == steps  # the first run factors once per stiffness step
+    assert sum(factors[1:]) <= steps // 2, factors
+    assert cache.n_runs == 3 and cache.n_reused == 2
+    nricp(start + 1.0, s.faces, t.vertices, t.faces, source_landmarks=lm,
+          target_landmarks=lm_pos, config=cfg, cache=cache)
+    assert cache.n_reused == 2 and cache.n_factorizations == steps
 
 
 def test_config_and_input_validation(small_problem):
