@@ -21,7 +21,8 @@ from .landmarks import IBUG68, LandmarkSet
 from .mesh import Mesh
 from .model import Model, ModelInfo
 from .morphable import MorphableModel
-from .pca import PCAModel, fit_pca
+from .pca import PCAModel, fit_pca, fit_pca_stream
+from .shape_source import ShapeSource
 
 __version__ = "0.1.0"
 
@@ -39,8 +40,10 @@ __all__ = [
     "NonFiniteError",
     "PCAModel",
     "ShapeMismatchError",
+    "ShapeSource",
     "TopologyError",
     "fit_pca",
+    "fit_pca_stream",
     "io",
     "__version__",
 ]

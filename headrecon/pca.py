@@ -21,8 +21,9 @@ import numpy as np
 from ._validate import as_array, check_faces
 from .errors import InvalidInputError, ShapeMismatchError
 from .rng import standard_normal
+from .shape_source import ShapeSource
 
-__all__ = ["PCAModel", "fit_pca"]
+__all__ = ["PCAModel", "fit_pca", "fit_pca_stream"]
 
 # Tolerance on ||U^T U - I|| accepted at construction; loaders of float32 files land
 # around 1e-6, so 1e-4 leaves room without admitting a non-orthonormal basis.
@@ -373,14 +374,173 @@ def fit_pca(
     d = (x - mean).reshape(n, -1)
     s, vt, rank = _thin_svd(d)
     var = s**2 / (n - 1)
-    k = rank
+    k = _n_kept(var, rank, n_components, variance_ratio)
+    return PCAModel(mean, vt[:k].T, var[:k], faces)
+
+
+def _n_kept(var: np.ndarray, rank: int, n_components: int | None,
+            variance_ratio: float | None) -> int:
+    """How many of the ``rank`` non-degenerate modes (variances ``var``, descending) to keep."""
     if n_components is not None:
         if not 0 < n_components <= rank:
             raise InvalidInputError(f"n_components: expected 1..{rank}, got {n_components}")
-        k = n_components
-    elif variance_ratio is not None:
+        return n_components
+    if variance_ratio is not None:
         if not 0 < variance_ratio <= 1:
             raise InvalidInputError(f"variance_ratio: expected (0, 1], got {variance_ratio}")
         ratio = np.cumsum(var[:rank]) / var[:rank].sum()
-        k = int(np.searchsorted(ratio, variance_ratio - 1e-12) + 1)
-    return PCAModel(mean, vt[:k].T, var[:k], faces)
+        return int(np.searchsorted(ratio, variance_ratio - 1e-12) + 1)
+    return rank
+
+
+def _lowdin_columns(u: np.ndarray, block: int = 4096) -> None:
+    """In-place Löwdin re-orthonormalisation of the nearly orthonormal columns of ``u``
+    (D, k): ``u <- u (u^T u)^-1/2``, one block of rows at a time so that no second
+    D x k array is allocated."""
+    if u.shape[1] == 0:
+        return
+    g = np.zeros((u.shape[1], u.shape[1]))
+    for lo in range(0, len(u), block):
+        g += u[lo:lo + block].T @ u[lo:lo + block]
+    ev, w = np.linalg.eigh(g)
+    m = (w / np.sqrt(np.clip(ev, 1e-300, None))) @ w.T
+    for lo in range(0, len(u), block):
+        u[lo:lo + block] = u[lo:lo + block] @ m
+
+
+# Below this relative singular value a mode is numerically zero (as in _thin_svd's Gram
+# branch: squaring limits the relative precision of the smallest singular values).
+_RANK_TOL = 1e-7
+
+
+def fit_pca_stream(
+    source: ShapeSource,
+    faces: object,
+    *,
+    n_components: int | None = None,
+    variance_ratio: float | None = None,
+    block_size: int = 512,
+) -> PCAModel:
+    """:func:`fit_pca` over shapes read batch by batch (never all in memory at once).
+
+    Exact, not approximate: the same eigendecomposition as the in-memory Gram/covariance
+    route of :func:`fit_pca`, accumulated in float64 over batches; only the summation
+    order differs. Two routes, whichever matrix is smaller:
+
+    * ``D = 3V > N`` (the usual case): the ``N x N`` Gram matrix of the centred data,
+      built block by block. ``block_size`` shapes are held while the shapes after them
+      stream past in batches, so there are ``ceil(N / block_size)`` outer blocks and
+      about ``(N / block_size + 1) / 2`` passes over the data; the Gram matrix of
+      ``x_i - x_0`` is double-centred (``H G H``, ``H = I - 11^T/N``), which is the Gram
+      matrix of ``x_i - mean`` exactly, with little cancellation as ``x_0`` is a shape of
+      the set. ``G = W S^2 W^T``; then one more pass gives the components
+      ``U = (X - m)^T W S^-1`` (D x k), re-orthonormalised in place (Löwdin).
+      Memory: ``(block_size + batch) x D + N^2 + D x k`` float64.
+    * ``D <= N``: the ``D x D`` scatter matrix in one pass (memory ``D^2``).
+
+    Why not incremental or randomized PCA: both approximate the trailing modes unless
+    they keep all of them, at a cost of (N + batch)^2 D per batch (incremental) or a
+    D x N range basis (randomized); the Gram route is exact with ``N^2`` memory, and
+    N (meshes) is small beside D (coordinates) for head models.
+
+    Args:
+        source: N >= 2 shapes (V, 3), mm, already aligned (e.g.
+            ``generalized_procrustes_stream(src).aligned(src)``).
+        faces: (F, 3).
+        n_components, variance_ratio: as in :func:`fit_pca`.
+        block_size: shapes held at once for the Gram matrix (more: fewer passes, more
+            memory).
+
+    Returns:
+        The model (eigenvalues divided by N - 1), equal to :func:`fit_pca` on the stacked
+        shapes within float rounding: see ``tests/test_pca.py`` for the tolerances.
+    """
+    if not isinstance(source, ShapeSource):
+        raise InvalidInputError(f"source: expected a ShapeSource, got {type(source).__name__}")
+    n, dim = len(source), source.dim
+    if n < 2:
+        raise InvalidInputError(f"source: expected at least 2 shapes, got {n}")
+    if n_components is not None and variance_ratio is not None:
+        raise InvalidInputError("give n_components or variance_ratio, not both")
+    if not isinstance(block_size, (int, np.integer)) or block_size < 1:
+        raise InvalidInputError(f"block_size: expected a positive integer, got {block_size!r}")
+    faces = check_faces(faces, source.n_vertices)
+    if dim <= n:
+        return _stream_scatter(source, faces, n_components, variance_ratio)
+
+    # ---- Gram matrix of x_i - x_0, block rows [lo, hi) against columns [lo, N).
+    gram = np.zeros((n, n))
+    offset_sum = np.zeros(dim)  # sum_i (x_i - x_0)
+    x0 = None
+    n_blocks = -(-n // block_size)
+    for bi, lo in enumerate(range(0, n, block_size)):
+        hi = min(lo + block_size, n)
+        block = np.empty((hi - lo, dim))
+        stage = f"PCA Gram block {bi + 1}/{n_blocks}"
+        for start, b in source.batches(stage, lo, n):
+            b = b.reshape(len(b), dim)
+            if x0 is None:
+                x0 = b[0].copy()
+            b -= x0
+            if bi == 0:
+                offset_sum += b.sum(0)
+            end = start + len(b)
+            cut = min(max(hi - start, 0), len(b))  # b[:cut] belongs to the held block
+            if cut:
+                block[start - lo:start - lo + cut] = b[:cut]
+                if start + cut == hi:
+                    gram[lo:hi, lo:hi] = block @ block.T
+            if cut < len(b):
+                g = block @ b[cut:].T
+                gram[lo:hi, start + cut:end] = g
+                gram[start + cut:end, lo:hi] = g.T
+        del block
+    mean = (x0 + offset_sum / n).reshape(-1, 3)
+    r = gram.mean(1)
+    gram -= r[:, None]
+    gram -= r[None, :]
+    gram += r.mean()
+    ev, w = np.linalg.eigh(gram)
+    del gram
+    order = np.argsort(ev)[::-1]
+    ev, w = np.clip(ev[order], 0.0, None), w[:, order]
+    s = np.sqrt(ev)
+    # centred data: rank <= N - 1
+    rank = min(int((s > s.max(initial=0.0) * _RANK_TOL).sum()), n - 1)
+    var = ev / (n - 1)
+    k = _n_kept(var, rank, n_components, variance_ratio)
+    coef = w[:, :k] / s[:k]  # (N, k): U = (X - m)^T W S^-1
+    u = np.zeros((dim, k))
+    flat_mean = mean.reshape(-1)
+    for start, b in source.batches("PCA components"):
+        b = b.reshape(len(b), dim)
+        b -= flat_mean
+        u += b.T @ coef[start:start + len(b)]
+    _lowdin_columns(u)
+    return PCAModel(mean, u, var[:k], faces)
+
+
+def _stream_scatter(source: ShapeSource, faces: np.ndarray, n_components: int | None,
+                    variance_ratio: float | None) -> PCAModel:
+    """D <= N: the D x D scatter matrix of ``x_i - x_0`` in one pass."""
+    n, dim = len(source), source.dim
+    scatter, offset_sum, x0 = np.zeros((dim, dim)), np.zeros(dim), None
+    for _, b in source.batches("PCA scatter"):
+        b = b.reshape(len(b), dim)
+        if x0 is None:
+            x0 = b[0].copy()
+        b -= x0
+        offset_sum += b.sum(0)
+        scatter += b.T @ b
+    mu = offset_sum / n
+    scatter -= n * np.outer(mu, mu)  # sum (x - m)(x - m)^T
+    ev, v = np.linalg.eigh(scatter)
+    order = np.argsort(ev)[::-1]
+    ev, v = np.clip(ev[order], 0.0, None), v[:, order]
+    s = np.sqrt(ev)
+    rank = min(int((s > s.max(initial=0.0) * _RANK_TOL).sum()), n - 1)
+    var = ev / (n - 1)
+    k = _n_kept(var, rank, n_components, variance_ratio)
+    u = np.ascontiguousarray(v[:, :k])
+    _lowdin_columns(u)
+    return PCAModel((x0 + mu).reshape(-1, 3), u, var[:k], faces)

@@ -156,3 +156,138 @@ def test_posterior_with_small_noise_interpolates_observations(rng):
     ids = np.arange(0, m.n_vertices, 3)  # many observations pin every mode
     post = m.posterior(ids, truth[ids], noise_variance=1e-6)
     np.testing.assert_allclose(post.mean, truth, atol=1e-3)
+
+
+# ----------------------------------------------------------------------- streaming PCA
+def _spread_data(rng, n: int, v: int) -> np.ndarray:
+    """(n, v, 3) shapes about 100 mm from the origin with decaying per-vertex spread, so
+    the eigenvalues are distinct (components are defined up to sign) and well above the
+    rank tolerance."""
+    sd = np.linspace(5.0, 0.2, v)[None, :, None]
+    return 100.0 + sd * rng.normal(size=(n, v, 3)) * rng.uniform(0.5, 2.0, size=(n, 1, 1))
+
+
+def _assert_same_pca(a: PCAModel, b: PCAModel) -> None:
+    """Both routes decompose the same float64 matrix; only the summation order differs,
+    so mean, variances and components agree to ~1e-13 relative (measured); the
+    tolerances allow 1000x that."""
+    assert a.n_components == b.n_components
+    np.testing.assert_allclose(b.mean, a.mean, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(b.variances, a.variances, rtol=1e-10)
+    from scipy.linalg import subspace_angles
+
+    assert np.sin(subspace_angles(a.basis, b.basis)).max() < 1e-9
+    # component by component, up to sign (distinct eigenvalues)
+    dots = np.abs((a.basis * b.basis).sum(0))
+    np.testing.assert_allclose(dots, 1.0, atol=1e-9)
+    assert b.orthonormality_error() < 1e-12
+
+
+@pytest.mark.parametrize(("n", "v", "batch", "block"), [
+    (37, 120, 5, 11),   # Gram route; blocks not a multiple of batches (batches straddle)
+    (37, 120, 64, 512),  # one block, one batch
+    (30, 200, 1, 1),    # one shape at a time
+    (60, 12, 7, 512),   # D = 36 <= N: the scatter route
+])
+def test_streaming_pca_equals_in_memory_pca(rng, n, v, batch, block):
+    from headrecon import ShapeSource, fit_pca_stream
+
+    x = _spread_data(rng, n, v)
+    faces = np.array([[0, 1, 2]])
+    src = ShapeSource.from_array(x, batch_size=batch)
+    _assert_same_pca(fit_pca(x, faces), fit_pca_stream(src, faces, block_size=block))
+    for kw in ({"n_components": 4}, {"variance_ratio": 0.9}):
+        _assert_same_pca(fit_pca(x, faces, **kw), fit_pca_stream(src, faces, block_size=block,
+                                                                 **kw))
+
+
+def test_streaming_pca_recovers_a_known_rank(rng):
+    """Samples of a rank-5 model: 5 modes, the model's subspace, the sample mean."""
+    from headrecon import ShapeSource, fit_pca_stream
+
+    m = random_model(rng).shape
+    x = m.instance(rng.standard_normal((40, m.n_components)))
+    built = fit_pca_stream(ShapeSource.from_array(x, batch_size=6), m.faces, block_size=9)
+    assert built.n_components == m.n_components
+    proj = built.basis @ (built.basis.T @ m.basis)
+    assert np.abs(proj - m.basis).max() < 1e-9
+    np.testing.assert_allclose(built.mean, x.mean(0), atol=1e-10)
+
+
+def test_streaming_pca_reads_at_most_a_block_and_a_batch(rng):
+    """The reader is never asked for more than ``batch_size`` shapes at once, and the
+    shapes are read sum over blocks of (N - block start) times for the Gram matrix, plus N
+    for the components: (N/block + 1)/2 + 1 passes, not N/batch."""
+    from headrecon import ShapeSource, fit_pca_stream
+
+    n, v, batch, block = 50, 80, 4, 16
+    x = _spread_data(rng, n, v)
+    asked = []
+
+    def read(idx):
+        asked.append(len(idx))
+        return x[list(idx)]
+
+    src = ShapeSource(items=tuple(range(n)), read=read, n_vertices=v, batch_size=batch)
+    fit_pca_stream(src, np.array([[0, 1, 2]]), block_size=block)
+    assert max(asked) == batch
+    starts = range(0, n, block)
+    assert sum(asked) == sum(n - lo for lo in starts) + n
+
+
+def test_streaming_pca_progress_names_each_pass(rng):
+    from headrecon import ShapeSource, fit_pca_stream
+
+    x = _spread_data(rng, 20, 50)
+    seen: dict[str, tuple[int, int]] = {}
+    src = ShapeSource.from_array(x, batch_size=3,
+                                 progress=lambda s, d, t: seen.__setitem__(s, (d, t)))
+    fit_pca_stream(src, np.array([[0, 1, 2]]), block_size=8)
+    assert seen == {"PCA Gram block 1/3": (20, 20), "PCA Gram block 2/3": (12, 12),
+                    "PCA Gram block 3/3": (4, 4), "PCA components": (20, 20)}
+
+
+def test_shape_source_names_the_bad_item(tmp_path):
+    from headrecon import ShapeSource, fit_pca_stream
+
+    x = np.zeros((4, 5, 3))
+    x[2, 3, 1] = np.nan
+    paths = [str(tmp_path / f"m{i}.ply") for i in range(4)]
+    src = ShapeSource.from_loader(paths, lambda p: x[paths.index(p)], n_vertices=5,
+                                  batch_size=2)
+    with pytest.raises(NonFiniteError, match=r"m2\.ply: expected finite vertex positions, "
+                       r"got NaN/inf at 1 vertices \(first: 3\)"):
+        list(src.batches("pass"))
+    src = ShapeSource.from_loader(paths, lambda p: np.zeros((4 if p.endswith("1.ply") else 5,
+                                                            3)), n_vertices=5)
+    with pytest.raises(ShapeMismatchError, match=r"m1\.ply: expected vertices of shape "
+                       r"\(5, 3\), got \(4, 3\)"):
+        list(src.batches("pass"))
+    with pytest.raises(NonFiniteError, match=r"shapes\[2\]"):
+        list(ShapeSource.from_array(x).batches("pass"))
+    with pytest.raises(InvalidInputError, match="at least 2 shapes"):
+        fit_pca_stream(ShapeSource.from_array(np.zeros((1, 5, 3))), np.array([[0, 1, 2]]))
+    with pytest.raises(InvalidInputError, match="batch_size"):
+        ShapeSource.from_array(x, batch_size=0)
+    with pytest.raises(InvalidInputError, match="block_size"):
+        fit_pca_stream(ShapeSource.from_array(np.ones((3, 5, 3))), np.array([[0, 1, 2]]),
+                       block_size=0)
+
+
+def test_shape_source_transforms_compose(rng):
+    from headrecon import ShapeSource
+
+    x = rng.normal(size=(3, 6, 3))
+
+    def rot():
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        return q * np.sign(np.linalg.det(q))
+
+    r1, r2 = np.stack([rot() for _ in range(3)]), np.stack([rot() for _ in range(3)])
+    s1, s2 = rng.uniform(0.5, 2, 3), rng.uniform(0.5, 2, 3)
+    t1, t2 = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    src = ShapeSource.from_array(x, batch_size=2).transformed(r1, s1, t1).transformed(r2, s2, t2)
+    got = np.concatenate([b for _, b in src.batches("pass")])
+    once = s1[:, None, None] * np.einsum("nij,nvj->nvi", r1, x) + t1[:, None]
+    want = s2[:, None, None] * np.einsum("nij,nvj->nvi", r2, once) + t2[:, None]
+    np.testing.assert_allclose(got, want, atol=1e-12)

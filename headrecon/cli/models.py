@@ -239,44 +239,93 @@ def _read_one(path: str, _ctx):
     return read_mesh(path)
 
 
+def _read_meshes(paths: list, runner, template=None, desc: str | None = None) -> list:
+    """Read ``paths`` (on the runner); every failure and every mesh whose topology differs
+    from ``template`` is named in one error."""
+    from ..errors import InvalidInputError
+    from ..runner import map_tasks
+    from ._common import progress
+
+    meshes: list = [None] * len(paths)
+    errors = []
+    tasks = map_tasks(_read_one, [str(p) for p in paths], runner=runner)
+    if desc:
+        tasks = progress(tasks, desc=desc, total=len(paths))
+    for i, outcome in tasks:
+        if outcome.status != "ok":
+            errors.append(f"{paths[i]}: {outcome.error}")
+            continue
+        if template is not None:
+            try:
+                template.check_same_topology(outcome.value, name=str(paths[i]))
+            except InvalidInputError as exc:
+                errors.append(str(exc))
+                continue
+        meshes[i] = outcome.value
+    if errors:
+        raise InvalidInputError(f"models build: expected readable meshes on one template, got "
+                                f"{len(errors)} that failed:\n  " + "\n  ".join(errors))
+    return meshes
+
+
 def _build(args: argparse.Namespace) -> int:
-    """``models build``: GPA + PCA over registered meshes (one template)."""
+    """``models build``: GPA + PCA over registered meshes (one template).
+
+    Streams by default: the meshes are read ``--batch-size`` at a time in every pass of the
+    GPA and the PCA (:func:`headrecon.registration.build_model` with a
+    :class:`~headrecon.shape_source.ShapeSource`), one progress bar per pass; the first
+    mesh is the template every other must match. ``--in-memory`` reads them all first."""
     from ..errors import InvalidInputError
     from ..io import save_model
     from ..model import ModelInfo
     from ..registration import build_model
-    from ..runner import MESH_SUFFIXES, expand_inputs, map_tasks
-    from ._common import progress, runner_config
+    from ..runner import MESH_SUFFIXES, expand_inputs
+    from ..shape_source import ShapeSource
+    from ._common import progress_callback, runner_config
 
     out = check_output_file(args.output)
+    for name in ("batch_size", "block_size"):
+        if getattr(args, name) < 1:
+            raise InvalidInputError(f"--{name.replace('_', '-')}: expected >= 1, got "
+                                    f"{getattr(args, name)}")
     paths = expand_inputs(args.meshes, MESH_SUFFIXES)
-    meshes: list = [None] * len(paths)
-    errors = []
-    tasks = map_tasks(_read_one, [str(p) for p in paths], runner=runner_config(args))
-    for i, outcome in progress(tasks, desc="reading", total=len(paths)):
-        if outcome.status == "ok":
-            meshes[i] = outcome.value
-        else:
-            errors.append(f"{paths[i]}: {outcome.error}")
-    if errors:
-        raise InvalidInputError(f"models build: expected {len(paths)} readable meshes, got "
-                                f"{len(errors)} that failed:\n  " + "\n  ".join(errors))
+    runner = runner_config(args)
     info = ModelInfo(name=args.name or out.stem, source_format="native",
-                     provenance=f"headrecon models build from {len(meshes)} meshes")
-    model = build_model(meshes, n_components=args.components, variance_ratio=args.variance,
-                        align=not args.no_align, scale=args.scale, info=info)
+                     provenance=f"headrecon models build from {len(paths)} meshes")
+    opts = dict(n_components=args.components, variance_ratio=args.variance,
+                align=not args.no_align, scale=args.scale, info=info)
+    if args.in_memory:
+        meshes = _read_meshes(paths, runner, desc="reading")
+        model = build_model(meshes, **opts)
+    else:
+        template = _read_meshes(paths[:1], runner)[0]
+
+        def read(batch):
+            return [m.vertices for m in _read_meshes(list(batch), runner, template)]
+
+        source = ShapeSource(items=tuple(str(p) for p in paths), read=read,
+                             n_vertices=template.n_vertices, batch_size=args.batch_size,
+                             progress=progress_callback())
+        model = build_model(source, template.faces, block_size=args.block_size, **opts)
     save_model(model, out)
     write_config(out.parent, "models-build", args,
                  n_components=model.shape.n_components)
     s = model.summary()
     emit({**s, "output": str(out)}, args.json,
-         f"built {out} from {len(meshes)} meshes: {model.shape.n_components} components, "
+         f"built {out} from {len(paths)} meshes: {model.shape.n_components} components, "
          f"{model.n_vertices} vertices")
     return 0
 
 
 def _register_build(msub: argparse._SubParsersAction) -> None:
-    b = msub.add_parser("build", help="build a PCA model from registered meshes (GPA + PCA)")
+    b = msub.add_parser(
+        "build", help="build a PCA model from registered meshes (GPA + PCA)",
+        description="Generalized Procrustes alignment and PCA of meshes on one template "
+        "(the first mesh's). The meshes are streamed: read --batch-size at a time in each "
+        "pass (one per GPA iteration, about (N / --block-size + 1) / 2 for the PCA's Gram "
+        "matrix, one for its components), never all in memory; the model equals the "
+        "in-memory build (--in-memory) up to float rounding. Binary PLY reads ~100x faster "
+        "than OBJ.")
     b.add_argument("meshes", nargs="+", metavar="MESH|DIR|GLOB",
                    help="registered meshes (.obj/.ply), one template; folders and patterns "
                    "too (read in parallel with --workers/--address)")
@@ -288,6 +337,13 @@ def _register_build(msub: argparse._SubParsersAction) -> None:
     b.add_argument("--no-align", action="store_true", help="skip generalized Procrustes")
     b.add_argument("--scale", action="store_true", help="GPA also removes scale")
     b.add_argument("--name", default=None, help="model name (default: the output stem)")
+    b.add_argument("--batch-size", type=int, default=64,
+                   help="meshes read at a time in each pass (default 64)")
+    b.add_argument("--block-size", type=int, default=512,
+                   help="meshes held at once for the PCA's Gram matrix (default 512; "
+                   "memory about (block + batch) x 24 bytes x vertices)")
+    b.add_argument("--in-memory", action="store_true",
+                   help="read every mesh first and build in memory (small sets)")
     add_batch_flags(b, force=False, title="reading the meshes (headrecon.runner)")
     add_json_flag(b)
     b.set_defaults(func=_build)

@@ -13,7 +13,12 @@ from .correspondence import (
     closest_points_on_triangles,
     transfer_vertex_data,
 )
-from .gpa import GPAResult, generalized_procrustes
+from .gpa import (
+    GPAResult,
+    StreamingGPAResult,
+    generalized_procrustes,
+    generalized_procrustes_stream,
+)
 from .nricp import (
     NICPConfig,
     NICPResult,
@@ -33,6 +38,7 @@ __all__ = [
     "NICPResult",
     "NICPState",
     "SimilarityTransform",
+    "StreamingGPAResult",
     "SurfaceIndex",
     "barycentric_interpolate",
     "build_model",
@@ -40,6 +46,7 @@ __all__ = [
     "closest_point_on_surface",
     "closest_points_on_triangles",
     "generalized_procrustes",
+    "generalized_procrustes_stream",
     "nricp",
     "nricp_iter",
     "procrustes",

@@ -4,6 +4,11 @@ Registered meshes (same template, e.g. by :func:`headrecon.registration.nricp`) 
 aligned by generalized Procrustes analysis and a PCA model is fitted by thin SVD
 (:func:`headrecon.pca.fit_pca`); the number of components is given as a count or as the
 share of variance to keep.
+
+Given a :class:`~headrecon.shape_source.ShapeSource` instead of meshes, the same model is
+built without ever holding the meshes together: streaming GPA
+(:func:`~headrecon.registration.generalized_procrustes_stream`, one pass per iteration)
+then the exact block-Gram PCA (:func:`headrecon.pca.fit_pca_stream`).
 """
 
 from __future__ import annotations
@@ -18,8 +23,9 @@ from ..errors import InvalidInputError, ShapeMismatchError
 from ..landmarks import LandmarkSet
 from ..mesh import Mesh
 from ..model import Model, ModelInfo
-from ..pca import fit_pca
-from .gpa import generalized_procrustes
+from ..pca import fit_pca, fit_pca_stream
+from ..shape_source import ShapeSource
+from .gpa import generalized_procrustes, generalized_procrustes_stream
 
 __all__ = ["build_model"]
 
@@ -43,7 +49,7 @@ def _stack(meshes: object, faces: object | None) -> tuple[np.ndarray, np.ndarray
 
 
 def build_model(
-    meshes: Sequence[Mesh] | np.ndarray,
+    meshes: Sequence[Mesh] | np.ndarray | ShapeSource,
     faces: object | None = None,
     *,
     n_components: int | None = None,
@@ -54,13 +60,16 @@ def build_model(
     landmarks: LandmarkSet | None = None,
     regions: Mapping[str, np.ndarray] | None = None,
     info: ModelInfo | None = None,
+    block_size: int = 512,
 ) -> Model:
     """Build a PCA shape model from meshes in correspondence.
 
     Args:
-        meshes: N meshes on one template (list of :class:`~headrecon.Mesh`) or (N, V, 3)
-            vertices, mm.
-        faces: (F, 3) triangle list (required for an array; default: the meshes').
+        meshes: N meshes on one template (list of :class:`~headrecon.Mesh`), (N, V, 3)
+            vertices, mm, or a :class:`~headrecon.shape_source.ShapeSource` (read batch by
+            batch: streaming GPA and PCA, the same model up to float rounding).
+        faces: (F, 3) triangle list (required for an array or a source; default: the
+            meshes').
         n_components: keep this many modes, or
         variance_ratio: keep the fewest modes explaining this share of the variance
             (neither: keep all N - 1 non-degenerate modes).
@@ -70,21 +79,40 @@ def build_model(
         alignment_weights: optional (V,) per-vertex weights of the alignment.
         landmarks, regions: carried into the model (same template).
         info: metadata; the build parameters are added to ``info.extra``.
+        block_size: with a source, shapes held at once for the PCA's Gram matrix
+            (:func:`headrecon.pca.fit_pca_stream`).
 
     Returns:
         A :class:`~headrecon.Model` (identity only; no expressions).
     """
-    x, f = _stack(meshes, faces)
+    if isinstance(meshes, ShapeSource):
+        if faces is None:
+            raise InvalidInputError("faces: expected a triangle list when meshes is a "
+                                    "ShapeSource")
+        x, f = meshes, check_faces(faces, meshes.n_vertices)
+    else:
+        x, f = _stack(meshes, faces)
     n = len(x)
     if n < 2:
         raise InvalidInputError(f"meshes: expected at least 2 meshes, got {n}")
-    extra: dict[str, object] = {"n_meshes": n, "align": align, "scale": scale}
+    streaming = isinstance(x, ShapeSource)
+    extra: dict[str, object] = {"n_meshes": n, "align": align, "scale": scale,
+                                "streaming": streaming}
     if align:
-        gpa = generalized_procrustes(x, weights=alignment_weights, scale=scale)
-        x = np.asarray(gpa.aligned)
+        if streaming:
+            gpa = generalized_procrustes_stream(x, weights=alignment_weights, scale=scale)
+            x = gpa.aligned(x)
+        else:
+            gpa = generalized_procrustes(x, weights=alignment_weights, scale=scale)
+            x = np.asarray(gpa.aligned)
         extra.update(gpa_iterations=gpa.n_iterations, gpa_converged=gpa.converged,
                      gpa_rms_mm=gpa.rms)
-    shape = fit_pca(x, f, n_components=n_components, variance_ratio=variance_ratio)
+    if streaming:
+        shape = fit_pca_stream(x, f, n_components=n_components, variance_ratio=variance_ratio,
+                               block_size=block_size)
+        extra.update(batch_size=x.batch_size, block_size=block_size)
+    else:
+        shape = fit_pca(x, f, n_components=n_components, variance_ratio=variance_ratio)
     extra.update(n_components=shape.n_components,
                  explained_variance_total_mm2=float(shape.variances.sum()))
     if variance_ratio is not None:

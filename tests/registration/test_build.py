@@ -122,3 +122,83 @@ def test_build_rejects_bad_input(rng):
         build_model(np.zeros((3, 4, 3)))
     with pytest.raises(InvalidInputError, match="at least 2"):
         build_model(np.zeros((1, 4, 3)), np.array([[0, 1, 2]]))
+
+
+# ------------------------------------------------------------------ streaming GPA + PCA
+def _posed(rng, x: np.ndarray, scale: bool = False) -> np.ndarray:
+    """Copies of ``x`` (N, V, 3) under random rotations (~30°), translations and, with
+    ``scale``, sizes 0.8–1.25."""
+    out = np.empty_like(x)
+    for i, s in enumerate(x):
+        w = rng.normal(size=3) * 0.3
+        th = np.linalg.norm(w)
+        k = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]) / th
+        r = np.eye(3) + np.sin(th) * k + (1 - np.cos(th)) * k @ k
+        c = rng.uniform(0.8, 1.25) if scale else 1.0
+        out[i] = SimilarityTransform(r, rng.normal(size=3) * 100, c).apply(s)
+    return out
+
+
+@pytest.mark.parametrize("scale", [False, True])
+@pytest.mark.parametrize("with_reference", [False, True])
+def test_streaming_gpa_equals_in_memory_gpa(rng, scale, with_reference):
+    """The same alternation over batches: same iterations, mean, transforms and RMS up to
+    float rounding (measured ~1e-13 mm; allowed 1e-8 mm / 1e-10)."""
+    from headrecon.registration import generalized_procrustes, generalized_procrustes_stream
+    from headrecon.shape_source import ShapeSource
+
+    model = _known_model(rng)
+    x = _posed(rng, model.sample(45, torch.Generator().manual_seed(2)), scale)
+    w = rng.uniform(0.0, 1.0, model.n_vertices)
+    ref = model.mean if with_reference else None
+    a = generalized_procrustes(x, weights=w, scale=scale, reference=ref)
+    b = generalized_procrustes_stream(ShapeSource.from_array(x, batch_size=7), weights=w,
+                                      scale=scale, reference=ref)
+    assert (b.n_iterations, b.converged) == (a.n_iterations, a.converged)
+    assert b.converged
+    np.testing.assert_allclose(b.mean, a.mean, rtol=0, atol=1e-8)
+    assert b.rms == pytest.approx(a.rms, rel=1e-10)
+    for ta, tb in zip(a.transforms, b.transforms, strict=True):
+        np.testing.assert_allclose(tb.rotation, ta.rotation, atol=1e-10)
+        np.testing.assert_allclose(tb.translation, ta.translation, atol=1e-8)
+        assert tb.scale == pytest.approx(ta.scale, rel=1e-10)
+    src = ShapeSource.from_array(x, batch_size=7)
+    aligned = np.concatenate([s for _, s in b.aligned(src).batches("check")])
+    np.testing.assert_allclose(aligned, a.aligned, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(b.aligned_mean, a.aligned.mean(0), rtol=0, atol=1e-8)
+
+
+def test_streaming_build_equals_in_memory_build(rng):
+    """build_model on a ShapeSource (streaming GPA + block-Gram PCA) gives the in-memory
+    model: mean, eigenvalues, components up to sign (tolerances: float rounding only)."""
+    from headrecon.shape_source import ShapeSource
+
+    model = _known_model(rng)
+    meshes = _posed(rng, model.sample(70, torch.Generator().manual_seed(4)))
+    a = build_model(meshes, model.faces, n_components=len(LAM))
+    b = build_model(ShapeSource.from_array(meshes, batch_size=8), model.faces,
+                    n_components=len(LAM), block_size=24)
+    np.testing.assert_allclose(b.shape.mean, a.shape.mean, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(b.shape.variances, a.shape.variances, rtol=1e-9)
+    assert np.sin(subspace_angles(a.shape.basis, b.shape.basis)).max() < 1e-8
+    dots = np.abs((a.shape.basis * b.shape.basis).sum(0))
+    np.testing.assert_allclose(dots, 1.0, atol=1e-8)
+    ea, eb = a.info.extra["build"], b.info.extra["build"]
+    assert (ea["streaming"], eb["streaming"]) == (False, True)
+    assert eb["gpa_iterations"] == ea["gpa_iterations"] and eb["gpa_converged"]
+    assert (eb["batch_size"], eb["block_size"]) == (8, 24)
+    # All modes by variance share as well.
+    full_a = build_model(meshes, model.faces, variance_ratio=0.95)
+    full_b = build_model(ShapeSource.from_array(meshes, batch_size=8), model.faces,
+                         variance_ratio=0.95, block_size=24)
+    assert full_b.shape.n_components == full_a.shape.n_components
+    np.testing.assert_allclose(full_b.shape.variances, full_a.shape.variances, rtol=1e-9)
+
+
+def test_streaming_build_rejects_bad_input(rng):
+    from headrecon.shape_source import ShapeSource
+
+    with pytest.raises(InvalidInputError, match="faces"):
+        build_model(ShapeSource.from_array(np.ones((3, 4, 3))))
+    with pytest.raises(InvalidInputError, match="at least 2"):
+        build_model(ShapeSource.from_array(np.ones((1, 4, 3))), np.array([[0, 1, 2]]))
