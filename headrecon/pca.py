@@ -393,7 +393,11 @@ def _n_kept(var: np.ndarray, rank: int, n_components: int | None,
     return rank
 
 
-def _lowdin_columns(u: np.ndarray, block: int = 4096) -> None:
+# Rows of a D x k array updated at a time (4096 x 2000 float64 = 66 MB of temporaries).
+_ROW_BLOCK = 4096
+
+
+def _lowdin_columns(u: np.ndarray, block: int = _ROW_BLOCK) -> None:
     """In-place Löwdin re-orthonormalisation of the nearly orthonormal columns of ``u``
     (D, k): ``u <- u (u^T u)^-1/2``, one block of rows at a time so that no second
     D x k array is allocated."""
@@ -515,7 +519,9 @@ def fit_pca_stream(
     for start, b in source.batches("PCA components"):
         b = b.reshape(len(b), dim)
         b -= flat_mean
-        u += b.T @ coef[start:start + len(b)]
+        c = coef[start:start + len(b)]
+        for lo in range(0, dim, _ROW_BLOCK):  # row blocks: no second D x k temporary
+            u[lo:lo + _ROW_BLOCK] += b[:, lo:lo + _ROW_BLOCK].T @ c
     _lowdin_columns(u)
     return PCAModel(mean, u, var[:k], faces)
 
