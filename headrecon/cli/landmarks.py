@@ -1,8 +1,15 @@
-"""``headrecon landmarks PHOTO|DIR|GLOB ...`` and ``headrecon setup-landmarks``.
+"""``headrecon landmarks PHOTO|DIR|GLOB ...``, ``headrecon scan-landmarks SCAN`` and
+``headrecon setup-landmarks``.
 
 Several photos, a folder or a pattern are a batch (:mod:`headrecon.runner`): one folder
 per photo under ``-o DIR`` with ``landmarks.json`` and ``overlay.png``, and
 ``manifest.jsonl``.
+
+``headrecon scan-landmarks SCAN.ply -o OUT.json [--model MODEL] [--overlay OUT.png]``
+finds 3D landmarks on a raw scan (:func:`headrecon.render.scan_landmarks.scan_landmarks`)
+and writes them as ``{name: [x, y, z]}`` (mm, the scan's frame), the format
+``headrecon register --landmarks`` reads, atomically, with ``scan-landmarks.config.json``
+beside it. A scan without a face writes nothing and exits with status 1.
 """
 
 from __future__ import annotations
@@ -129,6 +136,79 @@ def _landmarks(args: argparse.Namespace) -> int:
     return 0
 
 
+def draw_scan_overlay(vertices, faces, colors, result, size: int = 480):
+    """(H, W, 3) uint8: the scan rendered from ``result``'s frontal view with its iBUG
+    points (red) and ear points (blue, where in view) drawn."""
+    import cv2
+    import numpy as np
+
+    from ..mesh import Mesh
+    from ..render import Renderer
+
+    cam = result.frontal_camera
+    c = None if colors is None else np.asarray(colors, np.float64) / 255.0
+    with Renderer(cam.width, cam.height) as r:
+        img = np.ascontiguousarray(
+            r.render(Mesh(vertices, faces, colors=c), cam, cull_back_faces=False).color.copy())
+    rad = max(1, round(cam.width / 240))
+    for name, p in result.points.items():
+        (u, v), = cam.project(np.asarray(p)[None]).pixels
+        if cam.in_image(np.array([u, v])):
+            colour = (255, 0, 0) if name.startswith("ibug") else (0, 90, 255)
+            cv2.circle(img, (int(round(u)), int(round(v))), rad, colour, -1)
+    return img
+
+
+def _scan_landmarks(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ..atomic import atomic_write_text
+    from ..errors import InvalidInputError
+    from ..io import read_mesh, resolve_model
+    from ..io.atomic import atomic_path
+    from ..render.scan_landmarks import ScanLandmarkConfig, scan_landmarks
+    from ._common import check_output_file, progress_callback
+
+    out = check_output_file(args.output)
+    overlay = check_output_file(args.overlay, "--overlay") if args.overlay else None
+    mesh = read_mesh(args.scan)
+    colors = None
+    if mesh.colors is not None and not args.untextured:
+        colors = np.rint(255 * np.clip(mesh.colors, 0, 1)).astype(np.uint8)
+    model = resolve_model(args.model, cache_dir=args.cache_dir) if args.model else None
+    cfg = ScanLandmarkConfig(ears=not args.no_ears, ear_network=args.ear_network)
+    res = scan_landmarks(mesh.vertices, mesh.faces, colors, model=model, config=cfg,
+                         cache=args.cache_dir, progress=progress_callback())
+    summary = {"scan": str(args.scan), "detected": res.detected, "reason": res.reason,
+               "convention": res.convention, "points": len(res.points),
+               "views": len(res.views),
+               "face_views_found": sum(v.found for v in res.views if v.kind == "face")}
+    if not res.detected:
+        emit(summary, args.json, f"{args.scan}: no landmarks ({res.reason})")
+        return 1
+    atomic_write_text(out, dump_json(res.to_json_dict()) + "\n")
+    if overlay is not None:
+        import cv2
+
+        img = draw_scan_overlay(mesh.vertices, mesh.faces, colors, res)
+        with atomic_path(overlay) as tmp:
+            if not cv2.imwrite(str(tmp), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
+                raise InvalidInputError(f"--overlay {overlay}: expected a writable image path "
+                                        f"with a known extension (.png, .jpg)")
+    spread = {k: v for k, v in res.spread_mm.items() if np.isfinite(v)}
+    write_config(out.parent, "scan-landmarks", args, resolved=cfg.__dict__,
+                 convention=res.convention, output=str(out))
+    summary.update(output=str(out), overlay=None if overlay is None else str(overlay),
+                   median_spread_mm=float(np.median(list(spread.values()))) if spread else None)
+    n_ear = sum(k.startswith("ear_") for k in res.points)
+    text = (f"{args.scan}: {len(res.points)} landmarks ({len(res.points) - n_ear} face, "
+            f"{n_ear} ear) -> {out}\n  convention {res.convention}; "
+            f"{summary['face_views_found']} face views; median spread across views "
+            f"{summary['median_spread_mm']:.2f} mm")
+    emit(summary, args.json, text)
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("landmarks", help="detect faces and dense landmarks in a photo")
     p.add_argument("images", nargs="+", metavar="PHOTO|DIR|GLOB",
@@ -150,6 +230,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_json_flag(p)
     add_cache_flag(p)
     p.set_defaults(func=_landmarks)
+
+    q = sub.add_parser("scan-landmarks",
+                       help="3D landmarks on a raw scan: render, detect, back-project, fuse")
+    q.add_argument("scan", metavar="SCAN", help="the scan (.ply or .obj, mm; vertex colours "
+                                                "are used when present)")
+    q.add_argument("-o", "--output", required=True,
+                   help="landmark JSON {name: [x, y, z]} (for register --landmarks)")
+    q.add_argument("--model", default=None,
+                   help="correct the iBUG points to this model's landmarks through its "
+                        "dense map, and place the ear crops from its template (default: "
+                        "the detector's iBUG convention, the synthetic head's ears)")
+    q.add_argument("--overlay", default=None, help="also write a PNG of the frontal view "
+                                                   "with the landmarks")
+    q.add_argument("--untextured", action="store_true",
+                   help="ignore the scan's colours (render it grey)")
+    q.add_argument("--no-ears", action="store_true", help="face landmarks only")
+    q.add_argument("--ear-network", default="default",
+                   help="ear network: default (FRL fine-tuned), synthetic, a cache name or "
+                        "an .onnx path")
+    add_json_flag(q)
+    add_cache_flag(q)
+    q.set_defaults(func=_scan_landmarks)
 
     s = sub.add_parser("setup-landmarks",
                        help="convert MediaPipe 0.10.21's face models to ONNX in the cache")
