@@ -176,7 +176,8 @@ def _scan_landmarks(args: argparse.Namespace) -> int:
     if mesh.colors is not None and not args.untextured:
         colors = np.rint(255 * np.clip(mesh.colors, 0, 1)).astype(np.uint8)
     model = resolve_model(args.model, cache_dir=args.cache_dir) if args.model else None
-    cfg = ScanLandmarkConfig(ears=not args.no_ears, ear_network=args.ear_network)
+    cfg = ScanLandmarkConfig(ears=not args.no_ears, ear_network=args.ear_network,
+                             n_directions=args.directions)
     res = scan_landmarks(mesh.vertices, mesh.faces, colors, model=model, config=cfg,
                          cache=args.cache_dir, progress=progress_callback())
     summary = {"scan": str(args.scan), "detected": res.detected, "reason": res.reason,
@@ -246,6 +247,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--untextured", action="store_true",
                    help="ignore the scan's colours (render it grey)")
     q.add_argument("--no-ears", action="store_true", help="face landmarks only")
+    q.add_argument("--directions", type=int, default=26,
+                   help="view directions of the frontal search besides the six axis "
+                        "directions (default 26: any orientation is within ~35 degrees "
+                        "of one)")
     q.add_argument("--ear-network", default="default",
                    help="ear network: default (FRL fine-tuned), synthetic, a cache name or "
                         "an .onnx path")

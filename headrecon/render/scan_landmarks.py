@@ -579,7 +579,22 @@ def scan_landmarks(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray |
     dist = distance_to_fit(scan.radius, f_coarse, s, 0.95)
     dirs = np.concatenate([np.vstack([np.eye(3), -np.eye(3)])[[2, 5, 0, 3, 1, 4]],
                            sphere_directions(cfg.n_directions)])
-    scored = []
+    scored: list = []  # (score, order, camera, render, quarter turns)
+    tried: set[int] = set()
+    fits = {"no mesh": 0, "rms": []}
+
+    def try_view(c) -> tuple | None:
+        """The canonical-face frame from one candidate view, or None."""
+        tried.add(c[1])
+        p3, _ = face_points(c[3].color, c[2], c[3].depth_mm, c[4])
+        if p3 is None or np.isfinite(p3).all(1).sum() < 100:
+            fits["no mesh"] += 1
+            return None
+        T, rms = align(p3)
+        fits["rms"].append(rms)
+        return (T, rms) if rms <= cfg.max_alignment_rms else None
+
+    frame = None
     with Renderer(s, s) as r:
         for i_dir, d in enumerate(dirs):
             tick("frontal search", i_dir, len(dirs))
@@ -587,30 +602,38 @@ def scan_landmarks(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray |
             cam = Camera.look_at(scan.centre + dist * d, scan.centre, helper, focal_px=f_coarse,
                                  width=s, height=s)
             res = r.render(scan.mesh, cam, cull_back_faces=False)
+            here = []
             for k in range(4):
                 det = _detect(np.ascontiguousarray(np.rot90(res.color, k)), config=dcfg,
                               cache=cache)
                 if det.found:
-                    scored.append((float(det.faces[0].score), len(scored), cam, res, k))
-            if cfg.accept_score is not None and scored and \
-                    max(x[0] for x in scored) >= cfg.accept_score:
-                break
+                    here.append((float(det.faces[0].score), len(scored) + len(here), cam, res,
+                                 k))
+            scored += here
+            if cfg.accept_score is not None and here:
+                best = max(here, key=lambda x: x[0])
+                if best[0] >= cfg.accept_score:
+                    frame = try_view(best)
+                    if frame is not None:
+                        break
         tick("frontal search", len(dirs), len(dirs))
     if not scored:
         return none(f"no face found in {len(dirs)} directions x 4 rotations")
-    scored.sort(key=lambda x: -x[0])
-    frame = None
-    for _score, _, cam, res, k in scored[:4]:
-        p3, _ = face_points(res.color, cam, res.depth_mm, k)
-        if p3 is None or np.isfinite(p3).all(1).sum() < 100:
-            continue
-        T, rms = align(p3)
-        if rms <= cfg.max_alignment_rms:
-            frame = (T, rms)
-            break
     if frame is None:
-        return none(f"no view's face mesh fits the canonical face within "
-                    f"{cfg.max_alignment_rms} mm RMS (best detector score {scored[0][0]:.2f})")
+        for c in sorted(scored, key=lambda x: -x[0]):
+            if c[1] in tried:
+                continue
+            if len(tried) >= 8:
+                break
+            frame = try_view(c)
+            if frame is not None:
+                break
+    if frame is None:
+        best_rms = f"{min(fits['rms']):.1f}" if fits["rms"] else "none"
+        return none(f"no face: of {len(tried)} detections (best score "
+                    f"{max(x[0] for x in scored):.2f}), {fits['no mesh']} had no face mesh "
+                    f"and none fitted the canonical face within {cfg.max_alignment_rms} mm "
+                    f"RMS (best {best_rms})")
 
     def frame_of(T):
         up = T.rotation[:, 1]

@@ -172,7 +172,7 @@ def test_a_non_face_object_is_not_detected(make_renderer, landmark_cache):
                          cache=landmark_cache)
     assert not res.detected
     # the detector may fire weakly on a bare ellipsoid; the canonical-face fit rejects it
-    assert "no face found" in res.reason or "canonical face" in res.reason
+    assert res.reason.startswith("no face")
     assert res.points == {} and res.views == ()
 
 
