@@ -26,6 +26,7 @@ COMMAND_MODULES = [
     "ears",
     "reconstruct",
     "evaluate",
+    "synthetic",
 ]
 
 

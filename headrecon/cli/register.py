@@ -18,6 +18,22 @@ closest point of the source surface)::
 
 Landmarks present in both files are paired by name. Give ``-`` for a file to use the
 model's own landmark set (when SOURCE/TARGET is a model).
+
+Raw scans onto a model's template (every positional is then a scan, always a batch)::
+
+    headrecon register SCANS... --template MODEL -o DIR --landmarks - 'lm/{stem}.json'
+        [--stiffness-weights uniform|face|FILE.npy] [--init model|mean]
+        [--quality RULES.json] [--sheet 6]
+
+Each scan gets the model's mean registered onto it
+(:func:`headrecon.registration.quality.register_scan`: similarity from the landmarks, a
+model fit, landmark-guided optimal-step NICP with per-vertex stiffness weights, clutter
+dropped by distance (default 20 mm), normal and boundary tests), statistics of the
+result and a decision ``ok``/``failed`` with its reasons (thresholds of
+:class:`~headrecon.registration.quality.QualityRules`, or a JSON of them, e.g. from
+``benchmarks/raw_scans.py --calibrate-only``). Each manifest record's summary carries
+``status``, ``failure_reasons`` and ``statistics``; ``DIR/report.md`` and
+``DIR/report.json`` list every scan, ``DIR/worst.png`` shows the worst registrations.
 """
 
 from __future__ import annotations
@@ -34,10 +50,14 @@ from ._common import (
     add_cache_flag,
     add_json_flag,
     batch_config,
+    batch_progress,
+    check_output_dir,
+    dump_json,
     emit,
     namespace,
     progress,
     run_batch_command,
+    runner_config,
     write_config,
 )
 
@@ -236,8 +256,240 @@ def _batch_one(path: Path, folder: Path, ctx: dict) -> dict:
     return summary
 
 
+# ----------------------------------------------------------------------------- --template
+
+
+def _scan_config(args: argparse.Namespace, model):
+    import dataclasses
+
+    from ..registration.quality import SCAN_NICP, ScanRegistrationConfig
+
+    kw = {}
+    if args.stiffness is not None:
+        kw["stiffness"] = _floats(args.stiffness)
+        kw["landmark_weights"] = (_floats(args.landmark_weights) if args.landmark_weights
+                                  else (SCAN_NICP.landmark_weights[-1],) * len(kw["stiffness"]))
+    elif args.landmark_weights is not None:
+        kw["landmark_weights"] = _floats(args.landmark_weights)
+    nicp = dataclasses.replace(
+        SCAN_NICP, **kw, max_iterations=args.max_iterations,
+        distance_threshold=(SCAN_NICP.distance_threshold if args.distance_threshold is None
+                            else args.distance_threshold),
+        normal_threshold_deg=None if args.normal_threshold <= 0 else args.normal_threshold,
+        drop_boundary=not args.keep_boundary, solver=args.solver)
+    sw = args.stiffness_weights
+    if sw not in ("uniform", "face"):
+        path = Path(sw)
+        if path.suffix != ".npy" or not path.is_file():
+            raise InvalidInputError(f"--stiffness-weights: expected uniform, face or an "
+                                    f"existing .npy file, got {sw!r}")
+        sw = np.load(path, allow_pickle=False)
+        if sw.shape != (model.n_vertices,):
+            raise InvalidInputError(f"--stiffness-weights {path}: expected ({model.n_vertices},) "
+                                    f"weights (one per template vertex), got {sw.shape}")
+    return ScanRegistrationConfig(nicp=nicp, stiffness=sw, init=args.init)
+
+
+def _quality_rules(spec: str | None):
+    from ..registration.quality import QualityRules
+
+    if spec is None:
+        return QualityRules()
+    data = _read_landmark_file(spec)  # a JSON object
+    return QualityRules.from_dict(data.get("rules", data))
+
+
+def _template_shared(config: dict) -> dict:
+    from ..io import resolve_model
+
+    args = namespace(config)
+    model = resolve_model(args.template, cache_dir=args.cache_dir)
+    return {"model": model, "config": _scan_config(args, model),
+            "rules": _quality_rules(args.quality), "args": args}
+
+
+def _template_one(path: Path, folder: Path, ctx: dict) -> dict:
+    from ..io import read_mesh, write_mesh
+    from ..io.atomic import atomic_write_text
+    from ..registration.quality import assess, register_scan
+
+    args, model = ctx["args"], ctx["model"]
+    scan = read_mesh(path)
+    lm_file = args.landmarks[1].replace("{stem}", path.stem)
+    lms = _target_points(lm_file, scan, None)
+    reg = register_scan(model, scan.vertices, scan.faces, lms, config=ctx["config"])
+    decision = assess(reg.statistics, ctx["rules"])
+    out = folder / f"registered.{args.mesh_format}"
+    write_mesh(model.template.with_vertices(reg.vertices), out)
+    res = reg.nicp
+    summary = {
+        "output": str(out),
+        "status": decision.status,
+        "failure_reasons": list(decision.reasons),
+        "statistics": reg.statistics.to_dict(),
+        "scan_vertices": scan.n_vertices,
+        "landmarks": len(reg.landmark_names),
+        "iterations": res.n_iterations,
+        "nicp_seconds": res.seconds,
+        "solver": res.solver,
+    }
+    atomic_write_text(folder / "quality.json", dump_json(summary) + "\n")
+    return summary
+
+
+def _template_records(summary) -> list[dict]:
+    """One row per scan (ok, rejected by quality, or failed with an error)."""
+    from ..runner import TASK_FILE
+
+    rows = []
+    for r in summary.records:
+        summ = r.summary
+        if summ is None and r.status == "skipped" and r.output:
+            try:
+                summ = json.loads((Path(r.output) / TASK_FILE).read_text())["summary"]
+            except (OSError, ValueError, KeyError):
+                summ = None
+        if r.status == "failed" or summ is None:
+            rows.append({"scan": r.input, "status": "failed",
+                         "failure_reasons": [f"error: {r.error}"], "statistics": None,
+                         "output": None})
+        else:
+            rows.append({"scan": r.input, "status": summ["status"],
+                         "failure_reasons": summ["failure_reasons"],
+                         "statistics": summ["statistics"], "output": summ["output"]})
+    return rows
+
+
+def _badness(row: dict, rules) -> float:
+    """How far beyond (> 1) or within (< 1) its thresholds a registration is."""
+    from ..registration.quality import RULE_SENSE
+
+    st = row["statistics"]
+    if st is None:
+        return float("inf")
+    worst = 0.0
+    for name, sense in RULE_SENSE.items():
+        thr = getattr(rules, name)
+        if thr is None or not np.isfinite(st.get(name, np.nan)):
+            continue
+        v = st[name]
+        ratio = v / thr if sense == "max" else thr / max(v, 1e-9)
+        worst = max(worst, ratio)
+    return worst
+
+
+def _write_sheet(rows: list[dict], model, out: Path, n: int) -> Path | None:
+    """Scan and registration, front and side, of the ``n`` worst registrations."""
+    import logging
+
+    from ..io import read_mesh
+    from ..mesh import Mesh
+    from ..registration import procrustes
+
+    log = logging.getLogger(__name__)
+    try:
+        from ..render.renderer import Renderer
+        from ..render.sheet import contact_sheet, frame_mesh, save_png
+
+        ims, labels = [], []
+        with Renderer(200, 200) as r:
+            for row in rows[:n]:
+                if row["output"] is None:
+                    continue
+                reg = read_mesh(row["output"])
+                scan = read_mesh(row["scan"])
+                back = procrustes(reg.vertices, model.shape.mean, scale=True)
+                reg_m = reg.with_vertices(back.apply(reg.vertices))
+                scan_m = Mesh(back.apply(scan.vertices), scan.faces, colors=scan.colors)
+                for mesh, what in ((scan_m, "scan"), (reg_m, "registered")):
+                    for yaw in (0.0, 70.0):
+                        cam = frame_mesh(reg_m.vertices, yaw, 0.0, width=200, height=200)
+                        ims.append(r.render(mesh, cam).color)
+                        labels.append(f"{Path(row['scan']).stem} {what} {row['status']}")
+        if not ims:
+            return None
+        return save_png(out / "worst.png", contact_sheet(ims, labels, columns=4))
+    except Exception as exc:  # rendering is optional: no OpenGL, no sheet
+        log.warning("register: no picture sheet (%s: %s)", type(exc).__name__, exc)
+        return None
+
+
+def _write_report(rows: list[dict], rules, out: Path, sheet: Path | None) -> None:
+    from ..io.atomic import atomic_write_text
+
+    counts = {s: sum(r["status"] == s for r in rows) for s in ("ok", "failed")}
+    atomic_write_text(out / "report.json", dump_json(
+        {"counts": counts, "rules": rules.to_dict(), "sheet": sheet, "scans": rows}) + "\n")
+    cols = ["residual_mm", "landmark_error_mm", "face_coverage", "unexplained",
+            "stretch_p95", "model_residual_mm", "model_norm"]
+    lines = ["# headrecon register --template: report", "",
+             f"{counts['ok']} ok, {counts['failed']} failed (rules: {rules.source}); "
+             + (f"worst registrations in `{sheet.name}`." if sheet else "no picture sheet."),
+             "", "| scan | status | " + " | ".join(cols) + " | reasons |",
+             "|---" * (len(cols) + 3) + "|"]
+    for r in rows:
+        st = r["statistics"] or {}
+        vals = [f"{st[c]:.3g}" if c in st else "" for c in cols]
+        lines.append(f"| {Path(r['scan']).name} | {r['status']} | " + " | ".join(vals)
+                     + f" | {'; '.join(r['failure_reasons'])} |")
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+
+
+def _register_template(args: argparse.Namespace) -> int:
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    from ..runner import MESH_SUFFIXES, Job, expand_inputs, run_batch
+
+    if args.landmarks is None:
+        raise InvalidInputError("--template: expected --landmarks - 'DIR/{stem}.json' (the "
+                                "model's landmarks and one file per scan), got none")
+    if args.landmarks[0] != "-":
+        raise InvalidInputError(f"--template: expected '-' (the model's own landmarks) as "
+                                f"the first --landmarks file, got {args.landmarks[0]!r}")
+    scans = [args.source, *args.targets]
+    out = check_output_dir(args.output)
+    job = Job(name="register", run=_template_one, config=batch_config(args),
+              shared=_template_shared, suffixes=MESH_SUFFIXES)
+    total = len(expand_inputs(scans, MESH_SUFFIXES))
+    update, close = batch_progress(total, "register")
+    try:
+        with logging_redirect_tqdm():
+            summary = run_batch(job, scans, out, runner_config(args), progress=update)
+    finally:
+        close()
+    from ..io import resolve_model
+
+    model = resolve_model(args.template, cache_dir=args.cache_dir)
+    rules = _quality_rules(args.quality)
+    rows = _template_records(summary)
+    worst = sorted(rows, key=lambda r: -_badness(r, rules))
+    sheet = _write_sheet(worst, model, out, args.sheet) if args.sheet > 0 else None
+    _write_report(rows, rules, out, sheet)
+    c = summary.counts
+    n_ok = sum(r["status"] == "ok" for r in rows)
+    lines = [f"register: {len(rows)} scans, {n_ok} ok, {len(rows) - n_ok} failed "
+             f"({c['failed']} with an error, {c['skipped']} already done) in "
+             f"{summary.seconds:.1f} s; report {out / 'report.md'}"]
+    lines += [f"  failed {Path(r['scan']).name}: {'; '.join(r['failure_reasons'])}"
+              for r in rows if r["status"] == "failed"]
+    emit({"counts": {"ok": n_ok, "failed": len(rows) - n_ok}, "manifest": summary.manifest,
+          "report": out / "report.json", "seconds": summary.seconds, "scans": rows},
+         args.json, "\n".join(lines))
+    return 0 if not summary.failed else 1
+
+
 def _register(args: argparse.Namespace) -> int:
     from ..runner import MESH_SUFFIXES, Job, is_batch
+
+    if args.template is not None:
+        return _register_template(args)
+    for flag, val, default in (("--stiffness-weights", args.stiffness_weights, "uniform"),
+                               ("--init", args.init, "model"), ("--quality", args.quality, None)):
+        if val != default:
+            raise InvalidInputError(f"{flag}: expected only with --template, got {val!r}")
+    if not args.targets:
+        raise InvalidInputError("expected SOURCE and at least one TARGET (or --template MODEL "
+                                "with scans), got only one positional argument")
 
     if is_batch(args.targets):
         job = Job(name="register", run=_batch_one, config=batch_config(args),
@@ -259,10 +511,26 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=__doc__.split("\n\n", 1)[1],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("source", help="template: mesh file (.obj/.ply) or model (.npz or name)")
-    p.add_argument("targets", nargs="+", metavar="TARGET|DIR|GLOB",
+    p.add_argument("source", metavar="SOURCE|SCAN",
+                   help="template: mesh file (.obj/.ply) or model (.npz or name); with "
+                   "--template the first scan")
+    p.add_argument("targets", nargs="*", metavar="TARGET|DIR|GLOB",
                    help="target surface: mesh file or model (its mean); a folder, a pattern "
-                   "or several for a batch")
+                   "or several for a batch; with --template more scans")
+    p.add_argument("--template", default=None, metavar="MODEL",
+                   help="register the mean of MODEL onto every positional (raw scans), with "
+                   "quality statistics, a decision per scan, report.md and worst.png")
+    p.add_argument("--stiffness-weights", default="uniform", metavar="uniform|face|FILE.npy",
+                   help="--template: per-vertex stiffness weights (face: stiff inner face, "
+                   "ten times freer at the back of the head; a .npy of (V,) > 0)")
+    p.add_argument("--init", choices=("model", "mean"), default="model",
+                   help="--template: NICP starts from the model fitted to the scan, or from "
+                   "the landmark-aligned mean")
+    p.add_argument("--quality", default=None, metavar="RULES.json",
+                   help="--template: failure thresholds (QualityRules fields; default: the "
+                   "built-in calibration)")
+    p.add_argument("--sheet", type=int, default=6,
+                   help="--template: worst registrations in worst.png (0: none)")
     p.add_argument("-o", "--output", required=True,
                    help="registered mesh (.obj or .ply); a batch: the output folder (one "
                    "folder per target and manifest.jsonl)")

@@ -1,0 +1,313 @@
+"""Raw scans end to end: synthetic scans with ground truth -> ``headrecon register
+--template`` -> registration error, failure detection, throughput, and models built from
+the registrations against models built from the true meshes.
+
+Steps (each prints its figures):
+
+1. A calibration set (``--calib-n`` good scans, seed ``--calib-seed``) and a benchmark set
+   (``--n`` good and ``--broken`` broken scans, seed ``--seed``) of the synthetic default's
+   population heads, written by ``headrecon synthetic scans`` (skin colours from
+   headrecon.render.skin).
+2. Landmarks: ``--landmarks truth`` (the only kind until the automatic scan landmarker is
+   integrated): the true landmark positions plus Gaussian noise of ``--landmark-noise`` mm
+   per axis, one JSON per scan. Prints ``landmark error mm`` of the landmarks used.
+3. ``headrecon register CALIB --template synthetic-head``; the failure thresholds are set
+   from its statistics (:func:`headrecon.registration.quality.calibrate_rules`) and
+   written to ``OUT/rules.json``; ``--calibrate-only`` stops here.
+4. ``headrecon register BENCH --template synthetic-head --quality OUT/rules.json
+   --workers W``. Prints ``registration error mm: X`` (mean per-vertex distance of the
+   registered template to the true correspondence, in the head's mm (the scan's scale
+   divided out), over the truly observed vertices: the headline), the same over all
+   vertices, per kind of broken scan whether it was caught, ``failure recall: X`` and
+   ``failure precision: Y`` (positives: the broken scans; the good scans are the
+   negatives).
+5. Throughput: the first ``--timing-scans`` good scans registered again (``--force``) on 1
+   and on 2 Ray workers: ``scans per minute`` from each command's wall time (Ray's start
+   included).
+6. A model from the registered good scans that passed (similarity GPA + PCA,
+   :func:`headrecon.registration.build_model`) against one from the same heads' true
+   meshes: generalization and specificity (:mod:`headrecon.evaluation.intrinsic`) on the
+   synthetic default's held-out heads, side by side.
+7. With ``../shared/data`` present (benchmarks/_data.py): ``--ict-n`` ICT-FaceKit samples
+   scanned and registered onto ICT-FaceKit's template, registration error only (the
+   thresholds were calibrated on the synthetic head model).
+
+Run: ``.venv/bin/python benchmarks/raw_scans.py [--n 8] [--broken 8] [--calib-n 8]
+[--timing-scans 4] [--ict-n 2] [--out DIR] [--skip timing,model,ict]``; takes a few
+minutes on 2 cores with the defaults. Everything is written under ``--out`` (default a
+temporary folder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import _data
+
+
+def _cli(*argv: str) -> int:
+    from headrecon.cli.main import main
+
+    return main([str(a) for a in argv])
+
+
+def _scan_set(out: Path, n: int, broken: int, seed: int, model: str) -> list[dict]:
+    rc = _cli("synthetic", "scans", "-o", out, "--n", n, "--broken", broken, "--seed", seed,
+              "--model", model)
+    if rc != 0:
+        raise SystemExit(f"headrecon synthetic scans failed ({rc})")
+    return json.loads((out / "truth" / "index.json").read_text())["scans"]
+
+
+def _landmarks(out: Path, index: list[dict], kind: str, noise: float, seed: int) -> float:
+    """Write one landmark JSON per scan; the mean 3D error of the landmarks written."""
+    if kind == "auto":
+        try:
+            from headrecon.render import scan_landmarks  # noqa: F401
+        except ImportError:
+            raise SystemExit("--landmarks auto: the automatic scan landmarker "
+                             "(headrecon.render.scan_landmarks) is not there yet; use truth"
+                             ) from None
+        raise SystemExit("--landmarks auto: not wired into this benchmark yet")
+    rng = np.random.default_rng(seed)
+    (out / "landmarks").mkdir(exist_ok=True)
+    errs = []
+    for r in index:
+        truth = json.loads((out / "truth" / f"{r['name']}.landmarks.json").read_text())
+        noisy = {}
+        for name, p in truth.items():
+            d = rng.normal(0.0, noise, 3)
+            noisy[name] = (np.asarray(p) + d).tolist()
+            if r["broken"] is None:
+                errs.append(float(np.linalg.norm(d)))
+        (out / "landmarks" / f"{r['name']}.json").write_text(json.dumps(noisy))
+    return float(np.mean(errs)) if errs else float("nan")
+
+
+def _register(scans: Path, out: Path, template: str, *extra) -> float:
+    t = time.perf_counter()
+    rc = _cli("register", scans, "--template", template, "-o", out, "--landmarks", "-",
+              str(scans.parent / "landmarks" / "{stem}.json"), *extra)
+    if rc != 0:
+        print(f"  (register exited {rc}: some scan raised an error; see the report)")
+    return time.perf_counter() - t
+
+
+def _rows(out: Path) -> dict[str, dict]:
+    rep = json.loads((out / "report.json").read_text())
+    return {Path(r["scan"]).stem: r for r in rep["scans"]}
+
+
+def _errors(set_dir: Path, reg_dir: Path, index: list[dict]) -> tuple[list, list, dict]:
+    from headrecon.io import read_mesh
+
+    rows = _rows(reg_dir)
+    obs, allv, meshes = [], [], {}
+    for r in index:
+        if r["broken"] is not None:
+            continue
+        row = rows[r["name"]]
+        if row["output"] is None:
+            continue
+        tr = np.load(set_dir / "truth" / f"{r['name']}.npz")
+        reg = read_mesh(row["output"]).vertices
+        e = np.linalg.norm(reg - tr["vertices"], axis=1) / float(tr["scale"])
+        obs.append(float(e[tr["observed"]].mean()))
+        allv.append(float(e.mean()))
+        meshes[r["name"]] = (reg, row["status"])
+    return obs, allv, meshes
+
+
+def _intrinsic(reg_meshes, true_meshes, faces, test, ks):
+    from headrecon.evaluation.intrinsic import generalization, specificity
+    from headrecon.registration import build_model, procrustes
+
+    out = {}
+    for name, meshes in (("registered scans", reg_meshes), ("true meshes", true_meshes)):
+        m = build_model(np.stack(meshes), faces, align=True, scale=True)
+        mean = m.shape.mean
+        t = np.stack([procrustes(x, mean, scale=True).apply(x) for x in test])
+        k = [k for k in ks if k <= m.shape.n_components]
+        import torch
+
+        g, _ = generalization(m.shape, t, k)
+        s, _ = specificity(m.shape, t, k, n_samples=500,
+                           generator=torch.Generator().manual_seed(0))
+        out[name] = {"ks": k, "generalization_mm": g.tolist(), "specificity_mm": s.tolist()}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=8, help="good benchmark scans")
+    ap.add_argument("--broken", type=int, default=8, help="broken benchmark scans")
+    ap.add_argument("--calib-n", type=int, default=8, help="good calibration scans")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--calib-seed", type=int, default=1000)
+    ap.add_argument("--landmarks", choices=("truth", "auto"), default="truth")
+    ap.add_argument("--landmark-noise", type=float, default=1.0, help="mm per axis")
+    ap.add_argument("--margin", type=float, default=0.25, help="calibration margin")
+    ap.add_argument("--workers", type=int, default=0, help="workers of the main runs")
+    ap.add_argument("--timing-scans", type=int, default=4)
+    ap.add_argument("--ict-n", type=int, default=2)
+    ap.add_argument("--calibrate-only", action="store_true")
+    ap.add_argument("--skip", default="", help="comma list of timing, model, ict")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    skip = {s for s in args.skip.split(",") if s}
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="raw_scans-"))
+    root.mkdir(parents=True, exist_ok=True)
+    results: dict = {"args": vars(args)}
+    print(f"output: {root}")
+    work = ["--workers", args.workers] if args.workers else []
+
+    # 1-3: calibration
+    from headrecon.registration.quality import QualityStatistics, calibrate_rules
+
+    cal = root / "calibration"
+    t0 = time.perf_counter()
+    cal_index = _scan_set(cal, args.calib_n, 0, args.calib_seed, "synthetic-head")
+    print(f"calibration set: {len(cal_index)} good scans (seed {args.calib_seed}) in "
+          f"{time.perf_counter() - t0:.0f} s")
+    lm_err = _landmarks(cal, cal_index, args.landmarks, args.landmark_noise, args.calib_seed)
+    secs = _register(cal / "scans", cal / "registered", "synthetic-head", *work)
+    stats = [QualityStatistics(**r["statistics"]) for r in _rows(cal / "registered").values()
+             if r["statistics"] is not None]
+    rules = calibrate_rules(stats, margin=args.margin,
+                            source=f"calibrated on {len(stats)} scans, seed {args.calib_seed}")
+    (root / "rules.json").write_text(json.dumps(rules.to_dict(), indent=1))
+    cal_obs, cal_all, _ = _errors(cal, cal / "registered", cal_index)
+    print(f"calibration: {len(stats)} registrations in {secs:.0f} s; registration error over "
+          f"observed vertices {np.mean(cal_obs):.2f} mm; thresholds: "
+          + ", ".join(f"{k} {v:.3g}" for k, v in rules.to_dict().items()
+                      if isinstance(v, float)))
+    results["rules"] = rules.to_dict()
+    if args.calibrate_only:
+        (root / "results.json").write_text(json.dumps(results, indent=1))
+        return 0
+
+    # 4: benchmark
+    bench = root / "benchmark"
+    index = _scan_set(bench, args.n, args.broken, args.seed, "synthetic-head")
+    lm_err = _landmarks(bench, index, args.landmarks, args.landmark_noise, args.seed)
+    print(f"benchmark set: {args.n} good + {args.broken} broken scans (seed {args.seed}), "
+          f"{np.mean([r['n_vertices'] for r in index]):.0f} scan vertices on average")
+    print(f"landmarks: true positions + N(0, {args.landmark_noise} mm^2) per axis (the "
+          f"automatic scan landmarker is not integrated yet)")
+    print(f"landmark error mm: {lm_err:.2f}")
+    secs = _register(bench / "scans", bench / "registered", "synthetic-head", "--quality",
+                     root / "rules.json", *work)
+    obs, allv, meshes = _errors(bench, bench / "registered", index)
+    print(f"registered {len(index)} scans in {secs:.0f} s")
+    print(f"registration error mm: {np.mean(obs):.2f}  (headline: mean over the good scans of "
+          f"the mean over truly observed vertices; per scan {np.round(obs, 2).tolist()})")
+    print(f"registration error over all vertices mm: {np.mean(allv):.2f}")
+    rows = _rows(bench / "registered")
+    tp = fp = fn = 0
+    per_kind: dict[str, list] = {}
+    for r in index:
+        failed = rows[r["name"]]["status"] == "failed"
+        if r["broken"] is None:
+            fp += failed
+            if failed:
+                print(f"  false alarm {r['name']}: {rows[r['name']]['failure_reasons']}")
+        else:
+            tp += failed
+            fn += not failed
+            per_kind.setdefault(r["broken"], []).append(failed)
+    for k, v in per_kind.items():
+        print(f"  broken '{k}': {sum(v)}/{len(v)} caught")
+    recall = tp / max(tp + fn, 1)
+    precision = tp / max(tp + fp, 1)
+    print(f"failure recall: {recall:.2f}")
+    print(f"failure precision: {precision:.2f}")
+    results.update(landmark_error_mm=lm_err, registration_error_mm=float(np.mean(obs)),
+                   registration_error_all_mm=float(np.mean(allv)), per_scan_observed_mm=obs,
+                   failure_recall=recall, failure_precision=precision,
+                   per_kind={k: [int(x) for x in v] for k, v in per_kind.items()},
+                   register_seconds=secs)
+
+    # 5: throughput
+    if "timing" not in skip and args.timing_scans > 0:
+        sub = root / "timing" / "scans"
+        sub.mkdir(parents=True, exist_ok=True)
+        (root / "timing" / "landmarks").mkdir(exist_ok=True)
+        good = [r["name"] for r in index if r["broken"] is None][:args.timing_scans]
+        for nm in good:
+            (sub / f"{nm}.ply").write_bytes((bench / "scans" / f"{nm}.ply").read_bytes())
+            (root / "timing" / "landmarks" / f"{nm}.json").write_bytes(
+                (bench / "landmarks" / f"{nm}.json").read_bytes())
+        speed = {}
+        for w in (1, 2):
+            s = _register(sub, root / "timing" / f"w{w}", "synthetic-head", "--workers", w,
+                          "--force", "--sheet", 0)
+            speed[w] = 60.0 * len(good) / s
+            print(f"scans per minute on {w} worker{'s' if w > 1 else ''}: {speed[w]:.2f} "
+                  f"({len(good)} scans in {s:.0f} s, Ray's start included)")
+        results["scans_per_minute"] = speed
+
+    # 6: models from registrations against models from the truth
+    if "model" not in skip:
+        from headrecon.synthetic import default_models
+
+        d = default_models()
+        truth_heads = []
+        reg_heads = []
+        for r in index:
+            if r["broken"] is None and r["name"] in meshes and meshes[r["name"]][1] == "ok":
+                tr = np.load(bench / "truth" / f"{r['name']}.npz")
+                truth_heads.append(tr["vertices"])
+                reg_heads.append(meshes[r["name"]][0])
+        if len(reg_heads) >= 3:
+            test = d.test_head_vertices("head")
+            ks = [1, 2, 3, 5, len(reg_heads) - 1]
+            res = _intrinsic(reg_heads, truth_heads, d.head_model.faces, test,
+                             sorted(set(ks)))
+            print(f"models from {len(reg_heads)} registered scans vs the same heads' true "
+                  f"meshes (similarity GPA + PCA; {len(test)} held-out heads; 500 samples):")
+            print("| k | generalization mm (registered) | generalization mm (true) | "
+                  "specificity mm (registered) | specificity mm (true) |")
+            a, b = res["registered scans"], res["true meshes"]
+            for i, k in enumerate(a["ks"]):
+                print(f"| {k} | {a['generalization_mm'][i]:.2f} | {b['generalization_mm'][i]:.2f}"
+                      f" | {a['specificity_mm'][i]:.2f} | {b['specificity_mm'][i]:.2f} |")
+            results["intrinsic"] = res
+        else:
+            print("models: fewer than 3 registrations passed; no comparison")
+
+    # 7: ICT-FaceKit
+    if "ict" not in skip and args.ict_n > 0:
+        model = _data.ict_model()
+        if model is None:
+            print("ICT-FaceKit: ../shared/data missing; skipped")
+        else:
+            from headrecon.io import save_model
+
+            path = root / "ict-facekit.npz"
+            save_model(model, path)
+            ict = root / "ict"
+            ict_index = _scan_set(ict, args.ict_n, 0, args.seed, str(path))
+            _landmarks(ict, ict_index, args.landmarks, args.landmark_noise, args.seed)
+            secs = _register(ict / "scans", ict / "registered", str(path), "--sheet", 0)
+            o, a, _ = _errors(ict, ict / "registered", ict_index)
+            print(f"ICT-FaceKit samples ({args.ict_n} scans, {model.n_vertices}-vertex "
+                  f"template, {secs:.0f} s): registration error over observed vertices "
+                  f"{np.mean(o):.2f} mm, over all {np.mean(a):.2f} mm")
+            results["ict"] = {"observed_mm": o, "all_mm": a, "seconds": secs}
+
+    (root / "results.json").write_text(json.dumps(results, indent=1, default=str))
+    print(f"results: {root / 'results.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

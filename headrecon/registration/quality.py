@@ -1,0 +1,575 @@
+"""Registration of a raw scan onto a model's template, and automatic failure detection.
+
+:func:`register_scan` is the pipeline of LSFM (Booth et al., "A 3D Morphable Model learnt
+from 10,000 faces", CVPR 2016, Sec. 3; IJCV 2018): landmarks on the scan -> similarity
+alignment of the template's landmarks to them (Procrustes) -> landmark-guided
+optimal-step NICP (Amberg et al. 2007, :func:`~headrecon.registration.nricp`) of the
+model's mean onto the scan, with per-vertex stiffness weights and data weights that drop
+clutter (distance and normal thresholds, the scan's open boundary) -> statistics of the
+result -> a decision.
+
+LSFM rejects failed registrations automatically (Sec. 3.3 of the 2016 paper: a classifier
+on statistics of the fit). Here the statistics (:class:`QualityStatistics`) are
+residuals, landmark agreement, coverage of the template by the scan, scan area the
+registration leaves unexplained, stretch of the deformation, and distance from the
+model's span; the decision (:func:`assess`) applies thresholds (:class:`QualityRules`),
+which :func:`calibrate_rules` sets from registrations of known-good scans (a calibration
+set made apart from any benchmark). Each failed rule is named in the decision's reasons.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields, replace
+from typing import Literal
+
+import numpy as np
+
+from .._validate import as_array, check_faces
+from ..errors import InvalidInputError
+from ..landmarks import LandmarkSet
+from ..mesh import edges as mesh_edges
+from .correspondence import SurfaceIndex
+from .nricp import NICPConfig, NICPResult, nricp, stiffness_from_distance
+from .procrustes import SimilarityTransform, procrustes
+
+__all__ = [
+    "QualityDecision",
+    "QualityRules",
+    "QualityStatistics",
+    "ScanRegistration",
+    "ScanRegistrationConfig",
+    "assess",
+    "calibrate_rules",
+    "quality_statistics",
+    "register_scan",
+    "scan_stiffness_weights",
+]
+
+log = logging.getLogger(__name__)
+
+# NICP settings for raw scans after the model fit (init "model"): a short, stiff schedule
+# (softer steps let the template slide along the smooth cranium: on synthetic scans,
+# ending at stiffness 5 or 2 raised the error over observed vertices by 0.2-0.6 mm) and
+# clutter rejection by distance (shoulders, a cap) besides normals and the open boundary.
+SCAN_NICP = NICPConfig(
+    stiffness=(50.0, 20.0, 10.0),
+    landmark_weights=(2.0, 2.0, 2.0),
+    max_iterations=5,
+    distance_threshold=10.0,
+    normal_threshold_deg=60.0,
+    drop_boundary=True,
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScanRegistrationConfig:
+    """Settings of :func:`register_scan`.
+
+    Attributes:
+        nicp: the NICP settings (default :data:`SCAN_NICP`: clutter farther than 10 mm,
+            normals more than 60° apart and the scan's open boundary are dropped).
+        stiffness: per-vertex stiffness weights: ``"uniform"``, ``"face"`` (stiff inner
+            face, ten times freer at the far end of the head:
+            :func:`~headrecon.registration.stiffness_from_distance` from the nose tip,
+            ``ibug31``) or a (V,) array > 0.
+        min_landmarks: fewer shared landmarks than this is an error (alignment needs 3).
+        coverage_mm: a template vertex is covered when its valid correspondence is closer.
+        unexplained_mm: a scan point farther than this from the registration (and above
+            the lower neck) is unexplained (template mm; times the fitted scale).
+        neck_cut_mm: scan points less than this above the end of the neck (along the
+            head's centre-to-neck axis) are not tested (shoulders, a torso).
+        scan_samples: scan points used for the unexplained fraction (an even stride).
+        init: ``"model"``: NICP starts from the model instance fitted to the scan
+            (:func:`fit_model_to_scan`, landmarks + closest points), ``"mean"``: from the
+            landmark-aligned mean, as plain LSFM.
+        model_iterations: closest-point iterations of the model fit.
+        model_noise_mm: noise standard deviation of the model fit's posterior
+            (probabilistic PCA prior on the coefficients).
+    """
+
+    nicp: NICPConfig = SCAN_NICP
+    stiffness: str | np.ndarray = "uniform"
+    init: Literal["model", "mean"] = "model"
+    model_iterations: int = 20
+    model_noise_mm: float = 1.0
+    min_landmarks: int = 5
+    coverage_mm: float = 3.0
+    unexplained_mm: float = 12.0
+    neck_cut_mm: float = 80.0
+    scan_samples: int = 6000
+
+    def __post_init__(self) -> None:
+        if isinstance(self.stiffness, str) and self.stiffness not in ("uniform", "face"):
+            raise InvalidInputError(
+                f"stiffness: expected 'uniform', 'face' or a (V,) array, got {self.stiffness!r}"
+            )
+        if self.init not in ("model", "mean"):
+            raise InvalidInputError(f"init: expected 'model' or 'mean', got {self.init!r}")
+        if self.model_iterations < 1 or not self.model_noise_mm > 0:
+            raise InvalidInputError("model_iterations/model_noise_mm: expected >= 1 / > 0")
+        if self.min_landmarks < 3:
+            raise InvalidInputError(f"min_landmarks: expected >= 3, got {self.min_landmarks}")
+        if not (self.coverage_mm > 0 and self.unexplained_mm > 0 and self.scan_samples > 0):
+            raise InvalidInputError("coverage_mm/unexplained_mm/scan_samples: expected > 0")
+
+    def to_dict(self) -> dict:
+        s = self.stiffness
+        return {"nicp": self.nicp.to_dict(),
+                "stiffness": s if isinstance(s, str) else f"array({len(s)})",
+                "init": self.init, "model_iterations": self.model_iterations,
+                "model_noise_mm": self.model_noise_mm,
+                "min_landmarks": self.min_landmarks, "coverage_mm": self.coverage_mm,
+                "unexplained_mm": self.unexplained_mm, "neck_cut_mm": self.neck_cut_mm,
+                "scan_samples": self.scan_samples}
+
+
+@dataclass(frozen=True)
+class QualityStatistics:
+    """Statistics of one registration (mm unless stated).
+
+    Attributes:
+        residual_mm: mean distance of the registered vertices with a valid correspondence
+            to the scan.
+        residual_p90_mm: 90th percentile of that distance.
+        landmark_error_mm: mean distance of the registered template's landmarks to the
+            scan's, after NICP.
+        alignment_rms_mm: RMS of the similarity fit of the template's landmarks to the
+            scan's (before NICP), in template units (divided by the fitted scale).
+        scale: the fitted similarity scale (scan / template).
+        coverage: fraction of template vertices with a valid correspondence within
+            ``coverage_mm``.
+        face_coverage: the same over the face (the ``face`` region, else the vertices
+            within 80 mm of the nose tip).
+        unexplained: fraction of scan points farther than ``unexplained_mm`` from the
+            registration, counting only points more than ``neck_cut_mm`` above the end of
+            the neck (clutter below the neck does not count; a fused second head does).
+        stretch_p95: 95th percentile over edges of ``|log(l / l_0)|``, edge length of the
+            registration (divided by the scale) against the template's.
+        model_residual_mm: mean per-vertex distance of the registration (similarity-aligned
+            to the mean) to its projection onto the model's span.
+        model_norm: ``||c|| / sqrt(K)`` of that projection's standard-normal coefficients
+            (about 1 for a typical head).
+    """
+
+    residual_mm: float
+    residual_p90_mm: float
+    landmark_error_mm: float
+    alignment_rms_mm: float
+    scale: float
+    coverage: float
+    face_coverage: float
+    unexplained: float
+    stretch_p95: float
+    model_residual_mm: float
+    model_norm: float
+
+    def to_dict(self) -> dict:
+        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class ScanRegistration:
+    """Result of :func:`register_scan`.
+
+    Attributes:
+        vertices: (V, 3) registered template, mm, scan frame.
+        nicp: the :class:`~headrecon.registration.NICPResult`.
+        landmark_names: the L landmarks used.
+        statistics: :class:`QualityStatistics`.
+    """
+
+    vertices: np.ndarray
+    nicp: NICPResult
+    landmark_names: tuple[str, ...]
+    statistics: QualityStatistics
+
+
+def _face_ids(model) -> np.ndarray:
+    if "face" in model.regions and len(model.regions["face"]):
+        return np.asarray(model.regions["face"], np.int64)
+    names = model.landmarks.names
+    if "ibug31" not in names:
+        return np.arange(model.n_vertices)
+    nose = model.landmarks.positions(model.shape.mean)[names.index("ibug31")]
+    return np.nonzero(np.linalg.norm(model.shape.mean - nose, axis=1) < 80.0)[0]
+
+
+def _neck_direction(model, vertices: np.ndarray) -> np.ndarray:
+    """Unit vector from the head's centre towards the neck's end (the ``neck`` region's
+    centroid, else the open boundary's), in the frame of ``vertices`` (V, 3)."""
+    from ..mesh import boundary_vertices
+
+    if "neck" in model.regions and len(model.regions["neck"]):
+        ids = np.asarray(model.regions["neck"], np.int64)
+    else:
+        ids = boundary_vertices(model.faces, model.n_vertices)
+    if not len(ids):
+        return np.array([0.0, -1.0, 0.0])
+    d = vertices[ids].mean(0) - vertices.mean(0)
+    n = float(np.linalg.norm(d))
+    return d / n if n > 0 else np.array([0.0, -1.0, 0.0])
+
+
+def scan_stiffness_weights(model, kind: str | np.ndarray) -> np.ndarray | None:
+    """(V,) stiffness weights for :func:`register_scan` (``None``: uniform).
+
+    ``"face"``: :func:`~headrecon.registration.stiffness_from_distance` from the nose tip
+    of the mean (``ibug31``), 1 at the nose, 0.1 at the farthest vertex (smooth).
+    """
+    if isinstance(kind, str):
+        if kind == "uniform":
+            return None
+        if kind == "face":
+            names = model.landmarks.names
+            if "ibug31" not in names:
+                raise InvalidInputError("stiffness 'face': expected a model with landmark "
+                                        f"ibug31 (the nose tip), got {len(names)} landmarks")
+            nose = model.landmarks.positions(model.shape.mean)[names.index("ibug31")]
+            return np.asarray(stiffness_from_distance(model.shape.mean, nose, inner=1.0,
+                                                      outer=0.1))
+        raise InvalidInputError(f"stiffness: expected 'uniform', 'face' or an array, got {kind!r}")
+    w = as_array(kind, "stiffness weights", shape=(model.n_vertices,))
+    if not (np.isfinite(w).all() and (w > 0).all()):
+        raise InvalidInputError("stiffness weights: expected finite values > 0")
+    return w
+
+
+def register_scan(
+    model,
+    scan_vertices: object,
+    scan_faces: object,
+    scan_landmarks: Mapping[str, object],
+    *,
+    config: ScanRegistrationConfig | None = None,
+) -> ScanRegistration:
+    """Register a model's mean onto a raw scan and measure the result.
+
+    Args:
+        model: a :class:`~headrecon.Model` (its mean is deformed; its landmarks pair with
+            the scan's by name).
+        scan_vertices: (P, 3) mm, the scan's frame (any pose and scale).
+        scan_faces: (Q, 3) int.
+        scan_landmarks: name -> (3,) mm on the scan (e.g. ``"ibug31"``, ``"ear_left_01"``).
+        config: :class:`ScanRegistrationConfig`.
+
+    Returns:
+        :class:`ScanRegistration` (vertices in the scan's frame).
+    """
+    cfg = config or ScanRegistrationConfig()
+    sv = as_array(scan_vertices, "scan_vertices", shape=(None, 3))
+    sf = check_faces(scan_faces, len(sv), "scan_faces")
+    if not len(sf):
+        raise InvalidInputError("scan_faces: expected at least one triangle, got none")
+    own = model.landmarks
+    names = tuple(n for n in own.names if n in scan_landmarks)
+    if len(names) < cfg.min_landmarks:
+        raise InvalidInputError(
+            f"scan_landmarks: expected at least {cfg.min_landmarks} landmarks shared with the "
+            f"model's ({list(own.names[:3])}...), got {len(names)}")
+    idx = [own.names.index(n) for n in names]
+    lms = LandmarkSet(names, own.triangles[idx], own.weights[idx])
+    target_lm = np.stack([as_array(scan_landmarks[n], f"scan_landmarks[{n!r}]", shape=(3,))
+                          for n in names])
+    mean = model.shape.mean
+    sw = scan_stiffness_weights(model, cfg.stiffness)
+    nicp_cfg = cfg.nicp
+    start = mean
+    if cfg.init == "model":
+        start = fit_model_to_scan(model, sv, sf, lms, target_lm, iterations=cfg.model_iterations,
+                                  noise_mm=cfg.model_noise_mm)
+        nicp_cfg = replace(cfg.nicp, initial_alignment="none")
+    res = nricp(start, model.faces, sv, sf, source_landmarks=lms, target_landmarks=target_lm,
+                stiffness_weights=sw, config=nicp_cfg)
+    verts = np.asarray(res.vertices)
+    stats = quality_statistics(model, verts, sv, sf, res, lms, target_lm, cfg)
+    return ScanRegistration(verts, res, names, stats)
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of an axis-angle vector (3,)."""
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-12:
+        return np.eye(3)
+    kx = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]) / angle
+    return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * (kx @ kx)
+
+
+def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
+                      landmarks: LandmarkSet, target_landmarks: np.ndarray, *,
+                      iterations: int = 10, noise_mm: float = 1.0, tangential: float = 0.05,
+                      robust_mm: float = 3.0, distance_mm: float = 12.0,
+                      normal_deg: float = 60.0) -> np.ndarray:
+    """The model instance closest to a scan, (V, 3) mm in the scan's frame.
+
+    Alternates (as in ICP with a shape model, Blanz & Vetter 1999; Amberg et al. 2008):
+    closest points of the current instance on the scan (dropping those on the scan's
+    boundary, farther than ``distance_mm`` (tightened to ``robust_mm`` over the iterations)
+    or with normals more than ``normal_deg`` apart; the rest weighted by Geman-McClure
+    weights ``1 / (1 + (d / robust_mm)^2)`` of their distance, so that clutter next to the
+    head (shoulders at the neck, a cap) pulls little), then the
+    coefficients as the probabilistic-PCA posterior mean (Tipping & Bishop 1999) under
+    point-to-plane distances to those points (Chen & Medioni 1992; point-to-point rows
+    weighted by ``tangential`` keep the tangential drift in check) and the landmarks, all
+    mapped into the model frame, solved jointly (one Gauss-Newton step) with a small
+    similarity update. Starts from the similarity of the landmarks (Procrustes).
+    """
+    from ..mesh import vertex_normals
+    from .nricp import _boundary_edge_keys, _on_boundary
+
+    shape = model.shape
+    a = shape.basis * shape.std  # (3V, K) = U diag(sqrt(lambda))
+    mean = shape.mean
+    lm_pos = landmarks.positions
+    t = procrustes(lm_pos(mean), target_landmarks, scale=True)
+    index = SurfaceIndex(scan_vertices, scan_faces)
+    bkeys, bverts = _boundary_edge_keys(scan_faces, len(scan_vertices))
+    tn = vertex_normals(scan_vertices, scan_faces)
+    cos_thr = math.cos(math.radians(normal_deg))
+    # landmark rows of the basis: a landmark is a barycentric mix of three vertices
+    tri, w = landmarks.triangles, landmarks.weights
+    a3 = a.reshape(model.n_vertices, 3, -1)
+    a_lm = np.einsum("lk,lkdc->ldc", w, a3[tri]).reshape(-1, a.shape[1])
+    k = a.shape[1]
+    c = np.zeros(k)
+    inst = mean
+    for it in range(iterations):
+        x = t.apply(inst)
+        cp = index.query(x)
+        valid = ~_on_boundary(cp, scan_faces, bkeys, bverts, len(scan_vertices))
+        # tightened towards ``robust_mm`` (scan units) as the fit improves: clutter a few
+        # mm off the head (a cap) stops pulling once the head is found
+        frac = it / max(iterations - 1, 1)
+        thr = distance_mm * (1 - frac) + robust_mm * t.scale * frac
+        valid &= cp.distances <= thr
+        sn = vertex_normals(x, model.faces)
+        tnorm = np.einsum("pk,pkd->pd", cp.barycentric, tn[scan_faces[cp.face_ids]])
+        tnorm /= np.maximum(np.linalg.norm(tnorm, axis=1, keepdims=True), 1e-300)
+        valid &= np.einsum("pd,pd->p", sn, tnorm) >= cos_thr
+        if valid.sum() < 10:
+            break
+        inv = t.inverse()
+        ids = np.nonzero(valid)[0]
+        q = inv.apply(cp.points[valid])  # model frame
+        nq = tnorm[valid] @ t.rotation
+        ql = inv.apply(target_landmarks)
+        av = a3[ids]  # (P, 3, K)
+        # Gauss-Newton on the coefficients and a small similarity G (rotation w, shift
+        # tau, scale delta, about the centroid) applied in the model frame after them:
+        # G(x) ~ x + w x (p - o) + tau + delta (p - o), p the current instance.
+        o = inst.mean(0)
+        pv = inst[ids] - o
+        pl = lm_pos(inst) - o
+
+        def pose_cols(p):  # (P, 3, 7): d x / d (w, tau, delta)
+            cols = np.zeros((len(p), 3, 7))
+            cols[:, 0, 1], cols[:, 0, 2] = p[:, 2], -p[:, 1]  # w x p = -[p]_x w
+            cols[:, 1, 0], cols[:, 1, 2] = -p[:, 2], p[:, 0]
+            cols[:, 2, 0], cols[:, 2, 1] = p[:, 1], -p[:, 0]
+            cols[:, :, 3:6] = np.eye(3)
+            cols[:, :, 6] = p
+            return cols
+
+        jv = np.concatenate([av, pose_cols(pv)], axis=2)  # (P, 3, K + 7)
+        jl = np.concatenate([a_lm.reshape(-1, 3, k), pose_cols(pl)], axis=2)
+        # point-to-plane rows n^T (m + J u - q), weak point-to-point rows (tangential)
+        # and the landmarks' 3D rows
+        # Geman-McClure weights (IRLS) of each point by its current distance, model mm
+        r = cp.distances[valid] / t.scale
+        sw = 1.0 / (1.0 + (r / robust_mm) ** 2)
+        rows = np.vstack([sw[:, None] * np.einsum("pd,pdk->pk", nq, jv),
+                          tangential * np.repeat(sw, 3)[:, None] * jv.reshape(-1, k + 7),
+                          jl.reshape(-1, k + 7)])
+        rhs = np.concatenate([sw * np.einsum("pd,pd->p", nq, q - mean[ids]),
+                              tangential * np.repeat(sw, 3) * (q - mean[ids]).ravel(),
+                              (ql - lm_pos(mean)).ravel()])
+        sigma2 = (noise_mm / t.scale) ** 2
+        reg = np.concatenate([np.full(k, sigma2), np.full(7, 1e-9)])
+        u = np.linalg.solve(rows.T @ rows + np.diag(reg), rows.T @ rhs)
+        c, w_rot, tau, delta = u[:k], u[k:k + 3], u[k + 3:k + 6], float(u[k + 6])
+        # a trust region on the pose step: a scan that is no head can send it far
+        w_rot = w_rot * min(1.0, 0.2 / max(float(np.linalg.norm(w_rot)), 1e-12))
+        delta = float(np.clip(delta, -0.2, 0.2))
+        inst = mean + (a @ c).reshape(-1, 3)
+        g_rot = _rodrigues(w_rot)
+        g = SimilarityTransform(g_rot, o + tau - (1 + delta) * g_rot @ o, 1.0 + delta)
+        t = t.compose(g)
+    return t.apply(inst)
+
+
+def quality_statistics(model, vertices: np.ndarray, scan_vertices: np.ndarray,
+                       scan_faces: np.ndarray, result: NICPResult, landmarks: LandmarkSet,
+                       target_landmarks: np.ndarray,
+                       config: ScanRegistrationConfig | None = None) -> QualityStatistics:
+    """:class:`QualityStatistics` of a registration ``vertices`` (V, 3) mm (scan frame) of
+    ``model``'s template onto a scan, from its NICP ``result``."""
+    cfg = config or ScanRegistrationConfig()
+    mean = model.shape.mean
+    faces = model.faces
+    d = result.distances
+    valid = result.valid
+    dv = d[valid] if valid.any() else np.array([np.inf])
+    covered = valid & (d < cfg.coverage_mm)
+    face = _face_ids(model)
+    src_lm = landmarks.positions(mean)
+    fit = procrustes(src_lm, target_landmarks, scale=True)
+    s = fit.scale
+    align_rms = float(np.sqrt(np.mean(np.sum((fit.apply(src_lm) - target_landmarks) ** 2, 1))))
+    # stretch: edge lengths against the template's, scale removed
+    e = mesh_edges(faces)
+    l0 = np.linalg.norm(mean[e[:, 0]] - mean[e[:, 1]], axis=1)
+    l1 = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1) / s
+    ok = l0 > 1e-9
+    stretch = np.abs(np.log(np.maximum(l1[ok], 1e-9) / l0[ok]))
+    # unexplained scan area, above the lower neck (shoulders and a torso end there)
+    step = max(1, len(scan_vertices) // cfg.scan_samples)
+    q = scan_vertices[::step]
+    centre = vertices.mean(0)
+    axis = _neck_direction(model, vertices)
+    cut = float(((vertices - centre) @ axis).max()) - cfg.neck_cut_mm * s
+    q = q[(q - centre) @ axis < cut]
+    if len(q):
+        cp = SurfaceIndex(vertices, faces).query(q)
+        unexplained = float(np.sum(cp.distances > cfg.unexplained_mm * s)) / max(
+            len(scan_vertices[::step]), 1)
+    else:
+        unexplained = 0.0
+    # distance from the model's span (registration aligned back to the model frame)
+    back = procrustes(vertices, mean, scale=True).apply(vertices)
+    coef = model.shape.coefficients(back)
+    proj = model.shape.instance(coef)
+    model_res = float(np.linalg.norm(proj - back, axis=1).mean())
+    return QualityStatistics(
+        residual_mm=float(dv.mean()),
+        residual_p90_mm=float(np.percentile(dv, 90)),
+        landmark_error_mm=float(result.landmark_errors.mean()) if len(result.landmark_errors)
+        else float("nan"),
+        alignment_rms_mm=align_rms / s,
+        scale=float(s),
+        coverage=float(covered.mean()),
+        face_coverage=float(covered[face].mean()),
+        unexplained=unexplained,
+        stretch_p95=float(np.percentile(stretch, 95)),
+        model_residual_mm=model_res,
+        model_norm=float(np.linalg.norm(coef) / math.sqrt(max(len(coef), 1))),
+    )
+
+
+# --------------------------------------------------------------------------- decisions
+# statistic -> "max" (fails above the threshold) or "min" (fails below)
+RULE_SENSE: dict[str, Literal["max", "min"]] = {
+    "residual_mm": "max",
+    "residual_p90_mm": "max",
+    "landmark_error_mm": "max",
+    "alignment_rms_mm": "max",
+    "coverage": "min",
+    "face_coverage": "min",
+    "unexplained": "max",
+    "stretch_p95": "max",
+    "model_residual_mm": "max",
+    "model_norm": "max",
+}
+
+
+# absolute room added to a calibrated threshold (units of each statistic)
+_FLOOR = {"residual_mm": 0.05, "residual_p90_mm": 0.1, "landmark_error_mm": 0.2,
+          "alignment_rms_mm": 0.2, "coverage": 0.02, "face_coverage": 0.02,
+          "unexplained": 0.005, "stretch_p95": 0.02, "model_residual_mm": 0.1,
+          "model_norm": 0.1}
+
+
+@dataclass(frozen=True, kw_only=True)
+class QualityRules:
+    """Thresholds of :func:`assess`: a registration fails when any statistic is beyond its
+    threshold (``None``: not tested). Statistics named in :data:`RULE_SENSE`.
+
+    The defaults were set by :func:`calibrate_rules` on a calibration set of synthetic
+    raw scans of the synthetic default (``benchmarks/raw_scans.py --calibrate-only``,
+    seed 1000, see docs/scans.md); calibrate on scans like your own for real data.
+    """
+
+    residual_mm: float | None = 1.2
+    residual_p90_mm: float | None = 2.5
+    landmark_error_mm: float | None = 4.0
+    alignment_rms_mm: float | None = 5.0
+    coverage: float | None = 0.45
+    face_coverage: float | None = 0.8
+    unexplained: float | None = 0.03
+    stretch_p95: float | None = 0.35
+    model_residual_mm: float | None = 3.0
+    model_norm: float | None = 2.5
+    source: str = "default"
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> QualityRules:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InvalidInputError(f"quality rules: expected keys among {sorted(known)}, "
+                                    f"got unknown {unknown}")
+        return cls(**dict(data))
+
+
+@dataclass(frozen=True)
+class QualityDecision:
+    """``status`` ``"ok"`` or ``"failed"``; ``reasons``: one line per failed rule."""
+
+    status: str
+    reasons: tuple[str, ...]
+
+
+def assess(statistics: QualityStatistics | Mapping[str, float],
+           rules: QualityRules | None = None) -> QualityDecision:
+    """Apply ``rules`` to one registration's statistics."""
+    r = rules or QualityRules()
+    st = statistics.to_dict() if isinstance(statistics, QualityStatistics) else statistics
+    reasons = []
+    for name, sense in RULE_SENSE.items():
+        thr = getattr(r, name)
+        if thr is None or name not in st:
+            continue
+        v = float(st[name])
+        if not math.isfinite(v):
+            reasons.append(f"{name} is not finite")
+        elif sense == "max" and v > thr:
+            reasons.append(f"{name} {v:.3g} > {thr:.3g}")
+        elif sense == "min" and v < thr:
+            reasons.append(f"{name} {v:.3g} < {thr:.3g}")
+    return QualityDecision("failed" if reasons else "ok", tuple(reasons))
+
+
+def calibrate_rules(good: Sequence[QualityStatistics | Mapping[str, float]], *,
+                    margin: float = 0.25, source: str = "calibrated") -> QualityRules:
+    """Thresholds just beyond the worst of known-good registrations.
+
+    For a "max" statistic the threshold is ``worst * (1 + margin) + floor``; for a "min"
+    one (coverage) ``worst * (1 - margin) - floor``, with a small absolute ``floor`` per
+    statistic (:data:`_FLOOR`) so that a statistic that is 0 on every good scan still
+    gets room. No good registration of the calibration set
+    fails; how many broken ones are caught is measured on a separate set.
+
+    Args:
+        good: statistics of registrations of good scans (at least 3).
+        margin: relative room beyond the worst good value.
+    """
+    rows = [g.to_dict() if isinstance(g, QualityStatistics) else dict(g) for g in good]
+    if len(rows) < 3:
+        raise InvalidInputError(f"good: expected at least 3 registrations, got {len(rows)}")
+    if not margin >= 0:
+        raise InvalidInputError(f"margin: expected >= 0, got {margin}")
+    kw = {}
+    for name, sense in RULE_SENSE.items():
+        vals = np.array([float(r[name]) for r in rows if name in r])
+        vals = vals[np.isfinite(vals)]
+        if not len(vals):
+            kw[name] = None
+            continue
+        floor = _FLOOR.get(name, 0.0)
+        kw[name] = (float(vals.max() * (1 + margin) + floor) if sense == "max"
+                    else float(vals.min() * (1 - margin) - floor))
+    return QualityRules(**kw, source=source)

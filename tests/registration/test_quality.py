@@ -1,0 +1,136 @@
+"""Registration of raw scans onto a model's template, and failure detection."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from headrecon.errors import InvalidInputError
+from headrecon.registration.quality import (
+    RULE_SENSE,
+    QualityRules,
+    QualityStatistics,
+    ScanRegistrationConfig,
+    assess,
+    calibrate_rules,
+    register_scan,
+    scan_stiffness_weights,
+)
+from headrecon.synthetic import get_template, head_mesh, sample_individuals, toy_model
+from headrecon.synthetic.scans import ScanConfig, make_broken_scan, make_scan
+
+# a coarse scan of the 865-vertex toy template keeps each registration under seconds
+SCAN = ScanConfig(pixel_mm=4.0, noise_mm=0.2, shoulders_probability=0.0, cap_probability=0.0)
+
+
+def _stats(**over) -> QualityStatistics:
+    base = dict(residual_mm=0.1, residual_p90_mm=0.2, landmark_error_mm=1.0,
+                alignment_rms_mm=3.0, scale=1.0, coverage=0.7, face_coverage=0.95,
+                unexplained=0.0, stretch_p95=0.1, model_residual_mm=1.0, model_norm=1.0)
+    base.update(over)
+    return QualityStatistics(**base)
+
+
+def test_assess_names_every_failed_rule():
+    rules = QualityRules(residual_mm=0.5, face_coverage=0.8, unexplained=0.05)
+    assert assess(_stats(), rules).status == "ok"
+    d = assess(_stats(residual_mm=0.9, face_coverage=0.5), rules)
+    assert d.status == "failed" and len(d.reasons) == 2
+    assert any("residual_mm 0.9 > 0.5" in r for r in d.reasons)
+    assert any("face_coverage 0.5 < 0.8" in r for r in d.reasons)
+    assert assess(_stats(residual_mm=float("nan")), rules).status == "failed"
+
+
+def test_calibrated_rules_pass_every_good_registration():
+    rng = np.random.default_rng(0)
+    good = [_stats(residual_mm=0.1 + 0.05 * rng.random(), face_coverage=0.9 + 0.05 * rng.random(),
+                   unexplained=0.0) for _ in range(6)]
+    rules = calibrate_rules(good, margin=0.25)
+    assert all(assess(g, rules).status == "ok" for g in good)
+    worst = max(g.residual_mm for g in good)
+    assert rules.residual_mm == pytest.approx(worst * 1.25 + 0.05)
+    assert rules.unexplained > 0  # a statistic that is 0 on good scans still gets room
+    assert set(RULE_SENSE) <= set(rules.to_dict())
+    assert QualityRules.from_dict(rules.to_dict()) == rules
+    with pytest.raises(InvalidInputError, match="at least 3"):
+        calibrate_rules(good[:2])
+    with pytest.raises(InvalidInputError, match="unknown"):
+        QualityRules.from_dict({"residual": 1.0})
+
+
+@pytest.fixture(scope="module")
+def toy():
+    model = toy_model(n_individuals=40, n_components=12, seed=0)
+    t = get_template("toy")
+    people = sample_individuals(5, torch.Generator().manual_seed(123))  # not the model's 40
+    heads = [head_mesh(people.latents[i], t, detail="smooth") for i in range(5)]
+    return model, heads
+
+
+def _lm(scan, sigma, seed):
+    noise = np.random.default_rng(seed).normal(0, sigma, scan.truth.landmarks.shape)
+    return dict(zip(scan.truth.landmark_names, scan.truth.landmarks + noise, strict=True))
+
+
+def test_register_scan_recovers_the_true_correspondence(toy):
+    model, heads = toy
+    g = torch.Generator().manual_seed(0)
+    scan = make_scan(heads[0].vertices, heads[0].faces, landmarks=model.landmarks, config=SCAN,
+                     generator=g)
+    reg = register_scan(model, scan.vertices, scan.faces, _lm(scan, 0.5, 0))
+    tr = scan.truth
+    err = np.linalg.norm(reg.vertices - tr.vertices, axis=1) / tr.scale
+    # tolerance: the toy model's own generalization to a new head is ~1-2 mm and the
+    # landmarks carry 0.5 mm noise per axis; the landmark-aligned mean is ~5x worse
+    mean_err = np.linalg.norm(
+        np.asarray(reg.nicp.alignment.apply(model.shape.mean)) - tr.vertices, axis=1)
+    assert err[tr.observed].mean() < 3.0, err[tr.observed].mean()
+    assert err[tr.observed].mean() < 0.6 * (mean_err[tr.observed].mean() / tr.scale + 1e-9) \
+        or err[tr.observed].mean() < 2.0
+    assert reg.statistics.face_coverage > 0.8
+
+
+def test_broken_scans_fail_good_ones_pass(toy):
+    model, heads = toy
+    cfg = ScanRegistrationConfig()
+    stats = []
+    g = torch.Generator().manual_seed(1)
+    for i in range(4):  # calibration scans: other heads than the ones tested below
+        s = make_scan(heads[i + 1].vertices, heads[0].faces, landmarks=model.landmarks,
+                      config=SCAN, generator=g)
+        stats.append(register_scan(model, s.vertices, s.faces, _lm(s, 0.5, i),
+                                   config=cfg).statistics)
+    rules = calibrate_rules(stats)
+    good = make_scan(heads[0].vertices, heads[0].faces, landmarks=model.landmarks, config=SCAN,
+                     generator=g)
+    assert assess(register_scan(model, good.vertices, good.faces, _lm(good, 0.5, 9),
+                                config=cfg).statistics, rules).status == "ok"
+    for kind in ("half", "fused", "wrong_object"):
+        b = make_broken_scan(kind, heads[0].vertices, heads[0].faces,
+                             landmarks=model.landmarks, other=heads[1].vertices, config=SCAN,
+                             generator=g)
+        d = assess(register_scan(model, b.vertices, b.faces, _lm(b, 0.5, 7),
+                                 config=cfg).statistics, rules)
+        assert d.status == "failed" and d.reasons, kind
+
+
+def test_stiffness_weights_and_bad_input(toy):
+    model, heads = toy
+    w = scan_stiffness_weights(model, "face")
+    nose = model.landmarks.positions(model.shape.mean)[model.landmarks.names.index("ibug31")]
+    d = np.linalg.norm(model.shape.mean - nose, axis=1)
+    assert w[np.argmin(d)] > 0.95 and w[np.argmax(d)] == pytest.approx(0.1)
+    assert scan_stiffness_weights(model, "uniform") is None
+    with pytest.raises(InvalidInputError, match="stiffness"):
+        ScanRegistrationConfig(stiffness="soft")
+    with pytest.raises(InvalidInputError, match="at least 5 landmarks"):
+        register_scan(model, heads[0].vertices, heads[0].faces, {"ibug31": [0, 0, 0]})
+    cfg = dataclasses.replace(ScanRegistrationConfig(), stiffness=np.ones(3))
+    with pytest.raises(Exception, match="expected"):
+        register_scan(model, heads[0].vertices, heads[0].faces,
+                      dict(zip(model.landmarks.names,
+                               model.landmarks.positions(heads[0].vertices), strict=True)),
+                      config=cfg)
