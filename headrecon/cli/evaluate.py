@@ -434,3 +434,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     group.required = True
     _register_intrinsic(group)
     _register_reconstruction(group)
+    from .evaluate_paper import register_paper  # the paper's experiments: its own module
+
+    register_paper(group)
