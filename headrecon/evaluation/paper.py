@@ -342,6 +342,8 @@ def _reconstruction(models: dict[str, Model], tests, cfg: PaperConfig, render_vi
     from .reconstruction import TestView, evaluate_reconstruction
 
     t = time.perf_counter()
+    # The fits read the landmark networks and dense maps from the default cache (where
+    # ``headrecon landmarks setup`` put them), whatever cache the regime is built in.
     regs = {n: fit_regressor(m, RegressorConfig(n_heads=cfg.regressor_heads))
             for n, m in models.items()}
     say(f"regressors: {time.perf_counter() - t:.0f} s")
