@@ -800,6 +800,11 @@ def _f(x, fmt: str = ".3f") -> str:
     return format(x, fmt)
 
 
+def _cell(text: str) -> str:
+    """Text safe inside a Markdown table cell."""
+    return str(text).replace("|", "\\|")
+
+
 def _regime_md(res: dict, paper: dict) -> list[str]:
     lines = []
     name = {"synthetic": "Synthetic paper-like regime", "real": "Real models: ICT-FaceKit "
@@ -890,7 +895,8 @@ def _regime_md(res: dict, paper: dict) -> list[str]:
             f"{x['what']}: {_f(x['left'])} {x['op']} {_f(x['right'])}"
             + (f" (tol {x['tol']})" if "tol" in x else "")
             + (f" [{x['detail']}]" if "detail" in x else "") for x in c["conditions"])
-        lines.append(f"| {c['claim']} | {c['rule']} | {nums or '—'} | **{c['verdict']}** |")
+        lines.append(f"| {_cell(c['claim'])} | {_cell(c['rule'])} | {_cell(nums or '—')} | "
+                     f"**{c['verdict']}** |")
     held = sum(c["verdict"] == "holds" for c in res["claims"])
     lines += ["", f"{held} of {len(res['claims'])} claims hold in this regime.", "",
               "Time (s): " + ", ".join(f"{k} {v:.0f}" for k, v in res["seconds"].items()), ""]
