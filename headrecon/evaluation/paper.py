@@ -88,9 +88,10 @@ class PaperConfig:
         table_ks: k values of the Fig. 5 tables and claims.
         n_samples: specificity samples per k (paper: 5,000).
         n_random_heads: CFHM-reg stage-1 head samples.
-        n_recon_heads: reconstruction test heads (paper: 30): Table 2 and face-only.
-        n_fitted_heads: of these, the first ones rendered and fitted for Table 1 (each
-            view is a whole fit per model: the slowest part of the run).
+        n_recon_heads: reconstruction test heads (paper: 30), Table 2 and face-only: 10,
+            since scoring one head (similarity ICP and closest points on the dense
+            template) costs 4-8 s per model on a shared 2-core machine.
+        n_fitted_heads: of these, the first ones rendered and fitted for Table 1.
         yaws: render yaws, degrees (paper: -20 to 20); head i at ``yaws[i mod n]``.
         image_size: render size, px.
         regressor_heads: heads synthesised per model for the face+ear regressor (paper:
@@ -99,7 +100,8 @@ class PaperConfig:
         face_only_noise_mm2: observation noise of the face-only regression (GP
             regression on the inner-face vertices, Eq. 17–18), mm².
         bespoke_ks: k values of the bespoke comparison (Fig. 5b).
-        real_n_scans: SFM samples as the real regime's face scans.
+        real_n_scans: SFM samples as the real regime's face scans (16: CFHM-ref costs
+            ~25 s a scan and pass on ICT's skin on a shared 2-core machine).
         real_n_test: hybrid held-out heads of the real regime.
     """
 
@@ -108,7 +110,7 @@ class PaperConfig:
     table_ks: tuple[int, ...] = (10, 20, 40)
     n_samples: int = 1000
     n_random_heads: int = 500
-    n_recon_heads: int = 30
+    n_recon_heads: int = 10
     n_fitted_heads: int = 10
     yaws: tuple[float, ...] = (-20.0, -10.0, 0.0, 10.0, 20.0)
     image_size: int = 640
@@ -116,7 +118,7 @@ class PaperConfig:
     modes: tuple[str, ...] = ("fitted", "gt_face")
     face_only_noise_mm2: float = 1.0
     bespoke_ks: tuple[int, ...] = (1, 2, 5, 10, 15, 20)
-    real_n_scans: int = 40
+    real_n_scans: int = 16
     real_n_test: int = 30
 
     def __post_init__(self) -> None:
