@@ -144,8 +144,8 @@ def _check_numbers(regime: dict) -> None:
 def test_quick_run_end_to_end(tmp_path, monkeypatch):
     """``headrecon evaluate paper --quick --regime synthetic``: a complete report (every
     section, every model, the paper's numbers beside the measured ones, plots on disk)
-    whose verdicts follow from its numbers. ~4-6 min on 2 shared cores (renders and fits
-    two views per model)."""
+    whose verdicts follow from its numbers. ~260 s of CPU (one core); 26 min of wall
+    time on the 2-core machine shared with other jobs (load 10-13)."""
     monkeypatch.setenv("PYOPENGL_PLATFORM", "egl")
     from headrecon.cli.main import main
 
@@ -176,3 +176,13 @@ def test_quick_run_end_to_end(tmp_path, monkeypatch):
         assert (out / name).is_file() and (out / name).stat().st_size > 1000
         assert f"]({name})" in report
     assert "0.751" in report and "0.880" in report  # the paper's numbers beside ours
+
+
+def test_real_regime_without_data_is_a_clear_error(tmp_path, capsys):
+    from headrecon.cli.main import main
+
+    rc = main(["evaluate", "paper", "-o", str(tmp_path / "out"), "--regime", "real",
+               "--data", str(tmp_path / "no-data")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "--regime real" in err and "ict-facekit" in err
