@@ -49,6 +49,8 @@ Run: ``.venv/bin/python benchmarks/fit_renders.py [--heads 2] [--landmarks dense
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import itertools
 import logging
 import os
 
@@ -164,6 +166,10 @@ def main() -> None:
     ap.add_argument("--dense-points", default="all", choices=("all", "features"))
     ap.add_argument("--landmarks", default="dense,ibug68",
                     help="landmark schemes to run, comma-separated (dense, ibug68)")
+    ap.add_argument("--variant", action="append", default=[], metavar="FIELD=VALUE[,...]",
+                    help="also fit every target with the config plus these overrides "
+                         "(repeatable; rows tagged [FIELD=VALUE,...]): variants compared on "
+                         "the same renders and detections")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help=_fitconfig.HELP)
     args = ap.parse_args()
@@ -188,6 +194,10 @@ def main() -> None:
     cfg = FitConfig(focal_px=1.1 * F, **over)
     if over:
         print(f"FitConfig overrides: {over}")
+    configs = {"": cfg}
+    for v in args.variant:
+        extra = _fitconfig.overrides([x for x in v.split(",") if x], ap)
+        configs[f" [{v}]"] = dataclasses.replace(cfg, **extra)
     rows = []
     with Renderer(W, H, supersample=3) as r:
         schemes = [x for x in args.landmarks.split(",") if x]
@@ -203,8 +213,8 @@ def main() -> None:
             A = layer.basis_t.double().numpy().T  # (3V, P)
             A_face = A.reshape(model.n_vertices, 3, -1)[fid].reshape(-1, A.shape[1])
             mean_face = model.shape.mean[fid]
-            res_by_src: dict[str, list] = {f"{sc}/{src}": [] for sc in schemes
-                                           for src in ("gt", "det")}
+            res_by_src: dict[str, list] = {f"{sc}/{src}{tag}": [] for sc in schemes
+                                           for src in ("gt", "det") for tag in configs}
             for mesh, expression in heads(args.heads, g):
                 v_true = mesh.vertices
                 w_true = np.array([expression.get(n, 0.0) for n in names])
@@ -247,9 +257,11 @@ def main() -> None:
                                                               jaw_contour=bool(args.dense_jaw),
                                                          points=args.dense_points),
                                                  dmap.landmarks())
-                    for src, (target, extra) in srcs.items():
+                    for (src0, (target, extra)), (tag, vcfg) in itertools.product(
+                            srcs.items(), configs.items()):
+                        src = src0 + tag
                         y = target.landmarks
-                        out = fit(layer, target, config=cfg, landmarks=extra)
+                        out = fit(layer, target, config=vcfg, landmarks=extra)
                         Rf = out.cameras[0].R
                         rvec = np.degrees(np.asarray(matrix_to_axis_angle(Rf @ cam.R.T)))
                         pose = float(np.linalg.norm(rvec))
@@ -263,7 +275,7 @@ def main() -> None:
                             expr_v = np.nan
                         res_by_src[src].append(dict(
                             yaw=yaw, pose=pose, rvec=rvec, shape=shape,
-                            lm_err=((y - gt68) / out_face_size(y)) if src == "ibug68/det"
+                            lm_err=((y - gt68) / out_face_size(y)) if src0 == "ibug68/det"
                             else None, oracle=oracle_err,
                             mean=mean_err,
                             w_fit=w_fit, w_true=w_true, expr_v=expr_v))

@@ -53,6 +53,13 @@ class FitConfig:
             (dense landmarks): the calibration measures each point's error alone, but
             neighbouring points' errors are correlated, so the 468 points carry less
             independent evidence than their count says.
+        noise_passes: after the landmark solve, this many times: multiply every
+            landmark σ of each fit by the factor its own residuals estimate (the
+            regularised least-squares residual variance, dof-corrected:
+            :func:`headrecon.fitting.solver.residual_scale`) and solve again from there —
+            the assumed σ then follows the image's actual landmark precision (the
+            detector is more precise on photos than on renders); 0: the σ as configured.
+        noise_scale_bounds: (lo, hi) bounds of that factor (cumulative over the passes).
         dense_covariance_floor: smallest σ of a measured covariance, face-size units.
         robust_scale: Geman-McClure scale k in units of σ:
             ``ρ(x) = x² k² / (k² + x²)`` (≈ x² below k σ, saturating at k²).
@@ -94,6 +101,8 @@ class FitConfig:
                                                         "ibug31"),)
     sliding_factor: float = 10.0
     dense_noise_scale: float = 2.0
+    noise_passes: int = 0
+    noise_scale_bounds: tuple[float, float] = (0.25, 4.0)
     dense_covariance_floor: float = 0.005
     robust_scale: float = 3.0
     use_contour: bool = True
@@ -122,6 +131,7 @@ class FitConfig:
                   "dense_covariance_floor", "lm_tolerance"):
             pos(n)
         for n in ("iterations", "lm_iterations", "photometric_weight", "grazing_power",
+                  "noise_passes",
                   "albedo_smoothness", "visibility_tol_mm", "photometric_samples"):
             pos(n, strict=False)
         if not self.sliding_factor >= 1:
@@ -139,8 +149,12 @@ class FitConfig:
             if not lo < hi:
                 raise InvalidInputError("FitConfig.expression_bounds: expected lo < hi, "
                                         f"got {self.expression_bounds}")
+        lo_n, hi_n = self.noise_scale_bounds
+        if not 0 < lo_n <= 1 <= hi_n:
+            raise InvalidInputError("FitConfig.noise_scale_bounds: expected 0 < lo <= 1 <= "
+                                    f"hi, got {self.noise_scale_bounds}")
         for n in ("iterations", "lm_iterations", "photometric_samples",
-                  "visibility_every"):
+                  "visibility_every", "noise_passes"):
             if int(getattr(self, n)) != getattr(self, n):
                 raise InvalidInputError(f"FitConfig.{n}: expected an integer, got "
                                         f"{getattr(self, n)!r}")

@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import MappingProxyType
 
 import numpy as np
@@ -45,7 +45,7 @@ from .init import initial_params
 from .params import FitParams
 from .photometric import Photometric, images_tensor, refine_iter
 from .problem import FitProblem
-from .solver import LandmarkData, LMConfig, landmark_energy, solve_landmarks
+from .solver import LandmarkData, LMConfig, landmark_energy, residual_scale, solve_landmarks
 from .terms import covariance_whitening, geman_mcclure, sliding_whitening
 
 __all__ = ["FitTarget", "FitState", "FitResult", "fit", "fit_iter", "TERMS", "geman_mcclure",
@@ -302,6 +302,8 @@ class FitResult:
         cfg["sliding_landmarks"] = tuple(tuple(g) for g in cfg.get("sliding_landmarks", ()))
         if cfg.get("expression_bounds") is not None:
             cfg["expression_bounds"] = tuple(cfg["expression_bounds"])
+        if "noise_scale_bounds" in cfg:
+            cfg["noise_scale_bounds"] = tuple(cfg["noise_scale_bounds"])
         return cls(
             state=state, initial=FitState.from_dict(d["initial"]),
             history=MappingProxyType({}),
@@ -405,6 +407,24 @@ def _check_finite(st: FitState) -> None:
                              f"(terms {dict((k, v.tolist()) for k, v in st.losses.items())})")
 
 
+def _rescaled_solves(sys, data: LandmarkData, params: FitParams, lm_cfg: LMConfig,
+                     cfg: FitConfig, steps: int) -> tuple[LandmarkData, FitParams, int]:
+    """``cfg.noise_passes`` times: rescale every landmark σ of each fit by the scale its
+    residuals estimate (:func:`~.solver.residual_scale`, product kept within
+    ``cfg.noise_scale_bounds``) and solve again from the current solution."""
+    lo, hi = cfg.noise_scale_bounds
+    base_f, base_c = data.W_fixed, data.W_contour
+    scale = torch.ones(params.batch, dtype=base_f.dtype, device=base_f.device)
+    for _ in range(cfg.noise_passes):
+        scale = (scale * residual_scale(sys, data, params, lm_cfg).to(scale)).clamp(lo, hi)
+        log.debug("landmark noise scale: %s", scale.tolist())
+        data = replace(data, W_fixed=base_f / scale[:, None, None, None],
+                       W_contour=base_c / scale[:, None, None, None])
+        params, more = solve_landmarks(sys, data, params, lm_cfg)
+        steps += more
+    return data, params, steps
+
+
 # ---------------------------------------------------------------------------------------
 # the fit
 # ---------------------------------------------------------------------------------------
@@ -463,6 +483,7 @@ def fit_iter(
         _check_finite(first)
         yield first
         params, steps = solve_landmarks(sys, data, params, lm_cfg)
+        data, params, steps = _rescaled_solves(sys, data, params, lm_cfg, cfg, steps)
         last = _state(steps, params, energies(params))
         _check_finite(last)
         history = [first, last]

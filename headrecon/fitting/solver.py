@@ -30,6 +30,7 @@ The linear algebra runs in float64 whatever the model's dtype (the systems are
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
@@ -48,7 +49,7 @@ from .problem import LandmarkSystems
 from .terms import geman_mcclure, geman_mcclure_weight
 
 __all__ = ["LandmarkData", "LMConfig", "solve_landmarks", "landmark_energy", "contour_points",
-           "normal_equations"]
+           "normal_equations", "residual_scale"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,11 +177,13 @@ def normal_equations(sys: LandmarkSystems, data: LandmarkData, p: FitParams,
     return _normal(sys, data, _Point.of(p), cfg)
 
 
-def _normal(sys: LandmarkSystems, data: LandmarkData, pt: _Point, cfg: LMConfig
-            ) -> tuple[torch.Tensor, torch.Tensor]:
+def _linearise(sys: LandmarkSystems, data: LandmarkData, pt: _Point, cfg: LMConfig
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Whitened residuals ``r`` (B, N, 2), their Jacobian ``J`` (B, N, 2, n) in the
+    increments and the IRLS weights ``ω`` (B, N) of every landmark row (fixed, then
+    contour) at ``pt``."""
     theta, R, t = pt.theta, pt.R, pt.t
     B = theta.shape[0]
-    P = data.prior_precision.shape[0]
     f = torch.exp(pt.log_f)
     K = intrinsics(f, data.principal)
     X = sys.landmarks(theta)  # (B, L, 3)
@@ -207,21 +210,64 @@ def _normal(sys: LandmarkSystems, data: LandmarkData, pt: _Point, cfg: LMConfig
     cols = [torch.einsum("bnkd,bde,bnep->bnkp", Jp, R, A),  # θ
             -Jp @ skew(Xr),  # δr
             Jp]  # δt
-    use_f = cfg.focal_sigma is not None
-    if use_f:
+    if cfg.focal_sigma is not None:
         cols.append(torch.einsum("bnij,bnj->bni", W, uv - data.principal[:, None])[..., None])
-    J = torch.cat(cols, -1)  # (B, N, 2, n)
+    return r, torch.cat(cols, -1), w
+
+
+def _prior_diagonal(data: LandmarkData, n: int, cfg: LMConfig, like: torch.Tensor
+                    ) -> torch.Tensor:
+    """(n,) the priors' precisions on the increments (0 for rotation and translation)."""
+    P = data.prior_precision.shape[0]
+    prec = torch.zeros(n, dtype=like.dtype, device=like.device)
+    prec[:P] = data.prior_precision
+    if cfg.focal_sigma is not None:
+        prec[-1] = 1.0 / cfg.focal_sigma ** 2
+    return prec
+
+
+def _normal(sys: LandmarkSystems, data: LandmarkData, pt: _Point, cfg: LMConfig
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    theta = pt.theta
+    r, J, w = _linearise(sys, data, pt, cfg)
     n = J.shape[-1]
     Jw = J * w[..., None, None]
     H = torch.einsum("bnki,bnkj->bij", Jw, J)
     g = -torch.einsum("bnki,bnk->bi", Jw, r)
-    prec = torch.zeros(n, dtype=H.dtype, device=H.device)
-    prec[:P] = data.prior_precision
-    g[:, :P] -= data.prior_precision * theta
-    if use_f:
-        prec[-1] = 1.0 / cfg.focal_sigma ** 2
+    g[:, :theta.shape[1]] -= data.prior_precision * theta
+    if cfg.focal_sigma is not None:
         g[:, -1] -= (pt.log_f - data.log_f0) / cfg.focal_sigma ** 2
-    return H + torch.diag(prec), g
+    return H + torch.diag(_prior_diagonal(data, n, cfg, H)), g
+
+
+def residual_scale(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
+                   config: LMConfig | None = None) -> torch.Tensor:
+    """(B,) how far the landmark residuals at ``params`` say the assumed noise is off.
+
+    With whitened residuals ``r_l`` (unit variance per axis if the assumed σ is right,
+    so ``|r_l|²`` is χ²₂ with median ``2 ln 2``), the robust estimate
+
+        ĉ² = median_l |r_l|² / (2 ln 2) · 2N / (2N - p_eff)
+
+    over the N landmark points (fixed plus contour), where ``p_eff = tr((JᵀJ + Λ̃)⁻¹ JᵀJ)``
+    is the effective number of parameters the fit spent on the 2N residuals (the priors
+    shrink it below the parameter count; the degrees-of-freedom correction of a
+    regularised least-squares fit, Hastie, Tibshirani & Friedman, *Elements of
+    Statistical Learning*, 2nd ed., Sec. 7.6). The median keeps a few gross detector
+    errors from inflating it. ``ĉ < 1``: the landmarks are more precise than assumed.
+    """
+    cfg = config or LMConfig()
+    f64 = torch.float64
+    prob, d = sys.to(f64), data.to(f64)
+    pt = _Point.of(params.to(f64))
+    r, J, _ = _linearise(prob, d, pt, cfg)
+    n = J.shape[-1]
+    G = torch.einsum("bnki,bnkj->bij", J, J)
+    H = G + torch.diag(_prior_diagonal(d, n, cfg, G))
+    p_eff = torch.linalg.solve(H, G).diagonal(dim1=1, dim2=2).sum(-1)
+    rows = 2.0 * r.shape[1]
+    med = (r ** 2).sum(-1).median(dim=-1).values / (2.0 * math.log(2.0))
+    return torch.sqrt(med * rows / (rows - p_eff).clamp(min=1.0)).to(params.identity.dtype)
 
 
 def _step(sys: LandmarkSystems, data: LandmarkData, x: _Point, lam: torch.Tensor,

@@ -541,3 +541,38 @@ def test_grazing_weights_fall_towards_the_silhouette(model):
     assert abs(float(a) - float(b)) > 0.1  # one eye corner faces the camera, one turns away
     same = _grazing(sys, data, x, LMConfig(grazing_power=0.0)).W_fixed
     torch.testing.assert_close(same, data.W_fixed)
+
+
+def test_noise_passes_recover_the_true_landmark_noise(model):
+    # exact landmarks plus Gaussian noise of a known σ; the fit assumes twice (and half)
+    # that σ. The first residual-scale estimate must point the right way (< 1 / > 1; it is
+    # biased towards the assumed σ, because a wrong σ weights the prior wrongly), and after
+    # three rescaled solves (noise_passes) the σ in effect must be the true one within 15 %
+    # on average over 12 seeded images (measured: 0.5-3 %).
+    from headrecon.fitting.fitter import _rescaled_solves
+    from headrecon.fitting.init import initial_params
+    from headrecon.fitting.solver import LMConfig, residual_scale, solve_landmarks
+
+    sigma_true = 0.01
+    layer = _as_layer(model, None, torch.float64)
+    g = np.random.default_rng(14)
+    for assumed in (2 * sigma_true, sigma_true / 2):
+        cfg = FitConfig(iterations=0, focal_px=F, use_contour=False, landmark_sigma=assumed,
+                        sliding_landmarks=(), noise_passes=3)
+        targets = []
+        for seed in range(12):
+            _, verts, cam = _truth(model, 20 + seed, float(g.uniform(-20, 20)))
+            y = cam.project(model.landmarks.subset(IBUG68).positions(verts))[0]
+            s = FitTarget(y, size=(W, H)).face_size_px
+            targets.append(FitTarget(y + g.normal(0, sigma_true * s, y.shape), size=(W, H)))
+        prob = FitProblem(layer, IBUG68, cfg)
+        data = landmark_data(prob, tuple(targets), cfg, layer.n_identity,
+                             layer.n_expressions, None, torch.float64)
+        sys = prob.systems(torch.float64)
+        lm = LMConfig(robust_scale=cfg.robust_scale, tolerance=cfg.lm_tolerance)
+        p, _ = solve_landmarks(sys, data, initial_params(sys, data, layer.n_identity), lm)
+        c = residual_scale(sys, data, p, lm).numpy()
+        assert ((c < 1) if assumed > sigma_true else (c > 1)).all(), (assumed, c)
+        data2, _, _ = _rescaled_solves(sys, data, p, lm, cfg, 0)
+        scale = (data.W_fixed[:, 0, 0, 0] / data2.W_fixed[:, 0, 0, 0]).numpy()
+        assert abs((assumed * scale).mean() / sigma_true - 1) < 0.15, (assumed, scale)
