@@ -433,10 +433,10 @@ def evaluate_reconstruction(
         ear_config: :class:`headrecon.ears.EarConfig` of the lifted ears (e.g. which ear
             network, ``network="synthetic"``); default ``EarConfig()``.
         runner: a :class:`headrecon.runner.RunnerConfig`: the views of mode ``"fitted"``
-            of every model run as the tasks of one :func:`headrecon.runner.map_tasks` call (default: in this process,
-            one after another); the models, regressors and test heads reach each worker
-            once. The scores do not depend on it. A task that fails for any reason (a
-            worker lost, say) counts as a failed view.
+            of every model run as the tasks of one :func:`headrecon.runner.map_tasks`
+            call (default: in this process, one after another); the models, regressors
+            and test heads reach each worker once. The scores do not depend on it. A task
+            that fails for any reason (a worker lost, say) counts as a failed view.
         device: torch device of the fits (default: the CPU).
     """
     import dataclasses
