@@ -25,8 +25,14 @@ Bespoke models (Fig. 5b): CFHM-ref rebuilt from the scans of one population grou
 from a random subset of the same size (so sample size is not mistaken for specialisation),
 on the test heads of that group.
 
+CFHM-reg's registrations (``--reg-stages transfer/transfer,nicp/nicp``): each STAGE1/STAGE3
+pair is built and scored side by side (stage 1: the face template onto each random head by
+barycentric transfer or NICP; stage 3: the head template onto each merged mesh by transfer
+or the paper's NICP with centre-of-mass weights and ear landmarks).
+
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/combine_synthetic.py
-[--n-scans 100] [--samples 5000] [--out .cache/bench/combine_synthetic]``. Writes
+[--n-scans 100] [--samples 5000] [--reg-stages transfer/transfer]
+[--out .cache/bench/combine_synthetic]``. Writes
 ``intrinsic.json``, ``intrinsic.png``, ``bespoke.json``, ``bespoke.png`` there.
 """
 
@@ -68,10 +74,19 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=5000)
     ap.add_argument("--components", default="5:80:5")
     ap.add_argument("--n-random-heads", type=int, default=500)
+    ap.add_argument("--reg-stages", default="transfer/transfer",
+                    help="CFHM-reg variants STAGE1/STAGE3 (transfer or nicp), comma-separated; "
+                         "the first is 'cfhm-reg' (the one CFHM-ref and the bespoke models "
+                         "are compared with), the others 'cfhm-reg[STAGE1/STAGE3]'")
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--out", default=str(REPO / ".cache" / "bench" / "combine_synthetic"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
+    variants = [tuple(v.split("/")) for v in args.reg_stages.split(",") if v]
+    if not variants or any(len(v) != 2 or not set(v) <= {"transfer", "nicp"}
+                           for v in variants):
+        raise SystemExit(f"--reg-stages: expected STAGE1/STAGE3 items of transfer|nicp, got "
+                         f"{args.reg_stages!r}")
 
     from headrecon.atomic import atomic_write_text
     from headrecon.combine import (
@@ -129,14 +144,19 @@ def main() -> None:
     t = time.perf_counter()
     results["cfhm-gp"] = cfhm_gp(head, face, setup=setup)
     print(f"cfhm-gp: {time.perf_counter() - t:.1f} s", flush=True)
-    t = time.perf_counter()
-    results["cfhm-reg"] = cfhm_reg(head, face, setup=setup, scans=scans,
-                                   config=RegConfig(n_random_heads=args.n_random_heads),
-                                   generator=torch.Generator().manual_seed(1))
-    rep = results["cfhm-reg"].report
-    print(f"cfhm-reg: {time.perf_counter() - t:.1f} s (stage 1 {rep['seconds_stage1']:.1f} s, "
-          f"{rep['seconds_per_scan']:.2f} s/scan); stage-1 holdout {rep['stage1_holdout']}",
-          flush=True)
+    reg_names = []
+    for i, (s1, s3) in enumerate(variants):
+        name = "cfhm-reg" if i == 0 else f"cfhm-reg[{s1}/{s3}]"
+        reg_names.append(name)
+        t = time.perf_counter()
+        results[name] = cfhm_reg(head, face, setup=setup, scans=scans,
+                                 config=RegConfig(n_random_heads=args.n_random_heads,
+                                                  stage1=s1, stage3=s3),
+                                 generator=torch.Generator().manual_seed(1))
+        rep = results[name].report
+        print(f"{name} (stage 1 {s1}, stage 3 {s3}): {time.perf_counter() - t:.1f} s (stage 1 "
+              f"{rep['seconds_stage1']:.1f} s, {rep['seconds_per_scan']:.2f} s/scan); "
+              f"stage-1 holdout {rep['stage1_holdout']}", flush=True)
     t = time.perf_counter()
     results["cfhm-ref"] = cfhm_ref(head, face, setup=setup, scans=scans,
                                    gp_model=results["cfhm-gp"].model)
@@ -145,7 +165,7 @@ def main() -> None:
           flush=True)
 
     recon_err = {}
-    for name in ("cfhm-reg", "cfhm-ref"):
+    for name in (*reg_names, "cfhm-ref"):
         recon_err[name] = _errors(results[name].reconstructions, scan_truth, head)
     mean_err = _errors(np.broadcast_to(head.shape.mean, scan_truth.shape), scan_truth, head)
     recon_err["head-mean (baseline)"] = mean_err
@@ -163,7 +183,7 @@ def main() -> None:
     models = {"head": head, **{n: r.model for n, r in results.items()}}
     curves = []
     t = time.perf_counter()
-    for name in ("head", "cfhm-reg", "cfhm-gp", "cfhm-ref"):
+    for name in ("head", *reg_names, "cfhm-gp", "cfhm-ref"):
         m = models[name]
         kk = [k for k in ks if k <= m.shape.n_components]
         curves.append(evaluate_intrinsic(m.shape, test, kk, name=name, regions=regions,
@@ -174,12 +194,13 @@ def main() -> None:
     table = {c.name: [c.at(k) for k in TABLE_KS if k in c.ks] for c in curves}
     print(f"\nintrinsic evaluation on {len(test)} held-out heads, {args.samples} "
           "specificity samples (mm; compactness = variance share)")
-    hdr = f"{'model':<10}{'k':>4}{'compact':>9}{'gen':>8}" + "".join(
+    w = max(10, max(map(len, table)) + 1)
+    hdr = f"{'model':<{w}}{'k':>4}{'compact':>9}{'gen':>8}" + "".join(
         f"{'gen ' + r:>15}" for r in REGIONS) + f"{'spec':>8}"
     print(hdr)
     for name, rows in table.items():
         for row in rows:
-            print(f"{name:<10}{row['k']:>4}{row['compactness']:>9.3f}"
+            print(f"{name:<{w}}{row['k']:>4}{row['compactness']:>9.3f}"
                   f"{row['generalization_mm']:>8.3f}"
                   + "".join(f"{row[f'generalization_{r}_mm']:>15.3f}" for r in REGIONS)
                   + f"{row['specificity_mm']:>8.3f}")
@@ -220,6 +241,8 @@ def main() -> None:
     result = {
         "description": "intrinsic evaluation of the synthetic head model and the three "
                        "CFHMs on the synthetic default's held-out heads (head template)",
+        "reg_stages": {n: {"stage1": a, "stage3": b}
+                       for n, (a, b) in zip(reg_names, variants, strict=True)},
         "scan_set": f"{args.n_scans} new synthetic people (sample_individuals, seed "
                     f"{args.scan_seed}; the default build draws from seed {d.config.seed}), "
                     "exact faces on the face template (MeIn3D's role)",
