@@ -8,9 +8,12 @@ Steps (each prints its figures):
    (``--n`` good and ``--broken`` broken scans, seed ``--seed``) of the synthetic default's
    population heads, written by ``headrecon synthetic scans`` (skin colours from
    headrecon.render.skin).
-2. Landmarks: ``--landmarks truth`` (the only kind until the automatic scan landmarker is
-   integrated): the true landmark positions plus Gaussian noise of ``--landmark-noise`` mm
-   per axis, one JSON per scan. Prints ``landmark error mm`` of the landmarks used.
+2. Landmarks, one JSON per scan (the form ``headrecon register --landmarks`` reads):
+   ``--landmarks auto`` runs :func:`headrecon.render.scan_landmarks.scan_landmarks` on each
+   scan (renders, face detector + 468-point mesh, ear network, depth back-projection,
+   fusion; corrected to the model's landmarks); ``--landmarks truth``: the true positions
+   plus Gaussian noise of ``--landmark-noise`` mm per axis. Prints ``landmark error mm``
+   (mean 3D distance to the truth over the good scans' landmarks, head mm) of those used.
 3. ``headrecon register CALIB --template synthetic-head``; the failure thresholds are set
    from its statistics (:func:`headrecon.registration.quality.calibrate_rules`) and
    written to ``OUT/rules.json``; ``--calibrate-only`` stops here.
@@ -23,7 +26,8 @@ Steps (each prints its figures):
    negatives).
 5. Throughput: the first ``--timing-scans`` good scans registered again (``--force``) on 1
    and on 2 Ray workers: ``scans per minute`` from each command's wall time (Ray's start
-   included).
+   included); with ``--landmarks auto`` end to end (``register`` without ``--landmarks``
+   finds each scan's landmarks itself).
 6. A model from the registered good scans that passed (similarity GPA + PCA,
    :func:`headrecon.registration.build_model`) against one from the same heads' true
    meshes: generalization and specificity (:mod:`headrecon.evaluation.intrinsic`) on the
@@ -67,35 +71,87 @@ def _scan_set(out: Path, n: int, broken: int, seed: int, model: str) -> list[dic
     return json.loads((out / "truth" / "index.json").read_text())["scans"]
 
 
-def _landmarks(out: Path, index: list[dict], kind: str, noise: float, seed: int) -> float:
-    """Write one landmark JSON per scan; the mean 3D error of the landmarks written."""
-    if kind == "auto":
-        try:
-            from headrecon.render import scan_landmarks  # noqa: F401
-        except ImportError:
-            raise SystemExit("--landmarks auto: the automatic scan landmarker "
-                             "(headrecon.render.scan_landmarks) is not there yet; use truth"
-                             ) from None
-        raise SystemExit("--landmarks auto: not wired into this benchmark yet")
-    rng = np.random.default_rng(seed)
+def _landmarks(out: Path, index: list[dict], kind: str, noise: float, seed: int,
+               model_spec: str = "synthetic-head") -> dict:
+    """Write one landmark JSON per scan (``out/landmarks/NAME.json``, the form
+    ``headrecon register --landmarks`` reads) and score the landmarks on the good scans.
+
+    ``truth``: the true positions plus N(0, ``noise``^2) per axis. ``auto``:
+    :func:`headrecon.render.scan_landmarks.scan_landmarks` on each scan, corrected to the
+    model's convention; a scan without a face gets an empty file (register then rejects
+    it). Errors are 3D distances in the head's mm (the scan's scale divided out) over the
+    landmarks found that the truth has.
+    """
+    from headrecon.io import read_mesh, resolve_model
+
     (out / "landmarks").mkdir(exist_ok=True)
-    errs = []
+    rng = np.random.default_rng(seed)
+    model = None
+    if kind == "auto":
+        from headrecon.render.scan_landmarks import scan_landmarks
+
+        model = resolve_model(model_spec)
+    errs: dict[str, list[float]] = {"all": [], "ibug": [], "inner": [], "ear": []}
+    per_scan, secs, found, good = [], [], 0, 0
     for r in index:
         truth = json.loads((out / "truth" / f"{r['name']}.landmarks.json").read_text())
-        noisy = {}
-        for name, p in truth.items():
-            d = rng.normal(0.0, noise, 3)
-            noisy[name] = (np.asarray(p) + d).tolist()
-            if r["broken"] is None:
-                errs.append(float(np.linalg.norm(d)))
-        (out / "landmarks" / f"{r['name']}.json").write_text(json.dumps(noisy))
-    return float(np.mean(errs)) if errs else float("nan")
+        if kind == "auto":
+            scan = read_mesh(out / "scans" / f"{r['name']}.ply")
+            col = (None if scan.colors is None
+                   else np.rint(255 * np.clip(scan.colors, 0, 1)).astype(np.uint8))
+            t0 = time.perf_counter()
+            res = scan_landmarks(scan.vertices, scan.faces, col, model=model)
+            secs.append(time.perf_counter() - t0)
+            points = res.to_json_dict()
+            detected = res.detected
+        else:
+            points = {n: (np.asarray(p) + rng.normal(0.0, noise, 3)).tolist()
+                      for n, p in truth.items()}
+            detected = True
+        (out / "landmarks" / f"{r['name']}.json").write_text(json.dumps(points))
+        if r["broken"] is not None:
+            continue
+        good += 1
+        found += detected
+        scale = float(np.load(out / "truth" / f"{r['name']}.npz")["scale"])
+        e = {n: float(np.linalg.norm(np.asarray(points[n]) - truth[n])) / scale
+             for n in points if n in truth}
+        errs["all"] += list(e.values())
+        errs["ibug"] += [x for n, x in e.items() if n.startswith("ibug")]
+        errs["inner"] += [x for n, x in e.items() if n.startswith("ibug") and int(n[4:]) > 17]
+        errs["ear"] += [x for n, x in e.items() if n.startswith("ear_")]
+        per_scan.append(float(np.mean(list(e.values()))) if e else float("nan"))
+    summary = {"kind": kind, "mean_mm": float(np.mean(errs["all"])) if errs["all"]
+               else float("nan"), "per_scan_mm": per_scan, "detected": found, "good": good,
+               "seconds_per_scan": float(np.median(secs)) if secs else None}
+    for k, x in errs.items():
+        if x:
+            summary[f"{k}_median_mm"] = float(np.median(x))
+            summary[f"{k}_p90_mm"] = float(np.percentile(x, 90))
+    return summary
 
 
-def _register(scans: Path, out: Path, template: str, *extra) -> float:
+def _print_landmarks(label: str, s: dict, noise: float) -> None:
+    if s["kind"] == "truth":
+        print(f"{label} landmarks: true positions + N(0, {noise} mm^2) per axis")
+    else:
+        print(f"{label} landmarks: automatic (headrecon.render.scan_landmarks, model "
+              f"convention), a face on {s['detected']}/{s['good']} good scans, "
+              f"{s['seconds_per_scan']:.1f} s per scan (median over all scans)")
+        parts = [f"{k} median {s[f'{k}_median_mm']:.2f} / p90 {s[f'{k}_p90_mm']:.2f}"
+                 for k in ("ibug", "inner", "ear") if f"{k}_median_mm" in s]
+        print("  " + "; ".join(parts) + " mm (inner: iBUG 18-68)")
+    print(f"landmark error mm: {s['mean_mm']:.2f}  ({label}: mean over the good scans' "
+          f"landmarks, head mm)")
+
+
+def _register(scans: Path, out: Path, template: str, *extra, files: bool = True) -> float:
+    """``headrecon register SCANS --template``, with the landmark files beside ``scans``
+    (``files``) or without ``--landmarks`` (register finds them itself); wall seconds."""
     t = time.perf_counter()
-    rc = _cli("register", scans, "--template", template, "-o", out, "--landmarks", "-",
-              str(scans.parent / "landmarks" / "{stem}.json"), *extra)
+    lm = (["--landmarks", "-", str(scans.parent / "landmarks" / "{stem}.json")] if files
+          else [])
+    rc = _cli("register", scans, "--template", template, "-o", out, *lm, *extra)
     if rc != 0:
         print(f"  (register exited {rc}: some scan raised an error; see the report)")
     return time.perf_counter() - t
@@ -178,7 +234,10 @@ def main(argv=None) -> int:
     cal_index = _scan_set(cal, args.calib_n, 0, args.calib_seed, "synthetic-head")
     print(f"calibration set: {len(cal_index)} good scans (seed {args.calib_seed}) in "
           f"{time.perf_counter() - t0:.0f} s")
-    lm_err = _landmarks(cal, cal_index, args.landmarks, args.landmark_noise, args.calib_seed)
+    t0 = time.perf_counter()
+    cal_lm = _landmarks(cal, cal_index, args.landmarks, args.landmark_noise, args.calib_seed)
+    _print_landmarks(f"calibration ({time.perf_counter() - t0:.0f} s)", cal_lm,
+                     args.landmark_noise)
     secs = _register(cal / "scans", cal / "registered", "synthetic-head", *work)
     stats = [QualityStatistics(**r["statistics"]) for r in _rows(cal / "registered").values()
              if r["statistics"] is not None]
@@ -198,12 +257,11 @@ def main(argv=None) -> int:
     # 4: benchmark
     bench = root / "benchmark"
     index = _scan_set(bench, args.n, args.broken, args.seed, "synthetic-head")
-    lm_err = _landmarks(bench, index, args.landmarks, args.landmark_noise, args.seed)
     print(f"benchmark set: {args.n} good + {args.broken} broken scans (seed {args.seed}), "
           f"{np.mean([r['n_vertices'] for r in index]):.0f} scan vertices on average")
-    print(f"landmarks: true positions + N(0, {args.landmark_noise} mm^2) per axis (the "
-          f"automatic scan landmarker is not integrated yet)")
-    print(f"landmark error mm: {lm_err:.2f}")
+    t0 = time.perf_counter()
+    lm = _landmarks(bench, index, args.landmarks, args.landmark_noise, args.seed)
+    _print_landmarks(f"benchmark ({time.perf_counter() - t0:.0f} s)", lm, args.landmark_noise)
     secs = _register(bench / "scans", bench / "registered", "synthetic-head", "--quality",
                      root / "rules.json", *work)
     obs, allv, meshes = _errors(bench, bench / "registered", index)
@@ -230,7 +288,8 @@ def main(argv=None) -> int:
     precision = tp / max(tp + fp, 1)
     print(f"failure recall: {recall:.2f}")
     print(f"failure precision: {precision:.2f}")
-    results.update(landmark_error_mm=lm_err, registration_error_mm=float(np.mean(obs)),
+    results.update(landmarks=lm, calibration_landmarks=cal_lm,
+                   landmark_error_mm=lm["mean_mm"], registration_error_mm=float(np.mean(obs)),
                    registration_error_all_mm=float(np.mean(allv)), per_scan_observed_mm=obs,
                    failure_recall=recall, failure_precision=precision,
                    per_kind={k: [int(x) for x in v] for k, v in per_kind.items()},
@@ -247,12 +306,15 @@ def main(argv=None) -> int:
             (root / "timing" / "landmarks" / f"{nm}.json").write_bytes(
                 (bench / "landmarks" / f"{nm}.json").read_bytes())
         speed = {}
+        # auto: end to end (register finds the landmarks itself); truth: given the files
+        auto = args.landmarks == "auto"
+        what = "landmarks + registration" if auto else "registration, landmark files given"
         for w in (1, 2):
             s = _register(sub, root / "timing" / f"w{w}", "synthetic-head", "--workers", w,
-                          "--force", "--sheet", 0)
+                          "--force", "--sheet", 0, files=not auto)
             speed[w] = 60.0 * len(good) / s
             print(f"scans per minute on {w} worker{'s' if w > 1 else ''}: {speed[w]:.2f} "
-                  f"({len(good)} scans in {s:.0f} s, Ray's start included)")
+                  f"({what}; {len(good)} scans in {s:.0f} s, Ray's start included)")
         results["scans_per_minute"] = speed
 
     # 6: models from registrations against models from the truth
@@ -296,13 +358,16 @@ def main(argv=None) -> int:
             save_model(model, path)
             ict = root / "ict"
             ict_index = _scan_set(ict, args.ict_n, 0, args.seed, str(path))
-            _landmarks(ict, ict_index, args.landmarks, args.landmark_noise, args.seed)
+            ict_lm = _landmarks(ict, ict_index, args.landmarks, args.landmark_noise, args.seed,
+                                str(path))
+            _print_landmarks("ICT-FaceKit", ict_lm, args.landmark_noise)
             secs = _register(ict / "scans", ict / "registered", str(path), "--sheet", 0)
             o, a, _ = _errors(ict, ict / "registered", ict_index)
             print(f"ICT-FaceKit samples ({args.ict_n} scans, {model.n_vertices}-vertex "
                   f"template, {secs:.0f} s): registration error over observed vertices "
                   f"{np.mean(o):.2f} mm, over all {np.mean(a):.2f} mm")
-            results["ict"] = {"observed_mm": o, "all_mm": a, "seconds": secs}
+            results["ict"] = {"observed_mm": o, "all_mm": a, "seconds": secs,
+                              "landmarks": ict_lm}
 
     (root / "results.json").write_text(json.dumps(results, indent=1, default=str))
     print(f"results: {root / 'results.json'}")

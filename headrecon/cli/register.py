@@ -21,10 +21,17 @@ model's own landmark set (when SOURCE/TARGET is a model).
 
 Raw scans onto a model's template (every positional is then a scan, always a batch)::
 
-    headrecon register SCANS... --template MODEL -o DIR --landmarks - 'lm/{stem}.json'
+    headrecon register SCANS... --template MODEL -o DIR [--landmarks - 'lm/{stem}.json']
         [--stiffness-weights uniform|face|FILE.npy] [--init model|mean]
         [--quality RULES.json] [--sheet 6]
 
+Without ``--landmarks`` the landmarks of each scan are found automatically
+(:func:`headrecon.render.scan_landmarks.scan_landmarks`: renders, face detector and
+468-point mesh, ear network on side views, back-projected and fused; corrected to MODEL's
+landmark convention through its dense map) and written to ``DIR/<scan>/landmarks.json``;
+a scan on which no face is found is reported ``failed`` with the reason (no
+registration). With ``--landmarks - 'lm/{stem}.json'`` each scan's landmarks are read from
+its file instead (e.g. from ``headrecon scan-landmarks``).
 Each scan gets the model's mean registered onto it
 (:func:`headrecon.registration.quality.register_scan`: similarity from the landmarks, a
 model fit, landmark-guided optimal-step NICP with per-vertex stiffness weights, clutter
@@ -308,6 +315,22 @@ def _template_shared(config: dict) -> dict:
             "rules": _quality_rules(args.quality), "args": args}
 
 
+def _auto_landmarks(scan, model, folder: Path, cache_dir):
+    """Landmarks found on ``scan`` (:func:`headrecon.render.scan_landmarks.scan_landmarks`,
+    corrected to ``model``'s landmark convention); written to ``folder/landmarks.json``
+    (the JSON ``--landmarks`` reads) when a face was found."""
+    from ..io.atomic import atomic_write_text
+    from ..render.scan_landmarks import scan_landmarks
+
+    colors = None
+    if scan.colors is not None:
+        colors = np.rint(255 * np.clip(scan.colors, 0, 1)).astype(np.uint8)
+    found = scan_landmarks(scan.vertices, scan.faces, colors, model=model, cache=cache_dir)
+    if found.detected:
+        atomic_write_text(folder / "landmarks.json", dump_json(found.to_json_dict()) + "\n")
+    return found
+
+
 def _template_one(path: Path, folder: Path, ctx: dict) -> dict:
     from ..io import read_mesh, write_mesh
     from ..io.atomic import atomic_write_text
@@ -315,8 +338,20 @@ def _template_one(path: Path, folder: Path, ctx: dict) -> dict:
 
     args, model = ctx["args"], ctx["model"]
     scan = read_mesh(path)
-    lm_file = args.landmarks[1].replace("{stem}", path.stem)
-    lms = _target_points(lm_file, scan, None)
+    found = None
+    if args.landmarks is None:
+        found = _auto_landmarks(scan, model, folder, args.cache_dir)
+        if not found.detected:
+            summary = {"output": None, "status": "failed",
+                       "failure_reasons": [f"no landmarks: {found.reason}"],
+                       "statistics": None, "scan_vertices": scan.n_vertices,
+                       "landmarks": 0, "landmark_source": "auto"}
+            atomic_write_text(folder / "quality.json", dump_json(summary) + "\n")
+            return summary
+        lms = found.points
+    else:
+        lm_file = args.landmarks[1].replace("{stem}", path.stem)
+        lms = _target_points(lm_file, scan, None)
     reg = register_scan(model, scan.vertices, scan.faces, lms, config=ctx["config"])
     decision = assess(reg.statistics, ctx["rules"])
     out = folder / f"registered.{args.mesh_format}"
@@ -329,6 +364,7 @@ def _template_one(path: Path, folder: Path, ctx: dict) -> dict:
         "statistics": reg.statistics.to_dict(),
         "scan_vertices": scan.n_vertices,
         "landmarks": len(reg.landmark_names),
+        "landmark_source": "file" if found is None else "auto",
         "iterations": res.n_iterations,
         "nicp_seconds": res.seconds,
         "solver": res.solver,
@@ -440,10 +476,7 @@ def _register_template(args: argparse.Namespace) -> int:
 
     from ..runner import MESH_SUFFIXES, Job, expand_inputs, run_batch
 
-    if args.landmarks is None:
-        raise InvalidInputError("--template: expected --landmarks - 'DIR/{stem}.json' (the "
-                                "model's landmarks and one file per scan), got none")
-    if args.landmarks[0] != "-":
+    if args.landmarks is not None and args.landmarks[0] != "-":
         raise InvalidInputError(f"--template: expected '-' (the model's own landmarks) as "
                                 f"the first --landmarks file, got {args.landmarks[0]!r}")
     scans = [args.source, *args.targets]
@@ -536,7 +569,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "folder per target and manifest.jsonl)")
     p.add_argument("--landmarks", nargs=2, metavar=("SRC", "TGT"), default=None,
                    help="landmark JSON files for source and target ('-': the model's own; "
-                   "in a batch, {stem} in TGT is each target's file stem)")
+                   "in a batch, {stem} in TGT is each target's file stem); --template "
+                   "without it finds each scan's landmarks automatically")
     p.add_argument("--mesh-format", choices=("obj", "ply"), default="ply",
                    help="a batch: format of each folder's registered mesh")
     p.add_argument("--stiffness", default=None,

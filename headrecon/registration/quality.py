@@ -54,9 +54,14 @@ log = logging.getLogger(__name__)
 # (softer steps let the template slide along the smooth cranium: on synthetic scans,
 # ending at stiffness 5 or 2 raised the error over observed vertices by 0.2-0.6 mm) and
 # clutter rejection by distance (shoulders, a cap) besides normals and the open boundary.
+# Landmarks weigh little here: the model fit has already placed the template, and
+# automatic landmarks carry detector biases of a few mm (the jaw contour up to 15 mm);
+# on synthetic raw scans with automatic landmarks, weight 2 gave 1.6-2.4 mm error over the
+# observed vertices where 0.1 (with the fit's landmark weight decaying 1 -> 0.1) gave
+# 0.2-1.2 mm (2026-12-20, /tmp experiments on two scans, seed 5; docs/scans.md).
 SCAN_NICP = NICPConfig(
     stiffness=(50.0, 20.0, 10.0),
-    landmark_weights=(2.0, 2.0, 2.0),
+    landmark_weights=(0.1, 0.1, 0.1),
     max_iterations=5,
     distance_threshold=10.0,
     normal_threshold_deg=60.0,
@@ -88,6 +93,16 @@ class ScanRegistrationConfig:
         model_iterations: closest-point iterations of the model fit.
         model_noise_mm: noise standard deviation of the model fit's posterior
             (probabilistic PCA prior on the coefficients).
+        model_landmark_weight: (first, last) weight of the landmarks' rows in the model
+            fit, against unit-weight closest-point rows, decaying geometrically over its
+            iterations: the landmarks place the model, the surface then decides.
+        landmark_outlier_mm: scan landmarks farther than this (template mm) from the
+            model mean's after a trimmed similarity fit (refitted on the 80 % closest) are
+            dropped before anything else (None: keep all; all are kept when fewer than
+            ``min_landmarks`` would remain). Automatic landmarks now and
+            then put a point on the wrong surface (an ear point 140 mm off on synthetic
+            raw scans) and one such point ruins the landmark alignment; 20 mm is above
+            the mean-to-head landmark differences of the synthetic default.
     """
 
     nicp: NICPConfig = SCAN_NICP
@@ -95,6 +110,8 @@ class ScanRegistrationConfig:
     init: Literal["model", "mean"] = "model"
     model_iterations: int = 20
     model_noise_mm: float = 1.0
+    landmark_outlier_mm: float | None = 20.0
+    model_landmark_weight: tuple[float, float] = (1.0, 0.1)
     min_landmarks: int = 5
     coverage_mm: float = 3.0
     unexplained_mm: float = 12.0
@@ -108,8 +125,16 @@ class ScanRegistrationConfig:
             )
         if self.init not in ("model", "mean"):
             raise InvalidInputError(f"init: expected 'model' or 'mean', got {self.init!r}")
+        lw = tuple(float(x) for x in self.model_landmark_weight)
+        if len(lw) != 2 or not min(lw) > 0:
+            raise InvalidInputError(f"model_landmark_weight: expected (first, last) > 0, got "
+                                    f"{self.model_landmark_weight}")
+        object.__setattr__(self, "model_landmark_weight", lw)
         if self.model_iterations < 1 or not self.model_noise_mm > 0:
             raise InvalidInputError("model_iterations/model_noise_mm: expected >= 1 / > 0")
+        if self.landmark_outlier_mm is not None and not self.landmark_outlier_mm > 0:
+            raise InvalidInputError(f"landmark_outlier_mm: expected > 0 or None, got "
+                                    f"{self.landmark_outlier_mm}")
         if self.min_landmarks < 3:
             raise InvalidInputError(f"min_landmarks: expected >= 3, got {self.min_landmarks}")
         if not (self.coverage_mm > 0 and self.unexplained_mm > 0 and self.scan_samples > 0):
@@ -121,6 +146,8 @@ class ScanRegistrationConfig:
                 "stiffness": s if isinstance(s, str) else f"array({len(s)})",
                 "init": self.init, "model_iterations": self.model_iterations,
                 "model_noise_mm": self.model_noise_mm,
+                "landmark_outlier_mm": self.landmark_outlier_mm,
+                "model_landmark_weight": list(self.model_landmark_weight),
                 "min_landmarks": self.min_landmarks, "coverage_mm": self.coverage_mm,
                 "unexplained_mm": self.unexplained_mm, "neck_cut_mm": self.neck_cut_mm,
                 "scan_samples": self.scan_samples}
@@ -274,18 +301,53 @@ def register_scan(
     target_lm = np.stack([as_array(scan_landmarks[n], f"scan_landmarks[{n!r}]", shape=(3,))
                           for n in names])
     mean = model.shape.mean
+    if cfg.landmark_outlier_mm is not None:
+        keep = _landmark_inliers(lms.positions(mean), target_lm, cfg.landmark_outlier_mm)
+        if keep.sum() < cfg.min_landmarks:
+            # no consistent subset (not a head?): keep them all, the statistics will tell
+            log.info("register_scan: only %d of %d landmarks agree with the model; all kept",
+                     int(keep.sum()), len(names))
+        elif not keep.all():
+            log.info("register_scan: %d of %d landmarks dropped as outliers: %s",
+                     int((~keep).sum()), len(names),
+                     [n for n, k in zip(names, keep, strict=True) if not k])
+            names = tuple(n for n, k in zip(names, keep, strict=True) if k)
+            idx = [own.names.index(n) for n in names]
+            lms = LandmarkSet(names, own.triangles[idx], own.weights[idx])
+            target_lm = target_lm[keep]
     sw = scan_stiffness_weights(model, cfg.stiffness)
     nicp_cfg = cfg.nicp
     start = mean
     if cfg.init == "model":
         start = fit_model_to_scan(model, sv, sf, lms, target_lm, iterations=cfg.model_iterations,
-                                  noise_mm=cfg.model_noise_mm)
+                                  noise_mm=cfg.model_noise_mm,
+                                  landmark_weight=cfg.model_landmark_weight)
         nicp_cfg = replace(cfg.nicp, initial_alignment="none")
     res = nricp(start, model.faces, sv, sf, source_landmarks=lms, target_landmarks=target_lm,
                 stiffness_weights=sw, config=nicp_cfg)
     verts = np.asarray(res.vertices)
     stats = quality_statistics(model, verts, sv, sf, res, lms, target_lm, cfg)
     return ScanRegistration(verts, res, names, stats)
+
+
+def _landmark_inliers(source: np.ndarray, target: np.ndarray, max_mm: float,
+                      keep: float = 0.8, rounds: int = 3) -> np.ndarray:
+    """(L,) bool: landmarks whose residual after a trimmed similarity fit of ``source``
+    (L, 3) onto ``target`` (L, 3) is at most ``max_mm`` in ``source`` units.
+
+    The similarity (Umeyama) is refitted ``rounds`` times on the ``keep`` share of the
+    pairs with the smallest residuals (a least-trimmed-squares start that one far point
+    cannot move)."""
+    mask = np.ones(len(source), bool)
+    t = procrustes(source, target, scale=True)
+    for _ in range(rounds):
+        r = np.linalg.norm(t.apply(source) - target, axis=1)
+        mask = r <= np.quantile(r, keep)
+        if mask.sum() < 3:
+            break
+        t = procrustes(source[mask], target[mask], scale=True)
+    r = np.linalg.norm(t.apply(source) - target, axis=1) / t.scale
+    return r <= max_mm
 
 
 def _rodrigues(w: np.ndarray) -> np.ndarray:
@@ -301,7 +363,8 @@ def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
                       landmarks: LandmarkSet, target_landmarks: np.ndarray, *,
                       iterations: int = 10, noise_mm: float = 1.0, tangential: float = 0.05,
                       robust_mm: float = 3.0, distance_mm: float = 12.0,
-                      normal_deg: float = 60.0) -> np.ndarray:
+                      normal_deg: float = 60.0,
+                      landmark_weight: float | tuple[float, float] = 1.0) -> np.ndarray:
     """The model instance closest to a scan, (V, 3) mm in the scan's frame.
 
     Alternates (as in ICP with a shape model, Blanz & Vetter 1999; Amberg et al. 2008):
@@ -314,11 +377,17 @@ def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
     point-to-plane distances to those points (Chen & Medioni 1992; point-to-point rows
     weighted by ``tangential`` keep the tangential drift in check) and the landmarks, all
     mapped into the model frame, solved jointly (one Gauss-Newton step) with a small
-    similarity update. Starts from the similarity of the landmarks (Procrustes).
+    similarity update. Starts from the similarity of the landmarks (Procrustes). The
+    landmark rows are weighted by ``landmark_weight`` (a number, or (first, last) decaying
+    geometrically over the iterations).
     """
     from ..mesh import vertex_normals
     from .nricp import _boundary_edge_keys, _on_boundary
 
+    lw0, lw1 = ((float(landmark_weight),) * 2 if np.isscalar(landmark_weight)
+                else tuple(float(x) for x in landmark_weight))
+    if not (lw0 > 0 and lw1 > 0):
+        raise InvalidInputError(f"landmark_weight: expected > 0, got {landmark_weight}")
     shape = model.shape
     a = shape.basis * shape.std  # (3V, K) = U diag(sqrt(lambda))
     mean = shape.mean
@@ -379,12 +448,13 @@ def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
         # Geman-McClure weights (IRLS) of each point by its current distance, model mm
         r = cp.distances[valid] / t.scale
         sw = 1.0 / (1.0 + (r / robust_mm) ** 2)
+        wl = lw0 * (lw1 / lw0) ** frac  # landmark weight, geometric from first to last
         rows = np.vstack([sw[:, None] * np.einsum("pd,pdk->pk", nq, jv),
                           tangential * np.repeat(sw, 3)[:, None] * jv.reshape(-1, k + 7),
-                          jl.reshape(-1, k + 7)])
+                          wl * jl.reshape(-1, k + 7)])
         rhs = np.concatenate([sw * np.einsum("pd,pd->p", nq, q - mean[ids]),
                               tangential * np.repeat(sw, 3) * (q - mean[ids]).ravel(),
-                              (ql - lm_pos(mean)).ravel()])
+                              wl * (ql - lm_pos(mean)).ravel()])
         sigma2 = (noise_mm / t.scale) ** 2
         reg = np.concatenate([np.full(k, sigma2), np.full(7, 1e-9)])
         u = np.linalg.solve(rows.T @ rows + np.diag(reg), rows.T @ rhs)

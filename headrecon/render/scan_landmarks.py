@@ -106,6 +106,11 @@ class ScanLandmarkConfig:
         ear_pitches_deg: pitches of the ear views.
         ear_fill: the ear prior's bounding sphere spans this share of the image.
         ear_network: the ear network (a spec for :func:`headrecon.ears.find_ear_model`).
+        ear_max_prior_mm: a fused ear point farther than this from its prior (the model's
+            ear landmark placed by the face similarity), in model mm (times the fitted
+            scale), is dropped: on synthetic raw scans an ear view now and then
+            back-projects a point onto the far side of the head or a shoulder, 140-160 mm
+            off, while the good points lie within ~15 mm of the prior.
         contour_max_yaw_deg: the face-oval points (the jaw contour and forehead outline,
             ``DENSE_GROUPS["face_oval"]``) are taken only from the face views with
             ``|yaw|`` up to this: the detector puts them on the occluding contour, which
@@ -142,6 +147,7 @@ class ScanLandmarkConfig:
     ear_pitches_deg: tuple[float, ...] = (0.0,)
     ear_fill: float = 0.75
     ear_network: str = "default"
+    ear_max_prior_mm: float = 30.0
     contour_max_yaw_deg: float | None = None
     occlusion_tol_mm: float = 3.0
     inlier_mm: float = 5.0
@@ -156,7 +162,8 @@ class ScanLandmarkConfig:
             if int(v) != v or v < 1:
                 raise InvalidInputError(f"ScanLandmarkConfig.{name}: expected an integer "
                                         f">= 1, got {v}")
-        for name in ("focal_px", "occlusion_tol_mm", "inlier_mm", "max_alignment_rms"):
+        for name in ("focal_px", "occlusion_tol_mm", "inlier_mm", "max_alignment_rms",
+                     "ear_max_prior_mm"):
             if not getattr(self, name) > 0:
                 raise InvalidInputError(f"ScanLandmarkConfig.{name}: expected > 0, got "
                                         f"{getattr(self, name)}")
@@ -793,7 +800,11 @@ def _ears(r, scan: _Scan, model, T_model, up, fwd, cfg: ScanLandmarkConfig):
         if not obs:
             continue
         p, sp, n = _fuse_all(np.stack(obs), buffers, scan, cfg)
+        far = np.linalg.norm(p - prior, axis=1) > cfg.ear_max_prior_mm * T_model.scale
+        if far.any():
+            log.info("scan landmarks: %d %s ear points dropped (farther than %.0f mm from "
+                     "the prior)", int(far.sum()), side, cfg.ear_max_prior_mm)
         for k, name in enumerate(names):
-            if np.isfinite(p[k]).all():
+            if np.isfinite(p[k]).all() and not far[k]:
                 pts[name], spread[name], count[name] = p[k], float(sp[k]), int(n[k])
     return views, pts, spread, count

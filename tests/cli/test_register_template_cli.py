@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from headrecon.cli.main import main
-from headrecon.io import read_mesh, save_model
+from headrecon.io import read_mesh, save_model, write_mesh
 from headrecon.runner import MANIFEST, read_manifest
 from headrecon.synthetic import toy_model
 
@@ -63,12 +63,78 @@ def test_register_template_batch(scan_set, tmp_path):
     assert main(["register", str(root / "toy.npz"), "-o", str(tmp_path / "x.ply")]) == 2
 
 
-def test_register_template_needs_landmarks(scan_set, tmp_path, capsys):
+def test_register_template_rejects_bad_options(scan_set, tmp_path, capsys):
     root, _ = scan_set
     rc = main(["register", str(root / "set" / "scans"), "--template", str(root / "toy.npz"),
-               "-o", str(tmp_path / "r")])
+               "-o", str(tmp_path / "r"), "--landmarks", "model.json", "lm/{stem}.json"])
     assert rc == 2 and "--landmarks" in capsys.readouterr().err
     rc = main(["register", str(root / "set" / "scans"), "--template", str(root / "toy.npz"),
                "-o", str(tmp_path / "r"), "--landmarks", "-", "lm/{stem}.json",
                "--stiffness-weights", "soft"])
     assert rc == 2 and "--stiffness-weights" in capsys.readouterr().err
+
+
+def _gl_or_skip():
+    from headrecon.errors import DependencyError
+    from headrecon.render import Renderer
+
+    from ..conftest import IN_CI
+
+    try:
+        Renderer(8, 8).close()
+    except DependencyError as exc:
+        if IN_CI:
+            pytest.fail(f"rendering must work in CI: {exc}")
+        pytest.skip(f"no offscreen OpenGL: {exc}")
+
+
+def test_register_template_without_landmarks_rejects_a_scan_without_a_face(
+        scan_set, tmp_path, landmark_cache):
+    """No --landmarks: register looks for the landmarks itself; a box has no face, so
+    it is reported failed with the landmarker's reason and no registration is written."""
+    import trimesh
+
+    from headrecon.mesh import Mesh
+
+    _gl_or_skip()
+    root, _ = scan_set
+    s = trimesh.creation.box(extents=(120.0, 160.0, 90.0))
+    (tmp_path / "scans").mkdir()
+    write_mesh(Mesh(np.asarray(s.vertices), np.asarray(s.faces)), tmp_path / "scans" / "box.ply")
+    out = tmp_path / "reg"
+    rc = main(["register", str(tmp_path / "scans"), "--template", str(root / "toy.npz"),
+               "-o", str(out), "--sheet", "0", "--cache-dir", str(landmark_cache)])
+    assert rc == 0
+    rep = json.loads((out / "report.json").read_text())
+    (row,) = rep["scans"]
+    assert row["status"] == "failed" and row["output"] is None
+    assert row["failure_reasons"][0].startswith("no landmarks: no face")
+    assert not list(out.rglob("landmarks.json")) and not list(out.rglob("registered.*"))
+
+
+@pytest.mark.slow
+def test_register_template_finds_the_landmarks_itself(tmp_path, landmark_cache):
+    """A synthetic raw scan of a population head (another topology, noise, holes, random
+    pose): without --landmarks the automatic landmarks (written beside the registration)
+    are near the truth and the registration is close to the true correspondence.
+    Tolerances: the landmarker's inner-face median is ~2 mm on such scans
+    (benchmarks/raw_scans.py, docs/scans.md); 3 mm over the observed vertices leaves room
+    for one scan against the benchmark's mean."""
+    _gl_or_skip()
+    sets = tmp_path / "set"
+    assert main(["synthetic", "scans", "-o", str(sets), "--n", "1", "--seed", "5"]) == 0
+    out = tmp_path / "reg"
+    rc = main(["register", str(sets / "scans"), "--template", "synthetic-head", "-o", str(out),
+               "--sheet", "0", "--cache-dir", str(landmark_cache)])
+    assert rc == 0
+    (row,) = json.loads((out / "report.json").read_text())["scans"]
+    assert row["output"] is not None, row["failure_reasons"]
+    found = json.loads((next(out.rglob("landmarks.json"))).read_text())
+    truth = json.loads((sets / "truth" / "scan_0000.landmarks.json").read_text())
+    inner = [np.linalg.norm(np.subtract(found[f"ibug{i:02d}"], truth[f"ibug{i:02d}"]))
+             for i in range(18, 69) if f"ibug{i:02d}" in found]
+    assert len(inner) > 40 and np.median(inner) < 4.0
+    tr = np.load(sets / "truth" / "scan_0000.npz")
+    reg = read_mesh(row["output"]).vertices
+    err = np.linalg.norm(reg - tr["vertices"], axis=1) / float(tr["scale"])
+    assert err[tr["observed"]].mean() < 3.0

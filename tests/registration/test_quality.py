@@ -134,3 +134,24 @@ def test_stiffness_weights_and_bad_input(toy):
                       dict(zip(model.landmarks.names,
                                model.landmarks.positions(heads[0].vertices), strict=True)),
                       config=cfg)
+
+
+def test_a_landmark_on_the_wrong_surface_is_dropped(toy):
+    """One landmark 150 mm off (an automatic ear point back-projected onto a shoulder):
+    the trimmed similarity names it an outlier, the rest register as well as without it.
+    Tolerance 3 mm: as in test_register_scan_recovers_the_true_correspondence."""
+    model, heads = toy
+    scan = make_scan(heads[0].vertices, heads[0].faces, landmarks=model.landmarks, config=SCAN,
+                     generator=torch.Generator().manual_seed(0))
+    lm = _lm(scan, 0.5, 0)
+    name = next(iter(lm))
+    lm[name] = np.asarray(lm[name]) + np.array([150.0, 0.0, 0.0])
+    reg = register_scan(model, scan.vertices, scan.faces, lm)
+    assert name not in reg.landmark_names and len(reg.landmark_names) == len(lm) - 1
+    tr = scan.truth
+    err = np.linalg.norm(reg.vertices - tr.vertices, axis=1) / tr.scale
+    assert err[tr.observed].mean() < 3.0
+    with pytest.raises(InvalidInputError, match="landmark_outlier_mm"):
+        ScanRegistrationConfig(landmark_outlier_mm=0.0)
+    with pytest.raises(InvalidInputError, match="model_landmark_weight"):
+        ScanRegistrationConfig(model_landmark_weight=(1.0, 0.0))
