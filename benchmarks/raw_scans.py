@@ -208,7 +208,8 @@ def main(argv=None) -> int:
     ap.add_argument("--calib-n", type=int, default=8, help="good calibration scans")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--calib-seed", type=int, default=1000)
-    ap.add_argument("--landmarks", choices=("truth", "auto"), default="truth")
+    ap.add_argument("--landmarks", choices=("auto", "truth"), default="auto",
+                    help="automatic landmarks (default) or the truth plus noise")
     ap.add_argument("--landmark-noise", type=float, default=1.0, help="mm per axis")
     ap.add_argument("--margin", type=float, default=0.25, help="calibration margin")
     ap.add_argument("--workers", type=int, default=0, help="workers of the main runs")

@@ -35,7 +35,7 @@ its file instead (e.g. from ``headrecon scan-landmarks``).
 Each scan gets the model's mean registered onto it
 (:func:`headrecon.registration.quality.register_scan`: similarity from the landmarks, a
 model fit, landmark-guided optimal-step NICP with per-vertex stiffness weights, clutter
-dropped by distance (default 20 mm), normal and boundary tests), statistics of the
+dropped by distance (default 10 mm), normal and boundary tests), statistics of the
 result and a decision ``ok``/``failed`` with its reasons (thresholds of
 :class:`~headrecon.registration.quality.QualityRules`, or a JSON of them, e.g. from
 ``benchmarks/raw_scans.py --calibrate-only``). Each manifest record's summary carries
