@@ -36,10 +36,14 @@ Steps (each prints its figures):
    scanned and registered onto ICT-FaceKit's template, registration error only (the
    thresholds were calibrated on the synthetic head model).
 
-Run: ``.venv/bin/python benchmarks/raw_scans.py [--n 8] [--broken 8] [--calib-n 8]
-[--timing-scans 4] [--ict-n 2] [--out DIR] [--skip timing,model,ict]``; takes a few
-minutes on 2 cores with the defaults. Everything is written under ``--out`` (default a
-temporary folder).
+Run (from the repository root, ``PYTHONPATH=.`` so that this checkout's package is
+imported): ``.venv/bin/python benchmarks/raw_scans.py [--n 8] [--broken 8] [--calib-n 8]
+[--timing-scans 4] [--ict-n 2] [--landmarks auto|truth] [--out DIR]
+[--skip timing,model,ict]``. Measured cost on the shared 2-core machine (2026-12-20,
+load 3-6, docs/scans.md): ``--n 6 --broken 8 --calib-n 6 --timing-scans 2 --ict-n 2``
+took 25 min, of which the 2 ICT-FaceKit registrations 12 min (26,719-vertex template);
+per synthetic scan ~10-13 s of landmarks and ~10 s of registration. Everything is
+written under ``--out`` (default a temporary folder).
 """
 
 from __future__ import annotations

@@ -117,9 +117,9 @@ def test_register_template_finds_the_landmarks_itself(tmp_path, landmark_cache):
     """A synthetic raw scan of a population head (another topology, noise, holes, random
     pose): without --landmarks the automatic landmarks (written beside the registration)
     are near the truth and the registration is close to the true correspondence.
-    Tolerances: the landmarker's inner-face median is ~2 mm on such scans
-    (benchmarks/raw_scans.py, docs/scans.md); 3 mm over the observed vertices leaves room
-    for one scan against the benchmark's mean."""
+    Tolerances (docs/scans.md, benchmarks/raw_scans.py on 6 such scans): the inner iBUG
+    median was 2.1 mm (4 mm: one scan, not six); the error over the observed vertices
+    0.2-1.2 mm per scan (3 mm: one scan may be worse, a wrong fit is ~8 mm)."""
     _gl_or_skip()
     sets = tmp_path / "set"
     assert main(["synthetic", "scans", "-o", str(sets), "--n", "1", "--seed", "5"]) == 0
