@@ -36,9 +36,8 @@ Steps (each prints its figures):
    scanned and registered onto ICT-FaceKit's template, registration error only (the
    thresholds were calibrated on the synthetic head model).
 
-Run (from the repository root, ``PYTHONPATH=.`` so that this checkout's package is
-imported): ``.venv/bin/python benchmarks/raw_scans.py [--n 8] [--broken 8] [--calib-n 8]
-[--timing-scans 4] [--ict-n 2] [--landmarks auto|truth] [--out DIR]
+Run (from the repository root): ``.venv/bin/python benchmarks/raw_scans.py [--n 8]
+[--broken 8] [--calib-n 8] [--timing-scans 4] [--ict-n 2] [--landmarks auto|truth] [--out DIR]
 [--skip timing,model,ict]``. Measured cost on the shared 2-core machine (2026-12-20,
 load 3-6, docs/scans.md): ``--n 6 --broken 8 --calib-n 6 --timing-scans 2 --ict-n 2``
 took 25 min, of which the 2 ICT-FaceKit registrations 12 min (26,719-vertex template);
