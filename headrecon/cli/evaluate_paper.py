@@ -78,6 +78,15 @@ class _MemorySampler:
         self.peak_mb = max(self.peak_mb, _tree_rss_mb(os.getpid()))
 
 
+def _peak_memory(tree_sampled_mb: float, driver_mb: float) -> tuple[float, str]:
+    """(peak MB, report text) of the process tree. Sampling each second can miss the
+    driver's own peak, which ``getrusage`` records exactly, and the tree holds the driver:
+    the peak is the larger of the two."""
+    peak = max(tree_sampled_mb, driver_mb)
+    return peak, (f"{peak:.0f} MB resident (process tree sampled each second: "
+                  f"{tree_sampled_mb:.0f} MB; driver alone, getrusage: {driver_mb:.0f} MB)")
+
+
 def _data_dir(arg: str | None) -> Path:
     if arg:
         return Path(arg)
@@ -142,21 +151,23 @@ def _run_paper(args: argparse.Namespace) -> int:
         failure in the second leaves the first one's report)."""
         wall = time.perf_counter() - t0
         peak_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        peak, peak_text = _peak_memory(mem_mb, peak_self)
         header = {
             "command": "headrecon evaluate paper " + " ".join(
                 a for a in (f"--workers {args.workers}" if args.workers else "",
                             f"--regime {args.regime}", "--quick" if args.quick else "")
                 if a),
-            "wall time": f"{wall:.0f} s on {os.cpu_count()} CPUs (load average at the end "
-                         f"{os.getloadavg()[0]:.1f})",
-            "peak memory": f"{mem_mb:.0f} MB resident, process tree sampled each second "
-                           f"(driver alone {peak_self:.0f} MB)",
+            "wall time": f"{wall:.0f} s on {os.cpu_count()} CPUs (load average at the end, "
+                         "1/5/15 min: " + " / ".join(f"{x:.1f}" for x in os.getloadavg())
+                         + ")",
+            "peak memory": peak_text,
             "regimes": ", ".join(r["regime"] for r in results) + (
                 f" ({'; '.join(skipped)})" if skipped else ""),
         }
         report = write_report(out, results, header=header)
-        doc = {"config": cfg.to_dict(), "wall_seconds": wall, "peak_rss_mb": mem_mb,
-               "driver_peak_rss_mb": peak_self, "skipped": skipped, "regimes": results}
+        doc = {"config": cfg.to_dict(), "wall_seconds": wall, "peak_rss_mb": peak,
+               "sampled_tree_peak_rss_mb": mem_mb, "driver_peak_rss_mb": peak_self,
+               "skipped": skipped, "regimes": results}
         atomic_write_text(out / "paper.json", dump_json(doc) + "\n")
         return report, doc, wall
 

@@ -867,8 +867,12 @@ def _regime_md(res: dict, paper: dict) -> list[str]:
             lines += [f"### {title}", "", "Not run (mode left out).", ""]
             continue
         n_views = max(r["n_views"] for r in t["rows"].values())
-        lines += [f"### {title} ({n_views} views of as many test heads, head i at yaw "
-                  f"{rec['yaws_deg']}[i mod {len(rec['yaws_deg'])}]°)", "",
+        # the ground-truth face is read off the head itself: no image, so no yaw
+        what = (f"{n_views} views of as many test heads, head i at yaw "
+                f"{rec['yaws_deg']}[i mod {len(rec['yaws_deg'])}]°" if key == "table1" else
+                f"{n_views} test heads, each one's ground-truth inner face and ear "
+                "landmarks on each model's template; no image")
+        lines += [f"### {title} ({what})", "",
                   "| model | AUC | paper AUC | failure % | paper failure % | mean mm | "
                   "face mm | cranium mm | ears mm | neck mm | failed views |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]

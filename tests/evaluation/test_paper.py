@@ -186,3 +186,92 @@ def test_real_regime_without_data_is_a_clear_error(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "--regime real" in err and "ict-facekit" in err
+
+
+def _fake_regime() -> dict:
+    """A whole regime result as ``run_synthetic`` returns it, with a distinct number in
+    every cell (no model built)."""
+    res = _fake_results(1.0, 0.80)
+    res["fig5"].update(n_test=40, n_samples=1000, regions=["face", "cranium"])
+    for j, e in enumerate(res["fig5"]["table"].values()):
+        for i, r in enumerate(e["rows"]):
+            r["compactness"] += 0.001 * (j + 3 * i)
+            r["specificity_mm"] += 0.01 * (j + 3 * i)
+            r["generalization_face_mm"] = 0.3 + 0.011 * (j + 3 * i)
+    for t, tab in enumerate(res["tables"].values()):
+        for j, r in enumerate(tab["rows"].values()):
+            r.update(auc=r["auc"] + 0.01 * t, paper_auc=0.6 + 0.01 * j,
+                     failure_pct=1.5 + j + 10 * t, paper_failure_pct=2.25 + j,
+                     mean_mm=1.25 + 0.5 * j + t,
+                     region_mean_mm={"face": 0.5 + j, "cranium": 1.5 + j, "ears": 2.5 + j,
+                                     "neck": 3.5 + j},
+                     n_views=10, n_failed=j)
+    res["fig5b"][0].update(n_scans=8, n_test=13,
+                           **{"random subset": {"whole_mm": [1.2, 1.1]},
+                              "head": {"whole_mm": [1.4, 1.3]}})
+    res["face_only"] = {m: {"auc": 0.5 + 0.01 * j, "failure_rate": 0.01 * j,
+                            "mean_mm": 2.0 + j} for j, m in enumerate(METHODS)}
+    res.update(regime="synthetic",
+               description={"head": {"subjects": 150, "paper": 1212}},
+               combined_template={"vertices": 26001, "face_model_covers": 8296},
+               models={m: {"vertices": 26001, "components": 23} for m in METHODS},
+               reconstruction={"n_heads": 10, "yaws_deg": [-20.0, 0.0, 20.0]},
+               plots={}, seconds={"total": 1.0})
+    res["claims"] = evaluate_claims(res, paper_results(), PaperConfig())
+    return res
+
+
+def _md_rows(report: str, heading: str) -> dict[str, list[str]]:
+    """The rows of the first table after ``heading``: first cell -> the other cells."""
+    part = report.split(heading, 1)[1].split("\n###", 1)[0]
+    rows = {}
+    for line in part.splitlines():
+        if line.startswith("| ") and not line.startswith("| model"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            rows.setdefault(cells[0], []).append(cells[1:])
+    return rows
+
+
+def test_report_tables_are_the_results_numbers(tmp_path):
+    """Every cell of the report's Fig. 5a, Table 1-2 and face-only tables is the number of
+    the result it is written from (the same dict goes to paper.json); Table 2's heading
+    names no yaw (its ground-truth faces come from no image)."""
+    from headrecon.evaluation.paper import write_report
+
+    res = _fake_regime()
+    report = write_report(tmp_path, [res]).read_text()
+    fig5a = _md_rows(report, "### Fig. 5a")
+    for m, e in res["fig5"]["table"].items():
+        for cells, r in zip(fig5a[m], e["rows"], strict=True):
+            assert [float(c) for c in cells] == pytest.approx(
+                [r["k"], r["compactness"], r["generalization_mm"],
+                 r["generalization_face_mm"], r["generalization_cranium_mm"],
+                 r["specificity_mm"]], abs=6e-4)
+    for key, heading in (("table1", "### Table 1"), ("table2", "### Table 2")):
+        md = _md_rows(report, heading)
+        for m, r in res["tables"][key]["rows"].items():
+            (cells,) = md[m]
+            rm = r["region_mean_mm"]
+            assert [float(c) for c in cells[:-1]] == pytest.approx(
+                [r["auc"], r["paper_auc"], r["failure_pct"], r["paper_failure_pct"],
+                 r["mean_mm"], rm["face"], rm["cranium"], rm["ears"], rm["neck"]], abs=6e-3)
+            assert cells[-1] == f"{r['n_failed']}/{r['n_views']}"
+    t2 = report.split("### Table 2", 1)[1].splitlines()[0]
+    assert "yaw" not in t2 and "no image" in t2
+    assert "yaw [-20.0, 0.0, 20.0]" in report.split("### Table 1", 1)[1].splitlines()[0]
+    fo = _md_rows(report, "### Head from the inner face only")
+    for m, r in res["face_only"].items():
+        assert [float(c) for c in fo[m][0]] == pytest.approx(
+            [r["auc"], 100 * r["failure_rate"], r["mean_mm"]], abs=6e-3)
+
+
+def test_peak_memory_is_never_below_the_driver_alone():
+    """The process tree holds the driver: a once-a-second sample that missed the driver's
+    peak (measured 1,500 MB sampled against 1,584 MB getrusage in a --quick run) must not
+    be reported as the tree's peak."""
+    from headrecon.cli.evaluate_paper import _peak_memory
+
+    peak, text = _peak_memory(1500.0, 1583.8)
+    assert peak == pytest.approx(1583.8)
+    assert text.startswith("1584 MB resident")
+    assert _peak_memory(2900.0, 1583.8)[0] == pytest.approx(2900.0)
