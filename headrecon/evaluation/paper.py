@@ -461,15 +461,21 @@ def evaluate_claims(results: dict, paper: dict, cfg: PaperConfig) -> list[dict]:
         return None if r is None else r.get(key)
 
     ks_all = _common_ks(intr, METHODS, cfg.table_ks)
+    # C(k) = 1 by definition once k reaches a model's number of components: not a
+    # measurement, so compactness is compared only below every compared model's count
+    ks_c = [k for k in ks_all if all(k < intr[m].get("components", math.inf)
+                                     for m in METHODS)]
     add("compactness_cfhm_over_head",
         [_cond(f"C({k}) {m} > head", val(m, k, "compactness"), ">",
-               val("head", k, "compactness")) for k in ks_all for m in CFHMS],
-        "every CFHM's compactness above the head model's at every table k")
+               val("head", k, "compactness")) for k in ks_c for m in CFHMS],
+        "every CFHM's compactness above the head model's at every table k below every "
+        "model's number of components")
     add("compactness_reg_gp_over_ref",
         [_cond(f"C({k}) {m} > cfhm-ref", val(m, k, "compactness"), ">",
-               val("cfhm-ref", k, "compactness")) for k in ks_all
+               val("cfhm-ref", k, "compactness")) for k in ks_c
          for m in ("cfhm-reg", "cfhm-gp")],
-        "CFHM-reg and CFHM-GP more compact than CFHM-ref at every table k")
+        "CFHM-reg and CFHM-GP more compact than CFHM-ref at every table k below every "
+        "model's number of components")
     add("generalization_cfhm_over_head",
         [_cond(f"G({k}) {m} < head", val(m, k, "generalization_mm"), "<",
                val("head", k, "generalization_mm")) for k in ks_all for m in CFHMS],

@@ -275,3 +275,31 @@ def test_peak_memory_is_never_below_the_driver_alone():
     assert peak == pytest.approx(1583.8)
     assert text.startswith("1584 MB resident")
     assert _peak_memory(2900.0, 1583.8)[0] == pytest.approx(2900.0)
+
+
+def test_compactness_is_not_compared_where_it_is_one_by_definition():
+    """A model's C(k) is 1 once k reaches its number of components (a --quick run's
+    5-mode CFHM-reg and CFHM-ref gave C(5) = 1.000 against the head model's 0.788): such
+    a k decides no compactness claim; the other claims still use it."""
+    res = _fake_results(1.0, 0.80)
+    table = res["fig5"]["table"]
+    for m in ("cfhm-reg", "cfhm-ref"):
+        table[m]["components"] = 20
+        for r in table[m]["rows"]:
+            if r["k"] >= 20:
+                r["compactness"] = 1.0
+    # were k = 20 or 40 compared, CFHM-GP's 0.96 against the head's 0.99 would fail it
+    table["head"]["rows"][1]["compactness"] = table["head"]["rows"][2]["compactness"] = 0.99
+    claims = {c["id"]: c for c in evaluate_claims(res, paper_results(), PaperConfig())}
+    for cid in ("compactness_cfhm_over_head", "compactness_reg_gp_over_ref"):
+        conds = claims[cid]["conditions"]
+        assert conds and all(c["what"].startswith("C(10)") for c in conds)
+    # at k = 10 the head model is below every CFHM (0.90): holds on the measured k only
+    assert claims["compactness_cfhm_over_head"]["verdict"] == "holds"
+    assert any(c["what"].startswith("G(20)")
+               for c in claims["generalization_cfhm_over_head"]["conditions"])
+    # every model at its full count: nothing left to compare
+    for e in table.values():
+        e["components"] = 10
+    claims = {c["id"]: c for c in evaluate_claims(res, paper_results(), PaperConfig())}
+    assert claims["compactness_cfhm_over_head"]["verdict"] == "not measured"
