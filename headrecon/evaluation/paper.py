@@ -461,15 +461,21 @@ def evaluate_claims(results: dict, paper: dict, cfg: PaperConfig) -> list[dict]:
         return None if r is None else r.get(key)
 
     ks_all = _common_ks(intr, METHODS, cfg.table_ks)
+    # C(k) = 1 by definition once k reaches a model's number of components: not a
+    # measurement, so compactness is compared only below every compared model's count
+    ks_c = [k for k in ks_all if all(k < intr[m].get("components", math.inf)
+                                     for m in METHODS)]
     add("compactness_cfhm_over_head",
         [_cond(f"C({k}) {m} > head", val(m, k, "compactness"), ">",
-               val("head", k, "compactness")) for k in ks_all for m in CFHMS],
-        "every CFHM's compactness above the head model's at every table k")
+               val("head", k, "compactness")) for k in ks_c for m in CFHMS],
+        "every CFHM's compactness above the head model's at every table k below every "
+        "model's number of components")
     add("compactness_reg_gp_over_ref",
         [_cond(f"C({k}) {m} > cfhm-ref", val(m, k, "compactness"), ">",
-               val("cfhm-ref", k, "compactness")) for k in ks_all
+               val("cfhm-ref", k, "compactness")) for k in ks_c
          for m in ("cfhm-reg", "cfhm-gp")],
-        "CFHM-reg and CFHM-GP more compact than CFHM-ref at every table k")
+        "CFHM-reg and CFHM-GP more compact than CFHM-ref at every table k below every "
+        "model's number of components")
     add("generalization_cfhm_over_head",
         [_cond(f"G({k}) {m} < head", val(m, k, "generalization_mm"), "<",
                val("head", k, "generalization_mm")) for k in ks_all for m in CFHMS],
@@ -867,8 +873,12 @@ def _regime_md(res: dict, paper: dict) -> list[str]:
             lines += [f"### {title}", "", "Not run (mode left out).", ""]
             continue
         n_views = max(r["n_views"] for r in t["rows"].values())
-        lines += [f"### {title} ({n_views} views of as many test heads, head i at yaw "
-                  f"{rec['yaws_deg']}[i mod {len(rec['yaws_deg'])}]°)", "",
+        # the ground-truth face is read off the head itself: no image, so no yaw
+        what = (f"{n_views} views of as many test heads, head i at yaw "
+                f"{rec['yaws_deg']}[i mod {len(rec['yaws_deg'])}]°" if key == "table1" else
+                f"{n_views} test heads, each one's ground-truth inner face and ear "
+                "landmarks on each model's template; no image")
+        lines += [f"### {title} ({what})", "",
                   "| model | AUC | paper AUC | failure % | paper failure % | mean mm | "
                   "face mm | cranium mm | ears mm | neck mm | failed views |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
