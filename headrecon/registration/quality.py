@@ -43,6 +43,7 @@ __all__ = [
     "ScanRegistrationConfig",
     "assess",
     "calibrate_rules",
+    "landmark_agreement",
     "quality_statistics",
     "register_scan",
     "scan_stiffness_weights",
@@ -161,8 +162,10 @@ class QualityStatistics:
         residual_mm: mean distance of the registered vertices with a valid correspondence
             to the scan.
         residual_p90_mm: 90th percentile of that distance.
-        landmark_error_mm: mean distance of the registered template's landmarks to the
-            scan's, after NICP.
+        landmark_error_mm: median distance of the registered template's landmarks to the
+            scan's, after NICP, over the inner-face iBUG points 18-68 when at least
+            :data:`MIN_INNER_LANDMARKS` of them are used, else over all
+            (:func:`landmark_agreement`).
         alignment_rms_mm: RMS of the similarity fit of the template's landmarks to the
             scan's (before NICP), in template units (divided by the fitted scale).
         scale: the fitted similarity scale (scan / template).
@@ -469,6 +472,35 @@ def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
     return t.apply(inst)
 
 
+# the inner-face iBUG-68 points (brows, nose, eyes, mouth): automatic landmarks are
+# reliable there (median 1.3-2.1 mm on synthetic scans), unlike the jaw contour 1-17 and
+# the ears (p90 ~11 mm, docs/scans.md)
+INNER_LANDMARKS = frozenset(f"ibug{i:02d}" for i in range(18, 69))
+MIN_INNER_LANDMARKS = 10
+
+
+def landmark_agreement(errors: np.ndarray, names: Sequence[str]) -> float:
+    """Landmark agreement of a registration, mm: the median of ``errors`` (L,) (each
+    landmark's distance to its scan landmark) over the inner-face points
+    (:data:`INNER_LANDMARKS`, by ``names``) when at least :data:`MIN_INNER_LANDMARKS` are
+    among them, else over all; NaN when there are none.
+
+    A median over the inner face ignores the few grossly wrong automatic points (jaw
+    contour, ears) that made a mean reject good registrations, and still moves with a
+    misregistered face: on the benchmark's misaligned views it was 8.0-8.9 mm against
+    1.7-3.1 mm on good scans, where the mean over all was 7.5-10.6 against 4.0-5.0 mm
+    (2026-12-20, registrations of ``benchmarks/raw_scans.py --n 6``, docs/scans.md).
+    """
+    e = np.asarray(errors, float)
+    if len(e) != len(names):
+        raise InvalidInputError(f"landmark errors: expected one per name ({len(names)}), "
+                                f"got {len(e)}")
+    inner = np.array([n in INNER_LANDMARKS for n in names], bool)
+    if inner.sum() >= MIN_INNER_LANDMARKS:
+        e = e[inner]
+    return float(np.median(e)) if len(e) else float("nan")
+
+
 def quality_statistics(model, vertices: np.ndarray, scan_vertices: np.ndarray,
                        scan_faces: np.ndarray, result: NICPResult, landmarks: LandmarkSet,
                        target_landmarks: np.ndarray,
@@ -514,8 +546,7 @@ def quality_statistics(model, vertices: np.ndarray, scan_vertices: np.ndarray,
     return QualityStatistics(
         residual_mm=float(dv.mean()),
         residual_p90_mm=float(np.percentile(dv, 90)),
-        landmark_error_mm=float(result.landmark_errors.mean()) if len(result.landmark_errors)
-        else float("nan"),
+        landmark_error_mm=landmark_agreement(result.landmark_errors, landmarks.names),
         alignment_rms_mm=align_rms / s,
         scale=float(s),
         coverage=float(covered.mean()),

@@ -16,6 +16,7 @@ from headrecon.registration.quality import (
     ScanRegistrationConfig,
     assess,
     calibrate_rules,
+    landmark_agreement,
     register_scan,
     scan_stiffness_weights,
 )
@@ -108,13 +109,42 @@ def test_broken_scans_fail_good_ones_pass(toy):
                      generator=g)
     assert assess(register_scan(model, good.vertices, good.faces, _lm(good, 0.5, 9),
                                 config=cfg).statistics, rules).status == "ok"
-    for kind in ("half", "fused", "wrong_object"):
+    # a good scan with a few gross automatic landmarks: 3 jaw contour and 3 ear points
+    # 15 mm off (below the 20 mm outlier cut, so they stay), as on raw scans (p90 ~11 mm)
+    lm = _lm(good, 0.5, 10)
+    rng = np.random.default_rng(3)
+    for n in ("ibug03", "ibug09", "ibug15", "ear_left_05", "ear_left_12", "ear_right_07"):
+        u = rng.normal(size=3)
+        lm[n] = np.asarray(lm[n]) + 15.0 * good.truth.scale * u / np.linalg.norm(u)
+    d = assess(register_scan(model, good.vertices, good.faces, lm, config=cfg).statistics,
+               rules)
+    assert d.status == "ok", d.reasons
+    for kind in ("half", "fused", "wrong_object", "misaligned_view"):
         b = make_broken_scan(kind, heads[0].vertices, heads[0].faces,
                              landmarks=model.landmarks, other=heads[1].vertices, config=SCAN,
                              generator=g)
         d = assess(register_scan(model, b.vertices, b.faces, _lm(b, 0.5, 7),
                                  config=cfg).statistics, rules)
         assert d.status == "failed" and d.reasons, kind
+        print(kind, d.reasons)
+
+
+def test_landmark_agreement_is_the_inner_face_median():
+    names = ([f"ibug{i:02d}" for i in range(1, 69)]
+             + [f"ear_{s}_{i:02d}" for s in ("left", "right") for i in range(1, 21)])
+    inner = np.array([18 <= int(n[4:]) <= 68 if n.startswith("ibug") else False for n in names])
+    good = np.where(inner, 2.0, 11.0)  # poor jaw contour and ears, as automatic landmarks
+    good[np.nonzero(inner)[0][:5]] = 40.0  # and a few gross inner-face points
+    assert good.mean() > 6.0  # the mean over all landmarks would reject it
+    assert landmark_agreement(good, names) == pytest.approx(2.0)
+    misaligned = np.where(inner, 8.0, 11.0)  # the face itself is off
+    assert landmark_agreement(misaligned, names) == pytest.approx(8.0)
+    # a convention without iBUG names (or too few inner points): the median over all
+    assert landmark_agreement(np.array([1.0, 2.0, 30.0]), ["a", "b", "c"]) == 2.0
+    assert landmark_agreement(np.array([1.0, 30.0, 2.0]), ["ibug20", "b", "c"]) == 2.0
+    assert np.isnan(landmark_agreement(np.array([]), []))
+    with pytest.raises(InvalidInputError, match="one per name"):
+        landmark_agreement(np.ones(3), ["a"])
 
 
 def test_stiffness_weights_and_bad_input(toy):
