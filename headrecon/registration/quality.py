@@ -587,21 +587,22 @@ class QualityRules:
     threshold (``None``: not tested). Statistics named in :data:`RULE_SENSE`.
 
     The defaults were set by :func:`calibrate_rules` (margin 0.25) on a calibration set of
-    6 synthetic raw scans of the synthetic default with automatic landmarks
-    (``benchmarks/raw_scans.py``, calibration seed 1000, 2026-12-20, docs/scans.md),
-    rounded; calibrate on scans like your own for real data.
+    8 synthetic raw scans of the synthetic default with automatic landmarks
+    (``benchmarks/raw_scans.py --calib-n 8``, calibration seed 1000, 2026-12-20, landmark
+    agreement as the inner-face median, docs/scans.md), rounded; calibrate on scans like
+    your own for real data.
     """
 
-    residual_mm: float | None = 0.73
-    residual_p90_mm: float | None = 1.75
-    landmark_error_mm: float | None = 6.3
-    alignment_rms_mm: float | None = 9.6
-    coverage: float | None = 0.44
+    residual_mm: float | None = 0.34
+    residual_p90_mm: float | None = 0.61
+    landmark_error_mm: float | None = 6.8
+    alignment_rms_mm: float | None = 9.5
+    coverage: float | None = 0.45
     face_coverage: float | None = 0.67
     unexplained: float | None = 0.005
-    stretch_p95: float | None = 0.35
-    model_residual_mm: float | None = 1.84
-    model_norm: float | None = 4.0
+    stretch_p95: float | None = 0.31
+    model_residual_mm: float | None = 1.5
+    model_norm: float | None = 3.2
     source: str = "default"
 
     def to_dict(self) -> dict:
