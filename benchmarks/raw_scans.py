@@ -41,6 +41,7 @@ Run (from the repository root): ``.venv/bin/python benchmarks/raw_scans.py [--n 
 [--skip timing,model,ict]``. Measured cost on the shared 2-core machine (2026-12-20,
 load 3-6, docs/scans.md): ``--n 6 --broken 8 --calib-n 6 --timing-scans 2 --ict-n 2``
 took 25 min, of which the 2 ICT-FaceKit registrations 12 min (26,719-vertex template);
+``--n 8 --broken 8 --calib-n 8 --skip timing,ict`` took 14.6 min (load 2-4.5);
 per synthetic scan ~10-13 s of landmarks and ~10 s of registration. Everything is
 written under ``--out`` (default a temporary folder).
 """

@@ -487,9 +487,11 @@ def landmark_agreement(errors: np.ndarray, names: Sequence[str]) -> float:
 
     A median over the inner face ignores the few grossly wrong automatic points (jaw
     contour, ears) that made a mean reject good registrations, and still moves with a
-    misregistered face: on the benchmark's misaligned views it was 8.0-8.9 mm against
-    1.7-3.1 mm on good scans, where the mean over all was 7.5-10.6 against 4.0-5.0 mm
-    (2026-12-20, registrations of ``benchmarks/raw_scans.py --n 6``, docs/scans.md).
+    misregistered face: on the misaligned views of a 6 + 8 scan benchmark run it was
+    8.0-8.9 mm against 1.7-3.1 mm on good scans, where the mean over all was 7.5-10.6
+    against 4.0-5.0 mm. A misaligned view that does not carry the face leaves it low (2.7
+    and 5.2 mm in the 8 + 8 run; the residuals caught those). 2026-12-20,
+    ``benchmarks/raw_scans.py``, docs/scans.md.
     """
     e = np.asarray(errors, float)
     if len(e) != len(names):
