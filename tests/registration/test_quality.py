@@ -109,13 +109,16 @@ def test_broken_scans_fail_good_ones_pass(toy):
                      generator=g)
     assert assess(register_scan(model, good.vertices, good.faces, _lm(good, 0.5, 9),
                                 config=cfg).statistics, rules).status == "ok"
-    # a good scan with a few gross automatic landmarks: 3 jaw contour and 3 ear points
-    # 15 mm off (below the 20 mm outlier cut, so they stay), as on raw scans (p90 ~11 mm)
+    # a good scan with some gross automatic landmarks: 7 jaw contour and 7 ear points 16 mm
+    # off (below the 20 mm outlier cut, so they stay), as on raw scans (p90 ~11 mm); a
+    # mean over all landmarks rejected it (3.91 mm against a calibrated 3.59 mm)
     lm = _lm(good, 0.5, 10)
     rng = np.random.default_rng(3)
-    for n in ("ibug03", "ibug09", "ibug15", "ear_left_05", "ear_left_12", "ear_right_07"):
+    for n in ("ibug01", "ibug03", "ibug05", "ibug09", "ibug13", "ibug15", "ibug17",
+              "ear_left_02", "ear_left_05", "ear_left_12", "ear_left_18", "ear_right_03",
+              "ear_right_07", "ear_right_15"):
         u = rng.normal(size=3)
-        lm[n] = np.asarray(lm[n]) + 15.0 * good.truth.scale * u / np.linalg.norm(u)
+        lm[n] = np.asarray(lm[n]) + 16.0 * good.truth.scale * u / np.linalg.norm(u)
     d = assess(register_scan(model, good.vertices, good.faces, lm, config=cfg).statistics,
                rules)
     assert d.status == "ok", d.reasons
