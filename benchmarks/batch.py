@@ -31,7 +31,8 @@ Sections (each prints its figures):
    the largest difference of the per-view errors.
 
 Run: ``PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/batch.py [--views 10] [--frl 4]
-[--eval-heads 8] [--fault-photos 12] [--skip threads,cluster,faults,evaluate]``. The
+[--eval-heads 8] [--fault-photos 12] [--skip threads,cluster,faults,evaluate,one-worker,
+default-threads]``. The
 command's fixed costs (Ray's start, each worker's imports and first photo: about 13 s here)
 are amortised over the batch: use a few dozen photos for a scaling figure. Needs ray (``pip install
 'headrecon[ray]'``) and the landmark networks (``headrecon setup-landmarks``).
@@ -245,7 +246,8 @@ def main() -> None:
     ap.add_argument("--eval-heads", type=int, default=8, help="views of section 4")
     ap.add_argument("--fault-photos", type=int, default=12,
                     help="good photos in the batch of section 3")
-    ap.add_argument("--skip", default="", help="comma list of: scaling, threads, cluster, "
+    ap.add_argument("--skip", default="", help="comma list of: scaling (one-worker, "
+                    "default-threads: parts of it), threads, cluster, "
                     "faults, evaluate")
     ap.add_argument("--keep", default=None, help="keep the outputs in this folder")
     args = ap.parse_args()
@@ -280,7 +282,8 @@ def main() -> None:
         print(f"serial (in-process, --threads 1: torch, BLAS, onnxruntime, llvmpipe): "
               f"{t_serial:.1f} s, {n / t_serial:.3f} photos/s ({s_rate:.3f} after the first "
               f"photo), {len(serial)} ok; peak RSS of the process {rss:.0f} MiB")
-    if "scaling" not in skip:
+    t_default = None
+    if "scaling" not in skip and "default-threads" not in skip:
         rc, t_default = _cli(["reconstruct", *photos, "-o", work / "serial-default"])
         print(f"serial (in-process, default threads: OMP/BLAS "
               f"{os.environ['OMP_NUM_THREADS']}, onnxruntime and llvmpipe their own): "
@@ -289,7 +292,7 @@ def main() -> None:
         t_start = _ray_start_seconds()
         print(f"Ray start + 2 workers' first task + stop (measured apart): {t_start:.1f} s")
         walls, rates = {}, {}
-        for w in (1, 2):
+        for w in (2,) if "one-worker" in skip else (1, 2):
             rc, walls[w] = _cli(["reconstruct", *photos, "-o", work / f"workers{w}",
                                  "--workers", w])
             recs = _records(work / f"workers{w}")
@@ -308,10 +311,14 @@ def main() -> None:
                   + ", ".join(f"{v:.0f} MiB" for v in sorted(mem.values()))
                   + "; worker set-up (shared objects, networks) "
                   + ", ".join(f"{v:.1f} s" for v in setup))
-        print(f"scaling 1 worker / serial: {t_serial / walls[1]:.2f}")
+        if 1 in walls:
+            print(f"scaling 1 worker / serial: {t_serial / walls[1]:.2f}")
         print(f"scaling 2 workers / serial: {t_serial / walls[2]:.2f}")
-        print(f"scaling 2 workers / 1 worker: {walls[1] / walls[2]:.2f}")
-        print(f"scaling 2 workers / serial with default threads: {t_default / walls[2]:.2f}")
+        if 1 in walls:
+            print(f"scaling 2 workers / 1 worker: {walls[1] / walls[2]:.2f}")
+        if t_default is not None:
+            print(f"scaling 2 workers / serial with default threads: "
+                  f"{t_default / walls[2]:.2f}")
         print(f"scaling after each worker's first photo, 2 workers / serial: "
               f"{rates[2] / s_rate:.2f}")
         if "threads" not in skip:
