@@ -15,6 +15,7 @@ parameters. The roles follow the paper (Ploumpis et al., CVPR 2019, Sec. 3):
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -325,6 +326,26 @@ def _load(path: Path, config: DefaultConfig) -> dict[str, np.ndarray]:
         raise FileFormatError(path, f"unreadable cache entry ({exc})") from exc
 
 
+@contextlib.contextmanager
+def single_threaded():
+    """Run the block with one BLAS / OpenMP / torch thread, whatever the environment says.
+
+    Multi-threaded GEMMs sum in another order, so the default built on 2 threads differs
+    from one built on 1 in the last bits — and with it :meth:`Model.digest`, which keys the
+    shipped observation-noise calibration and dense maps (a build under CI's default
+    threads then found neither). One thread makes the build, and its digest, the same
+    everywhere (the build is GEMM- and eigh-bound and small: ~1 min either way)."""
+    from threadpoolctl import threadpool_limits
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(limits=1):
+            yield
+    finally:
+        torch.set_num_threads(n)
+
+
 def default_models(cache_dir: str | os.PathLike[str] | None = None, *, rebuild: bool = False,
                    config: DefaultConfig | None = None) -> SyntheticDefault:
     """The embedded synthetic default (built on first use, then read from the cache).
@@ -350,7 +371,8 @@ def default_models(cache_dir: str | os.PathLike[str] | None = None, *, rebuild: 
             # is rebuilt rather than trusted.
             log.warning("rebuilding the synthetic default (%s: %s)", type(exc).__name__, exc)
     log.info("building the synthetic default (%s)", config)
-    arrays = _build(config)
+    with single_threaded():
+        arrays = _build(config)
     build_s = time.perf_counter() - t0
     _save(path, arrays, config)
     return _assemble(config, arrays, build_s, time.perf_counter() - t0)

@@ -27,6 +27,26 @@ def test_two_builds_are_identical(small_default, tmp_path):
         assert np.array_equal(a, b)
 
 
+def test_the_build_does_not_depend_on_the_thread_settings(small_default, tmp_path):
+    """Built under 2 torch threads and 2 BLAS threads, the default is bit-identical to the
+    fixture's (built under whatever the test run set), so its digest — which keys the
+    shipped noise calibration and dense maps — is the same everywhere."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with threadpool_limits(limits=2):
+            again = default_models(tmp_path, config=SMALL, rebuild=True)
+        assert torch.get_num_threads() == 2  # restored after the build
+    finally:
+        torch.set_num_threads(n)
+    assert again.head_model.digest() == small_default.head_model.digest()
+    for a, b in zip(_arrays(small_default), _arrays(again), strict=True):
+        assert np.array_equal(a, b)
+
+
 def test_warm_load_reads_the_cache(small_default, small_cache):
     path = _cache_path(small_cache, SMALL)
     assert path.is_file() and path.parent.name == "v1" and path.parent.parent.name == "synthetic"
