@@ -30,7 +30,8 @@ Sections (each prints its figures):
    in this process (one thread) and on 2 workers in the same run: wall time of each and
    the largest difference of the per-view errors.
 
-Run: ``PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/batch.py [--views 10] [--frl 4]
+Run: ``PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/batch.py [--views 10] [--all-yaws]
+[--frl 4]
 [--eval-heads 8] [--fault-photos 12] [--skip threads,cluster,faults,evaluate,one-worker,
 default-threads]``. The
 command's fixed costs (Ray's start, each worker's imports and first photo: about 13 s here)
@@ -61,7 +62,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 
-def _photos(work: Path, views: int, frl: int) -> list[Path]:
+def _photos(work: Path, views: int, frl: int, all_yaws: bool = False) -> list[Path]:
     from headrecon.evaluation.reconstruction import synthetic_head_test_set
     from headrecon.render import render_test_views, save_png
 
@@ -69,7 +70,7 @@ def _photos(work: Path, views: int, frl: int) -> list[Path]:
     if views:
         tests = synthetic_head_test_set(views)
         for k, v in enumerate(render_test_views(tests, (-20.0, -10.0, 0.0, 10.0, 20.0),
-                                                seed=3)):
+                                                all_yaws=all_yaws, seed=3)):
             out.append(save_png(work / f"render{k:02d}_yaw{v.yaw_deg:+.0f}.png", v.image))
     frl_dir = REPO.parent / "shared" / "data" / "frl-london" / "neutral_front"
     if frl and frl_dir.is_dir():
@@ -242,6 +243,9 @@ def _complete(folder: Path) -> bool:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--views", type=int, default=10, help="rendered synthetic heads")
+    ap.add_argument("--all-yaws", action="store_true",
+                    help="render every head at all five yaws (5 photos per head) instead "
+                    "of one yaw per head: a large batch (the held-out heads are 60)")
     ap.add_argument("--frl", type=int, default=4, help="FRL London photos (when present)")
     ap.add_argument("--eval-heads", type=int, default=8, help="views of section 4")
     ap.add_argument("--fault-photos", type=int, default=12,
@@ -264,10 +268,11 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     print(f"cpus {os.cpu_count()}, load average {os.getloadavg()[0]:.2f} (before), "
           f"work folder {work}")
-    photos = _photos(work / "photos", args.views, args.frl)
+    photos = _photos(work / "photos", args.views, args.frl, args.all_yaws)
     n = len(photos)
-    print(f"photos: {n} (example + {args.views} renders + "
-          f"{n - 1 - args.views} FRL)")
+    n_renders = args.views * (5 if args.all_yaws else 1)
+    print(f"photos: {n} (example + {n_renders} renders of {args.views} heads + "
+          f"{n - 1 - n_renders} FRL)")
     # the model's regressor is built and cached before any timing
     rc, secs = _cli(["reconstruct", photos[0], "-o", work / "warmup"])
     print(f"warm-up (one photo in a fresh process; builds caches): {secs:.1f} s, exit {rc}")
