@@ -22,7 +22,9 @@ subject's right. The correspondences, defined once and used for both methods:
   nostrils, image left / right) ↔ iBUG 32 / 36.
 * mouth corners: FRL 87 / 93 (image left / right) ↔ iBUG 49 / 55.
 
-Run: ``.venv/bin/python benchmarks/fit_frl.py [--limit N] [--landmarks dense|ibug68]``.
+Run: ``.venv/bin/python benchmarks/fit_frl.py [--limit N] [--landmarks dense|ibug68]
+[--landmarker mesh|attention]`` (``attention``: both methods fit the detections of the
+face mesh with attention, :class:`headrecon.landmarks2d.LandmarkerConfig`).
 Prints a table of mean and median normalised errors per group (and the mean over groups
 on each half of the photos), the per-image fit times and
 ``ratio to eos (same model): X`` (headrecon's fit time / eos's on the same photos).
@@ -73,12 +75,17 @@ def read_tem(path: Path) -> np.ndarray:
     return np.array([[float(v) for v in lines[1 + i].split()[:2]] for i in range(n)])
 
 
-def frl_detections(photos: list[Path], cache) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def frl_detections(photos: list[Path], cache, landmarker: str = "mesh"
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Detector iBUG-68 (N, 68, 2), face-mesh points (N, 468, 2) and image sizes per
-    photo (NaN where no face), cached in the benchmark cache (an ignored folder)."""
-    from headrecon.landmarks2d import landmarks, load_image
+    photo (NaN where no face), with the face mesh ``landmarker``
+    (:class:`headrecon.landmarks2d.LandmarkerConfig`), cached in the benchmark cache (an
+    ignored folder)."""
+    from headrecon.landmarks2d import LandmarkerConfig, landmarks, load_image
 
-    out = CACHE / "frl_detections.npz"
+    lcfg = LandmarkerConfig(model=landmarker)
+    out = CACHE / ("frl_detections.npz" if landmarker == "mesh"
+                   else f"frl_detections_{landmarker}.npz")
     names = [p.name for p in photos]
     if out.exists():
         d = np.load(out)
@@ -87,7 +94,7 @@ def frl_detections(photos: list[Path], cache) -> tuple[np.ndarray, np.ndarray, n
     lms, mesh, sizes = [], [], []
     for p in photos:
         img = load_image(p)
-        faces = landmarks(img, cache=cache)
+        faces = landmarks(img, landmarker_config=lcfg, cache=cache)
         lms.append(faces[0].ibug68 if faces else np.full((68, 2), np.nan))
         mesh.append(np.asarray(faces[0].points)[:, :2] if faces else np.full((468, 2), np.nan))
         sizes.append((img.shape[1], img.shape[0]))
@@ -128,6 +135,9 @@ def main() -> None:
     ap.add_argument("--eos-python", default=None,
                     help="python of an env with eos-py 1.5.0 (default: made under .cache/envs)")
     ap.add_argument("--landmarks", choices=("dense", "ibug68"), default="dense")
+    ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+                    help="face mesh network of the detections both methods fit "
+                         "(LandmarkerConfig.model; attention: refined eyes and lips)")
     ap.add_argument("--dense-map", default=None, metavar="NPZ",
                     help="a DenseMap file for SFM (default: dense_map_for the model)")
     ap.add_argument("--dense-points", default="all", choices=("all", "features"))
@@ -155,7 +165,7 @@ def main() -> None:
 
     sfm_dir = SHARED / "sfm"
     photos = sorted((SHARED / "frl-london" / "neutral_front").glob("*_03.jpg"))[: args.limit]
-    lms, mesh468, sizes = frl_detections(photos, args.landmark_cache)
+    lms, mesh468, sizes = frl_detections(photos, args.landmark_cache, args.landmarker)
     ok = np.isfinite(lms).all((1, 2))
     photos = [p for p, k in zip(photos, ok, strict=True) if k]
     lms, mesh468, sizes = lms[ok], mesh468[ok], sizes[ok]
@@ -227,7 +237,8 @@ def main() -> None:
                  vertex_ids=np.array([vid[ib] for _, ib in POINTS.values()]))
     keys = list(rows["headrecon"][0])
     print(f"FRL London neutral_front, {len(photos)} photos, Surrey Face Model 3448; "
-          f"headrecon: detector {args.landmarks}, eos: detector iBUG-68; error / "
+          f"face mesh {args.landmarker}; headrecon: detector {args.landmarks}, eos: "
+          f"detector iBUG-68; error / "
           f"inter-pupil distance (mean | median)")
     print(f"{'point(s)':<20}" + "".join(f"{m:>24}" for m in rows))
     for k in keys + ["all"]:

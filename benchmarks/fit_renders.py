@@ -42,7 +42,8 @@ Models: the synthetic default's face model with its face expressions
 so) and ICT-FaceKit with its 53 ARKit expressions (the native import cached by the io
 tests, or ``--ict``).
 
-Run: ``.venv/bin/python benchmarks/fit_renders.py [--heads 2] [--landmarks dense,ibug68]``
+Run: ``.venv/bin/python benchmarks/fit_renders.py [--heads 2] [--landmarks dense,ibug68]
+[--landmarker mesh|attention]``
 (ICT-FaceKit is unpacked from ``../shared/data`` into ``.cache/benchmarks`` on first use).
 """
 
@@ -158,6 +159,9 @@ def main() -> None:
                     help="identity modes of the ICT model that is fitted (renders use all)")
     ap.add_argument("--landmark-cache", default=os.environ.get("HEADRECON_CACHE"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+                    help="face mesh network of the detections (LandmarkerConfig.model); "
+                         "the dense maps' covariances were measured with 'mesh'")
     ap.add_argument("--models", default="synthetic,ict",
                     help="models to run, comma-separated (synthetic, ict)")
     ap.add_argument("--dense-jaw", type=int, default=0,
@@ -182,10 +186,12 @@ def main() -> None:
     from headrecon.fitting.dense import dense_map_for
     from headrecon.fitting.image import dense_target
     from headrecon.landmarks import IBUG68
-    from headrecon.landmarks2d import landmarks
+    from headrecon.landmarks2d import LandmarkerConfig, landmarks
     from headrecon.morphable import MorphableModel
     from headrecon.render import Lighting, Renderer
     from headrecon.rng import make_generator
+
+    lcfg = LandmarkerConfig(model=args.landmarker)
 
     yaws = [float(y) for y in args.yaws.split(",")]
     W, H, F = 640, 480, 960.0
@@ -233,7 +239,7 @@ def main() -> None:
                     cam = Camera.orbit(yaw, 0.0, dist, centre, F, W, H)
                     img = r.render(mesh, cam, lighting=Lighting.random(g)).color
                     gt68 = model_landmarks_2d(model, v_true, cam, IBUG68)
-                    faces = landmarks(img, cache=args.landmark_cache)
+                    faces = landmarks(img, landmarker_config=lcfg, cache=args.landmark_cache)
                     srcs = {}
                     if "ibug68" in schemes:
                         srcs["ibug68/gt"] = (FitTarget(gt68, image=img), None)
