@@ -808,6 +808,17 @@ def _f(x, fmt: str = ".3f") -> str:
     return format(x, fmt)
 
 
+def _condition_text(x: dict) -> str:
+    """One condition as a reader writes it: ``a < b``, or ``a ≈ b (within tol)`` for the
+    equality rule (its op ``|-|<=`` is the machine form)."""
+    if x["op"] == "|-|<=":
+        text = f"{x['what']}: {_f(x['left'])} ≈ {_f(x['right'])} (within {x['tol']})"
+    else:
+        text = (f"{x['what']}: {_f(x['left'])} {x['op']} {_f(x['right'])}"
+                + (f" (tol {x['tol']})" if "tol" in x else ""))
+    return text + (f" [{x['detail']}]" if "detail" in x else "")
+
+
 def _cell(text: str) -> str:
     """Text safe inside a Markdown table cell."""
     return str(text).replace("|", "\\|")
@@ -903,10 +914,7 @@ def _regime_md(res: dict, paper: dict) -> list[str]:
     lines += ["### Verdicts", "", "| claim (paper) | rule | numbers here | verdict |",
               "|---|---|---|---|"]
     for c in res["claims"]:
-        nums = "; ".join(
-            f"{x['what']}: {_f(x['left'])} {x['op']} {_f(x['right'])}"
-            + (f" (tol {x['tol']})" if "tol" in x else "")
-            + (f" [{x['detail']}]" if "detail" in x else "") for x in c["conditions"])
+        nums = "; ".join(_condition_text(x) for x in c["conditions"])
         lines.append(f"| {_cell(c['claim'])} | {_cell(c['rule'])} | {_cell(nums or '—')} | "
                      f"**{c['verdict']}** |")
     held = sum(c["verdict"] == "holds" for c in res["claims"])

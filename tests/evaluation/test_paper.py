@@ -51,6 +51,16 @@ def test_check_condition(cond, expected):
     assert check_condition(cond) is expected
 
 
+def test_condition_text_reads_as_arithmetic():
+    from headrecon.evaluation.paper import _condition_text
+
+    eq = {"what": "AUC reg vs gp", "left": 0.776, "op": "|-|<=", "right": 0.765, "tol": 0.02}
+    assert _condition_text(eq) == "AUC reg vs gp: 0.776 ≈ 0.765 (within 0.02)"
+    lt = {"what": "S(20)", "left": 2.5, "op": "<", "right": 3.0}
+    assert _condition_text(lt) == "S(20): 2.500 < 3.000"
+    assert "|" not in _condition_text(eq)
+
+
 def _fake_results(head_gen: float, ref_auc: float) -> dict:
     """A regime result with known numbers (no model built)."""
     def rows(c, g, s):
