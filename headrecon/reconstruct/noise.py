@@ -18,14 +18,19 @@ the shared face — is modelled).
 Measured here (:func:`observe_views`, :func:`fit_noise`) on rendered heads whose truth is
 known on the model's template: ``b`` the mean and ``R`` the covariance of ``ε`` over the
 views, shrunk towards its diagonal (Schäfer & Strimmer 2005, target D: ``k`` is 41 for the
-synthetic default, against 60 views) after views with a gross error (median + 3 MAD of
+synthetic default, against 240 views) after views with a gross error (median + 3 MAD of
 ``|ε|``) are dropped. The predicted per-vertex variance adds the model's own residual
 (the truth minus its projection on the head model, per vertex, mean over the views: what
 no coefficient can explain) and is scaled by one factor per observation and region
 (face, cranium, ears, neck) fitted on leave-one-out predictions of the calibration views
 (the noise and the residual both without the scored view), so that the 1σ and 2σ coverage
 (3D Mahalanobis distance under each vertex's 3x3 covariance, χ²₃ quantiles) match
-68.3 % and 95.4 %, each level weighted by its binomial variance (:func:`_best_scale`).
+68.3 % and 95.4 %, each level weighted by its binomial variance (:func:`_best_scale`);
+the calibration views' own coverage under those scales is kept (``loo_coverage``). A
+view's error is shared by the vertices of a region (per view, a region is mostly all
+inside or all outside its 2σ), so the coverage is a binomial over views, not vertices: the
+shipped calibration uses 240 views, since with 60 the 2σ scale of a region rested on its
+3 tail views (docs/reconstruction.md).
 Besides the std (the root of the trace), the radii of the 1σ and 2σ balls of each
 vertex's calibrated 3x3 covariance (:func:`ball_radii`) give the distance reading: an
 isotropic reading of the std under-covers at 2σ because the errors are anisotropic.
@@ -99,6 +104,9 @@ class ObservationNoise:
         source: what the views were (for reports).
         loo_mean_mm: observation -> leave-one-out mean per-vertex head error on the
             calibration views, mm (how ``default`` was chosen).
+        loo_coverage: observation -> region (and ``"all"``) -> [1σ, 2σ] Mahalanobis
+            coverage of the calibration views' leave-one-out errors under the fitted
+            scales (the calibration set's own coverage, for reports).
     """
 
     model_digest: str
@@ -112,6 +120,7 @@ class ObservationNoise:
     n_views: int
     source: str = ""
     loo_mean_mm: dict = field(default_factory=dict)
+    loo_coverage: dict = field(default_factory=dict)
 
     def of(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """``(b, R)`` of observation ``name``."""
@@ -362,9 +371,8 @@ def fit_noise(
     f_true = _feature_truth(regressor, obs.p_true)
     res2 = ((obs.truth - regressor.head.instance(obs.p_true)) ** 2).sum(-1)  # (n, V)
     residual_var = res2.mean(0)
-    n_all = len(res2)
     q = [chi2_3_quantile(p) for p in SIGMA_LEVELS]
-    bias, covs, scales, loo = {}, {}, {}, {}
+    bias, covs, scales, loo, loo_cov = {}, {}, {}, {}, {}
     for name in OBSERVATIONS:
         ok = np.flatnonzero(_usable(obs, name))
         if len(ok) < 5:
@@ -373,27 +381,46 @@ def fit_noise(
         m = len(name.split("+"))
         e = obs.y(name)[ok] - np.tile(f_true[ok], m)
         bias[name], covs[name] = _estimate(e)
-        # Leave-one-out: the scale and the default must not see the view they score.
-        ratio, dist = [], []
-        for j in range(len(ok)):
-            rest = np.delete(np.arange(len(ok)), j)
-            b, c = _estimate(e[rest])
-            # the residual variance without the scored view as well
-            rv = (residual_var * n_all - res2[ok[j]]) / max(n_all - 1, 1)
-            r = _errors(regressor, obs, name, b, c, ok[j:j + 1], rv)
-            ratio.append(r["mahal"][0])
-            dist.append(r["dist"][0])
-        ratio = np.stack(ratio)  # (views, V)
+        ratio, dist = _loo_ratios(regressor, obs, name, e, ok, res2)
         scale = np.full(regressor.head.n_vertices, _best_scale(ratio, q))
         for ids in (regions or {}).values():
             scale[np.asarray(ids)] = _best_scale(ratio[:, ids], q)
         scales[name] = scale
         loo[name] = float(np.mean(dist))
+        loo_cov[name] = _loo_coverage(ratio, scale, q, regions or {})
         log.info("noise %s: %d views, LOO head error %.2f mm, variance scale %.2f-%.2f",
                  name, len(ok), loo[name], scales[name].min(), scales[name].max())
     default = min(OBSERVATIONS, key=lambda nm: loo[nm])
     return ObservationNoise(model_digest, regressor_key, regressor.face_ear.n_components,
-                            bias, covs, residual_var, scales, default, len(obs), source, loo)
+                            bias, covs, residual_var, scales, default, len(obs), source, loo,
+                            loo_cov)
+
+
+def _loo_ratios(regressor, obs: Observations, name: str, e: np.ndarray, ok: np.ndarray,
+                res2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Leave-one-out on the usable calibration views ``ok`` (``e`` their noise): per view
+    and vertex, the squared Mahalanobis distance under the unscaled covariance and the 3D
+    error (mm), each with the noise and the residual variance fitted without that view —
+    the scale and the default must not see the view they score."""
+    n_all = len(res2)
+    total = res2.sum(0)
+    ratio, dist = [], []
+    for j in range(len(ok)):
+        b, c = _estimate(np.delete(e, j, axis=0))
+        rv = (total - res2[ok[j]]) / max(n_all - 1, 1)
+        r = _errors(regressor, obs, name, b, c, ok[j:j + 1], rv)
+        ratio.append(r["mahal"][0])
+        dist.append(r["dist"][0])
+    return np.stack(ratio), np.stack(dist)
+
+
+def _loo_coverage(ratio: np.ndarray, scale: np.ndarray, q: list, regions: dict) -> dict:
+    """Region -> [1σ, 2σ] Mahalanobis coverage of the leave-one-out ``ratio`` (views, V)
+    under the fitted ``scale`` (V,): the calibration views' own coverage (the noise left
+    out, the scale not)."""
+    inside = ratio[..., None] <= np.asarray(q)[None, None] * scale[None, :, None]
+    return {r: [float(v) for v in inside[:, np.asarray(ids)].mean(axis=(0, 1))]
+            for r, ids in {"all": np.arange(ratio.shape[1]), **regions}.items()}
 
 
 def _best_scale(ratio: np.ndarray, q: list) -> float:
@@ -488,6 +515,7 @@ def save_noise(noise: ObservationNoise, path) -> Path:
             "regressor_key": noise.regressor_key, "n_features": noise.n_features,
             "default": noise.default,
             "n_views": noise.n_views, "source": noise.source, "loo_mean_mm": noise.loo_mean_mm,
+            "loo_coverage": noise.loo_coverage,
             "observations": list(noise.cov)}
     arrays = {"residual_var": noise.residual_var.astype(np.float32),
               "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
@@ -525,7 +553,7 @@ def load_noise(path) -> ObservationNoise:
             a["residual_var"].astype(np.float64),
             {n: a[f"scale{i}"].astype(np.float64) for i, n in enumerate(names)},
             meta["default"], int(meta["n_views"]), meta.get("source", ""),
-            dict(meta.get("loo_mean_mm", {})))
+            dict(meta.get("loo_mean_mm", {})), dict(meta.get("loo_coverage", {})))
     except KeyError as e:
         raise InvalidInputError(f"{path}: expected a regression-noise entry {e}, got none"
                                 ) from None

@@ -161,9 +161,13 @@ def test_regressor_and_noise_round_trip(regressor, synth, tmp_path):
     back = load_regressor(tmp_path / "r.npz", synth.head_model)
     for k, v in regressor.joint.items():
         np.testing.assert_array_equal(back.joint[k], v)
-    n = _noise(regressor, 2.0, residual=1.5)
+    from dataclasses import replace
+
+    n = replace(_noise(regressor, 2.0, residual=1.5),
+                loo_coverage={"lifted": {"all": [0.7, 0.94], "neck": [0.66, 0.9]}})
     n2 = load_noise(save_noise(n, tmp_path / "n.npz"))
     assert n2.default == n.default
+    assert n2.loo_coverage == n.loo_coverage
     for name in n.cov:
         np.testing.assert_allclose(n2.variance_scale[name], n.variance_scale[name])
         np.testing.assert_array_equal(n2.cov[name], n.cov[name])
@@ -203,6 +207,11 @@ def test_noise_fitted_on_simulated_observations_is_calibrated(regressor):
     assert np.abs(noise.bias["fitted"]).max() < 0.3
     np.testing.assert_allclose(noise.residual_var.mean(), 3 * 0.3**2, rtol=0.05)
     assert noise.default in ("fitted", "lifted+fitted")
+    # The calibration views' own (leave-one-out) coverage is recorded: near nominal, the
+    # scale having been fitted on it.
+    for name in ("lifted", "fitted", "lifted+fitted"):
+        c1, c2 = noise.loo_coverage[name]["all"]
+        assert abs(c1 - 0.683) < 0.05 and abs(c2 - 0.954) < 0.03, (name, c1, c2)
     reg = regressor.with_noise(noise)
     held = simulate(300)
     for name in ("lifted", "fitted", "lifted+fitted"):
