@@ -23,6 +23,15 @@ Run: ``OMP_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/regre
 [--model synthetic-head] [--calibration-heads 60] [--heldout-heads 30] [-o OUT]
 [--write cache|package] [--reuse]`` (``--reuse``: the observations saved in OUT by an
 earlier run). Writes ``OUT/coverage.json``, ``OUT/reliability.png``, ``OUT/*_obs.npz``.
+
+Heads per set: ``--calibration-heads`` from each of the comma-separated
+``--calibration-seed`` (default four seeds: 240 views), ``--heldout-heads`` from each
+``--heldout-seed`` (default four: 120 views). A view's error is shared by the vertices of a
+region, so a region's coverage is nearly the share of views whose region lies inside (each
+view mostly 0 or 100 %): the sampling spread is that of a binomial over views, not
+vertices — about 7 points at 1σ and 3 at 2σ for 30 views (docs/reconstruction.md) —
+which the 5-point target cannot be read against with 30 views, and which left the 60-view
+calibration's 2σ level resting on its 3 tail views.
 """
 
 from __future__ import annotations
@@ -85,13 +94,28 @@ def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool):
     return obs
 
 
+def _concat(parts: list, seeds: list):
+    """One set of observations from several seeds' (names prefixed with the seed)."""
+    from headrecon.reconstruct.noise import Observations
+
+    if len(parts) == 1:
+        return parts[0]
+    return Observations(*(np.concatenate([getattr(o, f) for o in parts])
+                          for f in ("y_lifted", "y_fitted", "p_true", "truth")),
+                        tuple(f"{sd}:{nm}" for o, sd in zip(parts, seeds, strict=True)
+                              for nm in o.names))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", default="synthetic-head")
     ap.add_argument("--calibration-heads", type=int, default=60)
     ap.add_argument("--heldout-heads", type=int, default=30)
-    ap.add_argument("--calibration-seed", type=int, default=15001)
-    ap.add_argument("--heldout-seed", type=int, default=15002)
+    ap.add_argument("--calibration-seed", default="15001,15011,15021,15031",
+                    help="comma-separated: --calibration-heads heads from each seed, "
+                    "observed and saved per seed (so --reuse keeps the earlier seeds' fits)")
+    ap.add_argument("--heldout-seed", default="15002,15012,15022,15032",
+                    help="comma-separated, as --calibration-seed")
     ap.add_argument("--yaws", default="-20,-10,0,10,20")
     ap.add_argument("--size", type=int, default=640)
     ap.add_argument("-o", "--output", default="regression_noise_out")
@@ -125,28 +149,35 @@ def main() -> None:
     model = _ensure_ears(resolve_model(args.model, args.cache_dir))
     cfg = RegressorConfig()
     reg = cached_regressor(model, cfg, args.cache_dir).with_noise(None)
-    t0 = time.perf_counter()
-    cal = _observe(model, reg, args.calibration_heads, args.calibration_seed, yaws, args.size,
-                   args.cache_dir, out / "calibration_obs.npz", args.reuse)
-    held = _observe(model, reg, args.heldout_heads, args.heldout_seed, yaws, args.size,
-                    args.cache_dir, out / "heldout_obs.npz", args.reuse)
+    t_start = t0 = time.perf_counter()
+    seeds = [int(x) for x in args.calibration_seed.split(",")]
+    cal = _concat([_observe(model, reg, args.calibration_heads, sd, yaws, args.size,
+                            args.cache_dir, out / ("calibration_obs.npz" if i == 0 else
+                                                   f"calibration_obs_{sd}.npz"), args.reuse)
+                   for i, sd in enumerate(seeds)], seeds)
+    held_seeds = [int(x) for x in args.heldout_seed.split(",")]
+    held = _concat([_observe(model, reg, args.heldout_heads, sd, yaws, args.size,
+                             args.cache_dir, out / ("heldout_obs.npz" if i == 0 else
+                                                    f"heldout_obs_{sd}.npz"), args.reuse)
+                    for i, sd in enumerate(held_seeds)], held_seeds)
     fit_seconds = time.perf_counter() - t0
     regions = {r: model.region(r) for r in EVAL_REGIONS if r in model.regions}
     noise = fit_noise(reg, cal, model_digest=model.digest(), regressor_key=cfg.key(),
                       regions=regions,
-                      source=f"{args.calibration_heads} renders (seed {args.calibration_seed}, "
-                      f"yaws {yaws}, {args.size} px)")
+                      source=f"{len(cal)} renders (seeds {args.calibration_seed}, "
+                      f"{args.calibration_heads} each, yaws {yaws}, {args.size} px)")
     directory = (REPO / "headrecon" / "data" / "regression_noise" if args.write == "package"
                  else cache_dir(args.cache_dir) / "regression_noise")
     path = save_noise(noise, noise_path(noise.model_digest, noise.regressor_key, directory))
     print(f"wrote {path}")
     noisy = reg.with_noise(noise)
     table = {"model": model.info.name, "calibration": noise.source,
-             "heldout": f"{args.heldout_heads} renders (seed {args.heldout_seed})",
+             "heldout": f"{len(held)} renders (seeds {args.heldout_seed})",
              "default": noise.default,
              "variance_scale": {n: {r: float(v[ids].mean()) for r, ids in regions.items()}
                                 for n, v in noise.variance_scale.items()},
-             "loo_mean_mm": noise.loo_mean_mm, "fit_seconds": fit_seconds, "coverage": {}}
+             "loo_mean_mm": noise.loo_mean_mm, "fit_seconds": fit_seconds,
+             "calibration_loo_coverage": noise.loo_coverage, "coverage": {}}
     for name in OBSERVATIONS:
         table["coverage"][name] = coverage(noisy, held, name, regions)
     # The noise-free conditional ("gaussian"): R = 0, no residual, no scale.
@@ -161,6 +192,13 @@ def main() -> None:
         reg.with_noise(free), held, "fitted", regions)
     (out / "coverage.json").write_text(json.dumps(table, indent=2) + "\n")
     print(f"default observation: {noise.default}; variance scales {table['variance_scale']}")
+    print(f"calibration views' own coverage ({noise.n_views} views, leave-one-out noise, "
+          f"fitted scales), 3D Mahalanobis:")
+    print(f"{'observation':<30}{'region':<9}{'1σ mah':>8}{'2σ mah':>8}")
+    for name, c in noise.loo_coverage.items():
+        for r, (c1, c2) in c.items():
+            print(f"{name:<30}{r:<9}{100 * c1:8.1f}{100 * c2:8.1f}")
+    print(f"held-out views ({len(held)} renders, seeds {args.heldout_seed}):")
     print(f"{'observation':<30}{'region':<9}{'mean mm':>8}{'std mm':>8}"
           f"{'1σ iso':>8}{'2σ iso':>8}{'1σ mah':>8}{'2σ mah':>8}{'1σ ball':>8}{'2σ ball':>8}")
     for name, c in table["coverage"].items():
@@ -172,7 +210,8 @@ def main() -> None:
                   f"{100 * v['ball_1sigma']:8.1f}{100 * v['ball_2sigma']:8.1f}")
     _reliability(noisy, held, noise.default, regions, out / "reliability.png", chi2_3_quantile)
     print(f"wrote {out / 'coverage.json'}, {out / 'reliability.png'}; nominal "
-          f"{[round(100 * p, 1) for p in SIGMA_LEVELS]} %")
+          f"{[round(100 * p, 1) for p in SIGMA_LEVELS]} %; rendering and fitting "
+          f"{fit_seconds:.0f} s, total {time.perf_counter() - t_start:.0f} s")
 
 
 def _reliability(reg, obs, name, regions, path: Path, quantile) -> None:
