@@ -9,9 +9,9 @@ own random samples from those seeds. Each head is rendered once (yaw cycling thr
 ears lifted as ``headrecon reconstruct`` does (:func:`headrecon.reconstruct.noise.observe_views`).
 The calibration views give the noise (:func:`headrecon.reconstruct.noise.fit_noise`),
 written to ``<cache>/regression_noise/`` or, with ``--write package``, to
-``headrecon/data/regression_noise/`` (the synthetic default's ships there). The held-out
-views give the coverage table (3D, in correspondence on the model's template, model
-frame; χ²₃ quantiles), per region, for every observation and for the noise-free
+``headrecon/data/regression_noise/`` (the synthetic default's and ICT-FaceKit's ship
+there). The held-out views give the coverage table (3D, in correspondence on the model's
+template, model frame; χ²₃ quantiles), per region, for every observation and for the noise-free
 conditional, and a reliability plot. Two measures: ``mah`` — the squared 3D Mahalanobis
 distance of the true vertex under the predicted 3x3 covariance against the χ²₃ quantiles
 of 68.3 % / 95.4 % (what the calibration targets); ``iso`` — the same with an isotropic

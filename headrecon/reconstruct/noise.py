@@ -491,8 +491,8 @@ def _package_dir() -> Path:
 def find_noise(model_digest: str, regressor_key: str, cache=None) -> ObservationNoise | None:
     """The calibration for this model and regressor config: from
     ``<cache>/regression_noise/`` (built by ``benchmarks/regression_noise.py``), else the
-    one shipped in ``headrecon/data/regression_noise/`` (the synthetic default's), else
-    ``None``."""
+    one shipped in ``headrecon/data/regression_noise/`` (the synthetic default's and
+    ICT-FaceKit's), else ``None``."""
     from ..cache import cache_dir
 
     for d in (cache_dir(cache) / "regression_noise", _package_dir()):

@@ -114,3 +114,23 @@ def test_shipped_calibration_covers_held_out_renders(landmark_cache):
     free = reg.with_noise(None).predict(obs.truth[0][reg.face_ids],
                                         reg.ears.positions(obs.truth[0]))
     assert np.median(free.std_mm) < 0.5 * c["all"]["std_mm"]
+
+
+def test_ict_facekit_calibration_ships_for_the_imported_model(ict_model, tmp_path):
+    """`headrecon models import ict-facekit` adds the ear landmarks; the calibration shipped
+    for that model (benchmarks/regression_noise.py --model ICT --write package) is found by
+    its digest without any cache, fits its template, and its calibration views' own 1σ / 2σ
+    coverage is within 5 points of 68.3 / 95.4 % in every region."""
+    from headrecon.ears import with_ear_landmarks
+    from headrecon.reconstruct import RegressorConfig
+    from headrecon.reconstruct.noise import find_noise
+
+    model = with_ear_landmarks(ict_model)
+    noise = find_noise(model.digest(), RegressorConfig().key(), cache=tmp_path)
+    assert noise is not None and noise.model_digest == model.digest()
+    assert len(noise.residual_var) == model.n_vertices
+    for name, per_region in noise.loo_coverage.items():
+        assert {"face", "cranium", "ears", "neck"} <= set(per_region)
+        for region, (c1, c2) in per_region.items():
+            assert abs(c1 - SIGMA_LEVELS[0]) < 0.05 and abs(c2 - SIGMA_LEVELS[1]) < 0.05, (
+                name, region, c1, c2)
