@@ -29,6 +29,7 @@ argument of :func:`run_synthetic` / :func:`run_real`.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -421,6 +422,23 @@ def check_condition(c: dict) -> bool:
     raise InvalidInputError(f"condition op: expected <, >, <=, >= or |-|<=, got {op!r}")
 
 
+class _Clock:
+    """Wall seconds of a regime's named stages (``seconds``), each said as it ends when
+    given a label: ``with clock("prepare", "prepare"): ...``."""
+
+    def __init__(self, say: Callable[[str], None]):
+        self.seconds: dict[str, float] = {}
+        self._say = say
+
+    @contextlib.contextmanager
+    def __call__(self, key: str, label: str | None = None):
+        t = time.perf_counter()
+        yield
+        self.seconds[key] = time.perf_counter() - t
+        if label:
+            self._say(f"{label}: {self.seconds[key]:.0f} s")
+
+
 def _cond(what: str, left, op: str, right, **kw) -> dict:
     return {"what": what, "left": None if left is None else float(left), "op": op,
             "right": None if right is None else float(right), **kw}
@@ -611,20 +629,17 @@ def run_synthetic(out: str | Path, config: PaperConfig | None = None, *, cache_d
     out = Path(out)
     paper = paper_results()
     t_all = time.perf_counter()
-    seconds = {}
-    t = time.perf_counter()
-    reg_ime = paper_regime(cfg.regime, cache_dir)
-    seconds["regime"] = time.perf_counter() - t
-    say(f"regime built: {seconds['regime']:.0f} s")
+    clock = _Clock(say)
+    seconds = clock.seconds
+    with clock("regime", "regime built"):
+        reg_ime = paper_regime(cfg.regime, cache_dir)
     head, face = reg_ime.head_model, reg_ime.face_model
-    t = time.perf_counter()
-    # S_t is the head population's mean sampled densely, i.e. already on the head mean
-    # surface: one stiff NICP step settles it onto the faceted head mesh.
-    setup = prepare(head, face, template=reg_ime.template, config=SetupConfig(
-        template_nicp=NICPConfig(stiffness=(50.0,), landmark_weights=(10.0,),
-                                 max_iterations=3)))
-    seconds["prepare"] = time.perf_counter() - t
-    say(f"prepare: {seconds['prepare']:.0f} s")
+    with clock("prepare", "prepare"):
+        # S_t is the head population's mean sampled densely, i.e. already on the head
+        # mean surface: one stiff NICP step settles it onto the faceted head mesh.
+        setup = prepare(head, face, template=reg_ime.template, config=SetupConfig(
+            template_nicp=NICPConfig(stiffness=(50.0,), landmark_weights=(10.0,),
+                                     max_iterations=3)))
     faces_v = np.stack([setup.head_from_face.apply(v) for v in reg_ime.scan_faces()])
     labels = reg_ime.scan_labels()
     scans = scans_from_meshes(setup.face, faces_v, labels=labels)
@@ -638,20 +653,17 @@ def run_synthetic(out: str | Path, config: PaperConfig | None = None, *, cache_d
     models = {"head": head_on_t, **{n: results[n].model for n in CFHMS}}
     test = reg_ime.test_heads()
     regions = {r: tpl.region(r) for r in REGIONS}
-    t = time.perf_counter()
-    curves, table = _intrinsic(models, test, cfg, regions, say)
-    seconds["fig5a"] = time.perf_counter() - t
-    t = time.perf_counter()
-    test_labels = [f"group{int(g)}" for g in reg_ime.test_groups()]
-    bespoke = _bespoke(results["cfhm-ref"], labels, test, test_labels, head_on_t, cfg,
-                       tpl.region("face"))
-    seconds["fig5b"] = time.perf_counter() - t
+    with clock("fig5a"):
+        curves, table = _intrinsic(models, test, cfg, regions, say)
+    with clock("fig5b"):
+        test_labels = [f"group{int(g)}" for g in reg_ime.test_groups()]
+        bespoke = _bespoke(results["cfhm-ref"], labels, test, test_labels, head_on_t, cfg,
+                           tpl.region("face"))
     tests = synthetic_head_test_set(cfg.n_recon_heads, cache_dir,
                                     config=cfg.regime.build_config())
-    t = time.perf_counter()
-    scores, face_only, _ = _reconstruction(models, tests, cfg, render_views, runner, say,
-                                           ear_config)
-    seconds["tables"] = time.perf_counter() - t
+    with clock("tables"):
+        scores, face_only, _ = _reconstruction(models, tests, cfg, render_views, runner,
+                                               say, ear_config)
     res = {
         "regime": "synthetic",
         "description": cfg.regime.describe(),
@@ -721,25 +733,21 @@ def run_real(out: str | Path, head: Model, face: Model, config: PaperConfig | No
     out = Path(out)
     paper = paper_results()
     t_all = time.perf_counter()
-    seconds = {}
-    t = time.perf_counter()
-    setup = prepare(head, face)
-    seconds["prepare"] = time.perf_counter() - t
-    say(f"real prepare: {seconds['prepare']:.0f} s")
+    clock = _Clock(say)
+    seconds = clock.seconds
+    with clock("prepare", "real prepare"):
+        setup = prepare(head, face)
     scans = scans_from_face_model(setup.face, cfg.real_n_scans,
                                   torch.Generator().manual_seed(1))
     results, secs = _combine_all(head, face, setup, scans, cfg, reg_config, runner,
                                  say)
     seconds.update(secs)
     models = {"head": head, **{n: results[n].model for n in CFHMS}}
-    t = time.perf_counter()
-    hyb = hybrid_heads(setup, cfg.real_n_test)
-    seconds["hybrid_heads"] = time.perf_counter() - t
-    say(f"hybrid heads: {seconds['hybrid_heads']:.0f} s")
+    with clock("hybrid_heads", "hybrid heads"):
+        hyb = hybrid_heads(setup, cfg.real_n_test)
     regions = {r: head.region(r) for r in REGIONS if r in head.regions}
-    t = time.perf_counter()
-    curves, table = _intrinsic(models, hyb, cfg, regions, say)
-    seconds["fig5a"] = time.perf_counter() - t
+    with clock("fig5a"):
+        curves, table = _intrinsic(models, hyb, cfg, regions, say)
     from ..mesh import Mesh
 
     n_rec = min(cfg.n_recon_heads, len(hyb))
@@ -757,10 +765,9 @@ def run_real(out: str | Path, head: Model, face: Model, config: PaperConfig | No
                         names=tuple(f"hybrid{i:03d}" for i in range(n_rec)),
                         source=f"{n_rec} hybrid heads (ICT cranium seed 201, SFM face seed "
                         "202, stage-2 merge)", on_model=on_model)
-    t = time.perf_counter()
-    scores, face_only, _ = _reconstruction(models, tests, cfg, render_views, runner, say,
-                                           ear_config)
-    seconds["tables"] = time.perf_counter() - t
+    with clock("tables"):
+        scores, face_only, _ = _reconstruction(models, tests, cfg, render_views, runner,
+                                               say, ear_config)
     res = {
         "regime": "real",
         "description": {
