@@ -84,12 +84,15 @@ def test_reconstruct_example_against_its_ground_truth(example):
     assert err_fitted_ears < 3.5, err_fitted_ears
 
 
-@pytest.mark.xfail(strict=True, reason="known (issue 15): measured 2026-12-17 with the "
-                   "noise-aware regression the example's head is 2.51 mm (fitted ears "
-                   "2.21 mm) from its ground truth against 1.83 mm for the mean head (before "
-                   "it: 2.87 / 2.99 mm); over the 30 evaluation heads the pipeline beats the "
-                   "mean head (AUC 0.806 vs 0.756). This test fails (XPASS) once the "
-                   "pipeline beats the mean head on this example.")
+@pytest.mark.xfail(strict=True, reason="known (issue 15): measured 2026-12-22 with the "
+                   "240-view noise calibration the example's head is 2.21 mm (fitted ears "
+                   "2.19 mm) from its ground truth against 1.83 mm for the mean head "
+                   "(2026-12-17: 2.51 / 2.21 mm; before the noise-aware regression 2.87 / "
+                   "2.99 mm): the fit is 4.6 degrees off in pose and its face is further from "
+                   "the truth than the mean face (1.94 against 1.35 mm); over the 30 "
+                   "evaluation heads the pipeline beats the mean head (AUC 0.808 vs 0.756). "
+                   "This test fails (XPASS) once the pipeline beats the mean head on this "
+                   "example.")
 def test_reconstruct_example_beats_the_mean_head(example):
     model, _, rec, fe = example
     mean_err = head_error_mm(model.mesh(model.shape.mean), model)
