@@ -648,33 +648,89 @@ def assess(statistics: QualityStatistics | Mapping[str, float],
     return QualityDecision("failed" if reasons else "ok", tuple(reasons))
 
 
-def calibrate_rules(good: Sequence[QualityStatistics | Mapping[str, float]], *,
-                    margin: float = 0.25, source: str = "calibrated") -> QualityRules:
-    """Thresholds just beyond the worst of known-good registrations.
+def _prediction_factor(n: int, level: float) -> float:
+    """Student-t one-sided prediction factor ``t_{n-1}(level) * sqrt(1 + 1/n)``: for n
+    normal draws with sample mean m and standard deviation s, a new draw is below
+    ``m + factor * s`` with probability ``level`` (mean and spread both estimated)."""
+    from scipy.stats import t as student_t
 
-    For a "max" statistic the threshold is ``worst * (1 + margin) + floor``; for a "min"
-    one (coverage) ``worst * (1 - margin) - floor``, with a small absolute ``floor`` per
-    statistic (:data:`_FLOOR`) so that a statistic that is 0 on every good scan still
-    gets room. No good registration of the calibration set
-    fails; how many broken ones are caught is measured on a separate set.
+    return float(student_t.ppf(level, n - 1) * math.sqrt(1.0 + 1.0 / n))
+
+
+def calibrate_rules(good: Sequence[QualityStatistics | Mapping[str, float]], *,
+                    margin: float = 0.25, level: float | None = 0.99,
+                    source: str = "calibrated") -> QualityRules:
+    """Thresholds from registrations of known-good scans, meant to pass new good scans.
+
+    Two bounds per statistic, the looser one kept:
+
+    * **a prediction bound** (``level`` not None): the good values are taken as
+      log-normal for a "max" statistic (residuals, landmark agreement, stretch and the
+      model distances are positive and right-skewed; when a good value is 0, as the
+      unexplained fraction mostly is, the log of ``value + floor``, with the small
+      absolute ``floor`` of :data:`_FLOOR`) and logit-normal for a "min" one (the
+      coverages, fractions in (0, 1)). On that scale, with the sample mean ``m`` and
+      standard deviation ``s`` of the n good values, the threshold is the one-sided
+      Student-t prediction bound ``m + t_{n-1}(p) sqrt(1 + 1/n) s`` (``m - ...`` for
+      "min"), mapped back: a new good registration from the same distribution passes
+      with probability ``p`` per statistic, the uncertainty of ``m`` and ``s`` from n
+      scans included (a small calibration set gives wide thresholds, as it should). ``p
+      = 1 - (1 - level) / k`` over the k statistics tested (Bonferroni): a new good scan
+      is rejected by any rule with probability at most ``1 - level`` under the model.
+    * **the worst good value** ``worst * (1 + margin) + floor`` ("max"; ``worst * (1 -
+      margin) - floor`` for "min"): no registration of the calibration set fails, even
+      one the distribution fits badly.
+
+    Why: the worst of a few good scans plus a fixed margin (the rule before, ``level``
+    None) does not generalise: its false-rejection rate on new good scans depends on the
+    calibration set's size and on each statistic's spread (with 8 scans it rejected a
+    new good scan whose residual was 2.6 times the worst calibration residual,
+    docs/scans.md); the prediction bound scales with the spread actually seen and with
+    the number of scans. How many broken scans are still caught is measured on a
+    separate set (``benchmarks/raw_scans.py``).
 
     Args:
         good: statistics of registrations of good scans (at least 3).
         margin: relative room beyond the worst good value.
+        level: the probability that a new good registration passes every rule (under
+            the distributions above), in (0, 1); None: the worst-good bound alone.
+        source: recorded in the rules.
     """
     rows = [g.to_dict() if isinstance(g, QualityStatistics) else dict(g) for g in good]
     if len(rows) < 3:
         raise InvalidInputError(f"good: expected at least 3 registrations, got {len(rows)}")
     if not margin >= 0:
         raise InvalidInputError(f"margin: expected >= 0, got {margin}")
-    kw = {}
-    for name, sense in RULE_SENSE.items():
+    if level is not None and not 0 < level < 1:
+        raise InvalidInputError(f"level: expected in (0, 1) or None, got {level}")
+    columns = {}
+    for name in RULE_SENSE:
         vals = np.array([float(r[name]) for r in rows if name in r])
-        vals = vals[np.isfinite(vals)]
+        columns[name] = vals[np.isfinite(vals)]
+    tested = [n for n, v in columns.items() if len(v)]
+    kw: dict[str, float | None] = {}
+    for name, sense in RULE_SENSE.items():
+        vals = columns[name]
         if not len(vals):
             kw[name] = None
             continue
         floor = _FLOOR.get(name, 0.0)
-        kw[name] = (float(vals.max() * (1 + margin) + floor) if sense == "max"
-                    else float(vals.min() * (1 - margin) - floor))
+        if sense == "max":
+            thr = float(vals.max() * (1 + margin) + floor)
+        else:
+            thr = float(vals.min() * (1 - margin) - floor)
+        if level is not None and len(vals) >= 3:
+            k = _prediction_factor(len(vals), 1.0 - (1.0 - level) / len(tested))
+            if sense == "max":
+                # log-normal; shifted by the floor when a good value is 0 (unexplained)
+                shift = 0.0 if (vals > 0).all() else floor
+                if (vals + shift > 0).all():
+                    x = np.log(vals + shift)
+                    thr = max(thr, float(np.exp(x.mean() + k * x.std(ddof=1)) - shift))
+            else:
+                v = np.clip(vals, 1e-6, 1 - 1e-6)
+                x = np.log(v / (1 - v))
+                bound = float(1.0 / (1.0 + np.exp(-(x.mean() - k * x.std(ddof=1)))))
+                thr = min(thr, bound)
+        kw[name] = thr
     return QualityRules(**kw, source=source)

@@ -52,14 +52,75 @@ def test_calibrated_rules_pass_every_good_registration():
     rules = calibrate_rules(good, margin=0.25)
     assert all(assess(g, rules).status == "ok" for g in good)
     worst = max(g.residual_mm for g in good)
-    assert rules.residual_mm == pytest.approx(worst * 1.25 + 0.05)
+    # the worst-good bound alone (level None, the rule before) and as the lower limit
+    plain = calibrate_rules(good, margin=0.25, level=None)
+    assert plain.residual_mm == pytest.approx(worst * 1.25 + 0.05)
+    assert plain.face_coverage == pytest.approx(min(g.face_coverage for g in good) * 0.75
+                                                - 0.02)
+    assert rules.residual_mm >= plain.residual_mm
+    assert rules.face_coverage <= plain.face_coverage
     assert rules.unexplained > 0  # a statistic that is 0 on good scans still gets room
+    assert plain.unexplained == pytest.approx(0.005)
+    with pytest.raises(InvalidInputError, match="level"):
+        calibrate_rules(good, level=1.0)
     assert set(RULE_SENSE) <= set(rules.to_dict())
     assert QualityRules.from_dict(rules.to_dict()) == rules
     with pytest.raises(InvalidInputError, match="at least 3"):
         calibrate_rules(good[:2])
     with pytest.raises(InvalidInputError, match="unknown"):
         QualityRules.from_dict({"residual": 1.0})
+
+
+# known distributions of good statistics: log-normal (median, sigma of the log) for the
+# "max" statistics, logit-normal (median, sigma of the logit) for the coverages
+_GOOD = {"residual_mm": (0.17, 0.3), "residual_p90_mm": (0.35, 0.3),
+         "landmark_error_mm": (2.5, 0.4), "alignment_rms_mm": (6.0, 0.2),
+         "unexplained": (0.002, 0.8), "stretch_p95": (0.2, 0.15),
+         "model_residual_mm": (0.9, 0.25), "model_norm": (1.8, 0.3),
+         "coverage": (0.55, 0.3), "face_coverage": (0.85, 0.4)}
+
+
+def _draw_good(rng, n: int) -> dict[str, np.ndarray]:
+    out = {}
+    for k, (med, sig) in _GOOD.items():
+        z = rng.standard_normal(n) * sig
+        if RULE_SENSE[k] == "max":
+            out[k] = med * np.exp(z)
+        else:
+            out[k] = 1.0 / (1.0 + np.exp(-(np.log(med / (1 - med)) + z)))
+    return out
+
+
+def _rejected(rules: QualityRules, cols: dict[str, np.ndarray]) -> float:
+    bad = np.zeros(len(cols["residual_mm"]), bool)
+    for k, sense in RULE_SENSE.items():
+        thr = getattr(rules, k)
+        bad |= cols[k] > thr if sense == "max" else cols[k] < thr
+    return float(bad.mean())
+
+
+def test_calibrated_thresholds_generalise_to_new_good_registrations():
+    # calibrate on 8 good registrations, count how many fresh good ones (same
+    # distributions) are rejected, averaged over many calibration sets: the prediction
+    # bound keeps that under 1 - level (1 %, with Monte Carlo room); the worst of 8 plus
+    # 25 % rejected about 11 % of new good scans
+    rng = np.random.default_rng(0)
+    rates = {0.99: [], None: []}
+    for _ in range(100):
+        c = _draw_good(rng, 8)
+        good = [{k: float(v[i]) for k, v in c.items()} for i in range(8)]
+        fresh = _draw_good(rng, 2000)
+        for level in rates:
+            rules = calibrate_rules(good, level=level)
+            assert all(assess(g, rules).status == "ok" for g in good)
+            rates[level].append(_rejected(rules, fresh))
+    assert np.mean(rates[0.99]) < 0.0125, np.mean(rates[0.99])
+    assert np.mean(rates[None]) > 0.05, np.mean(rates[None])  # the old rule fails this test
+    # more calibration scans: tighter thresholds at the same false-rejection level
+    c16 = _draw_good(np.random.default_rng(1), 64)
+    wide = calibrate_rules([{k: float(v[i]) for k, v in c16.items()} for i in range(4)])
+    tight = calibrate_rules([{k: float(v[i]) for k, v in c16.items()} for i in range(64)])
+    assert tight.residual_mm < wide.residual_mm
 
 
 @pytest.fixture(scope="module")
