@@ -15,8 +15,9 @@ Steps (each prints its figures):
    plus Gaussian noise of ``--landmark-noise`` mm per axis. Prints ``landmark error mm``
    (mean 3D distance to the truth over the good scans' landmarks, head mm) of those used.
 3. ``headrecon register CALIB --template synthetic-head``; the failure thresholds are set
-   from its statistics (:func:`headrecon.registration.quality.calibrate_rules`) and
-   written to ``OUT/rules.json``; ``--calibrate-only`` stops here.
+   from its statistics alone (:func:`headrecon.registration.quality.calibrate_rules`:
+   prediction bounds at ``--level``, never below the worst good value plus
+   ``--margin``) and written to ``OUT/rules.json``; ``--calibrate-only`` stops here.
 4. ``headrecon register BENCH --template synthetic-head --quality OUT/rules.json
    --workers W``. Prints ``registration error mm: X`` (mean per-vertex distance of the
    registered template to the true correspondence, in the head's mm (the scan's scale
@@ -32,13 +33,17 @@ Steps (each prints its figures):
    :func:`headrecon.registration.build_model`) against one from the same heads' true
    meshes: generalization and specificity (:mod:`headrecon.evaluation.intrinsic`) on the
    synthetic default's held-out heads, side by side.
-7. With ``../shared/data`` present (benchmarks/_data.py): ``--ict-n`` ICT-FaceKit samples
-   scanned and registered onto ICT-FaceKit's template, registration error only (the
-   thresholds were calibrated on the synthetic head model).
+7. With ``../shared/data`` present (benchmarks/_data.py): ICT-FaceKit gets its own
+   calibration (``--ict-calib-n`` samples, seed ``--calib-seed``, scanned, landmarked and
+   registered onto ICT-FaceKit's template; thresholds ``OUT/ict-rules.json``: those of the
+   synthetic head model reject ICT-FaceKit's good scans), then ``--ict-n`` samples (seed
+   ``--seed``) registered with those thresholds: registration error and how many pass.
 
 Run (from the repository root): ``.venv/bin/python benchmarks/raw_scans.py [--n 8]
-[--broken 8] [--calib-n 8] [--timing-scans 4] [--ict-n 2] [--landmarks auto|truth] [--out DIR]
-[--skip timing,model,ict]``. Measured cost on the shared 2-core machine (2026-12-20,
+[--broken 8] [--calib-n 8] [--level 0.99] [--timing-scans 4] [--ict-n 2] [--ict-calib-n 4]
+[--landmarks auto|truth] [--out DIR] [--skip synthetic,timing,model,ict]``
+(``--skip synthetic``: the ICT-FaceKit step alone, e.g. in a second process beside a
+``--skip ict`` run). Measured cost on the shared 2-core machine (2026-12-20,
 load 3-6, docs/scans.md): ``--n 6 --broken 8 --calib-n 6 --timing-scans 2 --ict-n 2``
 took 25 min, of which the 2 ICT-FaceKit registrations 12 min (26,719-vertex template);
 ``--n 8 --broken 8 --calib-n 8 --skip timing,ict`` took 14.6 min (load 2-4.5);
@@ -205,35 +210,19 @@ def _intrinsic(reg_meshes, true_meshes, faces, test, ks):
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--n", type=int, default=8, help="good benchmark scans")
-    ap.add_argument("--broken", type=int, default=8, help="broken benchmark scans")
-    ap.add_argument("--calib-n", type=int, default=8, help="good calibration scans")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--calib-seed", type=int, default=1000)
-    ap.add_argument("--landmarks", choices=("auto", "truth"), default="auto",
-                    help="automatic landmarks (default) or the truth plus noise")
-    ap.add_argument("--landmark-noise", type=float, default=1.0, help="mm per axis")
-    ap.add_argument("--margin", type=float, default=0.25, help="calibration margin")
-    ap.add_argument("--workers", type=int, default=0, help="workers of the main runs")
-    ap.add_argument("--timing-scans", type=int, default=4)
-    ap.add_argument("--ict-n", type=int, default=2)
-    ap.add_argument("--calibrate-only", action="store_true")
-    ap.add_argument("--skip", default="", help="comma list of timing, model, ict")
-    ap.add_argument("--out", default=None)
-    args = ap.parse_args(argv)
-    skip = {s for s in args.skip.split(",") if s}
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="raw_scans-"))
-    root.mkdir(parents=True, exist_ok=True)
-    results: dict = {"args": vars(args)}
-    print(f"output: {root}")
-    work = ["--workers", args.workers] if args.workers else []
+def _good_statistics(reg_dir: Path) -> list:
+    """Statistics of every registration in ``reg_dir`` (a calibration set's: all good)."""
+    from headrecon.registration.quality import QualityStatistics
+
+    return [QualityStatistics(**r["statistics"]) for r in _rows(reg_dir).values()
+            if r["statistics"] is not None]
+
+
+def _synthetic(args, root: Path, results: dict, work: list, skip: set) -> None:
+    """Steps 1-6: calibration and benchmark sets of the synthetic default."""
+    from headrecon.registration.quality import calibrate_rules
 
     # 1-3: calibration
-    from headrecon.registration.quality import QualityStatistics, calibrate_rules
-
     cal = root / "calibration"
     t0 = time.perf_counter()
     cal_index = _scan_set(cal, args.calib_n, 0, args.calib_seed, "synthetic-head")
@@ -244,9 +233,8 @@ def main(argv=None) -> int:
     _print_landmarks(f"calibration ({time.perf_counter() - t0:.0f} s)", cal_lm,
                      args.landmark_noise)
     secs = _register(cal / "scans", cal / "registered", "synthetic-head", *work)
-    stats = [QualityStatistics(**r["statistics"]) for r in _rows(cal / "registered").values()
-             if r["statistics"] is not None]
-    rules = calibrate_rules(stats, margin=args.margin,
+    stats = _good_statistics(cal / "registered")
+    rules = calibrate_rules(stats, margin=args.margin, level=args.level or None,
                             source=f"calibrated on {len(stats)} scans, seed {args.calib_seed}")
     (root / "rules.json").write_text(json.dumps(rules.to_dict(), indent=1))
     cal_obs, cal_all, _ = _errors(cal, cal / "registered", cal_index)
@@ -256,8 +244,7 @@ def main(argv=None) -> int:
                       if isinstance(v, float)))
     results["rules"] = rules.to_dict()
     if args.calibrate_only:
-        (root / "results.json").write_text(json.dumps(results, indent=1))
-        return 0
+        return
 
     # 4: benchmark
     bench = root / "benchmark"
@@ -351,28 +338,106 @@ def main(argv=None) -> int:
         else:
             print("models: fewer than 3 registrations passed; no comparison")
 
-    # 7: ICT-FaceKit
-    if "ict" not in skip and args.ict_n > 0:
-        model = _data.ict_model()
-        if model is None:
-            print("ICT-FaceKit: ../shared/data missing; skipped")
-        else:
-            from headrecon.io import save_model
 
-            path = root / "ict-facekit.npz"
-            save_model(model, path)
-            ict = root / "ict"
-            ict_index = _scan_set(ict, args.ict_n, 0, args.seed, str(path))
-            ict_lm = _landmarks(ict, ict_index, args.landmarks, args.landmark_noise, args.seed,
-                                str(path))
-            _print_landmarks("ICT-FaceKit", ict_lm, args.landmark_noise)
-            secs = _register(ict / "scans", ict / "registered", str(path), "--sheet", 0)
-            o, a, _ = _errors(ict, ict / "registered", ict_index)
-            print(f"ICT-FaceKit samples ({args.ict_n} scans, {model.n_vertices}-vertex "
-                  f"template, {secs:.0f} s): registration error over observed vertices "
-                  f"{np.mean(o):.2f} mm, over all {np.mean(a):.2f} mm")
-            results["ict"] = {"observed_mm": o, "all_mm": a, "seconds": secs,
-                              "landmarks": ict_lm}
+def _ict(args, root: Path, results: dict) -> None:
+    """Step 7: ICT-FaceKit samples, with thresholds calibrated on ICT-FaceKit scans."""
+    from headrecon.io import save_model
+    from headrecon.registration.quality import calibrate_rules
+
+    model = _data.ict_model()
+    if model is None:
+        print("ICT-FaceKit: ../shared/data missing; skipped")
+        return
+    path = root / "ict-facekit.npz"
+    save_model(model, path)
+    # its own calibration: thresholds of the synthetic head model reject ICT-FaceKit's
+    # good scans (another template, another span)
+    cal = root / "ict-calibration"
+    cal_index = _scan_set(cal, args.ict_calib_n, 0, args.calib_seed, str(path))
+    cal_lm = _landmarks(cal, cal_index, args.landmarks, args.landmark_noise, args.calib_seed,
+                        str(path))
+    _print_landmarks("ICT-FaceKit calibration", cal_lm, args.landmark_noise)
+    secs = _register(cal / "scans", cal / "registered", str(path), "--sheet", 0)
+    stats = _good_statistics(cal / "registered")
+    co, ca, _ = _errors(cal, cal / "registered", cal_index)
+    rules_path = root / "ict-rules.json"
+    if len(stats) >= 3:
+        rules = calibrate_rules(stats, margin=args.margin, level=args.level or None,
+                                source=f"ICT-FaceKit, calibrated on {len(stats)} scans, "
+                                f"seed {args.calib_seed}")
+        rules_path.write_text(json.dumps(rules.to_dict(), indent=1))
+        print(f"ICT-FaceKit calibration: {len(stats)} registrations in {secs:.0f} s; "
+              f"registration error over observed vertices {np.mean(co):.2f} mm; thresholds: "
+              + ", ".join(f"{k} {v:.3g}" for k, v in rules.to_dict().items()
+                          if isinstance(v, float)))
+        results["ict_rules"] = rules.to_dict()
+    else:
+        rules_path = None
+        print(f"ICT-FaceKit calibration: only {len(stats)} registrations; built-in thresholds")
+    ict = root / "ict"
+    ict_index = _scan_set(ict, args.ict_n, 0, args.seed, str(path))
+    ict_lm = _landmarks(ict, ict_index, args.landmarks, args.landmark_noise, args.seed,
+                        str(path))
+    _print_landmarks("ICT-FaceKit", ict_lm, args.landmark_noise)
+    q = ["--quality", rules_path] if rules_path else []
+    secs = _register(ict / "scans", ict / "registered", str(path), "--sheet", 0, *q)
+    o, a, meshes = _errors(ict, ict / "registered", ict_index)
+    passed = sum(st == "ok" for _, st in meshes.values())
+    print(f"ICT-FaceKit samples ({args.ict_n} scans, {model.n_vertices}-vertex "
+          f"template, {secs:.0f} s): registration error over observed vertices "
+          f"{np.mean(o):.2f} mm (per scan {np.round(o, 2).tolist()}), over all "
+          f"{np.mean(a):.2f} mm")
+    rows = _rows(ict / "registered")
+    for r in ict_index:
+        row = rows[r["name"]]
+        if row["status"] == "failed":
+            print(f"  ICT-FaceKit good scan rejected {r['name']}: {row['failure_reasons']}")
+    print(f"ICT-FaceKit good scans passing: {passed}/{len(ict_index)} (thresholds "
+          f"{'of its own calibration' if rules_path else 'built in'})")
+    results["ict"] = {"observed_mm": o, "all_mm": a, "seconds": secs, "landmarks": ict_lm,
+                      "passed": passed, "n": len(ict_index), "calibration_observed_mm": co,
+                      "calibration_all_mm": ca, "calibration_landmarks": cal_lm}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=8, help="good benchmark scans")
+    ap.add_argument("--broken", type=int, default=8, help="broken benchmark scans")
+    ap.add_argument("--calib-n", type=int, default=8, help="good calibration scans")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--calib-seed", type=int, default=1000)
+    ap.add_argument("--landmarks", choices=("auto", "truth"), default="auto",
+                    help="automatic landmarks (default) or the truth plus noise")
+    ap.add_argument("--landmark-noise", type=float, default=1.0, help="mm per axis")
+    ap.add_argument("--margin", type=float, default=0.25, help="calibration margin")
+    ap.add_argument("--level", type=float, default=0.99,
+                    help="calibration: probability that a new good scan passes every rule "
+                    "(prediction bound, calibrate_rules); 0: the worst-good bound alone")
+    ap.add_argument("--workers", type=int, default=0, help="workers of the main runs")
+    ap.add_argument("--timing-scans", type=int, default=4)
+    ap.add_argument("--ict-n", type=int, default=2, help="ICT-FaceKit benchmark scans")
+    ap.add_argument("--ict-calib-n", type=int, default=4,
+                    help="ICT-FaceKit calibration scans (its own thresholds; >= 3)")
+    ap.add_argument("--calibrate-only", action="store_true")
+    ap.add_argument("--skip", default="",
+                    help="comma list of synthetic (steps 1-6), timing, model, ict")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    skip = {s for s in args.skip.split(",") if s}
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="raw_scans-"))
+    root.mkdir(parents=True, exist_ok=True)
+    results: dict = {"args": vars(args)}
+    print(f"output: {root}")
+    work = ["--workers", args.workers] if args.workers else []
+
+    if "synthetic" not in skip:
+        _synthetic(args, root, results, work, skip)
+    if args.calibrate_only:
+        (root / "results.json").write_text(json.dumps(results, indent=1, default=str))
+        return 0
+    if "ict" not in skip and args.ict_n > 0:
+        _ict(args, root, results)
 
     (root / "results.json").write_text(json.dumps(results, indent=1, default=str))
     print(f"results: {root / 'results.json'}")
