@@ -40,7 +40,7 @@ Steps (each prints its figures):
    ``--seed``) registered with those thresholds: registration error and how many pass.
 
 Run (from the repository root): ``.venv/bin/python benchmarks/raw_scans.py [--n 8]
-[--broken 8] [--calib-n 8] [--level 0.99] [--timing-scans 4] [--ict-n 2] [--ict-calib-n 4]
+[--broken 8] [--calib-n 8] [--level 0.95] [--timing-scans 4] [--ict-n 2] [--ict-calib-n 4]
 [--landmarks auto|truth] [--out DIR] [--skip synthetic,timing,model,ict]``
 (``--skip synthetic``: the ICT-FaceKit step alone, e.g. in a second process beside a
 ``--skip ict`` run). Measured cost on the shared 2-core machine (2026-12-20,
@@ -410,7 +410,7 @@ def main(argv=None) -> int:
                     help="automatic landmarks (default) or the truth plus noise")
     ap.add_argument("--landmark-noise", type=float, default=1.0, help="mm per axis")
     ap.add_argument("--margin", type=float, default=0.25, help="calibration margin")
-    ap.add_argument("--level", type=float, default=0.99,
+    ap.add_argument("--level", type=float, default=0.95,
                     help="calibration: probability that a new good scan passes every rule "
                     "(prediction bound, calibrate_rules); 0: the worst-good bound alone")
     ap.add_argument("--workers", type=int, default=0, help="workers of the main runs")

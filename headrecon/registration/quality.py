@@ -658,7 +658,7 @@ def _prediction_factor(n: int, level: float) -> float:
 
 
 def calibrate_rules(good: Sequence[QualityStatistics | Mapping[str, float]], *,
-                    margin: float = 0.25, level: float | None = 0.99,
+                    margin: float = 0.25, level: float | None = 0.95,
                     source: str = "calibrated") -> QualityRules:
     """Thresholds from registrations of known-good scans, meant to pass new good scans.
 
@@ -674,9 +674,13 @@ def calibrate_rules(good: Sequence[QualityStatistics | Mapping[str, float]], *,
       Student-t prediction bound ``m + t_{n-1}(p) sqrt(1 + 1/n) s`` (``m - ...`` for
       "min"), mapped back: a new good registration from the same distribution passes
       with probability ``p`` per statistic, the uncertainty of ``m`` and ``s`` from n
-      scans included (a small calibration set gives wide thresholds, as it should). ``p
-      = 1 - (1 - level) / k`` over the k statistics tested (Bonferroni): a new good scan
-      is rejected by any rule with probability at most ``1 - level`` under the model.
+      scans included. ``p = 1 - (1 - level) / k`` over the k statistics tested
+      (Bonferroni; the default 0.95 over the 10 statistics: 0.995 each): a new good scan
+      is rejected by any rule with probability at most ``1 - level`` under the model
+      (less in practice: the residuals, coverages and model distances move together).
+      A small calibration set gives wide thresholds, as it should (with 4 scans the
+      factor is 6.5 standard deviations, with 16 scans 3.0): calibrate on 10 or
+      more good scans, or the broken scans' statistics may fall inside.
     * **the worst good value** ``worst * (1 + margin) + floor`` ("max"; ``worst * (1 -
       margin) - floor`` for "min"): no registration of the calibration set fails, even
       one the distribution fits badly.
@@ -693,7 +697,8 @@ def calibrate_rules(good: Sequence[QualityStatistics | Mapping[str, float]], *,
         good: statistics of registrations of good scans (at least 3).
         margin: relative room beyond the worst good value.
         level: the probability that a new good registration passes every rule (under
-            the distributions above), in (0, 1); None: the worst-good bound alone.
+            the distributions above), in (0, 1); lower is tighter (more broken scans
+            caught, more good ones rejected); None: the worst-good bound alone.
         source: recorded in the rules.
     """
     rows = [g.to_dict() if isinstance(g, QualityStatistics) else dict(g) for g in good]
