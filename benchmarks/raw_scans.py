@@ -37,11 +37,13 @@ Steps (each prints its figures):
    calibration (``--ict-calib-n`` samples, seed ``--calib-seed``, scanned, landmarked and
    registered onto ICT-FaceKit's template; thresholds ``OUT/ict-rules.json``: those of the
    synthetic head model reject ICT-FaceKit's good scans), then ``--ict-n`` samples (seed
-   ``--seed``) registered with those thresholds: registration error and how many pass.
+   ``--seed``) and ``--ict-broken`` broken ones registered with those thresholds:
+   registration error, how many good ones pass, which broken ones are caught.
 
 Run (from the repository root): ``.venv/bin/python benchmarks/raw_scans.py [--n 8]
 [--broken 8] [--calib-n 8] [--level 0.95] [--timing-scans 4] [--ict-n 2] [--ict-calib-n 4]
-[--landmarks auto|truth] [--out DIR] [--skip synthetic,timing,model,ict]``
+[--ict-broken 0] [--ict-rules RULES.json] [--landmarks auto|truth] [--out DIR]
+[--skip synthetic,timing,model,ict]``
 (``--skip synthetic``: the ICT-FaceKit step alone, e.g. in a second process beside a
 ``--skip ict`` run). Measured cost on the shared 2-core machine (2026-12-20,
 load 3-6, docs/scans.md): ``--n 6 --broken 8 --calib-n 6 --timing-scans 2 --ict-n 2``
@@ -351,52 +353,66 @@ def _ict(args, root: Path, results: dict) -> None:
     path = root / "ict-facekit.npz"
     save_model(model, path)
     # its own calibration: thresholds of the synthetic head model reject ICT-FaceKit's
-    # good scans (another template, another span)
-    cal = root / "ict-calibration"
-    cal_index = _scan_set(cal, args.ict_calib_n, 0, args.calib_seed, str(path))
-    cal_lm = _landmarks(cal, cal_index, args.landmarks, args.landmark_noise, args.calib_seed,
-                        str(path))
-    _print_landmarks("ICT-FaceKit calibration", cal_lm, args.landmark_noise)
-    secs = _register(cal / "scans", cal / "registered", str(path), "--sheet", 0)
-    stats = _good_statistics(cal / "registered")
-    co, ca, _ = _errors(cal, cal / "registered", cal_index)
-    rules_path = root / "ict-rules.json"
-    if len(stats) >= 3:
-        rules = calibrate_rules(stats, margin=args.margin, level=args.level or None,
-                                source=f"ICT-FaceKit, calibrated on {len(stats)} scans, "
-                                f"seed {args.calib_seed}")
-        rules_path.write_text(json.dumps(rules.to_dict(), indent=1))
-        print(f"ICT-FaceKit calibration: {len(stats)} registrations in {secs:.0f} s; "
-              f"registration error over observed vertices {np.mean(co):.2f} mm; thresholds: "
-              + ", ".join(f"{k} {v:.3g}" for k, v in rules.to_dict().items()
-                          if isinstance(v, float)))
-        results["ict_rules"] = rules.to_dict()
+    # good scans (another template, another span); --ict-rules reuses one
+    rules_path = Path(args.ict_rules) if args.ict_rules else root / "ict-rules.json"
+    if args.ict_rules:
+        print(f"ICT-FaceKit thresholds from {rules_path}")
     else:
-        rules_path = None
-        print(f"ICT-FaceKit calibration: only {len(stats)} registrations; built-in thresholds")
+        cal = root / "ict-calibration"
+        cal_index = _scan_set(cal, args.ict_calib_n, 0, args.calib_seed, str(path))
+        cal_lm = _landmarks(cal, cal_index, args.landmarks, args.landmark_noise,
+                            args.calib_seed, str(path))
+        _print_landmarks("ICT-FaceKit calibration", cal_lm, args.landmark_noise)
+        secs = _register(cal / "scans", cal / "registered", str(path), "--sheet", 0)
+        stats = _good_statistics(cal / "registered")
+        co, ca, _ = _errors(cal, cal / "registered", cal_index)
+        results["ict_calibration"] = {"observed_mm": co, "all_mm": ca, "seconds": secs,
+                                      "landmarks": cal_lm}
+        if len(stats) >= 3:
+            rules = calibrate_rules(stats, margin=args.margin, level=args.level or None,
+                                    source=f"ICT-FaceKit, calibrated on {len(stats)} scans, "
+                                    f"seed {args.calib_seed}")
+            rules_path.write_text(json.dumps(rules.to_dict(), indent=1))
+            print(f"ICT-FaceKit calibration: {len(stats)} registrations in {secs:.0f} s; "
+                  f"registration error over observed vertices {np.mean(co):.2f} mm; "
+                  "thresholds: " + ", ".join(f"{k} {v:.3g}" for k, v in rules.to_dict().items()
+                                             if isinstance(v, float)))
+            results["ict_rules"] = rules.to_dict()
+        else:
+            rules_path = None
+            print(f"ICT-FaceKit calibration: only {len(stats)} registrations; built-in "
+                  "thresholds")
     ict = root / "ict"
-    ict_index = _scan_set(ict, args.ict_n, 0, args.seed, str(path))
+    ict_index = _scan_set(ict, args.ict_n, args.ict_broken, args.seed, str(path))
     ict_lm = _landmarks(ict, ict_index, args.landmarks, args.landmark_noise, args.seed,
                         str(path))
     _print_landmarks("ICT-FaceKit", ict_lm, args.landmark_noise)
     q = ["--quality", rules_path] if rules_path else []
     secs = _register(ict / "scans", ict / "registered", str(path), "--sheet", 0, *q)
-    o, a, meshes = _errors(ict, ict / "registered", ict_index)
-    passed = sum(st == "ok" for _, st in meshes.values())
-    print(f"ICT-FaceKit samples ({args.ict_n} scans, {model.n_vertices}-vertex "
-          f"template, {secs:.0f} s): registration error over observed vertices "
-          f"{np.mean(o):.2f} mm (per scan {np.round(o, 2).tolist()}), over all "
-          f"{np.mean(a):.2f} mm")
+    o, a, _ = _errors(ict, ict / "registered", ict_index)
     rows = _rows(ict / "registered")
+    print(f"ICT-FaceKit samples ({args.ict_n} good + {args.ict_broken} broken scans, "
+          f"{model.n_vertices}-vertex template, {secs:.0f} s)" + (
+              f": registration error over observed vertices {np.mean(o):.2f} mm (per scan "
+              f"{np.round(o, 2).tolist()}), over all {np.mean(a):.2f} mm" if o else ""))
+    passed, per_kind = 0, {}
     for r in ict_index:
-        row = rows[r["name"]]
-        if row["status"] == "failed":
-            print(f"  ICT-FaceKit good scan rejected {r['name']}: {row['failure_reasons']}")
-    print(f"ICT-FaceKit good scans passing: {passed}/{len(ict_index)} (thresholds "
-          f"{'of its own calibration' if rules_path else 'built in'})")
+        failed = rows[r["name"]]["status"] == "failed"
+        if r["broken"] is None:
+            passed += not failed
+            if failed:
+                print(f"  ICT-FaceKit good scan rejected {r['name']}: "
+                      f"{rows[r['name']]['failure_reasons']}")
+        else:
+            per_kind.setdefault(r["broken"], []).append(failed)
+    for k, v in per_kind.items():
+        print(f"  ICT-FaceKit broken '{k}': {sum(v)}/{len(v)} caught")
+    which = "built in" if rules_path is None else f"from {rules_path.name}"
+    if args.ict_n:
+        print(f"ICT-FaceKit good scans passing: {passed}/{args.ict_n} (thresholds {which})")
     results["ict"] = {"observed_mm": o, "all_mm": a, "seconds": secs, "landmarks": ict_lm,
-                      "passed": passed, "n": len(ict_index), "calibration_observed_mm": co,
-                      "calibration_all_mm": ca, "calibration_landmarks": cal_lm}
+                      "passed": passed, "n": args.ict_n,
+                      "per_kind": {k: [int(x) for x in v] for k, v in per_kind.items()}}
 
 
 def main(argv=None) -> int:
@@ -418,6 +434,9 @@ def main(argv=None) -> int:
     ap.add_argument("--ict-n", type=int, default=2, help="ICT-FaceKit benchmark scans")
     ap.add_argument("--ict-calib-n", type=int, default=4,
                     help="ICT-FaceKit calibration scans (its own thresholds; >= 3)")
+    ap.add_argument("--ict-broken", type=int, default=0, help="ICT-FaceKit broken scans")
+    ap.add_argument("--ict-rules", default=None, metavar="RULES.json",
+                    help="ICT-FaceKit thresholds of an earlier run (no ICT calibration)")
     ap.add_argument("--calibrate-only", action="store_true")
     ap.add_argument("--skip", default="",
                     help="comma list of synthetic (steps 1-6), timing, model, ict")
@@ -436,7 +455,7 @@ def main(argv=None) -> int:
     if args.calibrate_only:
         (root / "results.json").write_text(json.dumps(results, indent=1, default=str))
         return 0
-    if "ict" not in skip and args.ict_n > 0:
+    if "ict" not in skip and args.ict_n + args.ict_broken > 0:
         _ict(args, root, results)
 
     (root / "results.json").write_text(json.dumps(results, indent=1, default=str))
