@@ -588,23 +588,26 @@ class QualityRules:
     """Thresholds of :func:`assess`: a registration fails when any statistic is beyond its
     threshold (``None``: not tested). Statistics named in :data:`RULE_SENSE`.
 
-    The defaults were set by :func:`calibrate_rules` (margin 0.25) on a calibration set of
-    8 synthetic raw scans of the synthetic default with automatic landmarks
-    (``benchmarks/raw_scans.py --calib-n 8``, calibration seed 1000, 2026-12-20, landmark
-    agreement as the inner-face median, docs/scans.md), rounded; calibrate on scans like
-    your own for real data.
+    The defaults were set by :func:`calibrate_rules` (margin 0.25, level 0.95) on a
+    calibration set of 16 synthetic raw scans of the synthetic default with automatic
+    landmarks (``benchmarks/raw_scans.py --n 10 --broken 8 --calib-n 16 --skip
+    timing,ict``, calibration seed 1000, 2026-12-22, docs/scans.md), rounded to two
+    significant figures; they are for the synthetic head model: calibrate on good scans
+    like your own, registered onto your model's template, for anything else (the
+    thresholds of one model rejected both good ICT-FaceKit scans; docs/scans.md, "Your
+    own model").
     """
 
-    residual_mm: float | None = 0.34
-    residual_p90_mm: float | None = 0.61
-    landmark_error_mm: float | None = 6.8
-    alignment_rms_mm: float | None = 9.5
-    coverage: float | None = 0.45
-    face_coverage: float | None = 0.67
+    residual_mm: float | None = 1.2
+    residual_p90_mm: float | None = 2.9
+    landmark_error_mm: float | None = 4.1
+    alignment_rms_mm: float | None = 9.4
+    coverage: float | None = 0.40
+    face_coverage: float | None = 0.64
     unexplained: float | None = 0.005
-    stretch_p95: float | None = 0.31
-    model_residual_mm: float | None = 1.5
-    model_norm: float | None = 3.2
+    stretch_p95: float | None = 0.43
+    model_residual_mm: float | None = 3.9
+    model_norm: float | None = 8.3
     source: str = "default"
 
     def to_dict(self) -> dict:
