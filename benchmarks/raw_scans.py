@@ -49,7 +49,10 @@ Run (from the repository root): ``.venv/bin/python benchmarks/raw_scans.py [--n 
 load 3-6, docs/scans.md): ``--n 6 --broken 8 --calib-n 6 --timing-scans 2 --ict-n 2``
 took 25 min, of which the 2 ICT-FaceKit registrations 12 min (26,719-vertex template);
 ``--n 8 --broken 8 --calib-n 8 --skip timing,ict`` took 14.6 min (load 2-4.5);
-per synthetic scan ~10-13 s of landmarks and ~10 s of registration. Everything is
+per synthetic scan ~10-13 s of landmarks and ~10 s of registration. 2026-12-22 (load
+2-4.8): ``--n 10 --broken 8 --calib-n 16 --skip timing,ict`` 8.8 min beside
+``--skip synthetic,timing,model --ict-n 2 --ict-calib-n 4`` 18.3 min (~170 s per
+ICT-FaceKit registration). Everything is
 written under ``--out`` (default a temporary folder).
 """
 
