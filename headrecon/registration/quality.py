@@ -683,7 +683,10 @@ def calibrate_rules(good: Sequence[QualityStatistics | Mapping[str, float]], *,
       (less in practice: the residuals, coverages and model distances move together).
       A small calibration set gives wide thresholds, as it should (with 4 scans the
       factor is 6.5 standard deviations, with 16 scans 3.0): calibrate on 10 or
-      more good scans, or the broken scans' statistics may fall inside.
+      more good scans, or the broken scans' statistics may fall inside. A few poorer
+      good registrations widen it too: on 16 synthetic scans (residuals 0.12-0.30 mm,
+      three 0.55-0.61 mm) the residual threshold became 1.16 mm, and misaligned views
+      (0.58-0.89 mm) no longer failed the residual rules (2026-12-22, docs/scans.md).
     * **the worst good value** ``worst * (1 + margin) + floor`` ("max"; ``worst * (1 -
       margin) - floor`` for "min"): no registration of the calibration set fails, even
       one the distribution fits badly.
