@@ -40,8 +40,8 @@ Steps (each prints its figures):
    ``--seed``) and ``--ict-broken`` broken ones registered with those thresholds:
    registration error, how many good ones pass, which broken ones are caught.
 
-Run (from the repository root): ``.venv/bin/python benchmarks/raw_scans.py [--n 8]
-[--broken 8] [--calib-n 8] [--level 0.95] [--timing-scans 4] [--ict-n 2] [--ict-calib-n 4]
+Run (from the repository root): ``.venv/bin/python benchmarks/raw_scans.py [--n 10]
+[--broken 8] [--calib-n 16] [--level 0.95] [--timing-scans 4] [--ict-n 2] [--ict-calib-n 4]
 [--ict-broken 0] [--ict-rules RULES.json] [--landmarks auto|truth] [--out DIR]
 [--skip synthetic,timing,model,ict]``
 (``--skip synthetic``: the ICT-FaceKit step alone, e.g. in a second process beside a
@@ -420,9 +420,10 @@ def _ict(args, root: Path, results: dict) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--n", type=int, default=8, help="good benchmark scans")
+    ap.add_argument("--n", type=int, default=10, help="good benchmark scans")
     ap.add_argument("--broken", type=int, default=8, help="broken benchmark scans")
-    ap.add_argument("--calib-n", type=int, default=8, help="good calibration scans")
+    ap.add_argument("--calib-n", type=int, default=16,
+                    help="good calibration scans (the built-in QualityRules come from 16)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--calib-seed", type=int, default=1000)
     ap.add_argument("--landmarks", choices=("auto", "truth"), default="auto",
