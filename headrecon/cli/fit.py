@@ -54,14 +54,16 @@ def _fit_one(args: argparse.Namespace, model, layer, out: Path) -> tuple[dict, s
     from ..fitting import FitConfig, fit_image
     from ..io import write_fit_json, write_mesh
     from ..io.atomic import atomic_path
-    from ..landmarks2d import load_image
+    from ..landmarks2d import LandmarkerConfig, load_image
 
     image = load_image(args.image)
     cfg = FitConfig(iterations=args.iterations, photometric_weight=args.photometric_weight,
                     focal_px=args.focal, use_contour=not args.no_contour)
     out.mkdir(parents=True, exist_ok=True)
     fitted = fit_image(image, layer if layer is not None else model, config=cfg,
-                       landmarks=args.landmarks, cache=args.cache_dir, name=str(args.image))
+                       landmarks=args.landmarks,
+                       landmarker_config=LandmarkerConfig(model=args.landmarker),
+                       cache=args.cache_dir, name=str(args.image))
     res = fitted.result
     mesh_path = write_mesh(res.mesh(0), out / f"fit.{args.mesh_format}")
     params_path = write_fit_json(out / "fit.json", res, extra={
@@ -73,7 +75,8 @@ def _fit_one(args: argparse.Namespace, model, layer, out: Path) -> tuple[dict, s
                       "fitted_px": res.landmarks_fitted[0].tolist(),
                       "contour_vertices": res.contour_vertices[0].tolist()},
         "detector": {"box": list(map(float, fitted.landmarks.box)),
-                     "score": float(fitted.landmarks.score)},
+                     "score": float(fitted.landmarks.score),
+                     "landmarker": args.landmarker},
     })
     params = {"landmark_rmse_px": float(res.landmark_rmse_px()[0]),
               **res.parameters(0)}
@@ -155,6 +158,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--landmarks", choices=("dense", "ibug68"), default="dense",
                    help="dense: the detector's 468 face-mesh points through the model's "
                         "dense correspondence (default); ibug68: the 68 iBUG points")
+    p.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+                   help="face mesh network: the plain 468-point one (default; the dense "
+                        "maps' noise was measured with it) or the attention one (refined "
+                        "eyes and lips; better on photos with --landmarks ibug68, "
+                        "docs/fitting.md)")
     p.add_argument("--iterations", type=int, default=FitConfigDefaults.iterations,
                    help="photometric refinement steps after the landmark solve (0: none)")
     p.add_argument("--photometric-weight", type=float,

@@ -117,6 +117,7 @@ def dense_target(face, dense_map, image: np.ndarray | None = None, *,
 def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
               config: FitConfig | None = None, landmarks: str = DEFAULT_LANDMARKS,
               dense_map=None,
+              landmarker_config=None,
               cache: str | os.PathLike[str] | None = None,
               name: str = "image") -> ImageFit:
     """Detect the largest face in ``image`` ((H, W, 3) uint8 RGB), take its landmarks
@@ -126,6 +127,11 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
         landmarks: ``"dense"`` (default) or ``"ibug68"`` (module docstring).
         dense_map: the model's :class:`~headrecon.fitting.dense.DenseMap` (default
             :func:`~headrecon.fitting.dense.dense_map_for` the model, cached in ``cache``).
+        landmarker_config: the face mesh network
+            (:class:`headrecon.landmarks2d.LandmarkerConfig`; default the plain 468-point
+            mesh, with which the dense maps' covariances were measured; ``model=
+            "attention"`` measured better on the FRL photos with ``ibug68``,
+            docs/fitting.md).
 
     Raises:
         NoFaceError: no face was found (the message names ``name``).
@@ -136,7 +142,7 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
     check_scheme(landmarks)
     t0 = time.perf_counter()
     img = as_rgb(image)
-    faces = detect(img, cache=cache)
+    faces = detect(img, landmarker_config=landmarker_config, cache=cache)
     if not faces:
         raise NoFaceError(f"{name}: expected a face, the detector found none "
                           f"({img.shape[1]}x{img.shape[0]} px)")

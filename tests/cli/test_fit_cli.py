@@ -34,6 +34,31 @@ def test_fit_cli_writes_mesh_parameters_overlay_and_config(tmp_path, frl_dir, ca
     assert cfg["command"] == "fit" and cfg["config"]["fit_config"]["iterations"] == 5
 
 
+def test_fit_cli_landmarker_attention_fits_the_attention_mesh(tmp_path, frl_dir,
+                                                             landmark_cache):
+    """``--landmarker attention``: the detections are the attention mesh's (its refined
+    eyes and lips move the iBUG-68 targets), recorded in fit.json."""
+    from headrecon.landmarks2d import find_landmark_models
+
+    find_landmark_models(landmark_cache)
+    model_path = tmp_path / "face.npz"
+    save_model(face_model(rows=30, cols=34, n_identity=6), model_path)
+    photo = str(frl_dir / "neutral_front" / "001_03.jpg")
+    targets = {}
+    for mesh in ("mesh", "attention"):
+        out = tmp_path / mesh
+        rc = main(["fit", photo, "--model", str(model_path), "-o", str(out), "--landmarks",
+                   "ibug68", "--landmarker", mesh, "--iterations", "0", "--no-overlay",
+                   "--cache-dir", str(landmark_cache)])
+        assert rc == 0
+        params = json.loads((out / "fit.json").read_text())
+        assert params["detector"]["landmarker"] == mesh
+        targets[mesh] = np.asarray(params["landmarks"]["target_px"])
+    moved = np.linalg.norm(targets["attention"] - targets["mesh"], axis=1)
+    assert moved.max() > 0.5  # px: the refined points are not the plain mesh's
+    assert np.median(moved) < 10.0  # the same face, the same landmark order
+
+
 def test_fit_cli_reports_a_missing_input_with_exit_code_2(tmp_path, capsys):
     rc = main(["fit", "nothing.jpg", "--model", str(tmp_path / "none.npz"), "-o",
                str(tmp_path)])
