@@ -76,27 +76,31 @@ def test_reconstruct_example_outputs(example):
 def test_reconstruct_example_against_its_ground_truth(example):
     model, _, rec, fe = example
     err, err_fitted_ears = head_error_mm(rec.head, model), head_error_mm(fe.head, model)
-    # Measured 2026-12-17: 2.87 mm (lifted ears, the default ear network; 2.88 mm with the
-    # synthetic-only one) and 2.99 mm from the fitted ears. A head put in the wrong frame,
-    # a wrong ear or coefficient order, or an expression applied as identity gives errors
-    # well above these bounds.
-    assert err < 3.5, err
-    assert err_fitted_ears < 3.5, err_fitted_ears
+    # Measured 2026-12-22 on the painted example (scripts/make_example_image.py): 1.59 mm
+    # (lifted ears, the default) and 1.90 mm from the fitted ears. A head put in the wrong
+    # frame, a wrong ear or coefficient order, or an expression applied as identity gives
+    # errors well above these bounds.
+    assert err < 2.5, err
+    assert err_fitted_ears < 2.5, err_fitted_ears
 
 
-@pytest.mark.xfail(strict=True, reason="known (issue 15): measured 2026-12-22 with the "
-                   "240-view noise calibration the example's head is 2.21 mm (fitted ears "
-                   "2.19 mm) from its ground truth against 1.83 mm for the mean head "
-                   "(2026-12-17: 2.51 / 2.21 mm; before the noise-aware regression 2.87 / "
-                   "2.99 mm): the fit is 4.6 degrees off in pose and its face is further from "
-                   "the truth than the mean face (1.94 against 1.35 mm); over the 30 "
-                   "evaluation heads the pipeline beats the mean head (AUC 0.808 vs 0.756). "
-                   "This test fails (XPASS) once the pipeline beats the mean head on this "
-                   "example.")
 def test_reconstruct_example_beats_the_mean_head(example):
-    model, _, rec, fe = example
+    # The default pipeline (lifted ears): 1.59 mm against the mean head's 1.83 mm
+    # (2026-12-22). The unpainted example before it gave 2.21 mm: the detector had no eyes
+    # or mouth to find (scripts/make_example_image.py).
+    model, _, rec, _ = example
     mean_err = head_error_mm(model.mesh(model.shape.mean), model)
     assert head_error_mm(rec.head, model) < mean_err
+
+
+@pytest.mark.xfail(strict=True, reason="known (issue 15): measured 2026-12-22, regressed "
+                   "from the fitted model's own ears (the ablation, not the default) the "
+                   "example's head is 1.90 mm from its ground truth against 1.83 mm for the "
+                   "mean head (lifted ears, the default: 1.59 mm). This test fails (XPASS) "
+                   "once the fitted-ears ablation beats the mean head on this example.")
+def test_reconstruct_example_fitted_ears_beat_the_mean_head(example):
+    model, _, _, fe = example
+    mean_err = head_error_mm(model.mesh(model.shape.mean), model)
     assert head_error_mm(fe.head, model) < mean_err
 
 
