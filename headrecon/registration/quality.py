@@ -85,8 +85,30 @@ class ScanRegistrationConfig:
         coverage_mm: a template vertex is covered when its valid correspondence is closer.
         unexplained_mm: a scan point farther than this from the registration (and above
             the lower neck) is unexplained (template mm; times the fitted scale).
-        neck_cut_mm: scan points less than this above the end of the neck (along the
-            head's centre-to-neck axis) are not tested (shoulders, a torso).
+        chin_margin_mm: the unexplained fraction counts only scan points more than this
+            above the chin (template mm, times the fitted scale; "above" along the head's
+            centre-to-neck axis): the registered template's ``ibug09`` (menton), else its
+            lowest iBUG-68 landmark; a model with neither falls back to ``neck_cut_mm``.
+            ``None``: always the neck-end rule (the behaviour before 2026-12-22). The
+            level is anchored on the head, not on the template's neck, whose length
+            differs between models (the synthetic head's ``neck`` region is 86 mm long,
+            ICT-FaceKit's 127 mm), so clutter below the head (shoulders, a torso, whose
+            top in an upright posture is at or below the chin) is left out on every model,
+            while a second head beside the first (side by side, about the same height)
+            keeps most of its area above that level. Why 25 mm: (1) it lies between the
+            chin and the lower lip (``ibug58`` is 37 mm above ``ibug09`` on the synthetic
+            head's mean, 34 mm on ICT-FaceKit's), so of a second head only the part below
+            its mouth (roughly the lowest 40 mm of a ~230 mm chin-to-crown head) is
+            ignored; (2) it leaves 25 mm of room for clutter rising above the chin (a
+            shoulder's top near the neck, a head pitched down, which lowers the chin
+            towards the shoulders); (3) on the synthetic head (chin 54.4 mm above the end of
+            its neck along that axis) it reproduces the old 80 mm neck cut within 1 mm
+            (54.4 + 25 = 79.4), the model on which that cut was validated.
+        neck_cut_mm: the fallback rule (no chin landmark, or ``chin_margin_mm=None``): scan
+            points less than this above the end of the neck (along the head's
+            centre-to-neck axis) are not tested (shoulders, a torso). Set for the
+            synthetic head's short neck: on ICT-FaceKit (127 mm neck) shoulders lie above
+            it and count as unexplained.
         scan_samples: scan points used for the unexplained fraction (an even stride).
         init: ``"model"``: NICP starts from the model instance fitted to the scan
             (:func:`fit_model_to_scan`, landmarks + closest points), ``"mean"``: from the
@@ -116,6 +138,7 @@ class ScanRegistrationConfig:
     min_landmarks: int = 5
     coverage_mm: float = 3.0
     unexplained_mm: float = 12.0
+    chin_margin_mm: float | None = 25.0
     neck_cut_mm: float = 80.0
     scan_samples: int = 6000
 
@@ -138,6 +161,9 @@ class ScanRegistrationConfig:
                                     f"{self.landmark_outlier_mm}")
         if self.min_landmarks < 3:
             raise InvalidInputError(f"min_landmarks: expected >= 3, got {self.min_landmarks}")
+        if self.chin_margin_mm is not None and not math.isfinite(self.chin_margin_mm):
+            raise InvalidInputError(f"chin_margin_mm: expected a finite number or None, got "
+                                    f"{self.chin_margin_mm}")
         if not (self.coverage_mm > 0 and self.unexplained_mm > 0 and self.scan_samples > 0):
             raise InvalidInputError("coverage_mm/unexplained_mm/scan_samples: expected > 0")
 
@@ -150,7 +176,8 @@ class ScanRegistrationConfig:
                 "landmark_outlier_mm": self.landmark_outlier_mm,
                 "model_landmark_weight": list(self.model_landmark_weight),
                 "min_landmarks": self.min_landmarks, "coverage_mm": self.coverage_mm,
-                "unexplained_mm": self.unexplained_mm, "neck_cut_mm": self.neck_cut_mm,
+                "unexplained_mm": self.unexplained_mm,
+                "chin_margin_mm": self.chin_margin_mm, "neck_cut_mm": self.neck_cut_mm,
                 "scan_samples": self.scan_samples}
 
 
@@ -174,8 +201,9 @@ class QualityStatistics:
         face_coverage: the same over the face (the ``face`` region, else the vertices
             within 80 mm of the nose tip).
         unexplained: fraction of scan points farther than ``unexplained_mm`` from the
-            registration, counting only points more than ``neck_cut_mm`` above the end of
-            the neck (clutter below the neck does not count; a fused second head does).
+            registration, counting only points more than ``chin_margin_mm`` above the
+            registered chin (:func:`unexplained_cut`; clutter below the head does not count,
+            a fused second head does).
         stretch_p95: 95th percentile over edges of ``|log(l / l_0)|``, edge length of the
             registration (divided by the scale) against the template's.
         model_residual_mm: mean per-vertex distance of the registration (similarity-aligned
@@ -241,6 +269,37 @@ def _neck_direction(model, vertices: np.ndarray) -> np.ndarray:
     d = vertices[ids].mean(0) - vertices.mean(0)
     n = float(np.linalg.norm(d))
     return d / n if n > 0 else np.array([0.0, -1.0, 0.0])
+
+
+def _chin_index(model) -> int | None:
+    """Index of the chin among ``model``'s landmarks: ``ibug09`` (menton), else the
+    lowest iBUG-68 point along the neck axis of the mean, else None."""
+    names = list(model.landmarks.names)
+    if "ibug09" in names:
+        return names.index("ibug09")
+    face = [i for i, n in enumerate(names)
+            if len(n) == 6 and n.startswith("ibug") and n[4:].isdigit() and 1 <= int(n[4:]) <= 68]
+    if not face:
+        return None
+    mean = model.shape.mean
+    p = (model.landmarks.positions(mean)[face] - mean.mean(0)) @ _neck_direction(model, mean)
+    return face[int(np.argmax(p))]
+
+
+def unexplained_cut(model, vertices: np.ndarray, axis: np.ndarray, scale: float,
+                    config: ScanRegistrationConfig | None = None) -> float:
+    """The level along ``axis`` (unit, centre-to-neck, :func:`_neck_direction`), relative
+    to the centroid of ``vertices`` (V, 3; the registration, scan frame), below which scan
+    points do not count as unexplained: ``chin_margin_mm * scale`` above the registered
+    chin, or (no chin landmark, ``chin_margin_mm=None``) ``neck_cut_mm * scale`` above the
+    end of the neck (:class:`ScanRegistrationConfig`)."""
+    cfg = config or ScanRegistrationConfig()
+    centre = vertices.mean(0)
+    chin = None if cfg.chin_margin_mm is None else _chin_index(model)
+    if chin is None:
+        return float(((vertices - centre) @ axis).max()) - cfg.neck_cut_mm * scale
+    level = float((model.landmarks.positions(vertices)[chin] - centre) @ axis)
+    return level - cfg.chin_margin_mm * scale
 
 
 def scan_stiffness_weights(model, kind: str | np.ndarray) -> np.ndarray | None:
@@ -527,12 +586,12 @@ def quality_statistics(model, vertices: np.ndarray, scan_vertices: np.ndarray,
     l1 = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1) / s
     ok = l0 > 1e-9
     stretch = np.abs(np.log(np.maximum(l1[ok], 1e-9) / l0[ok]))
-    # unexplained scan area, above the lower neck (shoulders and a torso end there)
+    # unexplained scan area, above the chin (shoulders and a torso are below it)
     step = max(1, len(scan_vertices) // cfg.scan_samples)
     q = scan_vertices[::step]
     centre = vertices.mean(0)
     axis = _neck_direction(model, vertices)
-    cut = float(((vertices - centre) @ axis).max()) - cfg.neck_cut_mm * s
+    cut = unexplained_cut(model, vertices, axis, s, cfg)
     q = q[(q - centre) @ axis < cut]
     if len(q):
         cp = SurfaceIndex(vertices, faces).query(q)
