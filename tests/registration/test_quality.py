@@ -255,3 +255,97 @@ def test_a_landmark_on_the_wrong_surface_is_dropped(toy):
         ScanRegistrationConfig(landmark_outlier_mm=0.0)
     with pytest.raises(InvalidInputError, match="model_landmark_weight"):
         ScanRegistrationConfig(model_landmark_weight=(1.0, 0.0))
+
+
+def _long_neck_registration():
+    """The toy model's mean with its neck 2.2 times as long below the chin (neck end 122
+    mm below the chin along the neck axis, as ICT-FaceKit's 142 mm; the toy's own is 58
+    mm), as a registration: the statistics' unexplained cut, not a registration, is tested."""
+    from headrecon.registration.quality import _neck_direction
+
+    model = toy_model(n_individuals=40, n_components=12, seed=0)
+    mean = model.shape.mean
+    c = mean.mean(0)
+    ax = _neck_direction(model, mean)
+    p = (mean - c) @ ax
+    names = list(model.landmarks.names)
+    chin = float((model.landmarks.positions(mean)[names.index("ibug09")] - c) @ ax)
+    v = mean + 1.2 * np.maximum(p - (chin + 5.0), 0)[:, None] * ax
+    return model, v
+
+
+def _unexplained(model, v, scan_points, **cfg):
+    from headrecon.registration.nricp import NICPResult
+    from headrecon.registration.procrustes import SimilarityTransform
+    from headrecon.registration.quality import quality_statistics
+
+    n = len(v)
+    res = NICPResult(vertices=v, alignment=SimilarityTransform(np.eye(3), np.zeros(3)),
+                     correspondence=None, valid=np.ones(n, bool), distances=np.zeros(n),
+                     landmark_errors=np.zeros(len(model.landmarks.names)), n_iterations=0,
+                     residual=0.0, solver="", seconds=0.0)
+    config = ScanRegistrationConfig(scan_samples=10**6, **cfg)
+    return quality_statistics(model, v, scan_points, np.zeros((0, 3), np.int64), res,
+                              model.landmarks, model.landmarks.positions(v),
+                              config).unexplained
+
+
+def test_unexplained_ignores_shoulders_below_the_chin_and_counts_a_second_head():
+    """On a long-necked registration, shoulder-like clutter 15-35 mm below the chin is not
+    unexplained with the chin cut (it is with the old neck-end cut, 80 mm above a neck end
+    122 mm below the chin); a second head beside the first is, with either."""
+    from headrecon.registration.quality import _neck_direction
+
+    model, v = _long_neck_registration()
+    f = model.faces
+    head = np.concatenate([v, v[f].mean(1)])  # the head's own surface: explained
+    c = v.mean(0)
+    ax = _neck_direction(model, v)
+    names = list(model.landmarks.names)
+    chin = float((model.landmarks.positions(v)[names.index("ibug09")] - c) @ ax)
+    # shoulders: two sloping slabs either side of the neck, 15 (at the neck) to 35 mm
+    # (outer end) below the chin, 60-160 mm from the neck axis, 120 mm deep
+    rng = np.random.default_rng(0)
+    side = np.cross(ax, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    depth = np.cross(side, ax)
+    r = rng.uniform(60.0, 160.0, 3000)
+    sh = (c + np.outer(rng.choice([-1.0, 1.0], 3000) * r, side)
+          + np.outer(rng.uniform(-60.0, 60.0, 3000), depth)
+          + np.outer(chin + 15.0 + 20.0 * (r - 60.0) / 100.0, ax))
+    scan = np.concatenate([head, sh])
+    new = _unexplained(model, v, scan)
+    old = _unexplained(model, v, scan, chin_margin_mm=None)
+    frac = len(sh) / len(scan)
+    assert new < 0.01, new
+    assert old > 0.5 * frac, (old, frac)  # the old rule counts them: the test can fail
+    # a second head side by side (shifted by 0.6 of the head's width, as a fused scan)
+    width = float(np.ptp(v @ side))
+    second = head + 0.6 * width * side
+    scan2 = np.concatenate([head, second, sh])
+    above = ((second - c) @ ax < chin - 25.0).mean()
+    assert above > 0.6, above  # most of it is above the cut level
+    new2 = _unexplained(model, v, scan2)
+    assert new2 > 0.2, new2
+    assert new2 > 0.5 * _unexplained(model, v, np.concatenate([head, second]),
+                                     chin_margin_mm=None)
+    # the level, in the registration's frame and scale; without ibug09 the lowest iBUG-68
+    # point stands in for the chin; without any, the neck-end rule
+    from headrecon.registration.quality import unexplained_cut
+
+    end = float(((v - c) @ ax).max())
+    assert unexplained_cut(model, v, ax, 1.0) == pytest.approx(chin - 25.0)
+    assert unexplained_cut(model, v, ax, 2.0) == pytest.approx(chin - 50.0)
+    assert unexplained_cut(model, v, ax, 1.0, ScanRegistrationConfig(chin_margin_mm=None)) \
+        == pytest.approx(end - 80.0)
+    no_chin = dataclasses.replace(model, landmarks=model.landmarks.subset(
+        [n for n in names if n != "ibug09"]))
+    low = max(float((no_chin.landmarks.positions(v)[no_chin.landmarks.index(n)] - c) @ ax)
+              for n in ("ibug08", "ibug10"))
+    assert chin - 10.0 < low < chin  # the next jaw points, a few mm above the chin
+    assert unexplained_cut(no_chin, v, ax, 1.0) == pytest.approx(low - 25.0)
+    ears = dataclasses.replace(model, landmarks=model.landmarks.select("ear_"))
+    assert len(ears.landmarks.names) and unexplained_cut(ears, v, ax, 1.0) \
+        == pytest.approx(end - 80.0)
+    with pytest.raises(InvalidInputError, match="chin_margin_mm"):
+        ScanRegistrationConfig(chin_margin_mm=float("nan"))
