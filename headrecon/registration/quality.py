@@ -654,7 +654,9 @@ class QualityRules:
     significant figures; they are for the synthetic head model: calibrate on good scans
     like your own, registered onto your model's template, for anything else (the
     thresholds of one model rejected both good ICT-FaceKit scans; docs/scans.md, "Your
-    own model").
+    own model"). Measured with the neck-end cut; the same calibration rerun with the chin
+    cut (``chin_margin_mm``, 2026-12-22) gave the same thresholds to three significant
+    figures (docs/scans.md, "The chin cut").
     """
 
     residual_mm: float | None = 1.2
