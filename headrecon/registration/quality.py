@@ -29,7 +29,7 @@ import numpy as np
 
 from .._validate import as_array, check_faces
 from ..errors import InvalidInputError
-from ..landmarks import LandmarkSet
+from ..landmarks import IBUG68, LandmarkSet
 from ..mesh import edges as mesh_edges
 from .correspondence import SurfaceIndex
 from .nricp import NICPConfig, NICPResult, nricp, stiffness_from_distance
@@ -277,8 +277,8 @@ def _chin_index(model) -> int | None:
     names = list(model.landmarks.names)
     if "ibug09" in names:
         return names.index("ibug09")
-    face = [i for i, n in enumerate(names)
-            if len(n) == 6 and n.startswith("ibug") and n[4:].isdigit() and 1 <= int(n[4:]) <= 68]
+    ibug = set(IBUG68)
+    face = [i for i, n in enumerate(names) if n in ibug]
     if not face:
         return None
     mean = model.shape.mean
