@@ -150,16 +150,18 @@ def main() -> None:
     cfg = RegressorConfig()
     reg = cached_regressor(model, cfg, args.cache_dir).with_noise(None)
     t_start = t0 = time.perf_counter()
-    seeds = [int(x) for x in args.calibration_seed.split(",")]
-    cal = _concat([_observe(model, reg, args.calibration_heads, sd, yaws, args.size,
-                            args.cache_dir, out / ("calibration_obs.npz" if i == 0 else
-                                                   f"calibration_obs_{sd}.npz"), args.reuse)
-                   for i, sd in enumerate(seeds)], seeds)
-    held_seeds = [int(x) for x in args.heldout_seed.split(",")]
-    held = _concat([_observe(model, reg, args.heldout_heads, sd, yaws, args.size,
-                             args.cache_dir, out / ("heldout_obs.npz" if i == 0 else
-                                                    f"heldout_obs_{sd}.npz"), args.reuse)
-                    for i, sd in enumerate(held_seeds)], held_seeds)
+
+    def observe(kind: str, n: int, seeds: str):
+        """``n`` heads from each seed, saved per seed in OUT (the first seed's file keeps
+        the name of a one-seed run, so ``--reuse`` reads it)."""
+        sds = [int(x) for x in seeds.split(",")]
+        return _concat([_observe(model, reg, n, sd, yaws, args.size, args.cache_dir,
+                                 out / (f"{kind}_obs.npz" if i == 0 else
+                                        f"{kind}_obs_{sd}.npz"), args.reuse)
+                        for i, sd in enumerate(sds)], sds)
+
+    cal = observe("calibration", args.calibration_heads, args.calibration_seed)
+    held = observe("heldout", args.heldout_heads, args.heldout_seed)
     fit_seconds = time.perf_counter() - t0
     regions = {r: model.region(r) for r in EVAL_REGIONS if r in model.regions}
     noise = fit_noise(reg, cal, model_digest=model.digest(), regressor_key=cfg.key(),
