@@ -62,6 +62,9 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 
+YAWS = (-20.0, -10.0, 0.0, 10.0, 20.0)  # the evaluation's yaws, degrees
+
+
 def _photos(work: Path, views: int, frl: int, all_yaws: bool = False) -> list[Path]:
     from headrecon.evaluation.reconstruction import synthetic_head_test_set
     from headrecon.render import render_test_views, save_png
@@ -69,7 +72,7 @@ def _photos(work: Path, views: int, frl: int, all_yaws: bool = False) -> list[Pa
     out = [REPO / "assets" / "example_synthetic.png"]
     if views:
         tests = synthetic_head_test_set(views)
-        for k, v in enumerate(render_test_views(tests, (-20.0, -10.0, 0.0, 10.0, 20.0),
+        for k, v in enumerate(render_test_views(tests, YAWS,
                                                 all_yaws=all_yaws, seed=3)):
             out.append(save_png(work / f"render{k:02d}_yaw{v.yaw_deg:+.0f}.png", v.image))
     frl_dir = REPO.parent / "shared" / "data" / "frl-london" / "neutral_front"
@@ -270,7 +273,7 @@ def main() -> None:
           f"work folder {work}")
     photos = _photos(work / "photos", args.views, args.frl, args.all_yaws)
     n = len(photos)
-    n_renders = args.views * (5 if args.all_yaws else 1)
+    n_renders = args.views * (len(YAWS) if args.all_yaws else 1)
     print(f"photos: {n} (example + {n_renders} renders of {args.views} heads + "
           f"{n - 1 - n_renders} FRL)")
     # the model's regressor is built and cached before any timing
@@ -398,7 +401,7 @@ def main() -> None:
         model = resolve_model("synthetic-head")
         reg = cached_regressor(model)
         tests = synthetic_head_test_set(args.eval_heads)
-        views = render_test_views(tests, (-20.0, -10.0, 0.0, 10.0, 20.0))
+        views = render_test_views(tests, YAWS)
         res, walls = {}, {}
         for label, runner in (("serial", RunnerConfig(threads=1)),
                               ("2 workers", RunnerConfig(workers=2))):
