@@ -23,8 +23,9 @@ subject's right. The correspondences, defined once and used for both methods:
 * mouth corners: FRL 87 / 93 (image left / right) ↔ iBUG 49 / 55.
 
 Run: ``.venv/bin/python benchmarks/fit_frl.py [--limit N] [--landmarks dense|ibug68]
-[--landmarker mesh|attention]`` (``attention``: both methods fit the detections of the
-face mesh with attention, :class:`headrecon.landmarks2d.LandmarkerConfig`).
+[--landmarker mesh|attention] [--preset photos] [--set FIELD=VALUE]`` (``attention``:
+both methods fit the detections of the face mesh with attention,
+:class:`headrecon.landmarks2d.LandmarkerConfig`).
 Prints a table of mean and median normalised errors per group (and the mean over groups
 on each half of the photos), the per-image fit times and
 ``ratio to eos (same model): X`` (headrecon's fit time / eos's on the same photos).
@@ -134,6 +135,10 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=None, help="first N photos only")
     ap.add_argument("--eos-python", default=None,
                     help="python of an env with eos-py 1.5.0 (default: made under .cache/envs)")
+    ap.add_argument("--preset", choices=("photos",), default=None,
+                    help="photos: as `headrecon fit --preset photos` (iBUG-68 of the "
+                         "attention mesh, headrecon.fitting.config.PHOTO_OVERRIDES before "
+                         "any --set)")
     ap.add_argument("--landmarks", choices=("dense", "ibug68"), default="dense")
     ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
                     help="face mesh network of the detections both methods fit "
@@ -156,6 +161,11 @@ def main() -> None:
                          "landmarks and the FRL points (for diagnosis)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
+    if args.preset == "photos":
+        from headrecon.fitting.config import PHOTO_OVERRIDES
+
+        args.landmarks, args.landmarker = "ibug68", "attention"
+        args.set = [f"{k}={v}" for k, v in PHOTO_OVERRIDES.items()] + args.set
 
     import torch
 

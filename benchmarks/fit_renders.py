@@ -147,6 +147,30 @@ def load_models(args):
     return out
 
 
+def with_error_modes(model, dmap, args):
+    """``dmap`` with ``args.error_modes`` detector-error modes measured on calibration
+    renders of ``model`` (:mod:`headrecon.render.calibration`, its default seed)."""
+    from headrecon.fitting.dense import dense_residuals, error_modes
+    from headrecon.render.calibration import (
+        CalibrationConfig,
+        calibration_iter,
+        calibration_observations,
+    )
+
+    cfg = CalibrationConfig(n_renders=args.error_renders)
+    obs = calibration_observations(calibration_iter(model, cfg, dense_map=dmap,
+                                                    cache=args.landmark_cache))
+    out = error_modes(dmap, obs, args.error_modes)
+    e = dense_residuals(dmap, obs).normalized
+    e = e[np.isfinite(e).all((1, 2))].reshape(-1, 2 * len(dmap))
+    s2 = np.linalg.svd(e - e.mean(0), compute_uv=False) ** 2
+    share = ", ".join(f"{k}: {100 * s2[:k].sum() / s2.sum():.0f} %" for k in (1, 3, 5, 10, 20))
+    print(f"{model.info.name}: {args.error_modes} error modes from {len(e)} of "
+          f"{args.error_renders} calibration renders (seed {cfg.seed}); share of the "
+          f"detector error variance in the first k directions: {share}")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--heads", type=int, default=2, help="identities per model")
@@ -168,6 +192,12 @@ def main() -> None:
                     help="1: dense targets swap the face-oval points for the dynamic iBUG jaw "
                          "contour (headrecon.fitting.image.dense_target); 0: all mesh points")
     ap.add_argument("--dense-points", default="all", choices=("all", "features"))
+    ap.add_argument("--error-modes", type=int, default=0, metavar="K",
+                    help="give the dense maps K correlated detector-error modes "
+                         "(headrecon.fitting.dense.error_modes) measured on --error-renders "
+                         "calibration renders of each model (seed 1217, the maps' own); 0: "
+                         "the maps as they are")
+    ap.add_argument("--error-renders", type=int, default=100)
     ap.add_argument("--landmarks", default="dense,ibug68",
                     help="landmark schemes to run, comma-separated (dense, ibug68)")
     ap.add_argument("--variant", action="append", default=[], metavar="FIELD=VALUE[,...]",
@@ -210,6 +240,8 @@ def main() -> None:
         for name, model, heads, map_model in load_models(args):
             g = make_generator(args.seed)
             dmap = dense_map_for(map_model) if "dense" in schemes else None
+            if dmap is not None and args.error_modes:
+                dmap = with_error_modes(map_model, dmap, args)
             if dmap is not None:
                 print(f"{name}: dense map {dmap.source}, {len(dmap.point_ids)} of 468 points")
             layer = MorphableModel(model)

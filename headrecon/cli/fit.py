@@ -57,8 +57,7 @@ def _fit_one(args: argparse.Namespace, model, layer, out: Path) -> tuple[dict, s
     from ..landmarks2d import LandmarkerConfig, load_image
 
     image = load_image(args.image)
-    cfg = FitConfig(iterations=args.iterations, photometric_weight=args.photometric_weight,
-                    focal_px=args.focal, use_contour=not args.no_contour)
+    cfg = fit_config(args, FitConfig)
     out.mkdir(parents=True, exist_ok=True)
     fitted = fit_image(image, layer if layer is not None else model, config=cfg,
                        landmarks=args.landmarks,
@@ -125,12 +124,45 @@ def _batch_one(path: Path, folder: Path, ctx: dict) -> dict:
     return summary
 
 
+PRESETS = {
+    "renders": {"landmarks": "dense", "landmarker": "mesh", "set": ()},
+    "photos": {"landmarks": "ibug68", "landmarker": "attention", "set": None},
+}
+"""``--preset``: ``renders`` is the default (dense landmarks of the plain mesh: best on the
+benchmark renders); ``photos`` the iBUG-68 of the attention mesh with
+:data:`headrecon.fitting.config.PHOTO_OVERRIDES` (best on the FRL London photos)."""
+
+
+def apply_preset(args: argparse.Namespace) -> None:
+    """Fill ``--landmarks`` / ``--landmarker`` left unset from ``--preset`` and put the
+    preset's FitConfig overrides before the user's ``--set`` (which win)."""
+    from ..fitting.config import PHOTO_OVERRIDES
+
+    p = PRESETS[args.preset]
+    for k in ("landmarks", "landmarker"):
+        if getattr(args, k) is None:
+            setattr(args, k, p[k])
+    pre = p["set"] if p["set"] is not None else [f"{k}={v}"
+                                                 for k, v in PHOTO_OVERRIDES.items()]
+    args.set = [*pre, *(args.set or [])]
+
+
+def fit_config(args: argparse.Namespace, FitConfig):  # noqa: N803 (the class, imported lazily)
+    """The FitConfig of the flags: the named ones, then ``--set`` (after the preset's)."""
+    cfg = FitConfig(iterations=args.iterations, photometric_weight=args.photometric_weight,
+                    focal_px=args.focal, use_contour=not args.no_contour)
+    return cfg.with_overrides(args.set)
+
+
 def _fit(args: argparse.Namespace) -> int:
+    from ..fitting import FitConfig
     from ..fitting.image import check_scheme
     from ..runner import Job, is_batch
 
     check_device(args.device)
+    apply_preset(args)
     check_scheme(args.landmarks)
+    fit_config(args, FitConfig)  # a bad --set fails before any work
     if is_batch(args.images):
         job = Job(name="fit", run=_batch_one, config=batch_config(args), shared=_shared,
                   setup=worker_setup)
@@ -155,14 +187,23 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="model: .npz path, synthetic-face/synthetic-head, or a cached name")
     p.add_argument("-o", "--output", required=True,
                    help="output folder (a batch: one folder per photo and manifest.jsonl)")
-    p.add_argument("--landmarks", choices=("dense", "ibug68"), default="dense",
+    p.add_argument("--preset", choices=tuple(PRESETS), default="renders",
+                   help="renders (default): dense landmarks of the plain face mesh, the "
+                        "best on the benchmark renders; photos: iBUG-68 of the attention "
+                        "mesh with 1 noise pass, robust k 2, contour sigma 0.045, nose "
+                        "sliding 30 — the best on the FRL London photos (docs/fitting.md); "
+                        "--landmarks, --landmarker and --set override it")
+    p.add_argument("--landmarks", choices=("dense", "ibug68"), default=None,
                    help="dense: the detector's 468 face-mesh points through the model's "
-                        "dense correspondence (default); ibug68: the 68 iBUG points")
-    p.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
-                   help="face mesh network: the plain 468-point one (default; the dense "
-                        "maps' noise was measured with it) or the attention one (refined "
-                        "eyes and lips; better on photos with --landmarks ibug68, "
-                        "docs/fitting.md)")
+                        "dense correspondence; ibug68: the 68 iBUG points (default: the "
+                        "preset's)")
+    p.add_argument("--landmarker", choices=("mesh", "attention"), default=None,
+                   help="face mesh network: the plain 468-point one (the dense maps' noise "
+                        "was measured with it) or the attention one (refined eyes and "
+                        "lips); default: the preset's")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="FitConfig override, repeatable (e.g. noise_passes=2; numbers as "
+                        "numbers, booleans 0/1)")
     p.add_argument("--iterations", type=int, default=FitConfigDefaults.iterations,
                    help="photometric refinement steps after the landmark solve (0: none)")
     p.add_argument("--photometric-weight", type=float,

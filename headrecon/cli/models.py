@@ -372,6 +372,7 @@ def _dense_map(args: argparse.Namespace) -> int:
     from ..fitting.dense import (
         DENSE_GROUPS,
         canonical_face_mesh,
+        error_modes,
         initial_dense_map,
         refine_dense_map,
     )
@@ -410,13 +411,16 @@ def _dense_map(args: argparse.Namespace) -> int:
         raise HeadreconError(f"the detector found a face in only {found} of "
                              f"{args.renders} renders of {model.info.name!r}")
     dm = refine_dense_map(model, start, obs)
+    if args.error_modes:
+        dm = error_modes(dm, obs, args.error_modes)
     out = (Path(args.output) if args.output
            else cache_dir(args.cache_dir) / "dense_maps" / f"{model.digest()}.npz")
     dm.save(out)
     write_config(out.parent, f"{out.stem}.dense-map", args, output=str(out))
     summary = {"model": model.info.name, "digest": model.digest(), "output": str(out),
                "kept": len(dm), "dropped": dm.n_dropped, "renders": args.renders,
-               "faces_found": found, "seed": args.seed}
+               "faces_found": found, "seed": args.seed,
+               "error_modes": args.error_modes}
     lines = [f"{model.info.name} (digest {model.digest()}): {len(dm)} of 468 face-mesh "
              f"points kept, {dm.n_dropped} dropped; refined on {found} of {args.renders} "
              f"renders (seed {args.seed})"]
@@ -472,6 +476,10 @@ def _register_dense_map(msub: argparse._SubParsersAction) -> None:
     d.add_argument("--seed", type=int, default=1217,
                    help="seed of the calibration renders (default 1217; the benchmarks "
                    "use 0)")
+    d.add_argument("--error-modes", type=int, default=0, metavar="K",
+                   help="also measure K correlated detector-error modes on the calibration "
+                   "renders (headrecon.fitting.dense.error_modes; default 0: none — on the "
+                   "benchmark renders they made the fits worse, docs/fitting.md)")
     d.add_argument("-o", "--output", default=None, help="output .npz")
     add_cache_flag(d)
     add_json_flag(d)

@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields, replace
 
 from ..errors import InvalidInputError
 
-__all__ = ["FitConfig"]
+__all__ = ["FitConfig", "OVERRIDE_HELP", "PHOTO_OVERRIDES"]
+
+OVERRIDE_HELP = ("override a FitConfig field (repeatable): numbers as numbers, use_contour / "
+                 "optimize_focal 0/1, sliding_landmarks as groups split by ';' of names "
+                 "split by ':' (empty: none), expression_bounds lo:hi or none")
+
+#: FitConfig fields of the ``photos`` preset (``headrecon fit --preset photos``: iBUG-68 of
+#: the attention face mesh): chosen on the first half of the FRL London photos (Surrey Face
+#: Model, held-out hand-placed points) and confirmed on the second, docs/fitting.md.
+PHOTO_OVERRIDES = {"noise_passes": 1, "robust_scale": 2.0, "contour_sigma": 0.045,
+                   "sliding_factor": 30.0}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -53,6 +63,9 @@ class FitConfig:
             (dense landmarks): the calibration measures each point's error alone, but
             neighbouring points' errors are correlated, so the 468 points carry less
             independent evidence than their count says.
+        dense_mode_noise_scale: ``dense_noise_scale`` for targets that carry the
+            detector's correlated error modes (:attr:`FitTarget.error_modes`): their
+            covariance is then only the independent rest of the noise.
         noise_passes: after the landmark solve, this many times: multiply every
             landmark σ of each fit by the factor its own residuals estimate (the
             regularised least-squares residual variance, dof-corrected:
@@ -101,6 +114,7 @@ class FitConfig:
                                                         "ibug31"),)
     sliding_factor: float = 10.0
     dense_noise_scale: float = 2.0
+    dense_mode_noise_scale: float = 1.0
     noise_passes: int = 0
     noise_scale_bounds: tuple[float, float] = (0.25, 4.0)
     dense_covariance_floor: float = 0.005
@@ -128,7 +142,7 @@ class FitConfig:
         for n in ("landmark_sigma", "contour_sigma", "robust_scale", "photometric_sigma",
                   "focal_prior_sigma", "expression_sigma", "focal_factor", "contour_reach_mm",
                   "visibility_every", "learning_rate", "dense_noise_scale",
-                  "dense_covariance_floor", "lm_tolerance"):
+                  "dense_mode_noise_scale", "dense_covariance_floor", "lm_tolerance"):
             pos(n)
         for n in ("iterations", "lm_iterations", "photometric_weight", "grazing_power",
                   "noise_passes",
@@ -161,3 +175,42 @@ class FitConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def with_overrides(self, items: list[str] | tuple[str, ...]) -> FitConfig:
+        """A copy with ``FIELD=VALUE`` strings applied, each typed like the field
+        (:data:`OVERRIDE_HELP`; e.g. ``["noise_passes=2", "robust_scale=2"]``).
+
+        Raises:
+            InvalidInputError: not ``FIELD=VALUE``, an unknown field or a bad value.
+        """
+        names = {f.name for f in fields(self)}
+        out: dict = {}
+        for item in items:
+            k, sep, v = item.partition("=")
+            if not sep or k not in names:
+                raise InvalidInputError(f"{item!r}: expected FIELD=VALUE with a FitConfig "
+                                        f"field ({', '.join(sorted(names))})")
+            cur = getattr(self, k)
+            try:
+                if k == "sliding_landmarks":
+                    out[k] = tuple(tuple(g.split(":")) for g in v.split(";") if g)
+                elif isinstance(cur, bool):
+                    if v not in ("0", "1", "true", "false"):
+                        raise ValueError(v)
+                    out[k] = v in ("1", "true")
+                elif k in ("expression_bounds", "noise_scale_bounds"):
+                    out[k] = (None if v in ("", "none") and k == "expression_bounds"
+                              else tuple(float(x) for x in v.split(":")))
+                elif k in ("focal_px", "photometric_region"):
+                    out[k] = None if v in ("", "none") else (float(v) if k == "focal_px"
+                                                             else v)
+                elif isinstance(cur, int):
+                    if not float(v).is_integer():
+                        raise ValueError(v)
+                    out[k] = int(float(v))
+                else:
+                    out[k] = float(v)
+            except ValueError:
+                raise InvalidInputError(f"{item!r}: not a valid value for FitConfig.{k} "
+                                        f"(now {cur!r})") from None
+        return replace(self, **out)

@@ -53,7 +53,7 @@ import logging
 import math
 import os
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import NamedTuple
@@ -164,6 +164,11 @@ class DenseMap:
         mean_digest: :func:`mean_digest` of the model (its mean shape, topology, regions
             and landmarks, not its basis): lets :func:`dense_map_for` reuse the map for a
             model that differs only in its modes (e.g. truncated to fewer components).
+        modes: (L, 2, k) float64 or None, the detector's correlated error modes in
+            face-size units (:func:`error_modes`): over renders, the detections of all
+            points move together as ``modes @ c`` with ``c ~ N(0, I)``, plus independent
+            per-point noise of covariance ``mode_covariance``.
+        mode_covariance: (L, 2, 2) float64 or None (with ``modes``), face-size² units.
     """
 
     point_ids: np.ndarray
@@ -175,6 +180,8 @@ class DenseMap:
     source: str
     format_version: int = 1
     mean_digest: str = ""
+    modes: np.ndarray | None = None
+    mode_covariance: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         ids = as_array(self.point_ids, "point_ids", shape=(None,), dtype=np.int64)
@@ -199,6 +206,19 @@ class DenseMap:
                                     f"{DENSE_POINTS - n}, got {self.n_dropped}")
         if int(self.format_version) != 1:
             raise InvalidInputError(f"format_version: expected 1, got {self.format_version}")
+        if (self.modes is None) != (self.mode_covariance is None):
+            raise InvalidInputError("modes, mode_covariance: expected both or neither")
+        if self.modes is not None:
+            modes = as_array(self.modes, "modes", shape=(n, 2, None)).copy()
+            mcov = as_array(self.mode_covariance, "mode_covariance", shape=(n, 2, 2)).copy()
+            if n and (not np.allclose(mcov, mcov.transpose(0, 2, 1), atol=1e-12)
+                      or (np.linalg.eigvalsh(mcov)[:, 0] <= 0).any()):
+                raise InvalidInputError("mode_covariance: expected symmetric positive "
+                                        "definite 2x2 matrices")
+            for a in (modes, mcov):
+                a.setflags(write=False)
+            object.__setattr__(self, "modes", modes)
+            object.__setattr__(self, "mode_covariance", mcov)
         ids, tri, w, cov = (a.copy() for a in (ids, tri, w, cov))  # never freeze the caller's
         for a in (ids, tri, w, cov):
             a.setflags(write=False)
@@ -251,6 +271,8 @@ class DenseMap:
         arrays = {"point_ids": self.point_ids, "triangles": self.triangles,
                   "weights": self.weights, "covariance": self.covariance,
                   "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
+        if self.modes is not None:
+            arrays |= {"modes": self.modes, "mode_covariance": self.mode_covariance}
         with atomic_path(path, suffix=".npz") as tmp:
             with open(tmp, "wb") as f:
                 np.savez(f, **arrays)
@@ -271,7 +293,8 @@ class DenseMap:
         try:
             return cls(a["point_ids"], a["triangles"], a["weights"], a["covariance"],
                        meta["model_digest"], meta["n_dropped"], meta["source"],
-                       meta["format_version"], meta.get("mean_digest", ""))
+                       meta["format_version"], meta.get("mean_digest", ""),
+                       a.get("modes"), a.get("mode_covariance"))
         except KeyError as e:
             raise FileFormatError(path, f"missing {e}") from None
 
@@ -904,6 +927,54 @@ def dense_residuals(dense_map: DenseMap, observations: DenseObservations) -> Den
     return DenseResiduals(obs.points[:, dense_map.point_ids] - pix, obs.face_sizes())
 
 
+def error_modes(dense_map: DenseMap, observations: DenseObservations, n_modes: int = 10,
+                *, chi2: float = 9.21) -> DenseMap:
+    """``dense_map`` with the detector's correlated error modes measured on known renders.
+
+    The per-point covariances of :func:`refine_dense_map` treat every point's error as
+    independent, but on renders the detector's 468 points move together: on the
+    synthetic face the first 3 principal directions of the per-render error vectors
+    carry 69 % of their variance, 10 carry 90 % (ICT-FaceKit: 44 %, 76 %; docs/fitting.md)
+    — the network's guesses of pose and face shape, off as a whole. Modelled as the
+    factor model ``e = M c + ε`` (``e``: a render's (L, 2) residuals in face sizes,
+    ``c ~ N(0, I_k)``, ``ε_l ~ N(0, D_l)`` independent per point; Tipping & Bishop 1999's
+    probabilistic PCA with a per-point noise), so the fit can explain such a pattern by
+    ``c`` instead of the shape (:mod:`headrecon.fitting.solver`). Exact on synthetic data,
+    but on the benchmark renders it made the fits worse (the modes look like a change of
+    pitch, docs/fitting.md), so maps carry none unless asked for
+    (``headrecon models dense-map --error-modes K``).
+
+    ``M``: the first ``n_modes`` principal directions of the centred residual vectors of
+    the renders where the map's every point was detected, scaled by their standard
+    deviations; ``D_l``: the robust covariance (:func:`robust_covariance`) of what is left
+    of each point's residuals, times ``N / (N - k)`` for the ``k`` directions fitted to
+    the same ``N`` renders.
+
+    Raises:
+        InvalidInputError: fewer than ``2 n_modes`` complete renders.
+    """
+    if n_modes < 1:
+        raise InvalidInputError(f"n_modes: expected >= 1, got {n_modes}")
+    r = dense_residuals(dense_map, observations).normalized  # (N, L, 2)
+    full = np.isfinite(r).all((1, 2))
+    N, L = int(full.sum()), r.shape[1]
+    if N < 2 * n_modes:
+        raise InvalidInputError(f"observations: expected at least {2 * n_modes} renders "
+                                f"with every point detected for {n_modes} modes, got {N}")
+    e = r[full].reshape(N, 2 * L)
+    e = e - e.mean(0)
+    _, s, vt = np.linalg.svd(e, full_matrices=False)
+    k = n_modes
+    modes = (vt[:k].T * (s[:k] / math.sqrt(N - 1))).reshape(L, 2, k)
+    rest = (e - (e @ vt[:k].T) @ vt[:k]).reshape(N, L, 2)
+    inflate = N / (N - k)
+    cov = np.stack([robust_covariance(rest[:, j], chi2=chi2) for j in range(L)]) * inflate
+    share = float((s[:k] ** 2).sum() / (s ** 2).sum())
+    log.info("detector error modes: %d of %d directions carry %.0f %% of the variance of "
+             "%d renders", k, 2 * L, 100 * share, N)
+    return replace(dense_map, modes=modes, mode_covariance=cov)
+
+
 # ----------------------------------------------------------------------------- cache
 def _map_files(cache_root: Path) -> list:
     """Committed maps first (package data), then cached ones."""
@@ -936,8 +1007,6 @@ def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = No
     :func:`canonical_face_mesh`, caches it and logs that it is unrefined (refine it with
     ``headrecon models dense-map MODEL``).
     """
-    from dataclasses import replace
-
     from ..cache import cache_dir as _cache_dir
 
     _check_model(model)

@@ -45,7 +45,14 @@ from .init import initial_params
 from .params import FitParams
 from .photometric import Photometric, images_tensor, refine_iter
 from .problem import FitProblem
-from .solver import LandmarkData, LMConfig, landmark_energy, residual_scale, solve_landmarks
+from .solver import (
+    LandmarkData,
+    LMConfig,
+    landmark_energy,
+    residual_scale,
+    solve_landmarks,
+    without_modes,
+)
 from .terms import covariance_whitening, geman_mcclure, sliding_whitening
 
 __all__ = ["FitTarget", "FitState", "FitResult", "fit", "fit_iter", "TERMS", "geman_mcclure",
@@ -75,6 +82,10 @@ class FitTarget:
         covariance: (L, 2, 2) 2D error covariance of each landmark in units of the face
             size squared (:attr:`face_size_px`), e.g. a dense map's measured covariances;
             None: ``FitConfig.landmark_sigma`` (with sliding groups).
+        error_modes: (L, 2, k) correlated error modes of the landmarks in face-size units
+            (with ``covariance``, then the independent rest of the noise): the
+            detections are modelled as ``π(X) + s · error_modes @ c + ε``, ``c ~ N(0, I)``
+            (:func:`headrecon.fitting.dense.error_modes`); None: independent points.
     """
 
     landmarks: np.ndarray
@@ -83,6 +94,7 @@ class FitTarget:
     size: tuple[int, int] | None = None
     focal_px: float | None = None
     covariance: np.ndarray | None = None
+    error_modes: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         names = tuple(str(n) for n in self.names)
@@ -121,6 +133,14 @@ class FitTarget:
                 raise InvalidInputError("covariance: expected symmetric positive-definite "
                                         "2x2 matrices")
             cov.setflags(write=False)
+        modes = self.error_modes
+        if modes is not None:
+            if cov is None:
+                raise InvalidInputError("error_modes: expected with a covariance (the "
+                                        "independent part of the noise)")
+            modes = as_array(modes, "error_modes", shape=(len(names), 2, None)).copy()
+            modes.setflags(write=False)
+        object.__setattr__(self, "error_modes", modes)
         object.__setattr__(self, "landmarks", lm)
         object.__setattr__(self, "names", names)
         object.__setattr__(self, "image", image)
@@ -349,6 +369,10 @@ def _check_targets(targets: FitTarget | Sequence[FitTarget]) -> tuple[FitTarget,
         if (tg.covariance is None) != (targets[0].covariance is None):
             raise InvalidInputError(f"targets[{i}]: expected covariances on every target "
                                     "or on none")
+        k0 = None if targets[0].error_modes is None else targets[0].error_modes.shape[2]
+        if (None if tg.error_modes is None else tg.error_modes.shape[2]) != k0:
+            raise InvalidInputError(f"targets[{i}]: expected the same number of error "
+                                    "modes on every target")
     return targets
 
 
@@ -361,7 +385,9 @@ def landmark_data(problem: FitProblem, targets: tuple[FitTarget, ...], config: F
     sizes = f([t.size for t in targets])
     s = f([t.face_size_px for t in targets])[:, None, None, None]
     if targets[0].covariance is not None:
-        cov = f(np.stack([t.covariance for t in targets])) * cfg.dense_noise_scale ** 2
+        scale = (cfg.dense_noise_scale if targets[0].error_modes is None
+                 else cfg.dense_mode_noise_scale)
+        cov = f(np.stack([t.covariance for t in targets])) * scale ** 2
         W = covariance_whitening(cov, floor=cfg.dense_covariance_floor ** 2) / s
     else:
         W = sliding_whitening(y, targets[0].names, cfg.sliding_landmarks,
@@ -378,9 +404,13 @@ def landmark_data(problem: FitProblem, targets: tuple[FitTarget, ...], config: F
     hi = torch.full((P,), math.inf, dtype=dt, device=dev)
     lo[n_identity:], hi[n_identity:] = float(lo_b), float(hi_b)
     fi, ci = problem.fixed_target_idx, problem.contour_target_idx
+    modes = None
+    if targets[0].error_modes is not None:
+        modes = (f(np.stack([t.error_modes for t in targets])) * s)[:, fi]  # px
     return LandmarkData(y_fixed=y[:, fi], W_fixed=W[:, fi], y_contour=y[:, ci],
                         W_contour=Wc[:, ci], principal=image_center(sizes),
-                        log_f0=torch.log(f(f0)), prior_precision=prec, lo=lo, hi=hi)
+                        log_f0=torch.log(f(f0)), prior_precision=prec, lo=lo, hi=hi,
+                        modes=modes)
 
 
 def _state(it: int, params: FitParams, losses: Mapping[str, torch.Tensor], *,
@@ -489,7 +519,9 @@ def fit_iter(
         history = [first, last]
         yield last
     extra: dict[str, torch.Tensor] = {}
-    ph = Photometric(problem, data, images,
+    with torch.no_grad():
+        ph_data = without_modes(sys, data, params, cfg.robust_scale)
+    ph = Photometric(problem, ph_data, images,
                      torch.as_tensor([t.image is not None for t in targets], device=dev),
                      torch.as_tensor([t.size for t in targets], dtype=dt, device=dev), cfg)
     if cfg.iterations > 0:

@@ -68,7 +68,7 @@ DENSE_POINT_SETS = ("all", "features")
 def dense_target(face, dense_map, image: np.ndarray | None = None, *,
                  size: tuple[int, int] | None = None, jaw_contour: bool = False,
                  jaw_sigma: float = 0.02, jaw: np.ndarray | None = None,
-                 points: str = "all") -> FitTarget:
+                 points: str = "all", error_modes: bool = True) -> FitTarget:
     """A :class:`FitTarget` of the detector's face-mesh points through ``dense_map``.
 
     Args:
@@ -88,6 +88,10 @@ def dense_target(face, dense_map, image: np.ndarray | None = None, *,
         points: ``"all"`` the map's points; ``"features"`` only those of the lips, eyes,
             eyebrows and nose midline (:data:`headrecon.fitting.dense.DENSE_GROUPS`), where
             the mesh follows visible features rather than the network's shape prior.
+        error_modes: use the map's correlated error modes where it has them
+            (:func:`headrecon.fitting.dense.error_modes`; the covariances are then the
+            independent rest, :attr:`DenseMap.mode_covariance`); False: the per-point
+            covariances alone.
     """
     from ..landmarks2d import mesh_to_ibug68
     from .dense import DENSE_GROUPS, dense_face_size
@@ -103,15 +107,20 @@ def dense_target(face, dense_map, image: np.ndarray | None = None, *,
         keep &= np.isin(ids, feats)
     names = tuple(np.asarray(dense_map.landmarks().names)[keep])
     y = pts[ids[keep]]
-    cov = dense_map.covariance[keep]
+    with_modes = error_modes and dense_map.modes is not None
+    cov = (dense_map.mode_covariance if with_modes else dense_map.covariance)[keep]
+    modes = dense_map.modes[keep] if with_modes else None
     if jaw_contour:
         jaw = mesh_to_ibug68(pts)[:17] if jaw is None else np.asarray(jaw, np.float64)
         y = np.concatenate([y, jaw])
         names = names + IBUG68[:17]
         cov = np.concatenate([cov, np.broadcast_to(np.eye(2) * jaw_sigma ** 2, (17, 2, 2))])
+        if modes is not None:
+            modes = np.concatenate([modes, np.zeros((17, 2, modes.shape[2]))])
     tg = FitTarget(y, image=image, size=size, names=names)
     ratio = dense_face_size(pts) / tg.face_size_px
-    return FitTarget(y, image=image, size=size, names=names, covariance=cov * ratio ** 2)
+    return FitTarget(y, image=image, size=size, names=names, covariance=cov * ratio ** 2,
+                     error_modes=None if modes is None else modes * ratio)
 
 
 def fit_image(image: np.ndarray, model: Model | MorphableModel, *,

@@ -2,18 +2,23 @@
 
 The energy of B independent fits (terms in :mod:`.terms`):
 
-    E(θ, R, t, f) = ½ Σ_l ρ(|W_l (π(X_l(θ)) - y_l)|²)             fixed landmarks
+    E(θ, R, t, f) = ½ Σ_l ρ(|W_l (π(X_l(θ)) + M_l c - y_l)|²) + ½|c|²   fixed landmarks
                   + ½ Σ_j ρ(|W_j (π(X_c(j)(θ)) - y_j)|²)          jaw contour, c(j) re-selected
                   + ½ θᵀ Λ θ + ½ ((log f - log f₀) / σ_f)²         priors, lo ≤ θ ≤ hi
 
 with ``X(θ) = m + A θ`` linear in the stacked coefficients ``θ = [α; w]``, ``Λ = diag(1,
-..., 1/σ_w², ...)`` and ``π`` the pinhole of ``K(f), R, t``. Every step linearises the
+..., 1/σ_w², ...)`` and ``π`` the pinhole of ``K(f), R, t``. ``M c`` is the detector's
+correlated error (optional; ``M`` (L, 2, k) px, ``c ~ N(0, I)``): the measured modes in
+which the detections of all points move together from image to image, so the fit can
+explain such a pattern at the cost of ``½|c|²`` instead of bending the shape or pose to it
+(marginalising ``c`` gives the landmark covariance ``D + M Mᵀ``, with ``W_lᵀ W_l = D_l⁻¹``;
+:func:`headrecon.fitting.dense.error_modes`). Every step linearises the
 whitened residuals ``r`` in the increments ``δ = (δθ, δr, δt, δ log f)`` — left rotation
 increment ``R ← exp([δr]ₓ) R``; exact pinhole Jacobian
 ``∂(u, v)/∂X_c = [[f/z, 0, -f x/z²], [0, f/z, -f y/z²]]`` chained with
 ``∂X_c/∂θ = R A``, ``∂X_c/∂δr = -[R X]ₓ``, ``∂X_c/∂δt = I`` and
-``∂(u, v)/∂ log f = (u - c_x, v - c_y)`` — and solves the damped, iteratively reweighted
-normal equations (IRLS weights ``ω = ρ'(|r|²)``, Geman-McClure)
+``∂(u, v)/∂ log f = (u - c_x, v - c_y)``, ``∂r_l/∂c = W_l M_l`` — and solves the
+damped, iteratively reweighted normal equations (IRLS weights ``ω = ρ'(|r|²)``, Geman-McClure)
 
     (Jᵀ Ω J + Λ̃ + λ diag(Jᵀ Ω J + Λ̃)) δ = -(Jᵀ Ω r + Λ̃ x)
 
@@ -49,7 +54,7 @@ from .problem import LandmarkSystems
 from .terms import geman_mcclure, geman_mcclure_weight
 
 __all__ = ["LandmarkData", "LMConfig", "solve_landmarks", "landmark_energy", "contour_points",
-           "normal_equations", "residual_scale"]
+           "normal_equations", "residual_scale", "without_modes"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,6 +66,8 @@ class LandmarkData:
         y_contour: (B, J, 2) px. W_contour: (B, J, 2, 2).
         principal: (B, 2) px. log_f0: (B,) prior mean of log f.
         prior_precision: (P,) diagonal of Λ. lo, hi: (P,) bounds of θ.
+        modes: (B, L, 2, k) px, the detector's correlated error modes ``M`` of the fixed
+            landmarks (module docstring), or None.
     """
 
     y_fixed: torch.Tensor
@@ -72,9 +79,15 @@ class LandmarkData:
     prior_precision: torch.Tensor
     lo: torch.Tensor
     hi: torch.Tensor
+    modes: torch.Tensor | None = None
+
+    @property
+    def n_modes(self) -> int:
+        return 0 if self.modes is None else int(self.modes.shape[-1])
 
     def to(self, dtype: torch.dtype) -> LandmarkData:
-        return LandmarkData(**{k: v.to(dtype) for k, v in self.__dict__.items()})
+        return LandmarkData(**{k: None if v is None else v.to(dtype)
+                               for k, v in self.__dict__.items()})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -116,23 +129,59 @@ def contour_points(sys: LandmarkSystems, theta: torch.Tensor, R: torch.Tensor,
 
 
 class _Point(NamedTuple):
-    """The solver's iterate: θ (B, P), R (B, 3, 3), t (B, 3), log f (B,)."""
+    """The solver's iterate: θ (B, P), R (B, 3, 3), t (B, 3), log f (B,), and the
+    detector error coefficients c (B, k)."""
 
     theta: torch.Tensor
     R: torch.Tensor
     t: torch.Tensor
     log_f: torch.Tensor
+    c: torch.Tensor
 
     @classmethod
-    def of(cls, p: FitParams) -> _Point:
-        return cls(p.coefficients, p.rotation, p.translation, p.log_focal)
+    def of(cls, p: FitParams, sys: LandmarkSystems, data: LandmarkData, k: float = 3.0
+           ) -> _Point:
+        """The iterate at ``p``; ``c`` (which ``FitParams`` does not carry) is the best
+        for ``p``: the minimiser of the fixed-landmark energy in ``c`` alone (a linear
+        least-squares problem per fit, reweighted three times for the robust kernel)."""
+        c = p.identity.new_zeros(p.batch, data.n_modes)
+        x = cls(p.coefficients, p.rotation, p.translation, p.log_focal, c)
+        if not data.n_modes:
+            return x
+        K = intrinsics(torch.exp(x.log_f), data.principal)
+        r0 = torch.einsum("blij,blj->bli", data.W_fixed,
+                          project_points(sys.landmarks(x.theta), K, x.R, x.t).pixels
+                          - data.y_fixed).flatten(1)  # (B, 2L)
+        WM = (data.W_fixed @ data.modes).flatten(1, 2)  # (B, 2L, k)
+        eye = torch.eye(data.n_modes, dtype=c.dtype, device=c.device)
+        for _ in range(3):
+            r = (r0 + (WM @ c[..., None])[..., 0]).unflatten(1, (-1, 2))
+            w = geman_mcclure_weight((r ** 2).sum(-1), k).repeat_interleave(2, 1)
+            A = torch.einsum("bni,bn,bnj->bij", WM, w, WM) + eye
+            c = -torch.linalg.solve(A, torch.einsum("bni,bn,bn->bi", WM, w, r0))
+        return x._replace(c=c)
 
 
 def landmark_energy(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
                     k: float, focal_sigma: float | None) -> dict[str, torch.Tensor]:
     """Per-term energies (B,) of the objective (module docstring) at ``params``; ``sys``,
     ``data`` and ``params`` in one dtype."""
-    return _energies(sys, data, _Point.of(params), params.identity.shape[1], k, focal_sigma)
+    return _energies(sys, data, _Point.of(params, sys, data, k), params.identity.shape[1], k,
+                     focal_sigma)
+
+
+def without_modes(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
+                  k: float = 3.0) -> LandmarkData:
+    """``data`` with the detector error ``M c`` that best explains the residuals at
+    ``params`` taken out of the targets (``y ← y - M c``) and the modes dropped: the same
+    fixed-landmark residuals at ``params`` for stages that do not solve for ``c`` (the
+    photometric refinement)."""
+    if not data.n_modes:
+        return data
+    f64 = torch.float64
+    c = _Point.of(params.to(f64), sys.to(f64), data.to(f64), k).c.to(data.modes)
+    return replace(data, y_fixed=data.y_fixed - (data.modes @ c[:, None, :, None])[..., 0],
+                   modes=None)
 
 
 def _energies(sys: LandmarkSystems, data: LandmarkData, x: _Point, n_identity: int,
@@ -140,9 +189,12 @@ def _energies(sys: LandmarkSystems, data: LandmarkData, x: _Point, n_identity: i
     theta, R, t = x.theta, x.R, x.t
     K = intrinsics(torch.exp(x.log_f), data.principal)
     out = {}
-    r = torch.einsum("blij,blj->bli", data.W_fixed,
-                     project_points(sys.landmarks(theta), K, R, t).pixels - data.y_fixed)
-    out["landmarks"] = 0.5 * geman_mcclure((r ** 2).sum(-1), k).sum(-1)
+    d = project_points(sys.landmarks(theta), K, R, t).pixels - data.y_fixed
+    if data.n_modes:
+        d = d + (data.modes @ x.c[:, None, :, None])[..., 0]
+    r = torch.einsum("blij,blj->bli", data.W_fixed, d)
+    out["landmarks"] = (0.5 * geman_mcclure((r ** 2).sum(-1), k).sum(-1)
+                        + 0.5 * (x.c ** 2).sum(-1))
     if sys.n_lines:
         _, Xc = contour_points(sys, theta, R, t, K)
         rc = torch.einsum("blij,blj->bli", data.W_contour,
@@ -174,14 +226,14 @@ def normal_equations(sys: LandmarkSystems, data: LandmarkData, p: FitParams,
     to them (Geman-McClure IRLS: ``∂ ½ρ(|r|²) = ρ'(|r|²) Jᵀ r``; checked against autograd
     in the tests).
     """
-    return _normal(sys, data, _Point.of(p), cfg)
+    return _normal(sys, data, _Point.of(p, sys, data, cfg.robust_scale), cfg)
 
 
 def _linearise(sys: LandmarkSystems, data: LandmarkData, pt: _Point, cfg: LMConfig
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Whitened residuals ``r`` (B, N, 2), their Jacobian ``J`` (B, N, 2, n) in the
-    increments and the IRLS weights ``ω`` (B, N) of every landmark row (fixed, then
-    contour) at ``pt``."""
+    increments ``(δθ, δr, δt, δc[, δ log f])`` and the IRLS weights ``ω`` (B, N) of every
+    landmark row (fixed, then contour) at ``pt``."""
     theta, R, t = pt.theta, pt.R, pt.t
     B = theta.shape[0]
     f = torch.exp(pt.log_f)
@@ -201,7 +253,15 @@ def _linearise(sys: LandmarkSystems, data: LandmarkData, pt: _Point, cfg: LMConf
     z = z.clamp(min=1e-6)
     uv = project_points(X, K, R, t).pixels
     fz = f[:, None] / z
-    r = torch.einsum("bnij,bnj->bni", W, uv - y)  # (B, N, 2) whitened
+    n_modes = data.n_modes
+    if n_modes:  # the detector error M c on the fixed rows (none on the contour's)
+        M = data.modes
+        if sys.n_lines:
+            M = torch.cat([M, M.new_zeros(B, y.shape[1] - M.shape[1], 2, n_modes)], 1)
+        WM = W @ M  # (B, N, 2, k)
+        r = torch.einsum("bnij,bnj->bni", W, uv - y) + (WM @ pt.c[:, None, :, None])[..., 0]
+    else:
+        r = torch.einsum("bnij,bnj->bni", W, uv - y)  # (B, N, 2) whitened
     w = geman_mcclure_weight((r ** 2).sum(-1), cfg.robust_scale)  # (B, N) IRLS weights
     zero = torch.zeros_like(fz)
     Jp = torch.stack([torch.stack([fz, zero, -fz * x / z], -1),
@@ -210,6 +270,8 @@ def _linearise(sys: LandmarkSystems, data: LandmarkData, pt: _Point, cfg: LMConf
     cols = [torch.einsum("bnkd,bde,bnep->bnkp", Jp, R, A),  # θ
             -Jp @ skew(Xr),  # δr
             Jp]  # δt
+    if n_modes:
+        cols.append(WM)  # δc
     if cfg.focal_sigma is not None:
         cols.append(torch.einsum("bnij,bnj->bni", W, uv - data.principal[:, None])[..., None])
     return r, torch.cat(cols, -1), w
@@ -221,6 +283,7 @@ def _prior_diagonal(data: LandmarkData, n: int, cfg: LMConfig, like: torch.Tenso
     P = data.prior_precision.shape[0]
     prec = torch.zeros(n, dtype=like.dtype, device=like.device)
     prec[:P] = data.prior_precision
+    prec[P + 6:P + 6 + data.n_modes] = 1.0
     if cfg.focal_sigma is not None:
         prec[-1] = 1.0 / cfg.focal_sigma ** 2
     return prec
@@ -235,6 +298,8 @@ def _normal(sys: LandmarkSystems, data: LandmarkData, pt: _Point, cfg: LMConfig
     H = torch.einsum("bnki,bnkj->bij", Jw, J)
     g = -torch.einsum("bnki,bnk->bi", Jw, r)
     g[:, :theta.shape[1]] -= data.prior_precision * theta
+    P = theta.shape[1]
+    g[:, P + 6:P + 6 + data.n_modes] -= pt.c
     if cfg.focal_sigma is not None:
         g[:, -1] -= (pt.log_f - data.log_f0) / cfg.focal_sigma ** 2
     return H + torch.diag(_prior_diagonal(data, n, cfg, H)), g
@@ -259,7 +324,7 @@ def residual_scale(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
     cfg = config or LMConfig()
     f64 = torch.float64
     prob, d = sys.to(f64), data.to(f64)
-    pt = _Point.of(params.to(f64))
+    pt = _Point.of(params.to(f64), prob, d, cfg.robust_scale)
     r, J, _ = _linearise(prob, d, pt, cfg)
     n = J.shape[-1]
     G = torch.einsum("bnki,bnkj->bij", J, J)
@@ -296,8 +361,10 @@ def _step(sys: LandmarkSystems, data: LandmarkData, x: _Point, lam: torch.Tensor
             break
         held = held | out
     d = nxt - x0
+    k = data.n_modes
     return _Point(nxt[:, :P], axis_angle_to_matrix(d[:, P:P + 3]) @ x.R,
-                  x.t + d[:, P + 3:P + 6], x.log_f + d[:, -1] if use_f else x.log_f)
+                  x.t + d[:, P + 3:P + 6], x.log_f + d[:, -1] if use_f else x.log_f,
+                  x.c + d[:, P + 6:P + 6 + k])
 
 
 def _grazing(sys: LandmarkSystems, data: LandmarkData, x: _Point, cfg: LMConfig
@@ -333,7 +400,7 @@ def solve_landmarks(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
     prob = sys.to(f64)
     base = data.to(f64)
     K = params.identity.shape[1]
-    x = _Point.of(params.to(f64))
+    x = _Point.of(params.to(f64), prob, base, cfg.robust_scale)
     data = _grazing(prob, base, x, cfg)
     e = _total(prob, data, x, K, cfg)
     lam = torch.full_like(e, cfg.damping)
@@ -349,7 +416,8 @@ def solve_landmarks(sys: LandmarkSystems, data: LandmarkData, params: FitParams,
         rel = torch.where(ok, (e - e_new) / e.abs().clamp(min=1e-12), torch.zeros_like(e))
         m = ok[:, None]
         x = _Point(torch.where(m, q.theta, x.theta), torch.where(m[..., None], q.R, x.R),
-                   torch.where(m, q.t, x.t), torch.where(ok, q.log_f, x.log_f))
+                   torch.where(m, q.t, x.t), torch.where(ok, q.log_f, x.log_f),
+                   torch.where(m, q.c, x.c))
         e = torch.where(ok, e_new, e)
         lam = torch.where(ok, lam / 3.0, lam * 5.0).clamp(1e-9, 1e9)
         # a fit is done once a kept step gains almost nothing or λ has run away

@@ -64,3 +64,36 @@ def test_fit_cli_reports_a_missing_input_with_exit_code_2(tmp_path, capsys):
                str(tmp_path)])
     assert rc == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_fit_cli_photos_preset_and_set_overrides(tmp_path, frl_dir, landmark_cache, capsys):
+    """``--preset photos`` fits the attention mesh's iBUG-68 with the FRL-chosen FitConfig
+    overrides; an explicit ``--set`` wins over the preset's, a flag over its scheme; a bad
+    ``--set`` fails before any output is written."""
+    from headrecon.fitting.config import PHOTO_OVERRIDES
+    from headrecon.landmarks2d import find_landmark_models
+
+    find_landmark_models(landmark_cache)
+    model_path = tmp_path / "face.npz"
+    save_model(face_model(rows=30, cols=34, n_identity=6), model_path)
+    photo = str(frl_dir / "neutral_front" / "001_03.jpg")
+    base = [photo, "--model", str(model_path), "--no-overlay", "--cache-dir",
+            str(landmark_cache)]
+    out = tmp_path / "photos"
+    assert main(["fit", *base, "-o", str(out), "--preset", "photos", "--set",
+                 "robust_scale=2.5"]) == 0
+    params = json.loads((out / "fit.json").read_text())
+    assert params["landmark_scheme"] == "ibug68"
+    assert params["detector"]["landmarker"] == "attention"
+    fc = json.loads((out / "fit.config.json").read_text())["config"]["fit_config"]
+    assert fc["robust_scale"] == 2.5  # the user's --set after the preset's
+    for k in ("noise_passes", "contour_sigma", "sliding_factor"):
+        assert fc[k] == PHOTO_OVERRIDES[k]
+    out2 = tmp_path / "dense"
+    assert main(["fit", *base, "-o", str(out2), "--preset", "photos", "--landmarks",
+                 "dense"]) == 0
+    assert json.loads((out2 / "fit.json").read_text())["landmark_scheme"] == "dense"
+    capsys.readouterr()
+    bad = tmp_path / "bad"
+    assert main(["fit", *base, "-o", str(bad), "--set", "noise_passes=lots"]) == 2
+    assert "noise_passes" in capsys.readouterr().err and not bad.exists()

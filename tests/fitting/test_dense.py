@@ -20,6 +20,7 @@ from headrecon.fitting.dense import (
     dense_face_size,
     dense_map_for,
     dense_name,
+    error_modes,
     initial_dense_map,
     refine_dense_map,
     robust_covariance,
@@ -247,6 +248,48 @@ def test_refinement_recovers_a_known_shift_and_the_noise_covariance(rng):
     np.testing.assert_allclose(c.mean(0), cov, rtol=0.05, atol=0.05 * cov[1, 1])
     rel = np.linalg.norm(c - cov, axis=(1, 2)) / np.linalg.norm(cov)
     assert np.median(rel) < 0.2 and np.percentile(rel, 95) < 0.35
+
+
+def test_error_modes_recover_a_known_low_rank_error_and_the_independent_rest(rng, tmp_path):
+    """Detections = exact projections + s (M c + ε) with 3 known modes M (0.01 face sizes
+    per point and mode) and independent ε of 0.002 face sizes: over 150 renders the
+    estimated modes span M's subspace (principal-angle cosines > 0.995; measured 0.9998),
+    reproduce the per-point covariance M Mᵀ (median relative error < 0.25, measured 0.16;
+    pooled within 5 %, measured 1 %), the independent rest pooled within 10 % (measured
+    5 % low), and survive a save/load."""
+    model = _canonical_model(n_modes=2)
+    dm = initial_dense_map(model, canonical_face_mesh())
+    L, k = len(dm), 3
+    M = rng.normal(size=(L, 2, k)) * 0.01
+    D = np.array([[0.002 ** 2, 0.0], [0.0, 0.002 ** 2]])
+    obs = _observations(model, dm, 150, rng, D)
+    pts = obs.points.copy()
+    for i in range(obs.n_renders):
+        if np.isfinite(pts[i]).all():
+            pts[i, dm.point_ids] += (M @ rng.normal(size=k)) * dense_face_size(pts[i])
+    obs = DenseObservations(obs.vertices, obs.K, obs.R, obs.t, pts)
+    out = error_modes(dm, obs, k)
+    assert out.modes.shape == (L, 2, k) and out.mode_covariance.shape == (L, 2, 2)
+    q_true, _ = np.linalg.qr(M.reshape(2 * L, k))
+    q_est, _ = np.linalg.qr(out.modes.reshape(2 * L, k))
+    cosines = np.linalg.svd(q_true.T @ q_est, compute_uv=False)
+    assert cosines.min() > 0.995, cosines
+    mm_true = np.einsum("lik,ljk->lij", M, M)
+    mm_est = np.einsum("lik,ljk->lij", out.modes, out.modes)
+    np.testing.assert_allclose(mm_est.mean(0), mm_true.mean(0), rtol=0.05,
+                               atol=0.05 * mm_true.mean(0)[1, 1])
+    rel = np.linalg.norm(mm_est - mm_true, axis=(1, 2)) / np.linalg.norm(mm_true, axis=(1, 2))
+    assert np.median(rel) < 0.25
+    np.testing.assert_allclose(out.mode_covariance.mean(0), D, rtol=0.1, atol=0.1 * D[0, 0])
+    back = DenseMap.load(out.save(tmp_path / "modes.npz"))
+    np.testing.assert_array_equal(back.modes, out.modes)
+    np.testing.assert_array_equal(back.mode_covariance, out.mode_covariance)
+    assert DenseMap.load(dm.save(tmp_path / "plain.npz")).modes is None
+    with pytest.raises(InvalidInputError, match="renders"):
+        error_modes(dm, obs.subset(slice(0, 5)), k)
+    with pytest.raises(InvalidInputError, match="both or neither"):
+        DenseMap(dm.point_ids, dm.triangles, dm.weights, dm.covariance, dm.model_digest,
+                 dm.n_dropped, dm.source, modes=M)
 
 
 def test_robust_covariance_ignores_outliers(rng):

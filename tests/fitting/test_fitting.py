@@ -532,7 +532,7 @@ def test_grazing_weights_fall_towards_the_silhouette(model):
     sys = prob.systems(torch.float64)
     x = _Point.of(initial_params(sys, data, layer.n_identity).replace(
         axis_angle=matrix_to_axis_angle(torch.as_tensor(cam.R))[None],
-        translation=torch.as_tensor(cam.t)[None]))
+        translation=torch.as_tensor(cam.t)[None]), sys, data)
     weight = (_grazing(sys, data, x, LMConfig(grazing_power=1.0)).W_fixed[0, :, 0, 0]
               / data.W_fixed[0, :, 0, 0])
     names = list(prob.fixed_names)
@@ -576,3 +576,59 @@ def test_noise_passes_recover_the_true_landmark_noise(model):
         data2, _, _ = _rescaled_solves(sys, data, p, lm, cfg, 0)
         scale = (data.W_fixed[:, 0, 0, 0] / data2.W_fixed[:, 0, 0, 0]).numpy()
         assert abs((assumed * scale).mean() / sigma_true - 1) < 0.15, (assumed, scale)
+
+
+def test_error_modes_absorb_correlated_detector_errors(model):
+    # Detections corrupted by a known low-rank pattern M c (c ~ N(0, I), 3 modes of 0.02
+    # face sizes at every point, 10x the independent noise): fitting with the modes (the
+    # map's modes and the independent covariance) recovers pose and identity much better
+    # than with the same total per-point covariance treated as independent (D + M Mᵀ
+    # blocks: the right marginal variance, correlations ignored). Measured 0.08 deg /
+    # 0.02 sd against 0.96 deg / 0.14 sd.
+    from dataclasses import replace
+
+    from headrecon.fitting.dense import DenseMap
+    from headrecon.fitting.image import dense_target
+
+    rng = np.random.default_rng(5)
+    L, k = 150, 3
+    tri = model.faces[rng.choice(len(model.faces), L, replace=False)]
+    w = rng.dirichlet(np.ones(3), L)
+    modes = rng.normal(size=(L, 2, k)) * 0.02
+    D = np.broadcast_to(np.eye(2) * 0.002 ** 2, (L, 2, 2))
+    full = D + np.einsum("lik,ljk->lij", modes, modes)
+    dmap = DenseMap(point_ids=np.arange(L), triangles=tri, weights=w, covariance=full,
+                    model_digest=model.digest(), n_dropped=468 - L, source="test")
+    with_modes = replace(dmap, modes=modes, mode_covariance=D)
+    cfg = FitConfig(focal_px=F, dense_noise_scale=1.0, dense_mode_noise_scale=1.0)
+    errs = {"modes": [], "independent": []}
+    for seed in range(4):
+        c, verts, cam = _truth(model, 20 + seed, -12.0 + 8 * seed)
+        pts = np.full((468, 2), np.nan)
+        p = cam.project(dmap.positions(verts))[0]
+        size = float(np.sqrt(np.prod(p.max(0) - p.min(0))))
+        pts[:L] = p + size * (modes @ rng.normal(size=k) + rng.normal(size=(L, 2)) * 0.002)
+        for key, m in (("modes", with_modes), ("independent", dmap)):
+            tg = dense_target(pts, m, size=(W, H))
+            assert (tg.error_modes is not None) == (key == "modes")
+            res = fit(model, tg, config=cfg, landmarks=m.landmarks(), dtype=torch.float64)
+            errs[key].append((_rot_err_deg(res.cameras[0].R, cam.R),
+                              float(np.abs(res.identity[0] - c).mean())))
+    e_m, e_i = np.mean(errs["modes"], 0), np.mean(errs["independent"], 0)
+    assert e_m[0] < 0.5 * e_i[0] and e_m[1] < 0.5 * e_i[1], (e_m, e_i)
+
+
+def test_fit_config_overrides_are_typed_and_validated():
+    cfg = FitConfig().with_overrides(["noise_passes=2", "robust_scale=2", "use_contour=0",
+                                      "sliding_landmarks=ibug28:ibug29;",
+                                      "expression_bounds=none", "focal_px=900"])
+    assert (cfg.noise_passes, cfg.robust_scale, cfg.use_contour) == (2, 2.0, False)
+    assert isinstance(cfg.noise_passes, int) and isinstance(cfg.robust_scale, float)
+    assert cfg.sliding_landmarks == (("ibug28", "ibug29"),)
+    assert cfg.expression_bounds is None and cfg.focal_px == 900.0
+    assert FitConfig().with_overrides([]) == FitConfig()
+    for bad, msg in ((["nonsense=1"], "FitConfig field"), (["noise_passes=1.5"], "valid"),
+                     (["robust_scale=abc"], "valid"), (["robust_scale=-1"], "> 0"),
+                     (["use_contour=maybe"], "valid"), (["noise_passes"], "FIELD=VALUE")):
+        with pytest.raises(InvalidInputError, match=msg):
+            FitConfig().with_overrides(bad)
