@@ -258,6 +258,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     from ..evaluation.plots import plot_ced_panels
     from ..io import resolve_model
     from ..io.atomic import atomic_write_text
+    from ..landmarks2d import LandmarkerConfig
     from ..render import render_test_views
     from ._common import check_device, dump_json, progress, progress_callback, runner_config
     from .ears import _ensure_ears
@@ -293,6 +294,8 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     scores = R.evaluate_reconstruction(list(zip(names, models, strict=True)), tests, views,
                                        modes=modes, method=args.method, ears=args.ears,
                                        ear_config=EarConfig(network=args.ear_model),
+                                       landmarker_config=LandmarkerConfig(
+                                           model=args.landmarker),
                                        cache=args.cache_dir,
                                        progress=update, runner=runner_config(args),
                                        device=None if args.device == "cpu" else args.device)
@@ -308,6 +311,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
         "method": {f"{sc.model} {sc.mode}": sc.methods() for sc in scores},
         "method_option": args.method or "default",
         "painted_features": not args.plain_skin, "ears": args.ears,
+        "landmarker": args.landmarker,
         "models": [{"name": n, "model": s, "vertices": m.n_vertices,
                     "components": m.shape.n_components}
                    for n, s, m in zip(names, args.models, models, strict=True)],
@@ -414,6 +418,9 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ears", default="lifted", choices=("lifted", "fitted"),
                    help="mode fitted: ear landmarks detected in the image and lifted "
                    "(default), or the fitted model's own (ablation)")
+    p.add_argument("--landmarker", default="mesh", choices=("mesh", "attention"),
+                   help="face mesh network of the fit (default mesh, with which the dense "
+                   "maps and the noise calibrations were measured)")
     p.add_argument("--score-region", default="",
                    help="with samples test heads: score only this region (e.g. skin for ICT)")
     p.add_argument("--ear-model", default="default",

@@ -46,12 +46,14 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
     from ..atomic import atomic_path, atomic_write_text
     from ..ears import EarConfig
     from ..io import write_mesh
+    from ..landmarks2d import LandmarkerConfig
     from ..reconstruct import reconstruct
     from ..render import Renderer, save_png, turntable
 
     out.mkdir(parents=True, exist_ok=True)
     rec = reconstruct(image, model, regressor=regressor, cache=args.cache_dir,
                       ears=args.ears, landmarks=args.landmarks,
+                      landmarker_config=LandmarkerConfig(model=args.landmarker),
                       ear_config=EarConfig(network=args.ear_model),
                       device=None if args.device == "cpu" else args.device)
     files = {}
@@ -141,6 +143,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--landmarks", choices=("dense", "ibug68"), default=None,
                    help="the face fit's landmarks: dense (the detector's 468 points through "
                         "the model's dense correspondence; default) or ibug68")
+    p.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+                   help="face mesh network of the fit: mesh (default; the dense maps and "
+                        "noise calibrations were measured with it) or attention (refined "
+                        "eyes and lips)")
     p.add_argument("--ears", default="lifted", choices=("lifted", "fitted"),
                    help="ear landmarks for the regression: detected and lifted from the photo "
                    "(the paper's pipeline, default) or the fitted model's own (measured "

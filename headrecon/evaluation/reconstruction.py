@@ -358,7 +358,8 @@ def _fitted_view(item: tuple, ctx: dict) -> tuple[HeadErrors, dict]:
         rec = reconstruct(image, model, regressor=reg, fit_config=ctx["fit_config"],
                           cache=ctx["cache"], name=f"{row['head']}@{yaw:+.0f}",
                           ears=ctx["ears"], ear_config=ctx["ear_config"],
-                          device=ctx["device"], method=ctx.get("method"))
+                          device=ctx["device"], method=ctx.get("method"),
+                          landmarker_config=ctx.get("landmarker_config"))
         row["ear_source"] = rec.ear_source
         row["method"], row["observation"] = rec.method, rec.observation
         e = head_errors(rec.head, model.landmarks, truth, tests.landmarks,
@@ -407,6 +408,7 @@ def evaluate_reconstruction(
     ears: str = "lifted",
     ear_config=None,
     fit_config=None,
+    landmarker_config=None,
     cache=None,
     max_error: float = DEFAULT_THRESHOLD,
     progress: Callable[[str, int, int], None] | None = None,
@@ -432,6 +434,9 @@ def evaluate_reconstruction(
             fitted model's own (see :func:`headrecon.reconstruct.reconstruct`).
         ear_config: :class:`headrecon.ears.EarConfig` of the lifted ears (e.g. which ear
             network, ``network="synthetic"``); default ``EarConfig()``.
+        fit_config, landmarker_config: the fit's :class:`headrecon.fitting.FitConfig` and
+            face mesh network (:class:`headrecon.landmarks2d.LandmarkerConfig`); defaults
+            as :func:`headrecon.reconstruct.reconstruct`.
         runner: a :class:`headrecon.runner.RunnerConfig`: the views of mode ``"fitted"``
             of every model run as the tasks of one :func:`headrecon.runner.map_tasks`
             call (default: in this process, one after another); the models, regressors
@@ -467,7 +472,8 @@ def evaluate_reconstruction(
         shared = {"models": {n: (m, regs[n]) for n, m in models},
                   "tests": dataclasses.replace(tests, on_model=None),
                   "fit_config": fit_config, "cache": cache, "ears": ears,
-                  "ear_config": ear_config, "device": device, "method": method}
+                  "ear_config": ear_config, "device": device, "method": method,
+                  "landmarker_config": landmarker_config}
     fitted = _fitted_views(models, tests, views, shared, runner, progress) \
         if "fitted" in modes else {}
     out = []

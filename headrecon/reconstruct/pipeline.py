@@ -104,6 +104,7 @@ def reconstruct(
     ears: str = "lifted",
     ear_config=None,
     landmarks: str | None = None,
+    landmarker_config=None,
     device: str | None = None,
     method: str | None = None,
 ) -> Reconstruction:
@@ -120,6 +121,8 @@ def reconstruct(
         landmarks: the fit's landmark scheme, ``"dense"`` or ``"ibug68"`` (default
             :data:`headrecon.fitting.image.DEFAULT_LANDMARKS`; see
             :func:`headrecon.fitting.fit_image`).
+        landmarker_config: the face mesh network of the fit's detections
+            (:class:`headrecon.landmarks2d.LandmarkerConfig`; default the plain mesh).
         ears: ``"lifted"`` — detect the ear landmarks in the photo and lift them
             (:func:`headrecon.ears.ear_landmarks`, settings ``ear_config``); ``"fitted"`` —
             skip the ear step and regress from the fitted model's own ear landmarks (an
@@ -170,7 +173,8 @@ def reconstruct(
 
         fit_model = MorphableModel(model).to(device)
     fitted = fit_image(image, fit_model, config=fit_config,
-                       landmarks=landmarks or DEFAULT_LANDMARKS, cache=cache, name=name)
+                       landmarks=landmarks or DEFAULT_LANDMARKS,
+                       landmarker_config=landmarker_config, cache=cache, name=name)
     timings.update(fitted.seconds)
     res = fitted.result
     ident = np.asarray(res.identity[0], dtype=np.float64)            # (K,)

@@ -110,3 +110,18 @@ def test_reconstruct_rejects_unknown_ears(example, landmark_cache):
     model, reg, _, _ = example
     with pytest.raises(InvalidInputError, match="ears"):
         reconstruct(EXAMPLE, model, regressor=reg, cache=landmark_cache, ears="both")
+
+
+def test_reconstruct_with_the_attention_mesh_fits_its_points(example, landmark_cache):
+    # landmarker_config reaches the fit: the attention mesh's points (refined eyes and lips)
+    # give another fitted face and a head within the bound of the default's. Measured
+    # 2026-12-22: 1.86 mm (the default mesh 1.59, the mean head 1.83; over the 150 views of
+    # `evaluate reconstruction --all-yaws` attention and mesh score level, docs).
+    from headrecon.landmarks2d import LandmarkerConfig
+
+    model, reg, rec, _ = example
+    att = reconstruct(EXAMPLE, model, regressor=reg, cache=landmark_cache,
+                      landmarker_config=LandmarkerConfig(model="attention"))
+    moved = np.linalg.norm(att.fitted.vertices - rec.fitted.vertices, axis=1)
+    assert moved.max() > 0.1  # mm
+    assert head_error_mm(att.head, model) < 2.5
