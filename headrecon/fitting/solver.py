@@ -13,7 +13,7 @@ which the detections of all points move together from image to image, so the fit
 explain such a pattern at the cost of ``½|c|²`` instead of bending the shape or pose to it
 (marginalising ``c`` gives the landmark covariance ``D + M Mᵀ``, with ``W_lᵀ W_l = D_l⁻¹``;
 :func:`headrecon.fitting.dense.error_modes`). Every step linearises the
-whitened residuals ``r`` in the increments ``δ = (δθ, δr, δt, δ log f)`` — left rotation
+whitened residuals ``r`` in the increments ``δ = (δθ, δr, δt, δc, δ log f)`` — left rotation
 increment ``R ← exp([δr]ₓ) R``; exact pinhole Jacobian
 ``∂(u, v)/∂X_c = [[f/z, 0, -f x/z²], [0, f/z, -f y/z²]]`` chained with
 ``∂X_c/∂θ = R A``, ``∂X_c/∂δr = -[R X]ₓ``, ``∂X_c/∂δt = I`` and
