@@ -136,9 +136,9 @@ def main() -> None:
     ap.add_argument("--eos-python", default=None,
                     help="python of an env with eos-py 1.5.0 (default: made under .cache/envs)")
     ap.add_argument("--preset", choices=("photos",), default=None,
-                    help="photos: as `headrecon fit --preset photos` (iBUG-68 of the "
-                         "attention mesh, headrecon.fitting.config.PHOTO_OVERRIDES before "
-                         "any --set)")
+                    help="photos: as `headrecon fit --preset photos` "
+                         "(headrecon.fitting.config.PRESETS: iBUG-68 of the attention mesh, "
+                         "its FitConfig overrides before any --set)")
     ap.add_argument("--landmarks", choices=("dense", "ibug68"), default="dense")
     ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
                     help="face mesh network of the detections both methods fit "
@@ -161,11 +161,12 @@ def main() -> None:
                          "landmarks and the FRL points (for diagnosis)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    if args.preset == "photos":
-        from headrecon.fitting.config import PHOTO_OVERRIDES
+    if args.preset:
+        from headrecon.fitting.config import PRESETS
 
-        args.landmarks, args.landmarker = "ibug68", "attention"
-        args.set = [f"{k}={v}" for k, v in PHOTO_OVERRIDES.items()] + args.set
+        pre = PRESETS[args.preset]
+        args.landmarks, args.landmarker = pre.landmarks, pre.landmarker
+        args.set = pre.override_items() + args.set
 
     import torch
 

@@ -124,27 +124,19 @@ def _batch_one(path: Path, folder: Path, ctx: dict) -> dict:
     return summary
 
 
-PRESETS = {
-    "renders": {"landmarks": "dense", "landmarker": "mesh", "set": ()},
-    "photos": {"landmarks": "ibug68", "landmarker": "attention", "set": None},
-}
-"""``--preset``: ``renders`` is the default (dense landmarks of the plain mesh: best on the
-benchmark renders); ``photos`` the iBUG-68 of the attention mesh with
-:data:`headrecon.fitting.config.PHOTO_OVERRIDES` (best on the FRL London photos)."""
+PRESET_NAMES = ("renders", "photos")  # headrecon.fitting.config.PRESETS, without importing it
 
 
 def apply_preset(args: argparse.Namespace) -> None:
-    """Fill ``--landmarks`` / ``--landmarker`` left unset from ``--preset`` and put the
-    preset's FitConfig overrides before the user's ``--set`` (which win)."""
-    from ..fitting.config import PHOTO_OVERRIDES
+    """Fill ``--landmarks`` / ``--landmarker`` left unset from ``--preset``
+    (:data:`headrecon.fitting.config.PRESETS`) and put the preset's FitConfig overrides
+    before the user's ``--set`` (which win)."""
+    from ..fitting.config import PRESETS
 
     p = PRESETS[args.preset]
-    for k in ("landmarks", "landmarker"):
-        if getattr(args, k) is None:
-            setattr(args, k, p[k])
-    pre = p["set"] if p["set"] is not None else [f"{k}={v}"
-                                                 for k, v in PHOTO_OVERRIDES.items()]
-    args.set = [*pre, *(args.set or [])]
+    args.landmarks = args.landmarks or p.landmarks
+    args.landmarker = args.landmarker or p.landmarker
+    args.set = [*p.override_items(), *(args.set or [])]
 
 
 def fit_config(args: argparse.Namespace, FitConfig):  # noqa: N803 (the class, imported lazily)
@@ -187,7 +179,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="model: .npz path, synthetic-face/synthetic-head, or a cached name")
     p.add_argument("-o", "--output", required=True,
                    help="output folder (a batch: one folder per photo and manifest.jsonl)")
-    p.add_argument("--preset", choices=tuple(PRESETS), default="renders",
+    p.add_argument("--preset", choices=PRESET_NAMES, default="renders",
                    help="renders (default): dense landmarks of the plain face mesh, the "
                         "best on the benchmark renders; photos: iBUG-68 of the attention "
                         "mesh with 1 noise pass, robust k 2, contour sigma 0.045, nose "

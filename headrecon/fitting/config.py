@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 
 from ..errors import InvalidInputError
 
-__all__ = ["FitConfig", "OVERRIDE_HELP", "PHOTO_OVERRIDES"]
+__all__ = ["FitConfig", "FitPreset", "OVERRIDE_HELP", "PHOTO_OVERRIDES", "PRESETS"]
 
 OVERRIDE_HELP = ("override a FitConfig field (repeatable): numbers as numbers, use_contour / "
                  "optimize_focal 0/1, sliding_landmarks as groups split by ';' of names "
@@ -17,6 +18,28 @@ OVERRIDE_HELP = ("override a FitConfig field (repeatable): numbers as numbers, u
 #: Model, held-out hand-placed points) and confirmed on the second, docs/fitting.md.
 PHOTO_OVERRIDES = {"noise_passes": 1, "robust_scale": 2.0, "contour_sigma": 0.045,
                    "sliding_factor": 30.0}
+
+
+@dataclass(frozen=True)
+class FitPreset:
+    """A named fitting set-up (``headrecon fit --preset``): the landmark scheme
+    (:func:`headrecon.fitting.fit_image`'s ``landmarks``), the face mesh network
+    (:class:`headrecon.landmarks2d.LandmarkerConfig` ``model``) and FitConfig overrides."""
+
+    landmarks: str
+    landmarker: str
+    overrides: Mapping[str, object]
+
+    def override_items(self) -> list[str]:
+        """The overrides as ``FIELD=VALUE`` strings (:meth:`FitConfig.with_overrides`)."""
+        return [f"{k}={v}" for k, v in self.overrides.items()]
+
+
+#: ``renders`` (the default): dense landmarks of the plain mesh, the best on the benchmark
+#: renders, with which the dense maps and noise calibrations were measured; ``photos``:
+#: the best on the FRL London photos (docs/fitting.md).
+PRESETS = {"renders": FitPreset("dense", "mesh", {}),
+           "photos": FitPreset("ibug68", "attention", PHOTO_OVERRIDES)}
 
 
 @dataclass(frozen=True, kw_only=True)

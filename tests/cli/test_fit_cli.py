@@ -70,8 +70,11 @@ def test_fit_cli_photos_preset_and_set_overrides(tmp_path, frl_dir, landmark_cac
     """``--preset photos`` fits the attention mesh's iBUG-68 with the FRL-chosen FitConfig
     overrides; an explicit ``--set`` wins over the preset's, a flag over its scheme; a bad
     ``--set`` fails before any output is written."""
-    from headrecon.fitting.config import PHOTO_OVERRIDES
+    from headrecon.cli.fit import PRESET_NAMES
+    from headrecon.fitting.config import PHOTO_OVERRIDES, PRESETS
     from headrecon.landmarks2d import find_landmark_models
+
+    assert PRESET_NAMES == tuple(PRESETS)
 
     find_landmark_models(landmark_cache)
     model_path = tmp_path / "face.npz"
