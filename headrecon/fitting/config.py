@@ -113,6 +113,12 @@ class FitConfig:
             lacks it).
         albedo_smoothness: μ of the per-vertex albedo prior (see
             :func:`headrecon.fitting.shading.solve_albedo`).
+        albedo_update: ``"every"``: the per-vertex albedo is re-solved from the current
+            samples at every step (its prior then rewards geometry that samples colours
+            near the mean albedo, i.e. moves vertices off the brows, lips and eyes);
+            ``"first"``: solved once at the start of the refinement, from the landmark
+            fit's geometry and lighting, and held, so the colour term keeps each vertex on
+            the colour it first saw.
         expression_sigma: σ_w of the Gaussian prior on blendshape weights.
         expression_bounds: box for the blendshape weights (projected after every step),
             or None (e.g. for PCA expressions in standard-normal units).
@@ -149,6 +155,7 @@ class FitConfig:
     photometric_samples: int = 2000
     photometric_region: str | None = "face"
     albedo_smoothness: float = 2.0
+    albedo_update: str = "every"
     expression_sigma: float = 0.5
     expression_bounds: tuple[float, float] | None = (0.0, 1.0)
     visibility_every: int = 5
@@ -171,6 +178,9 @@ class FitConfig:
                   "noise_passes",
                   "albedo_smoothness", "visibility_tol_mm", "photometric_samples"):
             pos(n, strict=False)
+        if self.albedo_update not in ("every", "first"):
+            raise InvalidInputError("FitConfig.albedo_update: expected 'every' or 'first', "
+                                    f"got {self.albedo_update!r}")
         if not self.sliding_factor >= 1:
             raise InvalidInputError(
                 f"FitConfig.sliding_factor: expected >= 1, got {self.sliding_factor}")
@@ -227,6 +237,8 @@ class FitConfig:
                 elif k in ("focal_px", "photometric_region"):
                     out[k] = None if v in ("", "none") else (float(v) if k == "focal_px"
                                                              else v)
+                elif isinstance(cur, str):
+                    out[k] = v
                 elif isinstance(cur, int):
                     if not float(v).is_integer():
                         raise ValueError(v)

@@ -104,26 +104,46 @@ class Photometric:
             align_corners=True)[:, :, 0].transpose(1, 2)  # (B, N, 3)
         return col, sh_basis(ncam)
 
-    def lighting(self, params: FitParams, vis: torch.Tensor, sh: torch.Tensor
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Closed-form SH lighting (B, 9, 3) and mean albedo (B, 3) at the current geometry
-        (one alternation from the previous lighting ``sh``)."""
-        cfg = self.config
+    def _colours(self, params: FitParams, vis: torch.Tensor):
+        """Sampled colours (B, N, 3), SH basis (B, N, 9) and sample weights (B, N) at
+        ``params`` (no gradient)."""
         with torch.no_grad():
             R = params.rotation
             cam = kornia_camera(params.focal, self.data.principal, R, params.translation,
                                 self.sizes)
             verts = self.problem.vertices(params.coefficients)
             col, Y = self._sample(params, verts, R, cam)
-            w = (vis & self.has_image[:, None]).to(col.dtype)
+            return col, Y, (vis & self.has_image[:, None]).to(col.dtype)
+
+    def albedo(self, params: FitParams, vis: torch.Tensor, sh: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3) per-sample albedo at ``params`` under lighting ``sh``
+        (:func:`.shading.solve_albedo`), for ``FitConfig.albedo_update = "first"``."""
+        col, Y, w = self._colours(params, vis)
+        with torch.no_grad():
+            return solve_albedo(col, Y @ sh, w, self.config.albedo_smoothness)[1]
+
+    def lighting(self, params: FitParams, vis: torch.Tensor, sh: torch.Tensor,
+                 albedo: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Closed-form SH lighting (B, 9, 3) and mean albedo (B, 3) at the current geometry
+        (one alternation from the previous lighting ``sh``; with ``albedo`` (B, N, 3) held
+        fixed, the lighting that best explains it)."""
+        cfg = self.config
+        col, Y, w = self._colours(params, vis)
+        with torch.no_grad():
+            if albedo is not None:
+                gamma = solve_sh_lighting(col, albedo, Y, w)
+                return gamma, (w[..., None] * albedo).sum(1) / w.sum(1).clamp(min=1)[:, None]
             _, alb = solve_albedo(col, Y @ sh, w, cfg.albedo_smoothness)
             gamma = solve_sh_lighting(col, alb, Y, w)
             amean, _ = solve_albedo(col, Y @ gamma, w, cfg.albedo_smoothness)
         return gamma, amean
 
-    def energy(self, params: FitParams, vis: torch.Tensor | None, sh: torch.Tensor
+    def energy(self, params: FitParams, vis: torch.Tensor | None, sh: torch.Tensor,
+               albedo: torch.Tensor | None = None
                ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        """Per-term energies (B,) and by-products (projected landmarks, contour choice)."""
+        """Per-term energies (B,) and by-products (projected landmarks, contour choice);
+        ``albedo`` (B, N, 3): hold the per-sample albedo fixed instead of re-solving it from
+        the current samples."""
         cfg, prob, data = self.config, self.problem, self.data
         theta = params.coefficients
         R, t = params.rotation, params.translation
@@ -154,8 +174,10 @@ class Photometric:
         if self.active and vis is not None:
             col, Y = self._sample(params, verts, R, cam)
             w = (vis & self.has_image[:, None]).to(col.dtype)
-            with torch.no_grad():
-                _, alb = solve_albedo(col, Y @ sh, w, cfg.albedo_smoothness)
+            alb = albedo
+            if alb is None:
+                with torch.no_grad():
+                    _, alb = solve_albedo(col, Y @ sh, w, cfg.albedo_smoothness)
             e2 = ((col - alb * (Y @ sh)) ** 2).sum(-1) / cfg.photometric_sigma ** 2
             nvis = w.sum(1).clamp(min=1.0)
             out["photometric"] = 0.5 * cfg.photometric_weight * (
@@ -232,15 +254,17 @@ def refine_iter(ph: Photometric, start: FitParams
                          translation=t0 + opt_vars["translation"] * t_scale,
                          log_focal=opt_vars["log_focal"])
 
-    vis = None
+    vis = albedo = None
     T = int(cfg.iterations)
     for it in range(T + 1):
         p = current()
         if ph.active:
             if vis is None or it % cfg.visibility_every == 0:
                 vis = ph.visibility(p.detach())
-            sh, albedo_mean = ph.lighting(p.detach(), vis, sh)
-        losses, extra = ph.energy(p, vis, sh)
+            sh, albedo_mean = ph.lighting(p.detach(), vis, sh, albedo)
+            if albedo is None and cfg.albedo_update == "first":
+                albedo = ph.albedo(p.detach(), vis, sh)
+        losses, extra = ph.energy(p, vis, sh, albedo)
         if ph.active:
             extra["albedo_mean"] = albedo_mean
         yield it, p.detach(), losses, extra, sh

@@ -354,6 +354,14 @@ def test_fit_on_a_render_recovers_pose_and_improves_on_the_mean(model):
     assert err < 0.6 * base, (err, base)
     np.testing.assert_allclose(res.expression[0], [0.4, 0.3, 0.0], atol=0.25)
     assert res.losses["photometric"][0] > 0 and res.state.visible_fraction[0] > 0.2
+    # the albedo held from the first step instead of re-solved at every step: another
+    # refinement (the colour term then keeps each vertex on the colour it first saw), as
+    # close to the truth
+    held = fit(model, FitTarget(y, image=img),
+               config=FitConfig(iterations=40, focal_px=1.1 * F, albedo_update="first"))
+    assert not np.allclose(held.vertices[0], res.vertices[0])
+    assert _rot_err_deg(held.cameras[0].R, cam.R) < 2.0
+    assert np.linalg.norm(held.vertices[0] - verts, axis=1).mean() < 0.6 * base
 
 
 def test_batch_of_two_equals_two_single_fits(model):
@@ -621,14 +629,17 @@ def test_error_modes_absorb_correlated_detector_errors(model):
 def test_fit_config_overrides_are_typed_and_validated():
     cfg = FitConfig().with_overrides(["noise_passes=2", "robust_scale=2", "use_contour=0",
                                       "sliding_landmarks=ibug28:ibug29;",
-                                      "expression_bounds=none", "focal_px=900"])
+                                      "expression_bounds=none", "focal_px=900",
+                                      "albedo_update=first"])
     assert (cfg.noise_passes, cfg.robust_scale, cfg.use_contour) == (2, 2.0, False)
     assert isinstance(cfg.noise_passes, int) and isinstance(cfg.robust_scale, float)
     assert cfg.sliding_landmarks == (("ibug28", "ibug29"),)
     assert cfg.expression_bounds is None and cfg.focal_px == 900.0
+    assert cfg.albedo_update == "first"
     assert FitConfig().with_overrides([]) == FitConfig()
     for bad, msg in ((["nonsense=1"], "FitConfig field"), (["noise_passes=1.5"], "valid"),
                      (["robust_scale=abc"], "valid"), (["robust_scale=-1"], "> 0"),
-                     (["use_contour=maybe"], "valid"), (["noise_passes"], "FIELD=VALUE")):
+                     (["use_contour=maybe"], "valid"), (["noise_passes"], "FIELD=VALUE"),
+                     (["albedo_update=sometimes"], "albedo_update")):
         with pytest.raises(InvalidInputError, match=msg):
             FitConfig().with_overrides(bad)
