@@ -17,13 +17,15 @@ def test_dense_map_cli_refines_and_reports_held_out_error(tmp_path, capsys, land
     is written where dense_map_for looks, refined, for this model, and on the held-out
     renders the refined map's median error is below the initial map's (measured with 80
     renders: 0.025 -> 0.016 face sizes; 10 renders already move the eyebrows, whose
-    initial error is the largest)."""
+    initial error is the largest); with ``--error-modes 3`` the map also carries the
+    detector's correlated error modes."""
     from headrecon.fitting.dense import DenseMap, dense_map_for
     from headrecon.io.resolve import resolve_model
 
     cache = landmark_cache
     rc = main(["models", "dense-map", "synthetic-face", "--renders", "10", "--held-out", "6",
-               "--cache-dir", str(cache), "-o", str(tmp_path / "map.npz"), "--json"])
+               "--error-modes", "3", "--cache-dir", str(cache), "-o", str(tmp_path / "map.npz"),
+               "--json"])
     assert rc == 0
     s = json.loads(capsys.readouterr().out)
     model = resolve_model("synthetic-face", cache)
@@ -39,3 +41,6 @@ def test_dense_map_cli_refines_and_reports_held_out_error(tmp_path, capsys, land
     # the committed map is what dense_map_for returns for this model, not the new file
     assert dense_map_for(model, cache_dir=cache).source.startswith("refined on 80")
     assert np.isfinite(dm.covariance).all()
+    # --error-modes: the detector's correlated error, measured on the same renders
+    assert s["error_modes"] == 3 and dm.modes.shape == (len(dm), 2, 3)
+    assert np.isfinite(dm.modes).all() and np.isfinite(dm.mode_covariance).all()
