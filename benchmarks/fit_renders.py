@@ -150,7 +150,7 @@ def load_models(args):
 def with_error_modes(model, dmap, args):
     """``dmap`` with ``args.error_modes`` detector-error modes measured on calibration
     renders of ``model`` (:mod:`headrecon.render.calibration`, its default seed)."""
-    from headrecon.fitting.dense import dense_residuals, error_modes
+    from headrecon.fitting.dense import error_modes, error_variance_shares
     from headrecon.render.calibration import (
         CalibrationConfig,
         calibration_iter,
@@ -161,11 +161,9 @@ def with_error_modes(model, dmap, args):
     obs = calibration_observations(calibration_iter(model, cfg, dense_map=dmap,
                                                     cache=args.landmark_cache))
     out = error_modes(dmap, obs, args.error_modes)
-    e = dense_residuals(dmap, obs).normalized
-    e = e[np.isfinite(e).all((1, 2))].reshape(-1, 2 * len(dmap))
-    s2 = np.linalg.svd(e - e.mean(0), compute_uv=False) ** 2
-    share = ", ".join(f"{k}: {100 * s2[:k].sum() / s2.sum():.0f} %" for k in (1, 3, 5, 10, 20))
-    print(f"{model.info.name}: {args.error_modes} error modes from {len(e)} of "
+    share = ", ".join(f"{k}: {100 * v:.0f} %" for k, v in error_variance_shares(dmap, obs).items())
+    n = int(np.isfinite(obs.points[:, dmap.point_ids]).all((1, 2)).sum())
+    print(f"{model.info.name}: {args.error_modes} error modes from {n} of "
           f"{args.error_renders} calibration renders (seed {cfg.seed}); share of the "
           f"detector error variance in the first k directions: {share}")
     return out

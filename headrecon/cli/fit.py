@@ -51,13 +51,13 @@ def _fit_one(args: argparse.Namespace, model, layer, out: Path) -> tuple[dict, s
     import cv2
     import numpy as np
 
-    from ..fitting import FitConfig, fit_image
+    from ..fitting import fit_image
     from ..io import write_fit_json, write_mesh
     from ..io.atomic import atomic_path
     from ..landmarks2d import LandmarkerConfig, load_image
 
     image = load_image(args.image)
-    cfg = fit_config(args, FitConfig)
+    cfg = fit_config(args)
     out.mkdir(parents=True, exist_ok=True)
     fitted = fit_image(image, layer if layer is not None else model, config=cfg,
                        landmarks=args.landmarks,
@@ -139,22 +139,23 @@ def apply_preset(args: argparse.Namespace) -> None:
     args.set = [*p.override_items(), *(args.set or [])]
 
 
-def fit_config(args: argparse.Namespace, FitConfig):  # noqa: N803 (the class, imported lazily)
+def fit_config(args: argparse.Namespace):
     """The FitConfig of the flags: the named ones, then ``--set`` (after the preset's)."""
+    from ..fitting import FitConfig
+
     cfg = FitConfig(iterations=args.iterations, photometric_weight=args.photometric_weight,
                     focal_px=args.focal, use_contour=not args.no_contour)
     return cfg.with_overrides(args.set)
 
 
 def _fit(args: argparse.Namespace) -> int:
-    from ..fitting import FitConfig
     from ..fitting.image import check_scheme
     from ..runner import Job, is_batch
 
     check_device(args.device)
     apply_preset(args)
     check_scheme(args.landmarks)
-    fit_config(args, FitConfig)  # a bad --set fails before any work
+    fit_config(args)  # a bad --set fails before any work
     if is_batch(args.images):
         job = Job(name="fit", run=_batch_one, config=batch_config(args), shared=_shared,
                   setup=worker_setup)

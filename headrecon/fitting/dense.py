@@ -927,6 +927,23 @@ def dense_residuals(dense_map: DenseMap, observations: DenseObservations) -> Den
     return DenseResiduals(obs.points[:, dense_map.point_ids] - pix, obs.face_sizes())
 
 
+def _error_vectors(dense_map: DenseMap, observations: DenseObservations) -> np.ndarray:
+    """(N, 2L) the centred error vectors (face sizes) of the renders where every mapped
+    point was detected."""
+    r = dense_residuals(dense_map, observations).normalized  # (N, L, 2)
+    e = r[np.isfinite(r).all((1, 2))].reshape(-1, 2 * r.shape[1])
+    return e - e.mean(0) if len(e) else e
+
+
+def error_variance_shares(dense_map: DenseMap, observations: DenseObservations,
+                          ks: tuple[int, ...] = (1, 3, 5, 10, 20)) -> dict[int, float]:
+    """Share of the detector's error variance (over renders with every point detected)
+    that the first k principal directions carry, for each k in ``ks`` — how correlated
+    the points' errors are (independent points: k / 2L)."""
+    s2 = np.linalg.svd(_error_vectors(dense_map, observations), compute_uv=False) ** 2
+    return {k: float(s2[:k].sum() / s2.sum()) for k in ks}
+
+
 def error_modes(dense_map: DenseMap, observations: DenseObservations, n_modes: int = 10,
                 *, chi2: float = 9.21) -> DenseMap:
     """``dense_map`` with the detector's correlated error modes measured on known renders.
@@ -955,14 +972,11 @@ def error_modes(dense_map: DenseMap, observations: DenseObservations, n_modes: i
     """
     if n_modes < 1:
         raise InvalidInputError(f"n_modes: expected >= 1, got {n_modes}")
-    r = dense_residuals(dense_map, observations).normalized  # (N, L, 2)
-    full = np.isfinite(r).all((1, 2))
-    N, L = int(full.sum()), r.shape[1]
+    e = _error_vectors(dense_map, observations)
+    N, L = len(e), len(dense_map)
     if N < 2 * n_modes:
         raise InvalidInputError(f"observations: expected at least {2 * n_modes} renders "
                                 f"with every point detected for {n_modes} modes, got {N}")
-    e = r[full].reshape(N, 2 * L)
-    e = e - e.mean(0)
     _, s, vt = np.linalg.svd(e, full_matrices=False)
     k = n_modes
     modes = (vt[:k].T * (s[:k] / math.sqrt(N - 1))).reshape(L, 2, k)
