@@ -85,8 +85,8 @@ def frl_detections(photos: list[Path], cache, landmarker: str = "mesh"
     from headrecon.landmarks2d import LandmarkerConfig, landmarks, load_image
 
     lcfg = LandmarkerConfig(model=landmarker)
-    out = CACHE / ("frl_detections.npz" if landmarker == "mesh"
-                   else f"frl_detections_{landmarker}.npz")
+    # keyed by what decides the points, so a change of the landmarker's passes re-detects
+    out = CACHE / f"frl_detections_{lcfg.points_key}.npz"
     names = [p.name for p in photos]
     if out.exists():
         d = np.load(out)

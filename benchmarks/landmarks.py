@@ -3,7 +3,8 @@
 Runs on the FRL London 1350×1350 photos when present (else on a synthetic 1350×1350
 image with a drawn face-like pattern, which only times the pipeline: it may find no
 face). Reports the median over repeats, split into detection and landmarks, for the
-onnxruntime default thread count and for one thread.
+onnxruntime default thread count and for one thread, with the landmarker's default
+(second and mirrored pass) and with MediaPipe's single pass, and their ratio.
 
 Usage::
 
@@ -47,27 +48,37 @@ def main() -> int:
         images = [np.random.default_rng(0).integers(0, 256, (1350, 1350, 3), dtype=np.uint8)]
     print(f"{len(images)} photo(s) of {images[0].shape[1]}x{images[0].shape[0]}, "
           f"{args.repeats} repeats, {os.cpu_count()} CPU cores")
+    single = {"second_pass": False, "mirror": False}
     for threads in (0, 1):
         det = FaceDetector(config=DetectorConfig(threads=threads), cache=args.cache_dir)
-        lmk = FaceLandmarker(config=LandmarkerConfig(threads=threads), cache=args.cache_dir)
+        meshes = {"single pass": FaceLandmarker(config=LandmarkerConfig(threads=threads,
+                                                                        **single),
+                                                cache=args.cache_dir),
+                  "default (3 passes)": FaceLandmarker(config=LandmarkerConfig(
+                      threads=threads), cache=args.cache_dir)}
         res = det(images[0])  # warm-up: session creation
-        if res.found:
-            lmk(images[0], res.faces[0])
-        t_det, t_lmk = [], []
+        for lmk in meshes.values():
+            if res.found:
+                lmk(images[0], res.faces[0])
+        t_det, t_lmk = [], {k: [] for k in meshes}
         for _ in range(args.repeats):
             for img in images:
                 t0 = time.perf_counter()
                 res = det(img)
-                t1 = time.perf_counter()
-                for face in res.faces:
-                    lmk(img, face)
-                t2 = time.perf_counter()
-                t_det.append(t1 - t0)
-                t_lmk.append(t2 - t1)
-        d, m = 1e3 * np.median(t_det), 1e3 * np.median(t_lmk)
+                t_det.append(time.perf_counter() - t0)
+                for name, lmk in meshes.items():
+                    t1 = time.perf_counter()
+                    for face in res.faces:
+                        lmk(img, face)
+                    t_lmk[name].append(time.perf_counter() - t1)
+        d = 1e3 * np.median(t_det)
         label = "onnxruntime default threads" if threads == 0 else "1 thread"
-        print(f"  {label:<28} detection {d:6.1f} ms + landmarks {m:6.1f} ms = "
-              f"{d + m:6.1f} ms per photo (median)")
+        for name, ts in t_lmk.items():
+            m = 1e3 * np.median(ts)
+            print(f"  {label:<28} detection {d:6.1f} ms + landmarks ({name}) {m:6.1f} ms = "
+                  f"{d + m:6.1f} ms per photo (median)")
+        ratio = np.median(t_lmk["default (3 passes)"]) / np.median(t_lmk["single pass"])
+        print(f"  {label:<28} landmarks, default / single pass: {ratio:.2f}")
     return 0
 
 

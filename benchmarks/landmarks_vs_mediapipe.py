@@ -130,8 +130,12 @@ def main() -> int:
                     check=["mediapipe", "tflite_runtime"])
     det = FaceDetector(config=DetectorConfig(model="short"), cache=args.cache_dir)
     fdet = FaceDetector(config=DetectorConfig(model="full"), cache=args.cache_dir)
-    lmk = FaceLandmarker(cache=args.cache_dir)
-    att = FaceLandmarker(config=LandmarkerConfig(model="attention"), cache=args.cache_dir)
+    # MediaPipe's static-image mode: one pass (headrecon's default adds a second and a
+    # mirrored pass, which MediaPipe does not have)
+    single = {"second_pass": False, "mirror": False}
+    lmk = FaceLandmarker(config=LandmarkerConfig(**single), cache=args.cache_dir)
+    att = FaceLandmarker(config=LandmarkerConfig(model="attention", **single),
+                         cache=args.cache_dir)
     ours_att = {}
 
     tmpdir = tempfile.TemporaryDirectory()

@@ -71,7 +71,9 @@ def _landmarks_one(args: argparse.Namespace) -> tuple[dict, str]:
     image = load_image(args.image)
     faces = landmarks(image, detector_config=DetectorConfig(model=args.detector,
                                                             min_score=args.min_score),
-                      landmarker_config=LandmarkerConfig(model=args.mesh),
+                      landmarker_config=LandmarkerConfig(
+                          model=args.mesh, second_pass=not args.single_pass,
+                          mirror=not args.single_pass),
                       cache=args.cache_dir)
     result = {
         "image": str(args.image),
@@ -223,6 +225,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mesh", choices=("mesh", "attention"), default="mesh",
                    help="face mesh: MediaPipe's plain 468-point one or the attention one "
                         "(refined eyes and lips, plus 10 iris points in the JSON)")
+    p.add_argument("--single-pass", action="store_true",
+                   help="MediaPipe's single pass on the detection's region (bit-identical "
+                        "to MediaPipe's static-image mode) instead of the default, which "
+                        "adds a pass on the region of the first points and one on the "
+                        "mirrored image (closer to the truth, about 3x the mesh time)")
     p.add_argument("--min-score", type=float, default=None,
                    help="detector score threshold (default: MediaPipe's, 0.5 short range, "
                         "0.6 full range)")

@@ -63,8 +63,9 @@ import numpy as np
 from .._validate import as_array
 from ..errors import FileFormatError, InvalidInputError, ShapeMismatchError
 from ..landmarks import IBUG68, LandmarkSet
+from ..landmarks2d.maps import canonical_face_mesh
 from ..mesh import Mesh
-from ..model import Model, hash_regions_and_landmarks
+from ..model import Model
 from ..registration import NICPConfig, SurfaceIndex, nricp, procrustes
 
 __all__ = [
@@ -75,6 +76,7 @@ __all__ = [
     "DenseMapConfig",
     "DenseObservations",
     "DenseResiduals",
+    "LEGACY_DETECTOR",
     "RefineConfig",
     "canonical_face_mesh",
     "coverage_faces",
@@ -117,7 +119,9 @@ DENSE_GROUPS: dict[str, tuple[int, ...]] = {
 }
 
 _FORMAT = "headrecon-dense-map"
-_CANONICAL = "data/mediapipe/canonical_face_mesh.npz"
+#: The detections of refined maps that predate :attr:`DenseMap.detector`: MediaPipe's
+#: single pass of the plain mesh.
+LEGACY_DETECTOR = "mesh"
 
 
 def dense_name(i: int) -> str:
@@ -169,6 +173,9 @@ class DenseMap:
             points move together as ``modes @ c`` with ``c ~ N(0, I)``, plus independent
             per-point noise of covariance ``mode_covariance``.
         mode_covariance: (L, 2, 2) float64 or None (with ``modes``), face-size² units.
+        detector: :attr:`headrecon.landmarks2d.LandmarkerConfig.points_key` of the
+            detections a refined map was refined on (maps written before the key was
+            recorded read as :data:`LEGACY_DETECTOR`); ``""`` for an unrefined map.
     """
 
     point_ids: np.ndarray
@@ -182,6 +189,7 @@ class DenseMap:
     mean_digest: str = ""
     modes: np.ndarray | None = None
     mode_covariance: np.ndarray | None = None
+    detector: str = ""
 
     def __post_init__(self) -> None:
         ids = as_array(self.point_ids, "point_ids", shape=(None,), dtype=np.int64)
@@ -230,6 +238,7 @@ class DenseMap:
         object.__setattr__(self, "n_dropped", int(self.n_dropped))
         object.__setattr__(self, "source", str(self.source))
         object.__setattr__(self, "mean_digest", str(self.mean_digest))
+        object.__setattr__(self, "detector", str(self.detector))
 
     def __len__(self) -> int:
         return len(self.point_ids)
@@ -267,7 +276,7 @@ class DenseMap:
         meta = {"format": _FORMAT, "format_version": self.format_version,
                 "model_digest": self.model_digest, "n_dropped": self.n_dropped,
                 "source": self.source, "points": DENSE_POINTS,
-                "mean_digest": self.mean_digest}
+                "mean_digest": self.mean_digest, "detector": self.detector}
         arrays = {"point_ids": self.point_ids, "triangles": self.triangles,
                   "weights": self.weights, "covariance": self.covariance,
                   "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
@@ -291,39 +300,38 @@ class DenseMap:
             raise FileFormatError(path, f"expected format {_FORMAT} version 1, got "
                                         f"{meta.get('format')!r} {meta.get('format_version')!r}")
         try:
+            refined = str(meta["source"]).startswith("refined")
             return cls(a["point_ids"], a["triangles"], a["weights"], a["covariance"],
                        meta["model_digest"], meta["n_dropped"], meta["source"],
                        meta["format_version"], meta.get("mean_digest", ""),
-                       a.get("modes"), a.get("mode_covariance"))
+                       a.get("modes"), a.get("mode_covariance"),
+                       meta.get("detector", LEGACY_DETECTOR if refined else ""))
         except KeyError as e:
             raise FileFormatError(path, f"missing {e}") from None
 
 
 def mean_digest(model: Model) -> str:
     """16 hex digits of SHA-1 over what a dense map's geometry depends on: the mean shape
-    and triangles (float64 / int64), the regions and the landmarks — not the modes, so a
-    model truncated to fewer components shares it."""
+    and triangles (float64 / int64), the regions and the iBUG-68 landmarks (the NICP's
+    alignment and the calibration renders' painting) — not the modes, so a model truncated
+    to fewer components shares it, nor other landmarks, so a model given ear landmarks
+    (``headrecon models import`` adds them) does too."""
     import hashlib
 
-    h = hashlib.sha1(b"dense-map-mean/1")
+    h = hashlib.sha1(b"dense-map-mean/2")
     h.update(np.ascontiguousarray(model.shape.mean, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(model.faces, dtype=np.int64).tobytes())
-    hash_regions_and_landmarks(h, model)
+    for name, ids in sorted(model.regions.items()):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
+    lm = model.landmarks
+    ibug = [n for n in IBUG68 if n in lm]
+    if ibug:
+        sub = lm.subset(ibug)
+        h.update("\0".join(sub.names).encode())
+        h.update(np.ascontiguousarray(sub.triangles, dtype=np.int64).tobytes())
+        h.update(np.ascontiguousarray(sub.weights, dtype=np.float64).tobytes())
     return h.hexdigest()[:16]
-
-
-# ----------------------------------------------------------------------------- inputs
-def canonical_face_mesh() -> Mesh:
-    """MediaPipe's canonical face mesh (Apache-2.0): (468, 3) mm, vertex *i* = face-mesh
-    point *i*, 898 triangles, +y up, +z towards the viewer, x to the subject's left.
-
-    Committed in ``headrecon/data/mediapipe/`` (made by
-    ``scripts/make_canonical_face_mesh.py`` from MediaPipe's
-    ``geometry_pipeline_metadata_landmarks.pbtxt``, see :mod:`headrecon.io.mediapipe`).
-    """
-    ref = resources.files("headrecon").joinpath(_CANONICAL)
-    with ref.open("rb") as f, np.load(f, allow_pickle=False) as z:
-        return Mesh(z["vertices"], z["faces"])
 
 
 def coverage_faces(model: Model, region: str | None) -> np.ndarray:
@@ -499,6 +507,8 @@ class DenseObservations:
         t: (N, 3) cam_from_world translations, mm.
         points: (N, 468, 2) the detector's face-mesh points, px (OpenCV pixel centres);
             NaN rows where a point, or a whole render, has no detection.
+        detector: :attr:`headrecon.landmarks2d.LandmarkerConfig.points_key` of the
+            detections (kept by :func:`refine_dense_map` as :attr:`DenseMap.detector`).
     """
 
     vertices: np.ndarray
@@ -506,6 +516,7 @@ class DenseObservations:
     R: np.ndarray
     t: np.ndarray
     points: np.ndarray
+    detector: str = ""
 
     def __post_init__(self) -> None:
         v = as_array(self.vertices, "vertices", shape=(None, None, 3))
@@ -528,7 +539,7 @@ class DenseObservations:
     def subset(self, index: object) -> DenseObservations:
         """The renders selected by ``index`` (a slice, ids or a bool mask)."""
         return DenseObservations(self.vertices[index], self.K[index], self.R[index],
-                                 self.t[index], self.points[index])
+                                 self.t[index], self.points[index], self.detector)
 
     def face_sizes(self) -> np.ndarray:
         """(N,) :func:`dense_face_size` of each render's detections (NaN with < 2 points)."""
@@ -877,7 +888,8 @@ def refine_dense_map(model: Model, dense_map: DenseMap, observations: DenseObser
              float(np.median(moved[ever])) if ever.any() else 0.0,
              int((~ever).sum()), cfg.min_observations)
     return DenseMap(ids, tri, bary, cov, dense_map.model_digest, dense_map.n_dropped,
-                    f"refined on {n} renders", mean_digest=mean_digest(model))
+                    f"refined on {n} renders", mean_digest=mean_digest(model),
+                    detector=obs.detector)
 
 
 class DenseResiduals(NamedTuple):
@@ -1009,46 +1021,71 @@ def _load_ref(ref) -> DenseMap:
 
 
 def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = None,
-                  config: DenseMapConfig | None = None) -> DenseMap:
+                  config: DenseMapConfig | None = None,
+                  detector: str | None = None) -> DenseMap:
     """The dense map of ``model``: committed, else cached, else built (unrefined).
 
-    Looks up, by :meth:`headrecon.Model.digest`: ``headrecon/data/dense_maps/<digest>.npz``
-    (maps refined for the synthetic default and ICT-FaceKit), then
-    ``<cache>/dense_maps/<digest>.npz`` (``headrecon models dense-map`` writes there);
-    then any committed or cached map with the same :func:`mean_digest` (a model that
-    differs only in its modes, e.g. truncated: the map is returned re-labelled with this
-    model's digest, and a log line says so); else builds :func:`initial_dense_map` from
-    :func:`canonical_face_mesh`, caches it and logs that it is unrefined (refine it with
-    ``headrecon models dense-map MODEL``).
+    In this order: a refined map with the model's :meth:`headrecon.Model.digest`
+    (``headrecon/data/dense_maps/<digest>.npz`` — the synthetic default's and
+    ICT-FaceKit's — then ``<cache>/dense_maps/<digest>.npz``, where ``headrecon models
+    dense-map`` writes); a refined committed or cached map with the same
+    :func:`mean_digest` (a model that differs only in its modes or its non-iBUG landmarks:
+    returned re-labelled with this model's digest, and a log line says so); an unrefined
+    map with the digest; else :func:`initial_dense_map` from :func:`canonical_face_mesh`,
+    cached, with a warning that it is unrefined (refine it with ``headrecon models
+    dense-map MODEL``).
+
+    A refined map counts only if it was refined on the detections of ``detector`` (a
+    :attr:`headrecon.landmarks2d.LandmarkerConfig.points_key`; default: the default
+    landmarker's): its covariances and places are those of that detector. Others are
+    passed over with a warning.
     """
     from ..cache import cache_dir as _cache_dir
+    from ..landmarks2d import LandmarkerConfig
 
     _check_model(model)
+    want = LandmarkerConfig().points_key if detector is None else detector
     digest = model.digest()
     root = _cache_dir(cache_dir)
     files = _map_files(root)
+    unrefined = None
     for ref in files:
-        if ref.name == f"{digest}.npz":
-            try:
-                m = _load_ref(ref)
-                m.check_model(model)
-                return m
-            except (FileFormatError, InvalidInputError) as e:
-                log.warning("%s; ignoring it", e)
+        if ref.name != f"{digest}.npz":
+            continue
+        try:
+            m = _load_ref(ref)
+            m.check_model(model)
+        except (FileFormatError, InvalidInputError) as e:
+            log.warning("%s; ignoring it", e)
+            continue
+        if not m.refined:
+            unrefined = unrefined or m
+        elif m.detector == want:
+            return m
+        else:
+            log.warning("dense map %s was refined on %r detections, not %r; ignoring it "
+                        "(refine it again with `headrecon models dense-map`)", ref.name,
+                        m.detector, want)
     mdig = mean_digest(model)
     for ref in files:
         try:
             m = _load_ref(ref)
         except FileFormatError:
             continue
-        if m.mean_digest == mdig and m.refined:
+        if m.mean_digest == mdig and m.refined and m.detector == want:
             log.info("dense map for %r: reusing %s (%s, a model with the same mean shape "
                      "and topology)", model.info.name, ref.name, m.source)
             return replace(m, model_digest=digest)
+    if unrefined is not None:
+        return unrefined
     path = root / "dense_maps" / f"{digest}.npz"
     m = initial_dense_map(model, canonical_face_mesh(), config=config)
-    m.save(path)
+    if path.exists():  # a map passed over above: never replaced by the unrefined one
+        where = "not cached"
+    else:
+        m.save(path)
+        where = f"cached in {path}"
     log.warning("dense map for %r is the unrefined NICP map (isotropic covariance %.3g "
-                "face sizes); cached in %s — refine it with `headrecon models dense-map %s`",
-                model.info.name, DEFAULT_SIGMA, path, model.info.name)
+                "face sizes); %s — refine it with `headrecon models dense-map %s`",
+                model.info.name, DEFAULT_SIGMA, where, model.info.name)
     return m

@@ -13,6 +13,17 @@ From a detection, the region of interest is MediaPipe's
 line between the eye keypoints is horizontal, made square on its longer side and scaled by
 1.5; it is warped into the 192×192 input (values in [0, 1], edge pixels replicated), and
 the network's points are projected back into the image (``LandmarkProjectionCalculator``).
+That single pass is MediaPipe's static-image mode (``LandmarkerConfig(second_pass=False,
+mirror=False)``). By default two more passes follow, both measured to bring the points
+closer to the truth (docs/landmarks.md, "Second and mirrored pass"):
+
+* ``second_pass``: the mesh again on the region its own points give
+  (:func:`roi_from_points`, as MediaPipe's video mode tracks a face from the previous
+  frame), which frames the face better than the detector's box;
+* ``mirror``: the mesh on the mirrored image in the mirrored region, its points mirrored
+  back and re-indexed (:func:`headrecon.landmarks2d.maps.mesh_mirror_indices`), averaged
+  with the direct pass: the part of the network's error that is not mirror-symmetric
+  cancels.
 """
 
 from __future__ import annotations
@@ -28,7 +39,8 @@ from .crop import RotatedRect, crop_to_tensor
 from .detector import FaceDetection
 from .image import as_rgb
 
-__all__ = ["FaceLandmarks", "LandmarkerConfig", "FaceLandmarker", "roi_from_detection"]
+__all__ = ["FaceLandmarks", "LandmarkerConfig", "FaceLandmarker", "roi_from_detection",
+           "roi_from_points"]
 
 N_MESH_POINTS = 468
 
@@ -45,6 +57,10 @@ class LandmarkerConfig:
         threads: onnxruntime intra-op threads (0: onnxruntime's default).
         model: ``"mesh"`` (``face_landmark``, MediaPipe's ``refine_landmarks=False``) or
             ``"attention"`` (``face_landmark_with_attention``, ``refine_landmarks=True``).
+        second_pass: run the mesh again on the region of its first points
+            (:func:`roi_from_points`).
+        mirror: average with the mesh's points on the mirrored image.
+        (``second_pass=False, mirror=False`` is MediaPipe's static-image mode, bit for bit.)
     """
 
     roi_scale: float = 1.5
@@ -52,11 +68,28 @@ class LandmarkerConfig:
     input_size: int = 192
     threads: int = 0
     model: str = "mesh"
+    second_pass: bool = True
+    mirror: bool = True
 
     def __post_init__(self) -> None:
         if self.model not in ("mesh", "attention"):
             raise InvalidInputError(f"LandmarkerConfig.model: expected 'mesh' or "
                                     f"'attention', got {self.model!r}")
+
+    @property
+    def points_key(self) -> str:
+        """What decides the points (not ``threads`` or ``min_presence``), e.g.
+        ``"mesh+second-pass+mirror"``; ``"mesh"`` is MediaPipe's single pass. Dense maps
+        record the key of the detections they were refined on
+        (:attr:`headrecon.fitting.dense.DenseMap.detector`)."""
+        parts = [self.model]
+        if self.roi_scale != 1.5 or self.input_size != 192:
+            parts.append(f"roi{self.roi_scale:g}-in{self.input_size}")
+        if self.second_pass:
+            parts.append("second-pass")
+        if self.mirror:
+            parts.append("mirror")
+        return "+".join(parts)
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,12 +99,13 @@ class FaceLandmarks:
     Attributes:
         points: (468, 3) float64: x, y in image px; z is relative depth in the same px
             scale (MediaPipe's: smaller is nearer the camera, roughly zero at the face
-            centre).
+            centre); with ``mirror`` the mean of the direct and the mirrored pass.
         ibug68: (68, 2) float64 px: the iBUG-68 equivalents (see :mod:`.maps`).
         box: (4,) float64 the detection box ``(x_min, y_min, x_max, y_max)``, px.
         score: detector confidence in [0, 1].
-        presence: the mesh network's face-presence probability in [0, 1].
-        roi: the rotated square fed to the mesh network.
+        presence: the mesh network's face-presence probability in [0, 1] (the lower of
+            the direct and the mirrored pass).
+        roi: the rotated square fed to the mesh network (of the last direct pass).
         iris: (10, 2) float64 px with ``model="attention"`` (None with the plain mesh):
             MediaPipe's points 468–477; 468–472 (centre first) are the iris of the eye at
             mesh points 33/133 (the subject's right eye, on the image's left in a frontal
@@ -106,6 +140,60 @@ def roi_from_detection(det: FaceDetection, image_size: tuple[int, int],
     cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
     side = max(b[2] - b[0], b[3] - b[1]) * scale
     return RotatedRect((float(cx), float(cy)), (float(side), float(side)), float(rotation))
+
+
+def roi_from_points(points: np.ndarray, scale: float = 1.5) -> RotatedRect:
+    """The face-mesh region around earlier mesh points ((468, 2) px), as MediaPipe's video
+    mode derives it from the previous frame (``face_landmarks_to_roi``): rotated so that the
+    line from point 33 to point 263 (the outer eye corners) is horizontal, the points'
+    bounding box in that rotated frame, made square on its longer side and scaled by
+    ``scale``. (MediaPipe takes the box axis-aligned in the image, larger for a tilted
+    face.)"""
+    p = np.asarray(points, dtype=np.float64)[:, :2]
+    (x0, y0), (x1, y1) = p[33], p[263]
+    rotation = _normalize_radians(0.0 - math.atan2(-(y1 - y0), x1 - x0))
+    c, s = math.cos(rotation), math.sin(rotation)
+    rot = np.array([[c, -s], [s, c]])  # face frame -> image
+    q = p @ rot  # image -> face frame (row vectors)
+    lo, hi = q.min(0), q.max(0)
+    cx, cy = rot @ ((lo + hi) / 2)
+    side = float(max(hi - lo)) * scale
+    return RotatedRect((float(cx), float(cy)), (side, side), float(rotation))
+
+
+def _mirrored_rect(roi: RotatedRect, width: int) -> RotatedRect:
+    """``roi`` in the horizontally mirrored image (OpenCV pixel centres: x -> w - 1 - x)."""
+    return RotatedRect((width - 1 - roi.center[0], roi.center[1]), roi.size, -roi.rotation)
+
+
+def _unmirror(points: np.ndarray, iris: np.ndarray | None, width: int):
+    """Points (and irises) found on the mirrored image, back in the image and in the face
+    mesh's order: x -> w - 1 - x, each point swapped with its mirror partner; the two
+    irises swap (the outline points' order within an iris is matched to the direct pass
+    by :func:`_match_iris`)."""
+    from .maps import mesh_mirror_indices
+
+    p = points[mesh_mirror_indices()].copy()
+    p[:, 0] = width - 1 - p[:, 0]
+    if iris is None:
+        return p, None
+    q = np.concatenate([iris[5:], iris[:5]]).copy()
+    q[:, 0] = width - 1 - q[:, 0]
+    return p, q
+
+
+def _match_iris(direct: np.ndarray, mirrored: np.ndarray) -> np.ndarray:
+    """``mirrored`` (10, 2) with each eye's outline points (1-4 after the centre) re-ordered
+    to the nearest of ``direct``'s."""
+    out = mirrored.copy()
+    for e in (0, 5):
+        d = direct[e + 1:e + 5]
+        m = mirrored[e + 1:e + 5]
+        cost = np.linalg.norm(d[:, None] - m[None], axis=2)
+        order = np.argmin(cost, axis=1)
+        if len(set(order.tolist())) == 4:
+            out[e + 1:e + 5] = m[order]
+    return out
 
 
 class FaceLandmarker:
@@ -171,19 +259,37 @@ class FaceLandmarker:
         logit = float(np.clip(flag.reshape(()), -100, 100))
         return points, iris, 1.0 / (1.0 + math.exp(-logit))
 
+    def _pass(self, image: np.ndarray, roi: RotatedRect):
+        """One run of the network on ``roi``: (468, 3) points and (10, 2) irises (or None)
+        in image px, and the face-presence probability."""
+        n = self.config.input_size
+        raw, iris_t, presence = self.run_attention(self.preprocess(image, roi))
+        xy = roi.to_image(raw[:, :2], (n, n))
+        z = raw[:, 2] / n * roi.size[0]
+        iris = None if iris_t is None else roi.to_image(iris_t, (n, n))
+        return np.concatenate([xy, z[:, None]], axis=1), iris, presence
+
     def __call__(self, image: np.ndarray, detection: FaceDetection) -> FaceLandmarks:
         """Landmarks of the face of ``detection`` in ``image`` (uint8, RGB channel order)."""
         from .maps import mesh_to_ibug68
 
         image = as_rgb(image)
-        n = self.config.input_size
-        roi = roi_from_detection(detection, image.shape[:2], self.config.roi_scale)
-        raw, iris_t, presence = self.run_attention(self.preprocess(image, roi))
-        xy = roi.to_image(raw[:, :2], (n, n))
-        z = raw[:, 2] / n * roi.size[0]
-        points = np.concatenate([xy, z[:, None]], axis=1)
+        cfg = self.config
+        roi = roi_from_detection(detection, image.shape[:2], cfg.roi_scale)
+        points, iris, presence = self._pass(image, roi)
+        if cfg.second_pass:
+            roi = roi_from_points(points, cfg.roi_scale)
+            points, iris, presence = self._pass(image, roi)
+        if cfg.mirror:
+            w = image.shape[1]
+            m_points, m_iris, m_presence = self._pass(np.ascontiguousarray(image[:, ::-1]),
+                                                      _mirrored_rect(roi, w))
+            m_points, m_iris = _unmirror(m_points, m_iris, w)
+            points = (points + m_points) / 2
+            if iris is not None and m_iris is not None:
+                iris = (iris + _match_iris(iris, m_iris)) / 2
+            presence = min(presence, m_presence)
         ibug = mesh_to_ibug68(points[:, :2])
-        iris = None if iris_t is None else roi.to_image(iris_t, (n, n))
         for a in (points, ibug, iris):
             if a is not None:
                 a.setflags(write=False)

@@ -31,8 +31,11 @@ import numpy as np
 from ..atomic import atomic_write_text
 from ..errors import FileFormatError, InvalidInputError
 from ..landmarks import IBUG68, LandmarkSet
+from ..mesh import Mesh
 
 __all__ = [
+    "canonical_face_mesh",
+    "mesh_mirror_indices",
     "mesh_to_ibug68_indices",
     "mesh_to_ibug68_matrix",
     "mesh_to_ibug68",
@@ -45,6 +48,37 @@ __all__ = [
     "MESH_LEFT_EYE",
     "mesh_eye_centres",
 ]
+
+
+_CANONICAL = "data/mediapipe/canonical_face_mesh.npz"
+
+
+def canonical_face_mesh() -> Mesh:
+    """MediaPipe's canonical face mesh (Apache-2.0): (468, 3) mm, vertex *i* = face-mesh
+    point *i*, 898 triangles, +y up, +z towards the viewer, x to the subject's left.
+
+    Committed in ``headrecon/data/mediapipe/`` (made by
+    ``scripts/make_canonical_face_mesh.py`` from MediaPipe's
+    ``geometry_pipeline_metadata_landmarks.pbtxt``, see :mod:`headrecon.io.mediapipe`).
+    """
+    ref = resources.files("headrecon").joinpath(_CANONICAL)
+    with ref.open("rb") as f, np.load(f, allow_pickle=False) as z:
+        return Mesh(z["vertices"], z["faces"])
+
+
+@functools.cache
+def mesh_mirror_indices() -> np.ndarray:
+    """(468,) int64: ``m[i]`` is the face-mesh point that is point *i*'s mirror image
+    (itself on the midline), from the canonical mesh, which is left-right symmetric to the
+    last digit. Points of a mirrored face, re-indexed by ``m``, are in the mesh's order."""
+    v = canonical_face_mesh().vertices
+    mirrored = v * np.array([-1.0, 1.0, 1.0])
+    d = np.linalg.norm(mirrored[:, None] - v[None], axis=2)
+    m = d.argmin(1)
+    if d[np.arange(len(v)), m].max() > 1e-6 or not (m[m] == np.arange(len(v))).all():
+        raise FileFormatError(_CANONICAL, "expected a left-right symmetric face mesh")
+    m.setflags(write=False)
+    return m
 
 
 @functools.cache

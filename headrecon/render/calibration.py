@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..camera import Camera, distance_to_fit
 from ..errors import InvalidInputError
 from ..landmarks import IBUG68, LandmarkSet
+from ..landmarks2d.landmarker import LandmarkerConfig
 from ..model import Model
 from ..rng import make_generator, uniform
 
@@ -53,6 +54,9 @@ class CalibrationConfig:
         framing_region: the region whose bounding sphere is framed (the whole mesh when
             the model has no such region).
         seed: seed of the ``torch.Generator`` behind every random choice.
+        landmarker: the face-mesh settings of the detections
+            (:class:`headrecon.landmarks2d.LandmarkerConfig`; its ``points_key`` is
+            recorded in the observations and in a map refined on them).
     """
 
     n_renders: int = 60
@@ -66,6 +70,7 @@ class CalibrationConfig:
     supersample: int = 3
     framing_region: str = "face"
     seed: int = 1217
+    landmarker: LandmarkerConfig = field(default_factory=LandmarkerConfig)
 
     def __post_init__(self) -> None:
         if self.n_renders < 1:
@@ -91,6 +96,7 @@ class CalibrationRender:
         yaw_deg, pitch_deg: the pose.
         expression: blendshape name -> weight.
         image: (H, W, 3) uint8 the render.
+        detector: :attr:`headrecon.landmarks2d.LandmarkerConfig.points_key` of ``points``.
     """
 
     vertices: np.ndarray
@@ -100,6 +106,7 @@ class CalibrationRender:
     pitch_deg: float
     expression: dict
     image: np.ndarray
+    detector: str = ""
 
     @property
     def found(self) -> bool:
@@ -174,10 +181,11 @@ def calibration_iter(model: Model, config: CalibrationConfig | None = None, *,
             dist = distance_to_fit(radius, cfg.focal_px, cfg.height, cfg.fill)
             cam = Camera.orbit(yaw, pitch, dist, centre, cfg.focal_px, cfg.width, cfg.height)
             img = r.render(mesh, cam, lighting=Lighting.random(g)).color
-            faces = landmarks(img, cache=cache)
+            faces = landmarks(img, landmarker_config=cfg.landmarker, cache=cache)
             pts = (np.asarray(faces[0].points)[:, :2] if faces
                    else np.full((468, 2), np.nan))
-            yield CalibrationRender(v, cam, pts, yaw, pitch, dict(s.expression), img)
+            yield CalibrationRender(v, cam, pts, yaw, pitch, dict(s.expression), img,
+                                    cfg.landmarker.points_key)
 
 
 def calibration_observations(renders) -> object:
@@ -188,9 +196,13 @@ def calibration_observations(renders) -> object:
     renders = list(renders)
     if not renders:
         raise InvalidInputError("renders: expected at least one")
+    keys = {x.detector for x in renders}
+    if len(keys) > 1:
+        raise InvalidInputError(f"renders: expected detections of one landmarker, got "
+                                f"{sorted(keys)}")
     return DenseObservations(
         np.stack([x.vertices for x in renders]),
         np.stack([np.asarray(x.camera.K) for x in renders]),
         np.stack([np.asarray(x.camera.R) for x in renders]),
         np.stack([np.asarray(x.camera.t) for x in renders]),
-        np.stack([x.points for x in renders]))
+        np.stack([x.points for x in renders]), keys.pop())

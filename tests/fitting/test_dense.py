@@ -363,12 +363,52 @@ def test_dense_map_for_reuses_a_refined_map_of_a_model_with_the_same_mean(tmp_pa
     assert "unrefined" in caplog.text and unrefined.model_digest == part.digest()
     (tmp_path / "dense_maps" / f"{part.digest()}.npz").unlink()
     refined = replace(base, source="refined on 3 renders",
-                      covariance=base.covariance * 2.0)
+                      covariance=base.covariance * 2.0, detector=_DEFAULT_DETECTOR)
     refined.save(tmp_path / "dense_maps" / f"{full.digest()}.npz")
     got = dense_map_for(part, cache_dir=tmp_path)
     assert got.refined and got.model_digest == part.digest()
     np.testing.assert_array_equal(got.covariance, refined.covariance)
     got.check_model(part)
+
+
+_DEFAULT_DETECTOR = "mesh+second-pass+mirror"  # LandmarkerConfig().points_key
+
+
+def test_dense_map_for_passes_over_a_map_refined_on_another_detector(tmp_path, caplog):
+    """A refined map holds one detector's places and covariances: one refined on other
+    detections (here: a map written before maps recorded their detector, which reads as
+    MediaPipe's single pass) is passed over with a warning, and kept on disk — the
+    unrefined map built instead does not replace it."""
+    import json
+    import zipfile
+    from dataclasses import replace
+
+    from headrecon.fitting.dense import LEGACY_DETECTOR
+
+    model = _canonical_model(n_modes=4)
+    base = initial_dense_map(model, canonical_face_mesh())
+    path = tmp_path / "dense_maps" / f"{model.digest()}.npz"
+    old = replace(base, source="refined on 3 renders", detector=LEGACY_DETECTOR)
+    old.save(path)
+    # strip the key, as an older headrecon wrote the file
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(bytes(arrays["meta"]).decode())
+    del meta["detector"]
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    np.savez(path, **arrays)
+    assert DenseMap.load(path).detector == LEGACY_DETECTOR
+    before = path.read_bytes()
+    with caplog.at_level("WARNING", logger="headrecon.fitting.dense"):
+        got = dense_map_for(model, cache_dir=tmp_path)
+    assert not got.refined and "refined on 'mesh' detections" in caplog.text
+    assert "not cached" in caplog.text and path.read_bytes() == before
+    assert zipfile.is_zipfile(path)
+    # asked for that detector, the same file serves
+    assert dense_map_for(model, cache_dir=tmp_path, detector=LEGACY_DETECTOR).refined
+    fresh = replace(base, source="refined on 3 renders", detector=_DEFAULT_DETECTOR)
+    fresh.save(path)
+    assert dense_map_for(model, cache_dir=tmp_path).detector == _DEFAULT_DETECTOR
 
 
 def test_committed_synthetic_map_serves_the_synthetic_default(tmp_path):
@@ -386,3 +426,20 @@ def test_committed_synthetic_map_serves_the_synthetic_default(tmp_path):
     assert len(dm) + dm.n_dropped == DENSE_POINTS and len(dm) >= 460
     assert (dm.covariance[:, 0, 0] > 0).all()
     assert not (tmp_path / "cache" / "dense_maps").exists()  # nothing had to be built
+
+
+def test_mean_digest_ignores_modes_and_landmarks_other_than_ibug(tmp_path):
+    """The map depends on the mean, the triangles, the regions and the iBUG points; a model
+    given ear landmarks (as ``headrecon models import`` does) keeps its refined map."""
+    from headrecon.fitting.dense import mean_digest
+    from headrecon.landmarks import LandmarkSet
+
+    model = _canonical_model(n_modes=4)
+    lm = model.landmarks
+    ear = LandmarkSet(lm.names + ("ear_extra",), np.vstack([lm.triangles, lm.triangles[:1]]),
+                      np.vstack([lm.weights, lm.weights[:1]]))
+    with_ear = model.replace(landmarks=ear)
+    assert with_ear.digest() != model.digest()
+    assert mean_digest(with_ear) == mean_digest(model)
+    moved = LandmarkSet(lm.names, lm.triangles, lm.weights[:, ::-1])  # the iBUG points move
+    assert mean_digest(model.replace(landmarks=moved)) != mean_digest(model)

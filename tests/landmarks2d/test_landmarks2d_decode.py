@@ -153,3 +153,40 @@ def test_full_range_decode_recovers_a_constructed_box():
     np.testing.assert_allclose(boxes[0], [cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
     np.testing.assert_allclose(kp[0], kps)
     np.testing.assert_allclose(scores, [1 / (1 + math.exp(-1.0))])
+
+
+def test_roi_from_points_frames_the_points_in_the_eye_frame():
+    from headrecon.landmarks2d.landmarker import roi_from_points
+
+    # points on a 100 x 60 box in a face frame, turned 30 deg on screen, centred at
+    # (200, 150); points 33 and 263 on the box's horizontal midline
+    rng = np.random.default_rng(0)
+    q = np.column_stack([rng.uniform(-50, 50, 468), rng.uniform(-30, 30, 468)])
+    q[:4] = [[-50, -30], [50, 30], [-50, 30], [50, -30]]
+    q[33], q[263] = [-40, 0], [40, 0]
+    a = math.radians(30)
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    p = q @ rot.T + [200, 150]
+    roi = roi_from_points(p, 1.5)
+    assert roi.rotation == pytest.approx(a)
+    assert roi.center == pytest.approx((200.0, 150.0))
+    assert roi.size == pytest.approx((150.0, 150.0))  # longer side 100 x 1.5
+
+
+def test_mesh_mirror_indices_pair_the_canonical_mesh_with_its_mirror_image():
+    from headrecon.landmarks2d.maps import canonical_face_mesh, mesh_mirror_indices
+
+    m = mesh_mirror_indices()
+    v = canonical_face_mesh().vertices
+    assert (m[m] == np.arange(468)).all()
+    np.testing.assert_allclose(v[m] * [-1, 1, 1], v, atol=1e-6)
+    assert m[33] == 263 and m[61] == 291 and m[1] == 1  # eye and mouth corners, nose tip
+
+
+def test_points_key_names_what_decides_the_points():
+    from headrecon.landmarks2d import LandmarkerConfig
+
+    assert LandmarkerConfig().points_key == "mesh+second-pass+mirror"
+    assert LandmarkerConfig(second_pass=False, mirror=False, threads=1).points_key == "mesh"
+    assert LandmarkerConfig(model="attention", mirror=False).points_key == \
+        "attention+second-pass"

@@ -278,3 +278,68 @@ def test_cli_landmarks_detector_and_mesh_choices(frl_dir, landmark_cache, capsys
     assert len(out["faces"]) == 1 and np.asarray(out["faces"][0]["iris"]).shape == (10, 2)
     assert main(["landmarks", photo, "--json", "--cache-dir", str(landmark_cache)]) == 0
     assert "iris" not in json.loads(capsys.readouterr().out)["faces"][0]
+
+
+def test_the_mirrored_pass_makes_the_points_mirror_equivariant(frl_images, landmark_cache):
+    """With ``mirror`` the points are the mean of a pass on the image and one on its mirror
+    image, so (for the mirrored detection) the mirrored photo's points are the photo's,
+    mirrored and re-indexed — up to the warp's fixed-point rounding, which is not mirror
+    symmetric. A wrong index map or pixel convention breaks this by pixels."""
+    from headrecon.landmarks2d import FaceLandmarker, LandmarkerConfig
+    from headrecon.landmarks2d.detector import FaceDetection
+    from headrecon.landmarks2d.maps import mesh_mirror_indices
+
+    image = frl_images["001_03"]
+    w = image.shape[1]
+    det = detect_faces(image, cache=landmark_cache).faces[0]
+    kp = det.keypoints.copy()
+    kp[:, 0] = w - 1 - kp[:, 0]
+    kp[[0, 1]] = kp[[1, 0]]  # the eyes swap sides
+    box = det.box.copy()
+    box[[0, 2]] = w - 1 - det.box[[2, 0]]
+    mdet = FaceDetection(box, kp, det.score)
+    cfg = LandmarkerConfig(second_pass=False, mirror=True)
+    mesh = FaceLandmarker(config=cfg, cache=landmark_cache)
+    a = mesh(image, det).points[:, :2]
+    b = mesh(np.ascontiguousarray(image[:, ::-1]), mdet).points[:, :2]
+    b = b[mesh_mirror_indices()]
+    b[:, 0] = w - 1 - b[:, 0]
+    d = np.linalg.norm(a - b, axis=1)
+    assert d.max() < 0.5, d.max()
+    # without the mirrored pass the network alone is far from equivariant
+    single = FaceLandmarker(config=LandmarkerConfig(second_pass=False, mirror=False),
+                            cache=landmark_cache)
+    c = single(np.ascontiguousarray(image[:, ::-1]), mdet).points[:, :2][mesh_mirror_indices()]
+    c[:, 0] = w - 1 - c[:, 0]
+    assert np.linalg.norm(single(image, det).points[:, :2] - c, axis=1).max() > 2.0
+
+
+def test_second_and_mirrored_passes_stay_near_the_hand_placed_points(frl_dir, frl_images,
+                                                                    landmark_cache):
+    from headrecon.landmarks2d import LandmarkerConfig
+
+    name = "041_03"
+    tem = _tem(frl_dir / "neutral_front" / f"{name}.tem")
+    ipd = np.linalg.norm(tem[0] - tem[1])
+    one = landmarks(frl_images[name], cache=landmark_cache,
+                    landmarker_config=LandmarkerConfig(second_pass=False, mirror=False))[0]
+    three = landmarks(frl_images[name], cache=landmark_cache)[0]
+    d = np.linalg.norm(three.points[:, :2] - one.points[:, :2], axis=1) / ipd
+    assert 0 < np.median(d) < 0.03, np.median(d)  # the passes move points by pixels
+    assert three.presence > 0.5
+
+
+def test_cli_landmarks_single_pass_is_the_mediapipe_pass(frl_dir, frl_images, landmark_cache,
+                                                        capsys):
+    from headrecon.cli.main import main
+    from headrecon.landmarks2d import LandmarkerConfig
+
+    photo = str(frl_dir / "neutral_front" / "001_03.jpg")
+    assert main(["landmarks", photo, "--json", "--single-pass",
+                 "--cache-dir", str(landmark_cache)]) == 0
+    got = np.array(json.loads(capsys.readouterr().out)["faces"][0]["points"])
+    one = landmarks(frl_images["001_03"], cache=landmark_cache,
+                    landmarker_config=LandmarkerConfig(second_pass=False, mirror=False))[0]
+    np.testing.assert_allclose(got, one.points, atol=1e-6)
+    three = landmarks(frl_images["001_03"], cache=landmark_cache)[0]
+    assert np.abs(three.points[:, :2] - got[:, :2]).max() > 0.5
