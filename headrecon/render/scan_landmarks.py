@@ -538,11 +538,11 @@ def scan_landmarks(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray |
         NonFiniteError, ShapeMismatchError, InvalidInputError: bad ``vertices``,
             ``faces`` or ``colors`` (the message names the input and the problem).
     """
-    from ..fitting.dense import DENSE_GROUPS, canonical_face_mesh
+    from ..fitting.dense import DENSE_GROUPS
     from ..landmarks2d import DetectorConfig, LandmarkerConfig
     from ..landmarks2d import detect_faces as _detect
     from ..landmarks2d import landmarks as _landmarks
-    from ..landmarks2d.maps import mesh_to_ibug68_indices
+    from ..landmarks2d.maps import canonical_face_mesh, mesh_to_ibug68_indices
     from .renderer import Renderer
 
     cfg = config
@@ -556,7 +556,10 @@ def scan_landmarks(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray |
             progress(stage, done, total)
 
     dcfg = DetectorConfig(threads=cfg.detector_threads)
-    lcfg = LandmarkerConfig(threads=cfg.detector_threads)
+    # MediaPipe's single pass: what the scan landmarks, the registration's failure
+    # thresholds and docs/scans.md were measured with (the second and mirrored pass of the
+    # default landmarker were not measured on scans)
+    lcfg = LandmarkerConfig(threads=cfg.detector_threads, second_pass=False, mirror=False)
     canon = canonical_face_mesh().vertices
     canon_c = canon.mean(0)
     canon_r = float(np.linalg.norm(canon - canon_c, axis=1).max())
