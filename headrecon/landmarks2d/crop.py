@@ -80,6 +80,8 @@ def crop_to_tensor(
     out_size: tuple[int, int],
     value_range: tuple[float, float],
     border: str,
+    *,
+    mirror: bool = False,
 ) -> np.ndarray:
     """Warp ``rect`` of ``image`` to a ``(1, h, w, 3)`` float32 tensor in ``value_range``.
 
@@ -89,11 +91,15 @@ def crop_to_tensor(
         out_size: (w, h) of the tensor.
         value_range: (lo, hi): uint8 0 maps to lo and 255 to hi.
         border: "zero" (black outside the image) or "replicate" (edge pixels repeated).
+        mirror: the region mirrored left-right (its left edge at the tensor's right): the
+            crop of the mirrored image in the mirrored region, without mirroring the image
+            (tensor x ``u`` is the unmirrored region's ``w - u``).
     """
     import cv2
 
     w, h = out_size
-    dst = np.array([[0, h], [0, 0], [w, 0], [w, h]], dtype=np.float32)
+    dst = (np.array([[w, h], [w, 0], [0, 0], [0, h]], dtype=np.float32) if mirror
+           else np.array([[0, h], [0, 0], [w, 0], [w, h]], dtype=np.float32))
     m = cv2.getPerspectiveTransform(rect.corners(), dst)
     warped = warp_bilinear_u8(image, m, out_size, border)
     lo, hi = value_range

@@ -20,10 +20,9 @@ closer to the truth (docs/landmarks.md, "Second and mirrored pass"):
 * ``second_pass``: the mesh again on the region its own points give
   (:func:`roi_from_points`, as MediaPipe's video mode tracks a face from the previous
   frame), which frames the face better than the detector's box;
-* ``mirror``: the mesh on the mirrored image in the mirrored region, its points mirrored
-  back and re-indexed (:func:`headrecon.landmarks2d.maps.mesh_mirror_indices`), averaged
-  with the direct pass: the part of the network's error that is not mirror-symmetric
-  cancels.
+* ``mirror``: the mesh on the mirror image of that crop, its points mirrored back and
+  re-indexed (:func:`headrecon.landmarks2d.maps.mesh_mirror_indices`), averaged with the
+  direct pass: the part of the network's error that is not mirror-symmetric cancels.
 """
 
 from __future__ import annotations
@@ -161,24 +160,21 @@ def roi_from_points(points: np.ndarray, scale: float = 1.5) -> RotatedRect:
     return RotatedRect((float(cx), float(cy)), (side, side), float(rotation))
 
 
-def _mirrored_rect(roi: RotatedRect, width: int) -> RotatedRect:
-    """``roi`` in the horizontally mirrored image (OpenCV pixel centres: x -> w - 1 - x)."""
-    return RotatedRect((width - 1 - roi.center[0], roi.center[1]), roi.size, -roi.rotation)
-
-
 def _unmirror(points: np.ndarray, iris: np.ndarray | None, width: int):
-    """Points (and irises) found on the mirrored image, back in the image and in the face
-    mesh's order: x -> w - 1 - x, each point swapped with its mirror partner; the two
-    irises swap (the outline points' order within an iris is matched to the direct pass
-    by :func:`_match_iris`)."""
+    """Points (and irises) the network found on a mirrored crop of ``width`` px, in the
+    unmirrored crop and in the face mesh's order: x -> width - x (the crop's corners are at
+    0 and ``width``, :func:`.crop.crop_to_tensor`), each point swapped with its mirror
+    partner; the two irises swap
+    (the outline points' order within an iris is matched to the direct pass by
+    :func:`_match_iris`)."""
     from .maps import mesh_mirror_indices
 
     p = points[mesh_mirror_indices()].copy()
-    p[:, 0] = width - 1 - p[:, 0]
+    p[:, 0] = width - p[:, 0]
     if iris is None:
         return p, None
     q = np.concatenate([iris[5:], iris[:5]]).copy()
-    q[:, 0] = width - 1 - q[:, 0]
+    q[:, 0] = width - q[:, 0]
     return p, q
 
 
@@ -212,10 +208,13 @@ class FaceLandmarker:
         self.model_path = os.fspath(model_path)
         self._refinement: dict[str, np.ndarray] | None = None
 
-    def preprocess(self, image: np.ndarray, roi: RotatedRect) -> np.ndarray:
-        """(1, 192, 192, 3) float32 in [0, 1]: ``roi`` of an (H, W, 3) uint8 RGB image."""
+    def preprocess(self, image: np.ndarray, roi: RotatedRect, *,
+                   mirror: bool = False) -> np.ndarray:
+        """(1, 192, 192, 3) float32 in [0, 1]: ``roi`` of an (H, W, 3) uint8 RGB image
+        (with ``mirror``: mirrored left-right, :func:`.crop.crop_to_tensor`)."""
         n = self.config.input_size
-        return crop_to_tensor(image, roi, (n, n), (0.0, 1.0), border="replicate")
+        return crop_to_tensor(image, roi, (n, n), (0.0, 1.0), border="replicate",
+                              mirror=mirror)
 
     def _outputs(self, tensor: np.ndarray) -> dict[str, np.ndarray]:
         from ._onnx import session
@@ -259,11 +258,15 @@ class FaceLandmarker:
         logit = float(np.clip(flag.reshape(()), -100, 100))
         return points, iris, 1.0 / (1.0 + math.exp(-logit))
 
-    def _pass(self, image: np.ndarray, roi: RotatedRect):
-        """One run of the network on ``roi``: (468, 3) points and (10, 2) irises (or None)
+    def _pass(self, image: np.ndarray, roi: RotatedRect, *, mirror: bool = False):
+        """The network on ``roi`` (with ``mirror``: on the region mirrored left-right — the
+        mirrored image's crop in the mirrored region, sampled from ``image`` — its points
+        mirrored back by :func:`_unmirror`): (468, 3) points and (10, 2) irises (or None)
         in image px, and the face-presence probability."""
         n = self.config.input_size
-        raw, iris_t, presence = self.run_attention(self.preprocess(image, roi))
+        raw, iris_t, presence = self.run_attention(self.preprocess(image, roi, mirror=mirror))
+        if mirror:
+            raw, iris_t = _unmirror(raw, iris_t, n)
         xy = roi.to_image(raw[:, :2], (n, n))
         z = raw[:, 2] / n * roi.size[0]
         iris = None if iris_t is None else roi.to_image(iris_t, (n, n))
@@ -281,10 +284,7 @@ class FaceLandmarker:
             roi = roi_from_points(points, cfg.roi_scale)
             points, iris, presence = self._pass(image, roi)
         if cfg.mirror:
-            w = image.shape[1]
-            m_points, m_iris, m_presence = self._pass(np.ascontiguousarray(image[:, ::-1]),
-                                                      _mirrored_rect(roi, w))
-            m_points, m_iris = _unmirror(m_points, m_iris, w)
+            m_points, m_iris, m_presence = self._pass(image, roi, mirror=True)
             points = (points + m_points) / 2
             if iris is not None and m_iris is not None:
                 iris = (iris + _match_iris(iris, m_iris)) / 2
