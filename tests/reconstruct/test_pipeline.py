@@ -76,8 +76,9 @@ def test_reconstruct_example_outputs(example):
 def test_reconstruct_example_against_its_ground_truth(example):
     model, _, rec, fe = example
     err, err_fitted_ears = head_error_mm(rec.head, model), head_error_mm(fe.head, model)
-    # Measured 2026-12-22 on the painted example (scripts/make_example_image.py): 1.59 mm
-    # (lifted ears, the default) and 1.90 mm from the fitted ears. A head put in the wrong
+    # Measured 2026-12-22 on the painted example (scripts/make_example_image.py), with the
+    # landmarker's second and mirrored pass: 1.56 mm (lifted ears, the default; 1.59 with
+    # the single pass) and 1.95 mm from the fitted ears (1.90). A head put in the wrong
     # frame, a wrong ear or coefficient order, or an expression applied as identity gives
     # errors well above these bounds.
     assert err < 2.5, err
@@ -85,7 +86,7 @@ def test_reconstruct_example_against_its_ground_truth(example):
 
 
 def test_reconstruct_example_beats_the_mean_head(example):
-    # The default pipeline (lifted ears): 1.59 mm against the mean head's 1.83 mm
+    # The default pipeline (lifted ears): 1.56 mm against the mean head's 1.83 mm
     # (2026-12-22). The unpainted example before it gave 2.21 mm: the detector had no eyes
     # or mouth to find (scripts/make_example_image.py).
     model, _, rec, _ = example
@@ -95,8 +96,8 @@ def test_reconstruct_example_beats_the_mean_head(example):
 
 @pytest.mark.xfail(strict=True, reason="known (issue 15): measured 2026-12-22, regressed "
                    "from the fitted model's own ears (the ablation, not the default) the "
-                   "example's head is 1.90 mm from its ground truth against 1.83 mm for the "
-                   "mean head (lifted ears, the default: 1.59 mm). This test fails (XPASS) "
+                   "example's head is 1.95 mm from its ground truth against 1.83 mm for the "
+                   "mean head (lifted ears, the default: 1.56 mm). This test fails (XPASS) "
                    "once the fitted-ears ablation beats the mean head on this example.")
 def test_reconstruct_example_fitted_ears_beat_the_mean_head(example):
     model, _, _, fe = example
@@ -115,7 +116,7 @@ def test_reconstruct_rejects_unknown_ears(example, landmark_cache):
 def test_reconstruct_with_the_attention_mesh_fits_its_points(example, landmark_cache):
     # landmarker_config reaches the fit: the attention mesh's points (refined eyes and lips)
     # give another fitted face and a head within the bound of the default's. Measured
-    # 2026-12-22: 1.86 mm (the default mesh 1.59, the mean head 1.83; over the 150 views of
+    # 2026-12-22: 1.44 mm (the default mesh 1.56, the mean head 1.83; over the 150 views of
     # `evaluate reconstruction --all-yaws` attention and mesh score level, docs).
     from headrecon.landmarks2d import LandmarkerConfig
 
