@@ -226,13 +226,14 @@ def model_digest(model: Model) -> str:
     return h.hexdigest()[:16]
 
 
-def hash_regions_and_landmarks(h, model: Model) -> None:
-    """Feed a model's regions (names, ids) and landmarks (names, triangles, weights) to the
-    hashlib object ``h`` (the part every model digest shares)."""
+def hash_regions_and_landmarks(h, model: Model, landmarks: LandmarkSet | None = None) -> None:
+    """Feed a model's regions (names, ids) and landmarks (names, triangles, weights; or
+    those of ``landmarks`` instead) to the hashlib object ``h`` (the part every model
+    digest shares)."""
     for name, ids in sorted(model.regions.items()):
         h.update(name.encode())
         h.update(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
-    lm = model.landmarks
+    lm = model.landmarks if landmarks is None else landmarks
     h.update("\0".join(lm.names).encode())
     h.update(np.ascontiguousarray(lm.triangles, dtype=np.int64).tobytes())
     h.update(np.ascontiguousarray(lm.weights, dtype=np.float64).tobytes())

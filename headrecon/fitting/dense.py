@@ -65,7 +65,7 @@ from ..errors import FileFormatError, InvalidInputError, ShapeMismatchError
 from ..landmarks import IBUG68, LandmarkSet
 from ..landmarks2d.maps import canonical_face_mesh
 from ..mesh import Mesh
-from ..model import Model
+from ..model import Model, hash_regions_and_landmarks
 from ..registration import NICPConfig, SurfaceIndex, nricp, procrustes
 
 __all__ = [
@@ -321,16 +321,8 @@ def mean_digest(model: Model) -> str:
     h = hashlib.sha1(b"dense-map-mean/2")
     h.update(np.ascontiguousarray(model.shape.mean, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(model.faces, dtype=np.int64).tobytes())
-    for name, ids in sorted(model.regions.items()):
-        h.update(name.encode())
-        h.update(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
     lm = model.landmarks
-    ibug = [n for n in IBUG68 if n in lm]
-    if ibug:
-        sub = lm.subset(ibug)
-        h.update("\0".join(sub.names).encode())
-        h.update(np.ascontiguousarray(sub.triangles, dtype=np.int64).tobytes())
-        h.update(np.ascontiguousarray(sub.weights, dtype=np.float64).tobytes())
+    hash_regions_and_landmarks(h, model, lm.subset([n for n in IBUG68 if n in lm]))
     return h.hexdigest()[:16]
 
 
