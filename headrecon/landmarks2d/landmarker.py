@@ -102,9 +102,10 @@ class FaceLandmarks:
         ibug68: (68, 2) float64 px: the iBUG-68 equivalents (see :mod:`.maps`).
         box: (4,) float64 the detection box ``(x_min, y_min, x_max, y_max)``, px.
         score: detector confidence in [0, 1].
-        presence: the mesh network's face-presence probability in [0, 1] (the lower of
-            the direct and the mirrored pass).
-        roi: the rotated square fed to the mesh network (of the last direct pass).
+        presence: the mesh network's face-presence probability in [0, 1] on the
+            detection's region (the first pass; a second or mirrored pass refines the
+            points only where its own presence reaches ``min_presence``).
+        roi: the rotated square fed to the mesh network (of the last direct pass used).
         iris: (10, 2) float64 px with ``model="attention"`` (None with the plain mesh):
             MediaPipe's points 468–477; 468–472 (centre first) are the iris of the eye at
             mesh points 33/133 (the subject's right eye, on the image's left in a frontal
@@ -280,15 +281,20 @@ class FaceLandmarker:
         cfg = self.config
         roi = roi_from_detection(detection, image.shape[:2], cfg.roi_scale)
         points, iris, presence = self._pass(image, roi)
-        if cfg.second_pass:
-            roi = roi_from_points(points, cfg.roi_scale)
-            points, iris, presence = self._pass(image, roi)
-        if cfg.mirror:
+        # The first pass decides whether there is a face (its presence is MediaPipe's);
+        # a later pass only refines the points, and only where it is sure of the face
+        # itself (at ~75 deg yaw a pass on the first points' region can lose it).
+        if cfg.second_pass and presence >= cfg.min_presence:
+            roi2 = roi_from_points(points, cfg.roi_scale)
+            p2, i2, s2 = self._pass(image, roi2)
+            if s2 >= cfg.min_presence:
+                roi, points, iris = roi2, p2, i2
+        if cfg.mirror and presence >= cfg.min_presence:
             m_points, m_iris, m_presence = self._pass(image, roi, mirror=True)
-            points = (points + m_points) / 2
-            if iris is not None and m_iris is not None:
-                iris = (iris + _match_iris(iris, m_iris)) / 2
-            presence = min(presence, m_presence)
+            if m_presence >= cfg.min_presence:
+                points = (points + m_points) / 2
+                if iris is not None and m_iris is not None:
+                    iris = (iris + _match_iris(iris, m_iris)) / 2
         ibug = mesh_to_ibug68(points[:, :2])
         for a in (points, ibug, iris):
             if a is not None:

@@ -190,3 +190,43 @@ def test_points_key_names_what_decides_the_points():
     assert LandmarkerConfig(second_pass=False, mirror=False, threads=1).points_key == "mesh"
     assert LandmarkerConfig(model="attention", mirror=False).points_key == \
         "attention+second-pass"
+
+
+def test_later_passes_refine_the_points_only_where_they_see_the_face(monkeypatch):
+    """The first pass decides whether there is a face; the second and mirrored pass change
+    the points only when their own presence reaches min_presence (a network stand-in
+    returns points shifted by the pass number and the presence given)."""
+    from headrecon.landmarks2d import FaceLandmarker
+    from headrecon.landmarks2d.detector import FaceDetection
+
+    rng = np.random.default_rng(1)
+    base = np.column_stack([rng.uniform(40, 150, (468, 2)), np.zeros(468)])
+    base[33, :2], base[263, :2] = [70, 90], [120, 90]
+
+    def run(presences):
+        calls = []
+
+        def fake(self, tensor):
+            calls.append(1)
+            return base + [len(calls), 0, 0], None, presences[len(calls) - 1]
+
+        monkeypatch.setattr(FaceLandmarker, "run_attention", fake)
+        monkeypatch.setattr(FaceLandmarker, "preprocess",
+                            lambda self, image, roi, mirror=False: np.zeros((1, 192, 192, 3)))
+        kp = np.zeros((6, 2))
+        kp[0], kp[1] = [80, 90], [120, 90]
+        det = FaceDetection(np.array([50.0, 50.0, 150.0, 150.0]), kp, 0.9)
+        out = FaceLandmarker("unused.onnx")(np.zeros((200, 200, 3), np.uint8), det)
+        return out, len(calls)
+
+    first, n = run([0.9, 0.2, 0.2])
+    assert n == 3 and first.presence == 0.9
+    second_only, _ = run([0.9, 0.9, 0.2])
+    both, _ = run([0.9, 0.9, 0.9])
+    absent, n_absent = run([0.2, 0.9, 0.9])
+    assert n_absent == 1 and absent.presence == 0.2  # no face: no refinement runs
+    d1 = first.points[:, :2] - second_only.points[:, :2]
+    assert np.abs(d1).max() > 0.1  # the second pass was used
+    assert np.abs(both.points - second_only.points).max() > 0.1  # and the mirrored one
+    # refinements that lose the face leave the first pass's points, as no refinement does
+    np.testing.assert_allclose(first.points, absent.points)
