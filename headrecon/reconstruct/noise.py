@@ -107,6 +107,10 @@ class ObservationNoise:
         loo_coverage: observation -> region (and ``"all"``) -> [1σ, 2σ] Mahalanobis
             coverage of the calibration views' leave-one-out errors under the fitted
             scales (the calibration set's own coverage, for reports).
+        detector: :attr:`headrecon.landmarks2d.LandmarkerConfig.points_key` of the
+            detections the views were fitted to (files that predate the key read as
+            ``"mesh"``, MediaPipe's single pass): :func:`find_noise` uses a calibration
+            only for the detector it was measured with.
     """
 
     model_digest: str
@@ -121,6 +125,7 @@ class ObservationNoise:
     source: str = ""
     loo_mean_mm: dict = field(default_factory=dict)
     loo_coverage: dict = field(default_factory=dict)
+    detector: str = ""
 
     def of(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """``(b, R)`` of observation ``name``."""
@@ -361,13 +366,16 @@ def fit_noise(
     regressor_key: str,
     regions: dict | None = None,
     source: str = "",
+    detector: str | None = None,
 ) -> ObservationNoise:
     """Estimate ``(b, R)`` of each observation, the residual variance, the variance scales
     and the default observation from calibration views (see the module docstring).
 
     Args:
         regions: name -> vertex ids; each gets its own variance scale (the rest of the
-            vertices the one fitted on all of them)."""
+            vertices the one fitted on all of them).
+        detector: the ``points_key`` of the views' detections (default: the default
+            landmarker's, which :func:`observe_views` fits to)."""
     f_true = _feature_truth(regressor, obs.p_true)
     res2 = ((obs.truth - regressor.head.instance(obs.p_true)) ** 2).sum(-1)  # (n, V)
     residual_var = res2.mean(0)
@@ -393,7 +401,13 @@ def fit_noise(
     default = min(OBSERVATIONS, key=lambda nm: loo[nm])
     return ObservationNoise(model_digest, regressor_key, regressor.face_ear.n_components,
                             bias, covs, residual_var, scales, default, len(obs), source, loo,
-                            loo_cov)
+                            loo_cov, _default_detector() if detector is None else detector)
+
+
+def _default_detector() -> str:
+    from ..landmarks2d import LandmarkerConfig
+
+    return LandmarkerConfig().points_key
 
 
 def _loo_ratios(regressor, obs: Observations, name: str, e: np.ndarray, ok: np.ndarray,
@@ -488,20 +502,28 @@ def _package_dir() -> Path:
     return Path(__file__).resolve().parent.parent / "data" / "regression_noise"
 
 
-def find_noise(model_digest: str, regressor_key: str, cache=None) -> ObservationNoise | None:
+def find_noise(model_digest: str, regressor_key: str, cache=None, *,
+               detector: str | None = None) -> ObservationNoise | None:
     """The calibration for this model and regressor config: from
     ``<cache>/regression_noise/`` (built by ``benchmarks/regression_noise.py``), else the
     one shipped in ``headrecon/data/regression_noise/`` (the synthetic default's and
-    ICT-FaceKit's), else ``None``."""
+    ICT-FaceKit's), else ``None`` — only one measured on the detections of ``detector``
+    (default: the default landmarker's); others are passed over with a warning."""
     from ..cache import cache_dir
 
+    want = _default_detector() if detector is None else detector
     for d in (cache_dir(cache) / "regression_noise", _package_dir()):
         p = noise_path(model_digest, regressor_key, d)
         if p.exists():
             try:
-                return load_noise(p)
+                noise = load_noise(p)
             except InvalidInputError as e:
                 log.warning("%s; ignored", e)
+                continue
+            if noise.detector == want:
+                return noise
+            log.warning("%s: measured on %r detections, not %r; ignored (measure it again "
+                        "with benchmarks/regression_noise.py)", p, noise.detector, want)
     return None
 
 
@@ -515,7 +537,7 @@ def save_noise(noise: ObservationNoise, path) -> Path:
             "regressor_key": noise.regressor_key, "n_features": noise.n_features,
             "default": noise.default,
             "n_views": noise.n_views, "source": noise.source, "loo_mean_mm": noise.loo_mean_mm,
-            "loo_coverage": noise.loo_coverage,
+            "loo_coverage": noise.loo_coverage, "detector": noise.detector,
             "observations": list(noise.cov)}
     arrays = {"residual_var": noise.residual_var.astype(np.float32),
               "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
@@ -553,7 +575,8 @@ def load_noise(path) -> ObservationNoise:
             a["residual_var"].astype(np.float64),
             {n: a[f"scale{i}"].astype(np.float64) for i, n in enumerate(names)},
             meta["default"], int(meta["n_views"]), meta.get("source", ""),
-            dict(meta.get("loo_mean_mm", {})), dict(meta.get("loo_coverage", {})))
+            dict(meta.get("loo_mean_mm", {})), dict(meta.get("loo_coverage", {})),
+            meta.get("detector", "mesh"))
     except KeyError as e:
         raise InvalidInputError(f"{path}: expected a regression-noise entry {e}, got none"
                                 ) from None

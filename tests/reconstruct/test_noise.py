@@ -2,6 +2,7 @@
 on held-out renders."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -134,3 +135,25 @@ def test_ict_facekit_calibration_ships_for_the_imported_model(ict_model, tmp_pat
         for region, (c1, c2) in per_region.items():
             assert abs(c1 - SIGMA_LEVELS[0]) < 0.05 and abs(c2 - SIGMA_LEVELS[1]) < 0.05, (
                 name, region, c1, c2)
+
+
+def test_find_noise_uses_a_calibration_only_for_its_detector(tmp_path, caplog):
+    """A calibration is measured on one landmarker's detections; one of another (here a
+    file that predates the key, which reads as MediaPipe's single pass) is passed over
+    with a warning, and found when that detector is asked for."""
+    from dataclasses import replace
+
+    from headrecon.reconstruct.noise import find_noise, load_noise, noise_path, save_noise
+
+    shipped = sorted((Path(__file__).resolve().parents[2] / "headrecon" / "data" /
+                      "regression_noise").glob("*.npz"))[0]
+    noise = load_noise(shipped)
+    assert noise.detector == "mesh+second-pass+mirror"  # LandmarkerConfig().points_key
+    old = replace(noise, model_digest="0123456789abcdef", detector="mesh")
+    path = save_noise(old, noise_path(old.model_digest, old.regressor_key,
+                                      tmp_path / "regression_noise"))
+    with caplog.at_level("WARNING", logger="headrecon.reconstruct.noise"):
+        assert find_noise(old.model_digest, old.regressor_key, cache=tmp_path) is None
+    assert "'mesh' detections" in caplog.text
+    got = find_noise(old.model_digest, old.regressor_key, cache=tmp_path, detector="mesh")
+    assert got is not None and got.detector == "mesh" and path.exists()
