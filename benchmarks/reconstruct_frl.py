@@ -26,8 +26,8 @@ all photos and over the 20 people held out of the ear network's fine-tuning
 the held-out row measures the default network on unseen ears).
 
 Run: ``OPENBLAS_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python
-benchmarks/reconstruct_frl.py --models M... [--ear-model default|synthetic] [--photos 70]
-[--out DIR]``. Never commit its
+benchmarks/reconstruct_frl.py --models M... [--ear-model default|synthetic]
+[--regression noisy|gaussian] [--photos 70] [--out DIR] [--cache-dir DIR]``. Never commit its
 outputs (derived from ../shared/data).
 """
 
@@ -69,6 +69,9 @@ def main() -> None:
     ap.add_argument("--ear-model", default="default",
                     help="ear network (headrecon.ears.EarConfig.network): default (fine-tuned "
                     "on the FRL training people), synthetic, a cache name or .onnx")
+    ap.add_argument("--regression", choices=("noisy", "gaussian"), default=None,
+                    help="the regression map (headrecon reconstruct --regression; default: "
+                         "the regressor's, noisy where a calibration is found)")
     args = ap.parse_args()
 
     from headrecon.cli.ears import _ensure_ears
@@ -86,7 +89,8 @@ def main() -> None:
     _, held_out = frl_split(FRL)
     ear_config = EarConfig(network=args.ear_model)
     report = {"photos": len(photos), "normaliser": "outer-eye-corner distance (FRL 18-27)",
-              "ear_model": args.ear_model, "ear_network_held_out_people": list(held_out),
+              "ear_model": args.ear_model, "regression": args.regression or "default",
+              "ear_network_held_out_people": list(held_out),
               "models": {}}
     for spec in args.models:
         model = _ensure_ears(resolve_model(spec, args.cache_dir))
@@ -101,7 +105,8 @@ def main() -> None:
             img = load_image(photo)
             try:
                 rec = reconstruct(img, model, regressor=reg, cache=args.cache_dir,
-                                  name=photo.name, ear_config=ear_config)
+                                  name=photo.name, ear_config=ear_config,
+                                  method=args.regression)
             except Exception as e:  # noqa: BLE001 - counted and reported
                 fails.append(f"{photo.name}: {e}")
                 continue

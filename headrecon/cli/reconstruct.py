@@ -55,6 +55,7 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
                       ears=args.ears, landmarks=args.landmarks,
                       landmarker_config=LandmarkerConfig(model=args.landmarker),
                       ear_config=EarConfig(network=args.ear_model),
+                      method=getattr(args, "regression", None),
                       device=None if args.device == "cpu" else args.device)
     files = {}
     for key, mesh in (("head", rec.head), ("head_expression", rec.head_expression)):
@@ -154,6 +155,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ear-model", default="default",
                    help="ear network: default (fine-tuned on the FRL London training people), "
                    "synthetic (synthetic renders only), a cache name or an .onnx file")
+    p.add_argument("--regression", choices=("noisy", "gaussian"), default=None,
+                   help="head from face and ears: noisy (the conditional with the "
+                        "observation noise measured on renders, and its calibrated "
+                        "uncertainty; the default where a calibration ships) or gaussian "
+                        "(noise-free: the lifted ears taken as exact; measured closer to "
+                        "the hand-placed ears on FRL photos, see docs/reconstruction.md)")
     p.add_argument("--uncertainty", action="store_true",
                    help="(kept for old scripts: the per-vertex uncertainty, std_mm.npy and "
                    "uncertainty.ply, is now always written)")

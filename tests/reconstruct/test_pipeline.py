@@ -126,3 +126,14 @@ def test_reconstruct_with_the_attention_mesh_fits_its_points(example, landmark_c
     moved = np.linalg.norm(att.fitted.vertices - rec.fitted.vertices, axis=1)
     assert moved.max() > 0.1  # mm
     assert head_error_mm(att.head, model) < 2.5
+
+
+def test_cli_regression_choice_reaches_the_parameters(landmark_cache, tmp_path):
+    from headrecon.cli.main import main
+
+    out = tmp_path / "g"
+    assert main(["reconstruct", str(EXAMPLE), "-o", str(out), "--regression", "gaussian",
+                 "--cache-dir", str(landmark_cache)]) == 0
+    params = json.loads((out / "parameters.json").read_text())
+    assert params["regression"]["method"] == "gaussian"
+    assert (out / "std_mm.npy").exists()
