@@ -63,6 +63,7 @@ import numpy as np
 from .._validate import as_array
 from ..errors import FileFormatError, InvalidInputError, ShapeMismatchError
 from ..landmarks import IBUG68, LandmarkSet
+from ..landmarks2d.landmarker import SINGLE_PASS_KEY, default_points_key
 from ..landmarks2d.maps import canonical_face_mesh
 from ..mesh import Mesh
 from ..model import Model, hash_regions_and_landmarks
@@ -121,7 +122,7 @@ DENSE_GROUPS: dict[str, tuple[int, ...]] = {
 _FORMAT = "headrecon-dense-map"
 #: The detections of refined maps that predate :attr:`DenseMap.detector`: MediaPipe's
 #: single pass of the plain mesh.
-LEGACY_DETECTOR = "mesh"
+LEGACY_DETECTOR = SINGLE_PASS_KEY
 
 
 def dense_name(i: int) -> str:
@@ -1033,10 +1034,9 @@ def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = No
     passed over with a warning.
     """
     from ..cache import cache_dir as _cache_dir
-    from ..landmarks2d import LandmarkerConfig
 
     _check_model(model)
-    want = LandmarkerConfig().points_key if detector is None else detector
+    want = default_points_key() if detector is None else detector
     digest = model.digest()
     root = _cache_dir(cache_dir)
     files = _map_files(root)

@@ -39,7 +39,7 @@ from .detector import FaceDetection
 from .image import as_rgb
 
 __all__ = ["FaceLandmarks", "LandmarkerConfig", "FaceLandmarker", "roi_from_detection",
-           "roi_from_points"]
+           "roi_from_points", "SINGLE_PASS_KEY", "default_points_key"]
 
 N_MESH_POINTS = 468
 
@@ -89,6 +89,17 @@ class LandmarkerConfig:
         if self.mirror:
             parts.append("mirror")
         return "+".join(parts)
+
+
+#: :attr:`LandmarkerConfig.points_key` of MediaPipe's single pass of the plain mesh: what
+#: dense maps and noise calibrations written before they recorded the key were measured on.
+SINGLE_PASS_KEY = "mesh"
+
+
+def default_points_key() -> str:
+    """:attr:`LandmarkerConfig.points_key` of the default landmarker (what dense maps and
+    noise calibrations are looked up for)."""
+    return LandmarkerConfig().points_key
 
 
 @dataclass(frozen=True, eq=False)

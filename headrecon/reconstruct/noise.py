@@ -54,6 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import HeadreconError, InvalidInputError
+from ..landmarks2d.landmarker import SINGLE_PASS_KEY, default_points_key
 from ..model import Model
 
 __all__ = [
@@ -401,13 +402,7 @@ def fit_noise(
     default = min(OBSERVATIONS, key=lambda nm: loo[nm])
     return ObservationNoise(model_digest, regressor_key, regressor.face_ear.n_components,
                             bias, covs, residual_var, scales, default, len(obs), source, loo,
-                            loo_cov, _default_detector() if detector is None else detector)
-
-
-def _default_detector() -> str:
-    from ..landmarks2d import LandmarkerConfig
-
-    return LandmarkerConfig().points_key
+                            loo_cov, default_points_key() if detector is None else detector)
 
 
 def _loo_ratios(regressor, obs: Observations, name: str, e: np.ndarray, ok: np.ndarray,
@@ -511,7 +506,7 @@ def find_noise(model_digest: str, regressor_key: str, cache=None, *,
     (default: the default landmarker's); others are passed over with a warning."""
     from ..cache import cache_dir
 
-    want = _default_detector() if detector is None else detector
+    want = default_points_key() if detector is None else detector
     for d in (cache_dir(cache) / "regression_noise", _package_dir()):
         p = noise_path(model_digest, regressor_key, d)
         if p.exists():
@@ -576,7 +571,7 @@ def load_noise(path) -> ObservationNoise:
             {n: a[f"scale{i}"].astype(np.float64) for i, n in enumerate(names)},
             meta["default"], int(meta["n_views"]), meta.get("source", ""),
             dict(meta.get("loo_mean_mm", {})), dict(meta.get("loo_coverage", {})),
-            meta.get("detector", "mesh"))
+            meta.get("detector", SINGLE_PASS_KEY))
     except KeyError as e:
         raise InvalidInputError(f"{path}: expected a regression-noise entry {e}, got none"
                                 ) from None
