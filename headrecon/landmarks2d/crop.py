@@ -108,7 +108,6 @@ def crop_to_tensor(
 
 
 _TAB = 32  # INTER_TAB_SIZE = 1 << INTER_BITS
-_COEF_BITS = 15  # INTER_REMAP_COEF_BITS
 
 
 def warp_bilinear_u8(image: np.ndarray, dst_from_src: np.ndarray, out_size: tuple[int, int],
@@ -121,6 +120,12 @@ def warp_bilinear_u8(image: np.ndarray, dst_from_src: np.ndarray, out_size: tupl
     exactly; the weighted sum is rounded by ``(s + 2¹⁴) >> 15``. Outside samples are 0
     (``border="zero"``) or the nearest edge pixel (``"replicate"``).
 
+    The source points are computed here (OpenCV 4.x's ``WarpPerspectiveInvoker``); the
+    interpolation is ``cv::remap`` with those fixed-point maps (``CV_16SC2`` block corners,
+    ``CV_16UC1`` fraction index ``32·ay + ax``), which OpenCV 5 still computes with the
+    15-bit integer weights above — bit for bit the formula (a test checks it against a
+    numpy transcription) and about 6× faster than that transcription.
+
     Args:
         image: (H, W, C) uint8.
         dst_from_src: (3, 3) float, maps source px to output px (OpenCV's convention).
@@ -128,6 +133,8 @@ def warp_bilinear_u8(image: np.ndarray, dst_from_src: np.ndarray, out_size: tupl
     Returns:
         (h, w, C) uint8.
     """
+    import cv2
+
     if border not in ("zero", "replicate"):
         raise ValueError(f"border: expected 'zero' or 'replicate', got {border!r}")
     w, h = out_size
@@ -139,20 +146,13 @@ def warp_bilinear_u8(image: np.ndarray, dst_from_src: np.ndarray, out_size: tupl
     ww = inv[2, 0] * xs + (inv[2, 1] * ys + inv[2, 2])
     scale = np.where(ww != 0, _TAB / np.where(ww != 0, ww, 1.0), 0.0)
     lim = (-(2.0**31), 2.0**31 - 1)
-    xi = np.rint(np.clip(xw * scale, *lim)).astype(np.int64).ravel()
-    yi = np.rint(np.clip(yw * scale, *lim)).astype(np.int64).ravel()
-    sx, sy = xi >> 5, yi >> 5
-    ax, ay = (xi & (_TAB - 1)).astype(np.int32), (yi & (_TAB - 1)).astype(np.int32)
-    weights = ((_TAB - ax) * (_TAB - ay) * _TAB, ax * (_TAB - ay) * _TAB,
-               (_TAB - ax) * ay * _TAB, ax * ay * _TAB)
-    hh, ww_ = image.shape[:2]
-    flat = np.ascontiguousarray(image).reshape(hh * ww_, image.shape[2])
-    acc = np.zeros((h * w, image.shape[2]), np.int32)
-    for (dx, dy), wt in zip(((0, 0), (1, 0), (0, 1), (1, 1)), weights, strict=True):
-        px, py = sx + dx, sy + dy
-        idx = np.clip(py, 0, hh - 1) * ww_ + np.clip(px, 0, ww_ - 1)
-        if border == "zero":
-            wt = wt * ((px >= 0) & (px < ww_) & (py >= 0) & (py < hh))
-        acc += flat[idx].astype(np.int32) * wt[:, None]
-    out = (acc + (1 << (_COEF_BITS - 1))) >> _COEF_BITS
-    return np.clip(out, 0, 255).astype(np.uint8).reshape(h, w, image.shape[2])
+    xi = np.rint(np.clip(xw * scale, *lim)).astype(np.int64)
+    yi = np.rint(np.clip(yw * scale, *lim)).astype(np.int64)
+    # block corners saturated to int16 as OpenCV does (such points are far outside)
+    corners = np.stack([np.clip(xi >> 5, -32768, 32767), np.clip(yi >> 5, -32768, 32767)],
+                       axis=-1).astype(np.int16)
+    fraction = ((yi & (_TAB - 1)) * _TAB + (xi & (_TAB - 1))).astype(np.uint16)
+    mode = cv2.BORDER_CONSTANT if border == "zero" else cv2.BORDER_REPLICATE
+    out = cv2.remap(np.ascontiguousarray(image), corners, fraction, cv2.INTER_LINEAR,
+                    borderMode=mode, borderValue=0)
+    return out.reshape(h, w, image.shape[2])
