@@ -20,6 +20,7 @@ clockwise on screen (from +x towards +y).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,10 +109,11 @@ def crop_to_tensor(
 
 
 _TAB = 32  # INTER_TAB_SIZE = 1 << INTER_BITS
+_COEF_BITS = 15  # INTER_REMAP_COEF_BITS
 
 
 def warp_bilinear_u8(image: np.ndarray, dst_from_src: np.ndarray, out_size: tuple[int, int],
-                     border: str) -> np.ndarray:
+                     border: str, *, reference: bool = False) -> np.ndarray:
     """``cv::warpPerspective(..., INTER_LINEAR)`` of a uint8 image, as OpenCV 4.x computes it.
 
     For each output pixel (x, y) the source point is ``M⁻¹ (x, y, 1)``, scaled by 32 and
@@ -120,23 +122,31 @@ def warp_bilinear_u8(image: np.ndarray, dst_from_src: np.ndarray, out_size: tupl
     exactly; the weighted sum is rounded by ``(s + 2¹⁴) >> 15``. Outside samples are 0
     (``border="zero"``) or the nearest edge pixel (``"replicate"``).
 
-    The source points are computed here (OpenCV 4.x's ``WarpPerspectiveInvoker``); the
+    The source points are computed here (OpenCV 4.x's ``WarpPerspectiveInvoker``). The
     interpolation is ``cv::remap`` with those fixed-point maps (``CV_16SC2`` block corners,
-    ``CV_16UC1`` fraction index ``32·ay + ax``), which OpenCV 5 still computes with the
-    15-bit integer weights above — bit for bit the formula (a test checks it against a
-    numpy transcription) and about 6× faster than that transcription.
+    ``CV_16UC1`` fraction index ``32·ay + ax``), which OpenCV (4.x, and 5.1) computes with
+    the 15-bit integer weights above, about 6× faster than the same sum in numpy; the
+    numpy sum (``reference=True``) is used instead if a one-off check finds the installed
+    OpenCV's remap different from it.
 
     Args:
         image: (H, W, C) uint8.
         dst_from_src: (3, 3) float, maps source px to output px (OpenCV's convention).
         out_size: (w, h) of the output.
+        reference: compute the interpolation in numpy.
     Returns:
         (h, w, C) uint8.
     """
-    import cv2
-
     if border not in ("zero", "replicate"):
         raise ValueError(f"border: expected 'zero' or 'replicate', got {border!r}")
+    xi, yi = _source_points(dst_from_src, out_size)
+    if not reference and _remap_is_fixed_point():
+        return _interpolate_remap(image, xi, yi, border)
+    return _interpolate_numpy(image, xi, yi, border)
+
+
+def _source_points(dst_from_src: np.ndarray, out_size: tuple[int, int]):
+    """(h, w) int64 source points of the output pixels, in 1/32 px (rounded half to even)."""
     w, h = out_size
     inv = np.linalg.inv(np.asarray(dst_from_src, dtype=np.float64))
     xs = np.arange(w, dtype=np.float64)[None, :]
@@ -148,6 +158,13 @@ def warp_bilinear_u8(image: np.ndarray, dst_from_src: np.ndarray, out_size: tupl
     lim = (-(2.0**31), 2.0**31 - 1)
     xi = np.rint(np.clip(xw * scale, *lim)).astype(np.int64)
     yi = np.rint(np.clip(yw * scale, *lim)).astype(np.int64)
+    return xi, yi
+
+
+def _interpolate_remap(image: np.ndarray, xi: np.ndarray, yi: np.ndarray,
+                       border: str) -> np.ndarray:
+    import cv2
+
     # block corners saturated to int16 as OpenCV does (such points are far outside)
     corners = np.stack([np.clip(xi >> 5, -32768, 32767), np.clip(yi >> 5, -32768, 32767)],
                        axis=-1).astype(np.int16)
@@ -155,4 +172,46 @@ def warp_bilinear_u8(image: np.ndarray, dst_from_src: np.ndarray, out_size: tupl
     mode = cv2.BORDER_CONSTANT if border == "zero" else cv2.BORDER_REPLICATE
     out = cv2.remap(np.ascontiguousarray(image), corners, fraction, cv2.INTER_LINEAR,
                     borderMode=mode, borderValue=0)
-    return out.reshape(h, w, image.shape[2])
+    return out.reshape(*xi.shape, image.shape[2])
+
+
+def _interpolate_numpy(image: np.ndarray, xi: np.ndarray, yi: np.ndarray,
+                       border: str) -> np.ndarray:
+    h, w = xi.shape
+    xi, yi = xi.ravel(), yi.ravel()
+    sx, sy = xi >> 5, yi >> 5
+    ax, ay = (xi & (_TAB - 1)).astype(np.int32), (yi & (_TAB - 1)).astype(np.int32)
+    weights = ((_TAB - ax) * (_TAB - ay) * _TAB, ax * (_TAB - ay) * _TAB,
+               (_TAB - ax) * ay * _TAB, ax * ay * _TAB)
+    hh, ww_ = image.shape[:2]
+    flat = np.ascontiguousarray(image).reshape(hh * ww_, image.shape[2])
+    acc = np.zeros((h * w, image.shape[2]), np.int32)
+    for (dx, dy), wt in zip(((0, 0), (1, 0), (0, 1), (1, 1)), weights, strict=True):
+        px, py = sx + dx, sy + dy
+        idx = np.clip(py, 0, hh - 1) * ww_ + np.clip(px, 0, ww_ - 1)
+        if border == "zero":
+            wt = wt * ((px >= 0) & (px < ww_) & (py >= 0) & (py < hh))
+        acc += flat[idx].astype(np.int32) * wt[:, None]
+    out = (acc + (1 << (_COEF_BITS - 1))) >> _COEF_BITS
+    return np.clip(out, 0, 255).astype(np.uint8).reshape(h, w, image.shape[2])
+
+
+@functools.cache
+def _remap_is_fixed_point() -> bool:
+    """Whether the installed OpenCV's ``remap`` gives the numpy sum bit for bit (checked
+    once per process on a random image, a rotated region half outside it, both borders)."""
+    rng = np.random.default_rng(5)
+    image = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    c, s = np.cos(0.7), np.sin(0.7)
+    m = np.array([[1.3 * c, -1.3 * s, 12.0], [1.3 * s, 1.3 * c, -20.0], [1e-4, 0.0, 1.0]])
+    xi, yi = _source_points(m, (48, 48))
+    ok = all(np.array_equal(_interpolate_remap(image, xi, yi, b),
+                            _interpolate_numpy(image, xi, yi, b))
+             for b in ("zero", "replicate"))
+    if not ok:
+        import logging
+
+        logging.getLogger(__name__).warning(
+            "this OpenCV's remap does not interpolate in OpenCV 4.x's fixed point; the face "
+            "crops use the (slower) numpy sum")
+    return ok

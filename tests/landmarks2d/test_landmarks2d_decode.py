@@ -57,40 +57,15 @@ def test_weighted_nms_blends_overlaps_and_keeps_separate_faces():
     assert len(b0) == len(k0) == len(s0) == 0
 
 
-def _fixed_point_warp_reference(image, dst_from_src, out_size, border):
-    """OpenCV 4.x's fixed-point ``warpPerspective`` written out in numpy (1/32-px source
-    points rounded half to even, weights (32 - ax)(32 - ay)·32 ... summing to 2¹⁵, the sum
-    rounded by (s + 2¹⁴) >> 15; outside samples 0 or the nearest edge pixel)."""
-    w, h = out_size
-    inv = np.linalg.inv(np.asarray(dst_from_src, dtype=np.float64))
-    xs = np.arange(w, dtype=np.float64)[None, :]
-    ys = np.arange(h, dtype=np.float64)[:, None]
-    xw = inv[0, 0] * xs + (inv[0, 1] * ys + inv[0, 2])
-    yw = inv[1, 0] * xs + (inv[1, 1] * ys + inv[1, 2])
-    ww = inv[2, 0] * xs + (inv[2, 1] * ys + inv[2, 2])
-    scale = np.where(ww != 0, 32 / np.where(ww != 0, ww, 1.0), 0.0)
-    xi = np.rint(np.clip(xw * scale, -(2.0**31), 2.0**31 - 1)).astype(np.int64).ravel()
-    yi = np.rint(np.clip(yw * scale, -(2.0**31), 2.0**31 - 1)).astype(np.int64).ravel()
-    sx, sy, ax, ay = xi >> 5, yi >> 5, xi & 31, yi & 31
-    weights = ((32 - ax) * (32 - ay) * 32, ax * (32 - ay) * 32, (32 - ax) * ay * 32,
-               ax * ay * 32)
-    hh, ww_ = image.shape[:2]
-    flat = image.reshape(hh * ww_, image.shape[2])
-    acc = np.zeros((h * w, image.shape[2]), np.int64)
-    for (dx, dy), wt in zip(((0, 0), (1, 0), (0, 1), (1, 1)), weights, strict=True):
-        px, py = sx + dx, sy + dy
-        idx = np.clip(py, 0, hh - 1) * ww_ + np.clip(px, 0, ww_ - 1)
-        if border == "zero":
-            wt = wt * ((px >= 0) & (px < ww_) & (py >= 0) & (py < hh))
-        acc += flat[idx].astype(np.int64) * wt[:, None]
-    out = (acc + (1 << 14)) >> 15
-    return np.clip(out, 0, 255).astype(np.uint8).reshape(h, w, image.shape[2])
-
-
 def test_fixed_point_warp_is_the_formula_bit_for_bit(rng):
-    """The warp (cv::remap with fixed-point maps) against the formula in numpy, on random
-    images and regions — rotated, mirrored, partly or wholly outside the image."""
+    """The warp (cv::remap with fixed-point maps) against the same sum in numpy
+    (``reference=True``), on random images and regions — rotated, mirrored, partly or
+    wholly outside the image; and this OpenCV passes the one-off check that picks remap."""
     import cv2
+
+    from headrecon.landmarks2d.crop import _remap_is_fixed_point
+
+    assert _remap_is_fixed_point()
 
     for t in range(40):
         hh, ww_ = rng.integers(30, 400, 2)
@@ -104,8 +79,9 @@ def test_fixed_point_warp_is_the_formula_bit_for_bit(rng):
             dst = dst[[3, 2, 1, 0]]
         m = cv2.getPerspectiveTransform(rect.corners(), dst)
         for border in ("zero", "replicate"):
-            np.testing.assert_array_equal(warp_bilinear_u8(img, m, (n, n), border),
-                                          _fixed_point_warp_reference(img, m, (n, n), border))
+            np.testing.assert_array_equal(
+                warp_bilinear_u8(img, m, (n, n), border),
+                warp_bilinear_u8(img, m, (n, n), border, reference=True))
 
 
 @pytest.mark.parametrize("border", ["zero", "replicate"])
