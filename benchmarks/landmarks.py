@@ -48,12 +48,11 @@ def main() -> int:
         images = [np.random.default_rng(0).integers(0, 256, (1350, 1350, 3), dtype=np.uint8)]
     print(f"{len(images)} photo(s) of {images[0].shape[1]}x{images[0].shape[0]}, "
           f"{args.repeats} repeats, {os.cpu_count()} CPU cores")
-    single = {"second_pass": False, "mirror": False}
     for threads in (0, 1):
         det = FaceDetector(config=DetectorConfig(threads=threads), cache=args.cache_dir)
-        meshes = {"single pass": FaceLandmarker(config=LandmarkerConfig(threads=threads,
-                                                                        **single),
-                                                cache=args.cache_dir),
+        meshes = {"single pass": FaceLandmarker(
+                      config=LandmarkerConfig.single_pass(threads=threads),
+                      cache=args.cache_dir),
                   "default (3 passes)": FaceLandmarker(config=LandmarkerConfig(
                       threads=threads), cache=args.cache_dir)}
         res = det(images[0])  # warm-up: session creation

@@ -64,12 +64,12 @@ def main() -> int:
     ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
                     help="face mesh model (LandmarkerConfig.model)")
     ap.add_argument("--single-pass", action="store_true",
-                    help="MediaPipe's single pass (LandmarkerConfig(second_pass=False, "
-                         "mirror=False)) instead of the default three")
+                    help="MediaPipe's single pass (LandmarkerConfig.single_pass()) instead "
+                         "of the default three")
     args = ap.parse_args()
     frl = Path(args.frl)
-    passes = {"second_pass": False, "mirror": False} if args.single_pass else {}
-    lcfg = LandmarkerConfig(model=args.landmarker, **passes)
+    lcfg = (LandmarkerConfig.single_pass if args.single_pass
+            else LandmarkerConfig)(model=args.landmarker)
 
     neutral = sorted((frl / "neutral_front").glob("*.jpg"))
     smiling = sorted((frl / "smiling_front").glob("*.jpg"))

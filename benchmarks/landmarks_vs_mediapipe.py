@@ -132,9 +132,8 @@ def main() -> int:
     fdet = FaceDetector(config=DetectorConfig(model="full"), cache=args.cache_dir)
     # MediaPipe's static-image mode: one pass (headrecon's default adds a second and a
     # mirrored pass, which MediaPipe does not have)
-    single = {"second_pass": False, "mirror": False}
-    lmk = FaceLandmarker(config=LandmarkerConfig(**single), cache=args.cache_dir)
-    att = FaceLandmarker(config=LandmarkerConfig(model="attention", **single),
+    lmk = FaceLandmarker(config=LandmarkerConfig.single_pass(), cache=args.cache_dir)
+    att = FaceLandmarker(config=LandmarkerConfig.single_pass(model="attention"),
                          cache=args.cache_dir)
     ours_att = {}
 

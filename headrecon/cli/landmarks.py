@@ -71,9 +71,8 @@ def _landmarks_one(args: argparse.Namespace) -> tuple[dict, str]:
     image = load_image(args.image)
     faces = landmarks(image, detector_config=DetectorConfig(model=args.detector,
                                                             min_score=args.min_score),
-                      landmarker_config=LandmarkerConfig(
-                          model=args.mesh, second_pass=not args.single_pass,
-                          mirror=not args.single_pass),
+                      landmarker_config=(LandmarkerConfig.single_pass if args.single_pass
+                                         else LandmarkerConfig)(model=args.mesh),
                       cache=args.cache_dir)
     result = {
         "image": str(args.image),

@@ -75,6 +75,12 @@ class LandmarkerConfig:
             raise InvalidInputError(f"LandmarkerConfig.model: expected 'mesh' or "
                                     f"'attention', got {self.model!r}")
 
+    @classmethod
+    def single_pass(cls, **kw) -> LandmarkerConfig:
+        """MediaPipe's static-image mode: ``second_pass=False, mirror=False`` (other fields
+        as given)."""
+        return cls(second_pass=False, mirror=False, **kw)
+
     @property
     def points_key(self) -> str:
         """What decides the points (not ``threads`` or ``min_presence``), e.g.

@@ -559,7 +559,7 @@ def scan_landmarks(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray |
     # MediaPipe's single pass: what the scan landmarks, the registration's failure
     # thresholds and docs/scans.md were measured with (the second and mirrored pass of the
     # default landmarker were not measured on scans)
-    lcfg = LandmarkerConfig(threads=cfg.detector_threads, second_pass=False, mirror=False)
+    lcfg = LandmarkerConfig.single_pass(threads=cfg.detector_threads)
     canon = canonical_face_mesh().vertices
     canon_c = canon.mean(0)
     canon_r = float(np.linalg.norm(canon - canon_c, axis=1).max())
