@@ -131,6 +131,7 @@ def main() -> None:
     from headrecon.cli.ears import _ensure_ears
     from headrecon.evaluation.reconstruction import EVAL_REGIONS
     from headrecon.io import resolve_model
+    from headrecon.model import ShapeProbe
     from headrecon.reconstruct import RegressorConfig, cached_regressor
     from headrecon.reconstruct.noise import (
         OBSERVATIONS,
@@ -165,7 +166,7 @@ def main() -> None:
     fit_seconds = time.perf_counter() - t0
     regions = {r: model.region(r) for r in EVAL_REGIONS if r in model.regions}
     noise = fit_noise(reg, cal, model_digest=model.digest(), regressor_key=cfg.key(),
-                      regions=regions,
+                      regions=regions, probe=ShapeProbe.of(model, modes=True),
                       source=f"{len(cal)} renders (seeds {args.calibration_seed}, "
                       f"{args.calibration_heads} each, yaws {yaws}, {args.size} px)")
     directory = (REPO / "headrecon" / "data" / "regression_noise" if args.write == "package"

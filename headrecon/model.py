@@ -20,7 +20,7 @@ from .landmarks import LandmarkSet
 from .mesh import Mesh
 from .pca import PCAModel
 
-__all__ = ["Model", "ModelInfo", "STANDARD_REGIONS", "model_digest"]
+__all__ = ["Model", "ModelInfo", "STANDARD_REGIONS", "ShapeProbe", "model_digest"]
 
 # Region names with a fixed meaning across templates (docs/conventions.md).
 STANDARD_REGIONS = ("face", "cranium", "ears", "neck")
@@ -237,3 +237,78 @@ def hash_regions_and_landmarks(h, model: Model, landmarks: LandmarkSet | None = 
     h.update("\0".join(lm.names).encode())
     h.update(np.ascontiguousarray(lm.triangles, dtype=np.int64).tobytes())
     h.update(np.ascontiguousarray(lm.weights, dtype=np.float64).tobytes())
+
+
+#: Vertices of a :class:`ShapeProbe` (evenly spaced over the vertex ids) and its tolerance.
+PROBE_VERTICES = 24
+PROBE_ATOL_MM = 1e-3
+
+
+@dataclass(frozen=True, eq=False)
+class ShapeProbe:
+    """A model's identity as derived data needs it, read with a tolerance.
+
+    :func:`model_digest` hashes the float64 bytes, so a model rebuilt on another CPU — the
+    synthetic default is built from code on first use, and numpy's and torch's SIMD
+    kernels round differently on AVX2 and AVX-512 — gets another digest although it is the
+    same model to 1e-7 (measured: the head model's residual variance on 240 population
+    heads agreed with the shipped calibration's to 6e-8, relative). Files keyed by the
+    digest (dense maps, noise calibrations) also carry a probe, and a lookup that finds no
+    file with the digest accepts one whose probe matches.
+
+    Attributes:
+        structure: 16 hex digits of SHA-1 over the integers: vertex count, triangles,
+            regions (names, ids), landmark names and triangles, and the number of modes
+            when the probe has them. Compared exactly.
+        values: (P,) float64, mm: the mean at :data:`PROBE_VERTICES` vertices spread over
+            the ids, the landmarks on the mean and, with modes, the scaled basis
+            (``basis · std``) at those vertices — each mode's sign and size. Compared
+            within :data:`PROBE_ATOL_MM`.
+    """
+
+    structure: str
+    values: np.ndarray
+
+    @classmethod
+    def of(cls, model: Model, *, modes: bool, landmarks: LandmarkSet | None = None
+           ) -> ShapeProbe:
+        """The probe of ``model`` (``landmarks``: the landmarks it covers, default all)."""
+        import hashlib
+
+        s = model.shape
+        lm = model.landmarks if landmarks is None else landmarks
+        h = hashlib.sha1(b"shape-probe/1")
+        h.update(np.int64(model.n_vertices).tobytes())
+        h.update(np.ascontiguousarray(model.faces, dtype=np.int64).tobytes())
+        for name, ids in sorted(model.regions.items()):
+            h.update(name.encode())
+            h.update(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
+        h.update("\0".join(lm.names).encode())
+        h.update(np.ascontiguousarray(lm.triangles, dtype=np.int64).tobytes())
+        ids = np.unique(np.linspace(0, model.n_vertices - 1, PROBE_VERTICES).round()
+                        .astype(np.int64))
+        parts = [s.mean[ids].ravel(), lm.positions(s.mean).ravel()]
+        if modes:
+            h.update(np.int64(s.n_components).tobytes())
+            rows = (3 * ids[:, None] + np.arange(3)).ravel()
+            parts.append((s.basis[rows] * s.std).ravel())
+        return cls(h.hexdigest()[:16], np.concatenate(parts).astype(np.float64))
+
+    def matches(self, other: ShapeProbe | None, atol_mm: float = PROBE_ATOL_MM) -> bool:
+        """Same structure and every value within ``atol_mm``."""
+        return (other is not None and self.structure == other.structure
+                and self.values.shape == other.values.shape
+                and bool(np.abs(self.values - other.values).max(initial=0.0) <= atol_mm))
+
+    def to_arrays(self) -> dict:
+        """``{"probe": values, "probe_structure": the structure as bytes}`` for an .npz."""
+        return {"probe": self.values,
+                "probe_structure": np.frombuffer(self.structure.encode(), np.uint8)}
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping) -> ShapeProbe | None:
+        """The probe stored by :meth:`to_arrays` in ``arrays``, or ``None`` (older files)."""
+        if "probe" not in arrays or "probe_structure" not in arrays:
+            return None
+        return cls(bytes(arrays["probe_structure"]).decode(),
+                   np.asarray(arrays["probe"], dtype=np.float64))

@@ -35,7 +35,8 @@ A map is built once per model and keyed by :meth:`headrecon.Model.digest`:
    Surrey model (the detector slides them), across it on the coarse synthetic head.
 3. :func:`dense_map_for`: a committed map in ``headrecon/data/dense_maps/<digest>.npz``,
    else the cache's ``<cache>/dense_maps/<digest>.npz``, else a refined map with the same
-   :func:`mean_digest`, else the initial map (built, cached and returned, with a log line
+   :func:`mean_digest` or a matching :func:`mean_probe` (the same mean built on another
+   CPU), else the initial map (built, cached and returned, with a log line
    saying it is unrefined).
 
 The render + detect side that produces :class:`DenseObservations` lives at the edge
@@ -66,7 +67,7 @@ from ..landmarks import IBUG68, LandmarkSet
 from ..landmarks2d.landmarker import SINGLE_PASS_KEY, default_points_key
 from ..landmarks2d.maps import canonical_face_mesh
 from ..mesh import Mesh
-from ..model import Model, hash_regions_and_landmarks
+from ..model import Model, ShapeProbe, hash_regions_and_landmarks
 from ..registration import NICPConfig, SurfaceIndex, nricp, procrustes
 
 __all__ = [
@@ -87,6 +88,7 @@ __all__ = [
     "dense_residuals",
     "initial_dense_map",
     "mean_digest",
+    "mean_probe",
     "refine_dense_map",
     "robust_covariance",
 ]
@@ -177,6 +179,9 @@ class DenseMap:
         detector: :attr:`headrecon.landmarks2d.LandmarkerConfig.points_key` of the
             detections a refined map was refined on (maps written before the key was
             recorded read as :data:`LEGACY_DETECTOR`); ``""`` for an unrefined map.
+        probe: :func:`mean_probe` of the model (``None`` in older files): what
+            :func:`dense_map_for` compares, within a tolerance, when neither digest
+            matches — the same model built on another CPU has other digests.
     """
 
     point_ids: np.ndarray
@@ -191,6 +196,7 @@ class DenseMap:
     modes: np.ndarray | None = None
     mode_covariance: np.ndarray | None = None
     detector: str = ""
+    probe: ShapeProbe | None = None
 
     def __post_init__(self) -> None:
         ids = as_array(self.point_ids, "point_ids", shape=(None,), dtype=np.int64)
@@ -283,6 +289,8 @@ class DenseMap:
                   "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
         if self.modes is not None:
             arrays |= {"modes": self.modes, "mode_covariance": self.mode_covariance}
+        if self.probe is not None:
+            arrays |= self.probe.to_arrays()
         with atomic_path(path, suffix=".npz") as tmp:
             with open(tmp, "wb") as f:
                 np.savez(f, **arrays)
@@ -306,7 +314,8 @@ class DenseMap:
                        meta["model_digest"], meta["n_dropped"], meta["source"],
                        meta["format_version"], meta.get("mean_digest", ""),
                        a.get("modes"), a.get("mode_covariance"),
-                       meta.get("detector", LEGACY_DETECTOR if refined else ""))
+                       meta.get("detector", LEGACY_DETECTOR if refined else ""),
+                       ShapeProbe.from_arrays(a))
         except KeyError as e:
             raise FileFormatError(path, f"missing {e}") from None
 
@@ -325,6 +334,13 @@ def mean_digest(model: Model) -> str:
     lm = model.landmarks
     hash_regions_and_landmarks(h, model, lm.subset([n for n in IBUG68 if n in lm]))
     return h.hexdigest()[:16]
+
+
+def mean_probe(model: Model) -> ShapeProbe:
+    """:func:`mean_digest`'s content read with a tolerance: the
+    :class:`~headrecon.model.ShapeProbe` of the mean and its iBUG-68 landmarks (no modes)."""
+    lm = model.landmarks
+    return ShapeProbe.of(model, modes=False, landmarks=lm.subset([n for n in IBUG68 if n in lm]))
 
 
 def coverage_faces(model: Model, region: str | None) -> np.ndarray:
@@ -484,7 +500,7 @@ def initial_dense_map(model: Model, canonical: Mesh, *,
     cov = np.tile(np.eye(2) * cfg.default_sigma**2, (len(ids), 1, 1))
     return DenseMap(ids, faces[cp.face_ids[keep]], cp.barycentric[keep], cov,
                     model.digest(), DENSE_POINTS - len(ids), "nicp",
-                    mean_digest=mean_digest(model))
+                    mean_digest=mean_digest(model), probe=mean_probe(model))
 
 
 # ----------------------------------------------------------------------------- observations
@@ -882,7 +898,7 @@ def refine_dense_map(model: Model, dense_map: DenseMap, observations: DenseObser
              int((~ever).sum()), cfg.min_observations)
     return DenseMap(ids, tri, bary, cov, dense_map.model_digest, dense_map.n_dropped,
                     f"refined on {n} renders", mean_digest=mean_digest(model),
-                    detector=obs.detector)
+                    detector=obs.detector, probe=mean_probe(model))
 
 
 class DenseResiduals(NamedTuple):
@@ -1022,8 +1038,10 @@ def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = No
     (``headrecon/data/dense_maps/<digest>.npz`` — the synthetic default's and
     ICT-FaceKit's — then ``<cache>/dense_maps/<digest>.npz``, where ``headrecon models
     dense-map`` writes); a refined committed or cached map with the same
-    :func:`mean_digest` (a model that differs only in its modes or its non-iBUG landmarks:
-    returned re-labelled with this model's digest, and a log line says so); an unrefined
+    :func:`mean_digest` (a model that differs only in its modes or its non-iBUG landmarks)
+    or a matching :func:`mean_probe` (the same model built on another CPU, whose float64
+    bytes differ in the last bits): returned re-labelled with this model's digest, and a
+    log line says so; an unrefined
     map with the digest; else :func:`initial_dense_map` from :func:`canonical_face_mesh`,
     cached, with a warning that it is unrefined (refine it with ``headrecon models
     dense-map MODEL``).
@@ -1058,13 +1076,14 @@ def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = No
             log.warning("dense map %s was refined on %r detections, not %r; ignoring it "
                         "(refine it again with `headrecon models dense-map`)", ref.name,
                         m.detector, want)
-    mdig = mean_digest(model)
+    mdig, probe = mean_digest(model), mean_probe(model)
     for ref in files:
         try:
             m = _load_ref(ref)
         except FileFormatError:
             continue
-        if m.mean_digest == mdig and m.refined and m.detector == want:
+        if (m.refined and m.detector == want
+                and (m.mean_digest == mdig or probe.matches(m.probe))):
             log.info("dense map for %r: reusing %s (%s, a model with the same mean shape "
                      "and topology)", model.info.name, ref.name, m.source)
             return replace(m, model_digest=digest)

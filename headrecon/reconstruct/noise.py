@@ -48,14 +48,14 @@ import logging
 import math
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import HeadreconError, InvalidInputError
 from ..landmarks2d.landmarker import SINGLE_PASS_KEY, default_points_key
-from ..model import Model
+from ..model import Model, ShapeProbe
 
 __all__ = [
     "OBSERVATIONS",
@@ -69,6 +69,7 @@ __all__ = [
     "ball_radii",
     "noise_path",
     "find_noise",
+    "features_probe",
     "save_noise",
     "load_noise",
     "save_observations",
@@ -81,6 +82,19 @@ OBSERVATIONS = ("lifted", "fitted", "lifted+fitted")
 #: Gaussian 1σ and 2σ probabilities (erf(k / √2)).
 SIGMA_LEVELS = (math.erf(1 / math.sqrt(2)), math.erf(2 / math.sqrt(2)))
 _FORMAT = "headrecon-regression-noise/1"
+#: Tolerance of :func:`features_probe` entries (unit basis vectors of a few thousand
+#: entries: ~1e-2 each; a flipped or rotated component moves them by that much).
+FEATURES_PROBE_ATOL = 1e-5
+_FEATURES_PROBE_POINTS = 24
+
+
+def features_probe(regressor) -> np.ndarray:
+    """(R, k) the regressor's face+ear basis (its input coordinates ``p_fe``) at the rows
+    of :data:`_FEATURES_PROBE_POINTS` points spread over the face+ear points."""
+    n = regressor.face_ear.n_vertices
+    ids = np.unique(np.linspace(0, n - 1, _FEATURES_PROBE_POINTS).round().astype(np.int64))
+    rows = (3 * ids[:, None] + np.arange(3)).ravel()
+    return np.asarray(regressor.face_ear.basis[rows], dtype=np.float64)
 
 
 # ----------------------------------------------------------------------------- the model
@@ -112,6 +126,13 @@ class ObservationNoise:
             detections the views were fitted to (files that predate the key read as
             ``"mesh"``, MediaPipe's single pass): :func:`find_noise` uses a calibration
             only for the detector it was measured with.
+        probe: the head model's :class:`~headrecon.model.ShapeProbe` (with modes), which
+            :func:`find_noise` compares when no file has the model's digest (the same
+            model built on another CPU); ``None`` in older files.
+        features_probe: (R, k) rows of the regressor's face+ear basis
+            (:func:`features_probe`): ``b`` and ``R`` are in those coordinates, so
+            :meth:`check` refuses a regressor whose components differ (in sign, say);
+            ``None`` in older files.
     """
 
     model_digest: str
@@ -127,6 +148,8 @@ class ObservationNoise:
     loo_mean_mm: dict = field(default_factory=dict)
     loo_coverage: dict = field(default_factory=dict)
     detector: str = ""
+    probe: ShapeProbe | None = None
+    features_probe: np.ndarray | None = None
 
     def of(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """``(b, R)`` of observation ``name``."""
@@ -153,6 +176,14 @@ class ObservationNoise:
             raise InvalidInputError(
                 f"observation noise: expected {k} features and {v} vertices for this "
                 f"regressor, got {self.n_features} and {len(self.residual_var)}")
+        if self.features_probe is not None:
+            mine = features_probe(regressor)
+            if (mine.shape != self.features_probe.shape
+                    or np.abs(mine - self.features_probe).max() > FEATURES_PROBE_ATOL):
+                raise InvalidInputError(
+                    "observation noise: measured in another face+ear basis than this "
+                    "regressor's (components differ by up to "
+                    f"{np.abs(mine - self.features_probe).max():.3g}; refit the calibration)")
 
 
 # ----------------------------------------------------------------------------- measuring
@@ -368,6 +399,7 @@ def fit_noise(
     regions: dict | None = None,
     source: str = "",
     detector: str | None = None,
+    probe: ShapeProbe | None = None,
 ) -> ObservationNoise:
     """Estimate ``(b, R)`` of each observation, the residual variance, the variance scales
     and the default observation from calibration views (see the module docstring).
@@ -376,7 +408,9 @@ def fit_noise(
         regions: name -> vertex ids; each gets its own variance scale (the rest of the
             vertices the one fitted on all of them).
         detector: the ``points_key`` of the views' detections (default: the default
-            landmarker's, which :func:`observe_views` fits to)."""
+            landmarker's, which :func:`observe_views` fits to).
+        probe: the head model's ``ShapeProbe.of(model, modes=True)``, recorded so that
+            :func:`find_noise` finds the calibration for the same model built elsewhere."""
     f_true = _feature_truth(regressor, obs.p_true)
     res2 = ((obs.truth - regressor.head.instance(obs.p_true)) ** 2).sum(-1)  # (n, V)
     residual_var = res2.mean(0)
@@ -402,7 +436,8 @@ def fit_noise(
     default = min(OBSERVATIONS, key=lambda nm: loo[nm])
     return ObservationNoise(model_digest, regressor_key, regressor.face_ear.n_components,
                             bias, covs, residual_var, scales, default, len(obs), source, loo,
-                            loo_cov, default_points_key() if detector is None else detector)
+                            loo_cov, default_points_key() if detector is None else detector,
+                            probe, features_probe(regressor))
 
 
 def _loo_ratios(regressor, obs: Observations, name: str, e: np.ndarray, ok: np.ndarray,
@@ -498,27 +533,54 @@ def _package_dir() -> Path:
 
 
 def find_noise(model_digest: str, regressor_key: str, cache=None, *,
-               detector: str | None = None) -> ObservationNoise | None:
+               detector: str | None = None, probe: ShapeProbe | None = None
+               ) -> ObservationNoise | None:
     """The calibration for this model and regressor config: from
     ``<cache>/regression_noise/`` (built by ``benchmarks/regression_noise.py``), else the
     one shipped in ``headrecon/data/regression_noise/`` (the synthetic default's and
-    ICT-FaceKit's), else ``None`` — only one measured on the detections of ``detector``
-    (default: the default landmarker's); others are passed over with a warning."""
+    ICT-FaceKit's), else — with ``probe``, the model's ``ShapeProbe.of(model,
+    modes=True)`` — one for the same regressor config whose recorded probe matches (the
+    same model built on another CPU: other float64 bytes, another digest; returned with
+    ``model_digest``), else ``None``. Only one measured on the detections of ``detector``
+    (default: the default landmarker's) counts; others are passed over with a warning."""
     from ..cache import cache_dir
 
     want = default_points_key() if detector is None else detector
-    for d in (cache_dir(cache) / "regression_noise", _package_dir()):
+    dirs = (cache_dir(cache) / "regression_noise", _package_dir())
+    for d in dirs:
         p = noise_path(model_digest, regressor_key, d)
         if p.exists():
-            try:
-                noise = load_noise(p)
-            except InvalidInputError as e:
-                log.warning("%s; ignored", e)
-                continue
-            if noise.detector == want:
+            noise = _read_for(p, want)
+            if noise is not None:
                 return noise
-            log.warning("%s: measured on %r detections, not %r; ignored (measure it again "
-                        "with benchmarks/regression_noise.py)", p, noise.detector, want)
+    if probe is None:
+        return None
+    for d in dirs:
+        for p in sorted(Path(d).glob(f"*-{regressor_key}.npz")):
+            if p.name == noise_path(model_digest, regressor_key, d).name:
+                continue
+            noise = _read_for(p, want, warn=False)
+            if noise is not None and probe.matches(noise.probe):
+                log.info("observation noise: using %s (measured for digest %s, a model "
+                         "with the same shape probe)", p, noise.model_digest)
+                return replace(noise, model_digest=model_digest)
+    return None
+
+
+def _read_for(path: Path, detector: str, *, warn: bool = True) -> ObservationNoise | None:
+    """The calibration in ``path`` if it reads and was measured on ``detector``'s
+    detections, else ``None`` (with a warning when ``warn``)."""
+    try:
+        noise = load_noise(path)
+    except InvalidInputError as e:
+        if warn:
+            log.warning("%s; ignored", e)
+        return None
+    if noise.detector == detector:
+        return noise
+    if warn:
+        log.warning("%s: measured on %r detections, not %r; ignored (measure it again with "
+                    "benchmarks/regression_noise.py)", path, noise.detector, detector)
     return None
 
 
@@ -536,6 +598,10 @@ def save_noise(noise: ObservationNoise, path) -> Path:
             "observations": list(noise.cov)}
     arrays = {"residual_var": noise.residual_var.astype(np.float32),
               "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
+    if noise.probe is not None:
+        arrays |= noise.probe.to_arrays()
+    if noise.features_probe is not None:
+        arrays["features_probe"] = noise.features_probe
     for i, name in enumerate(noise.cov):
         arrays[f"bias{i}"] = noise.bias[name]
         arrays[f"cov{i}"] = noise.cov[name]
@@ -571,7 +637,8 @@ def load_noise(path) -> ObservationNoise:
             {n: a[f"scale{i}"].astype(np.float64) for i, n in enumerate(names)},
             meta["default"], int(meta["n_views"]), meta.get("source", ""),
             dict(meta.get("loo_mean_mm", {})), dict(meta.get("loo_coverage", {})),
-            meta.get("detector", SINGLE_PASS_KEY))
+            meta.get("detector", SINGLE_PASS_KEY), ShapeProbe.from_arrays(a),
+            a.get("features_probe"))
     except KeyError as e:
         raise InvalidInputError(f"{path}: expected a regression-noise entry {e}, got none"
                                 ) from None

@@ -31,7 +31,7 @@ import numpy as np
 from .._validate import as_array
 from ..errors import InvalidInputError
 from ..landmarks import LandmarkSet
-from ..model import Model
+from ..model import Model, ShapeProbe
 from ..pca import PCAModel
 from ..regression import (
     ConditionalGaussian,
@@ -538,7 +538,7 @@ def cached_regressor(model: Model, config: RegressorConfig | None = None, cache=
         path.parent.mkdir(parents=True, exist_ok=True)
         save_regressor(reg, path, model_digest=digest)
         log.info("regressor for %r cached in %s", model.info.name, path)
-    noise = find_noise(digest, cfg.key(), cache)
+    noise = find_noise(digest, cfg.key(), cache, probe=ShapeProbe.of(model, modes=True))
     if noise is None:
         log.info("no observation-noise calibration for %r (digest %s): regressing with the "
                  "noise-free conditional Gaussian (benchmarks/regression_noise.py builds one)",

@@ -374,6 +374,39 @@ def test_dense_map_for_reuses_a_refined_map_of_a_model_with_the_same_mean(tmp_pa
 _DEFAULT_DETECTOR = "mesh+second-pass+mirror"  # LandmarkerConfig().points_key
 
 
+def _rebuilt_elsewhere(model: Model, rng, scale: float = 1e-9) -> Model:
+    """``model`` as another CPU builds it: every float off in the last bits."""
+    s = model.shape
+    shape = PCAModel(s.mean + scale * rng.standard_normal(s.mean.shape),
+                     s.basis * (1 + scale * rng.standard_normal(s.basis.shape)),
+                     s.variances * (1 + scale), model.faces)
+    return model.replace(shape=shape)
+
+
+def test_dense_map_for_finds_the_refined_map_of_the_same_model_built_elsewhere(tmp_path, rng):
+    """Last-bit differences in the mean change both digests; the refined map is found by
+    its shape probe. A mean moved by 0.05 mm is another model: its map is built anew."""
+    from dataclasses import replace
+
+    from headrecon.fitting.dense import mean_digest, mean_probe
+
+    model = _canonical_model(n_modes=4)
+    base = initial_dense_map(model, canonical_face_mesh())
+    refined = replace(base, source="refined on 3 renders", covariance=base.covariance * 2.0,
+                      detector=_DEFAULT_DETECTOR)
+    assert refined.probe is not None and refined.probe.matches(mean_probe(model))
+    refined.save(tmp_path / "dense_maps" / f"{model.digest()}.npz")
+    other = _rebuilt_elsewhere(model, rng)
+    assert other.digest() != model.digest() and mean_digest(other) != mean_digest(model)
+    got = dense_map_for(other, cache_dir=tmp_path)
+    assert got.refined and got.model_digest == other.digest()
+    np.testing.assert_array_equal(got.covariance, refined.covariance)
+    moved = model.replace(shape=PCAModel(model.shape.mean + 0.05, model.shape.basis,
+                                         model.shape.variances, model.faces))
+    assert not mean_probe(moved).matches(refined.probe)
+    assert not dense_map_for(moved, cache_dir=tmp_path).refined
+
+
 def test_dense_map_for_passes_over_a_map_refined_on_another_detector(tmp_path, caplog):
     """A refined map holds one detector's places and covariances: one refined on other
     detections (here: a map written before maps recorded their detector, which reads as
@@ -413,16 +446,18 @@ def test_dense_map_for_passes_over_a_map_refined_on_another_detector(tmp_path, c
 
 def test_committed_synthetic_map_serves_the_synthetic_default(tmp_path):
     """The committed map of the synthetic default's face model is found for the default
-    as built here. Its mean is bit-identical on every machine tried, while the PCA basis
-    (and so Model.digest()) changes in the last bits with the BLAS thread count; the map
-    is then found by its mean digest."""
-    from headrecon.fitting.dense import mean_digest
+    as built here. The PCA basis (and so Model.digest()) changes in the last bits with the
+    BLAS thread count, and the mean too on a CPU with other SIMD kernels (AVX-512 against
+    AVX2: seen 2026-12-23, when the map was not found); the map is then found by its mean
+    digest or its shape probe."""
+    from headrecon.fitting.dense import mean_digest, mean_probe
     from headrecon.synthetic import default_models
 
     face = default_models(tmp_path).face_model
     dm = dense_map_for(face, cache_dir=tmp_path / "cache")
     assert dm.refined, dm.source
-    assert dm.mean_digest == mean_digest(face) and dm.model_digest == face.digest()
+    assert dm.mean_digest == mean_digest(face) or mean_probe(face).matches(dm.probe)
+    assert dm.model_digest == face.digest()
     assert len(dm) + dm.n_dropped == DENSE_POINTS and len(dm) >= 460
     assert (dm.covariance[:, 0, 0] > 0).all()
     assert not (tmp_path / "cache" / "dense_maps").exists()  # nothing had to be built

@@ -157,3 +157,68 @@ def test_find_noise_uses_a_calibration_only_for_its_detector(tmp_path, caplog):
     assert "'mesh' detections" in caplog.text
     got = find_noise(old.model_digest, old.regressor_key, cache=tmp_path, detector="mesh")
     assert got is not None and got.detector == "mesh" and path.exists()
+
+
+def test_shipped_calibration_serves_the_synthetic_default_as_built_here(landmark_cache):
+    """The synthetic default is built from code, and its float64 bytes (so its digest)
+    depend on the CPU's SIMD kernels; the shipped calibration is found by its shape probe
+    when the digest differs, and its face+ear coordinates are this regressor's."""
+    from headrecon.io import resolve_model
+    from headrecon.model import ShapeProbe
+    from headrecon.reconstruct import RegressorConfig, cached_regressor
+    from headrecon.reconstruct.noise import features_probe
+
+    model = resolve_model("synthetic-head", landmark_cache)
+    reg = cached_regressor(model, RegressorConfig(), landmark_cache)
+    assert reg.noise is not None, "the synthetic default's calibration should ship"
+    assert reg.noise.model_digest == model.digest()
+    assert ShapeProbe.of(model, modes=True).matches(reg.noise.probe)
+    np.testing.assert_allclose(features_probe(reg), reg.noise.features_probe, atol=1e-5)
+
+
+def test_a_calibration_is_refused_for_a_regressor_with_other_components(landmark_cache):
+    """``b`` and ``R`` are in the regressor's face+ear coordinates: with one component's
+    sign flipped (what another eigen-solver may return) the calibration is refused."""
+    from dataclasses import replace
+
+    from headrecon.errors import InvalidInputError
+    from headrecon.io import resolve_model
+    from headrecon.pca import PCAModel
+    from headrecon.reconstruct import RegressorConfig, cached_regressor
+
+    reg = cached_regressor(resolve_model("synthetic-head", landmark_cache), RegressorConfig(),
+                           landmark_cache)
+    noise = reg.noise
+    fe = reg.face_ear
+    flipped = PCAModel(fe.mean, fe.basis * np.r_[1.0, -1.0, np.ones(fe.n_components - 2)],
+                       fe.variances, fe.faces)
+    with pytest.raises(InvalidInputError, match="another face\\+ear basis"):
+        replace(reg, face_ear=flipped).with_noise(noise)
+    reg.with_noise(None).with_noise(noise)  # the regressor's own basis: accepted
+
+
+def test_find_noise_by_shape_probe_only_for_a_matching_model(tmp_path, landmark_cache):
+    """No file with the digest: a calibration for the same regressor config whose probe
+    matches is returned under the asking model's digest; a probe of another model (a mode
+    rescaled by 1 %) finds nothing."""
+    from dataclasses import replace
+
+    from headrecon.io import resolve_model
+    from headrecon.model import ShapeProbe
+    from headrecon.reconstruct import RegressorConfig
+    from headrecon.reconstruct.noise import find_noise, noise_path, save_noise
+
+    model = resolve_model("synthetic-head", landmark_cache)
+    key = RegressorConfig().key()
+    shipped = find_noise(model.digest(), key, landmark_cache,
+                         probe=ShapeProbe.of(model, modes=True))
+    mine = replace(shipped, model_digest="0123456789abcdef")
+    save_noise(mine, noise_path(mine.model_digest, key, tmp_path / "regression_noise"))
+    probe = ShapeProbe.of(model, modes=True)
+    got = find_noise("fedcba9876543210", key, tmp_path, probe=probe)
+    assert got is not None and got.model_digest == "fedcba9876543210"
+    s = model.shape
+    other = model.replace(shape=type(s)(s.mean, s.basis, s.variances * np.r_[1.02, np.ones(
+        s.n_components - 1)], s.faces))
+    assert find_noise("fedcba9876543210", key, tmp_path,
+                      probe=ShapeProbe.of(other, modes=True)) is None
