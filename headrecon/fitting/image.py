@@ -13,18 +13,19 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..landmarks import IBUG68
+from ..landmarks import IBUG68, LandmarkSet
 from ..model import Model
 from ..morphable import MorphableModel
 from .config import FitConfig
 from .fitter import FitResult, FitTarget, fit
 
-__all__ = ["NoFaceError", "ImageFit", "fit_image", "LANDMARK_SCHEMES", "DEFAULT_LANDMARKS"]
+__all__ = ["NoFaceError", "ImageFit", "fit_image", "refit_with_points", "LANDMARK_SCHEMES",
+           "DEFAULT_LANDMARKS"]
 
 LANDMARK_SCHEMES = ("dense", "ibug68")
 DEFAULT_LANDMARKS = "dense"
@@ -45,6 +46,9 @@ class ImageFit:
         seconds: ``{"detect": ..., "fit": ...}`` wall time of the two stages.
         scheme: the landmark scheme used (``"dense"`` or ``"ibug68"``).
         point_ids: (L,) the face-mesh points used (dense), else the iBUG indices 0..67.
+        target: the :class:`FitTarget` fitted; ``extra_landmarks`` the landmark
+            definitions it needed beyond the model's (the dense map's), for
+            :func:`refit_with_points`.
     """
 
     result: FitResult
@@ -53,6 +57,8 @@ class ImageFit:
     seconds: dict | None = None
     scheme: str = "ibug68"
     point_ids: np.ndarray | None = None
+    target: FitTarget | None = None
+    extra_landmarks: LandmarkSet | None = None
 
 
 def check_scheme(landmarks: str) -> str:
@@ -170,4 +176,36 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
     t1 = time.perf_counter()
     result = fit(model, target, config=config, landmarks=extra)
     return ImageFit(result, face, img, {"detect": t1 - t0, "fit": time.perf_counter() - t1},
-                    scheme=landmarks, point_ids=ids)
+                    scheme=landmarks, point_ids=ids, target=target, extra_landmarks=extra)
+
+
+def refit_with_points(image_fit: ImageFit, model: Model | MorphableModel, names, pixels,
+                      sigma: float, *, config: FitConfig | None = None) -> ImageFit:
+    """``image_fit`` fitted again with more of the model's landmarks observed: ``names``
+    (P landmarks of ``model``, e.g. its ear landmarks) at ``pixels`` (P, 2; NaN rows are
+    left out), each with isotropic noise ``sigma`` in units of the original target's face
+    size. The face points keep their covariances (rescaled to the larger target's face
+    size, in which the fit measures them). Returns ``image_fit`` unchanged when no pixel
+    is given or the target has no covariances (scheme ``"ibug68"``: its noise is the
+    config's, with sliding groups)."""
+    t = image_fit.target
+    px = np.asarray(pixels, dtype=np.float64)
+    use = np.isfinite(px).all(1)
+    if t is None or t.covariance is None or not use.any():
+        return image_fit
+    t0 = time.perf_counter()
+    names = tuple(t.names) + tuple(np.asarray(names)[use])
+    y = np.concatenate([t.landmarks, px[use]])
+    grown = FitTarget(y, image=t.image, size=t.size, names=names, focal_px=t.focal_px)
+    ratio = t.face_size_px / grown.face_size_px
+    n = int(use.sum())
+    cov = np.concatenate([t.covariance, np.broadcast_to(np.eye(2) * sigma**2, (n, 2, 2))])
+    modes = t.error_modes
+    if modes is not None:
+        modes = np.concatenate([modes, np.zeros((n, 2, modes.shape[2]))]) * ratio
+    target = FitTarget(y, image=t.image, size=t.size, names=names, focal_px=t.focal_px,
+                       covariance=cov * ratio**2, error_modes=modes)
+    result = fit(model, target, config=config, landmarks=image_fit.extra_landmarks)
+    seconds = dict(image_fit.seconds or {})
+    seconds["refit"] = time.perf_counter() - t0
+    return replace(image_fit, result=result, seconds=seconds, target=target)

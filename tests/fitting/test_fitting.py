@@ -643,3 +643,44 @@ def test_fit_config_overrides_are_typed_and_validated():
                      (["albedo_update=sometimes"], "albedo_update")):
         with pytest.raises(InvalidInputError, match=msg):
             FitConfig().with_overrides(bad)
+
+
+def test_refit_with_points_adds_observed_landmarks_and_keeps_the_face_noise_in_pixels(model):
+    """A fit to noisy dense points, then again with exact projections of the nose and eye
+    points (standing in for the detected ear points of the pipeline): they reproject
+    closer, NaN rows are left out, the face points keep their covariance in pixels (the
+    target's face size grows with the added points), and nothing observed changes
+    nothing."""
+    from headrecon.fitting.dense import DenseMap
+    from headrecon.fitting.image import ImageFit, dense_target, refit_with_points
+    from headrecon.landmarks import IBUG68
+
+    rng = np.random.default_rng(5)
+    L = 120
+    tri = model.faces[rng.choice(len(model.faces), L, replace=False)]
+    w = rng.dirichlet(np.ones(3), L)
+    dmap = DenseMap(point_ids=np.arange(L), triangles=tri, weights=w,
+                    covariance=np.broadcast_to(np.eye(2) * 0.02 ** 2, (L, 2, 2)),
+                    model_digest=model.digest(), n_dropped=468 - L, source="test")
+    c, verts, cam = _truth(model, 4, 15.0)
+    pts = np.full((468, 2), np.nan)
+    pts[:L] = cam.project(dmap.positions(verts))[0] + rng.normal(scale=4.0, size=(L, 2))
+    target = dense_target(pts, dmap, size=(W, H))
+    cfg = FitConfig(focal_px=F)
+    first = ImageFit(fit(model, target, config=cfg, landmarks=dmap.landmarks()), None, None,
+                     target=target, extra_landmarks=dmap.landmarks())
+    pts_named = IBUG68[27:48]
+    px = cam.project(model.landmarks.subset(pts_named).positions(verts))[0]
+    px[3] = np.nan
+    again = refit_with_points(first, model, pts_named, px, 0.002, config=cfg)
+    assert again.target.names == target.names + tuple(n for i, n in enumerate(pts_named) if i != 3)
+
+    def added_error(f):
+        got = f.result.cameras[0].project(
+            model.landmarks.subset(pts_named).positions(f.result.vertices[0]))[0]
+        return np.nanmean(np.linalg.norm(got - px, axis=1))
+
+    assert added_error(again) < 0.5 * added_error(first), (added_error(again), added_error(first))
+    px2 = again.target.covariance[:L] * again.target.face_size_px ** 2
+    np.testing.assert_allclose(px2, target.covariance * target.face_size_px ** 2, rtol=1e-9)
+    assert refit_with_points(first, model, pts_named, np.full_like(px, np.nan), 0.002) is first
