@@ -21,8 +21,11 @@ covariance (:func:`headrecon.reconstruct.noise.ball_radii`, the distance reading
 
 Run: ``OMP_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/regression_noise.py
 [--model synthetic-head] [--calibration-heads 60] [--heldout-heads 30] [-o OUT]
-[--write cache|package] [--reuse]`` (``--reuse``: the observations saved in OUT by an
-earlier run). Writes ``OUT/coverage.json``, ``OUT/reliability.png``, ``OUT/*_obs.npz``.
+[--write cache|package] [--reuse] [--heads-from MODEL]`` (``--reuse``: the observations
+saved in OUT by an earlier run; ``--heads-from``: both sets are random samples of MODEL,
+a model on the same template — for a combined model, the head model it was built from, so
+that the noise includes what the combined model's span cannot express). Writes
+``OUT/coverage.json``, ``OUT/reliability.png``, ``OUT/*_obs.npz``.
 
 Heads per set: ``--calibration-heads`` from each of the comma-separated
 ``--calibration-seed`` (default four seeds: 240 views), ``--heldout-heads`` from each
@@ -46,8 +49,17 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _heads(model, n: int, seed: int, cache):
-    """(HeadTestSet to render, (n, V, 3) truth on the model's template)."""
+def _heads(model, n: int, seed: int, cache, source=None):
+    """(HeadTestSet to render, (n, V, 3) truth on the model's template); with ``source``
+    (a model on the same template), that model's random samples."""
+    if source is not None:
+        from headrecon.evaluation.reconstruction import model_sample_test_set
+
+        if source.n_vertices != model.n_vertices:
+            raise SystemExit(f"--heads-from {source.info.name}: {source.n_vertices} vertices, "
+                             f"expected {model.n_vertices} (the model's template)")
+        t = model_sample_test_set(source, n, seed)
+        return t, np.stack([m.vertices for m in t.meshes])
     from headrecon.evaluation.reconstruction import EVAL_REGIONS, HeadTestSet
     from headrecon.evaluation.testsets import synthetic_template_of
     from headrecon.rng import make_generator
@@ -77,7 +89,7 @@ def _heads(model, n: int, seed: int, cache):
     return tests, truth
 
 
-def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool):
+def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool, source=None):
     from tqdm import tqdm
 
     from headrecon.reconstruct.noise import load_observations, observe_views, save_observations
@@ -85,7 +97,7 @@ def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool):
 
     if reuse and path.exists():
         return load_observations(path)
-    tests, truth = _heads(model, n, seed, cache)
+    tests, truth = _heads(model, n, seed, cache, source)
     views = render_test_views(tests, yaws, size=size, seed=seed)
     with tqdm(total=len(views), desc=f"fitting {path.stem}") as bar:
         obs = observe_views(model, reg, views, truth, cache=cache,
@@ -122,6 +134,10 @@ def main() -> None:
     ap.add_argument("--write", choices=("cache", "package"), default="cache")
     ap.add_argument("--reuse", action="store_true")
     ap.add_argument("--cache-dir", default=None)
+    ap.add_argument("--heads-from", default=None,
+                    help="render the random samples of this model (same template) instead "
+                    "of the model's own: heads outside a combined model's span, e.g. the "
+                    "head model it was built from")
     args = ap.parse_args()
 
     import logging
@@ -150,6 +166,9 @@ def main() -> None:
     model = _ensure_ears(resolve_model(args.model, args.cache_dir))
     cfg = RegressorConfig()
     reg = cached_regressor(model, cfg, args.cache_dir).with_noise(None)
+    source = (None if args.heads_from is None
+              else resolve_model(args.heads_from, args.cache_dir))
+    heads = "" if source is None else f" of {source.info.name} samples"
     t_start = t0 = time.perf_counter()
 
     def observe(kind: str, n: int, seeds: str):
@@ -158,7 +177,7 @@ def main() -> None:
         sds = [int(x) for x in seeds.split(",")]
         return _concat([_observe(model, reg, n, sd, yaws, args.size, args.cache_dir,
                                  out / (f"{kind}_obs.npz" if i == 0 else
-                                        f"{kind}_obs_{sd}.npz"), args.reuse)
+                                        f"{kind}_obs_{sd}.npz"), args.reuse, source)
                         for i, sd in enumerate(sds)], sds)
 
     cal = observe("calibration", args.calibration_heads, args.calibration_seed)
@@ -167,7 +186,7 @@ def main() -> None:
     regions = {r: model.region(r) for r in EVAL_REGIONS if r in model.regions}
     noise = fit_noise(reg, cal, model_digest=model.digest(), regressor_key=cfg.key(),
                       regions=regions, probe=ShapeProbe.of(model, modes=True),
-                      source=f"{len(cal)} renders (seeds {args.calibration_seed}, "
+                      source=f"{len(cal)} renders{heads} (seeds {args.calibration_seed}, "
                       f"{args.calibration_heads} each, yaws {yaws}, {args.size} px)")
     directory = (REPO / "headrecon" / "data" / "regression_noise" if args.write == "package"
                  else cache_dir(args.cache_dir) / "regression_noise")
@@ -175,7 +194,7 @@ def main() -> None:
     print(f"wrote {path}")
     noisy = reg.with_noise(noise)
     table = {"model": model.info.name, "calibration": noise.source,
-             "heldout": f"{len(held)} renders (seeds {args.heldout_seed})",
+             "heldout": f"{len(held)} renders{heads} (seeds {args.heldout_seed})",
              "default": noise.default,
              "variance_scale": {n: {r: float(v[ids].mean()) for r, ids in regions.items()}
                                 for n, v in noise.variance_scale.items()},
