@@ -40,6 +40,19 @@ def _load(args: argparse.Namespace) -> dict:
     return {"model": model, "regressor": regressor}
 
 
+def _refit_sigma(args: argparse.Namespace) -> float:
+    from ..errors import InvalidInputError
+    from ..reconstruct.observe import EAR_REFIT_SIGMA
+
+    sigma = getattr(args, "ear_refit_sigma", None)
+    if sigma is None:
+        return EAR_REFIT_SIGMA
+    if not sigma >= 0:      # also NaN
+        raise InvalidInputError(f"--ear-refit-sigma: expected a noise >= 0 face sizes, "
+                                f"got {sigma}")
+    return sigma
+
+
 def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tuple[dict, str]:
     import numpy as np
 
@@ -56,6 +69,7 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
                       landmarker_config=LandmarkerConfig(model=args.landmarker),
                       ear_config=EarConfig(network=args.ear_model),
                       method=getattr(args, "regression", None),
+                      ear_refit_sigma=_refit_sigma(args),
                       device=None if args.device == "cpu" else args.device)
     files = {}
     for key, mesh in (("head", rec.head), ("head_expression", rec.head_expression)):
@@ -117,6 +131,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..runner import Job, is_batch
 
     check_device(args.device)
+    _refit_sigma(args)          # a bad value stops before any work
     if is_batch(args.images):
         job = Job(name="reconstruct", run=_batch_one, config=batch_config(args),
                   shared=_shared, setup=worker_setup)
@@ -148,10 +163,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="face mesh network of the fit: mesh (default; the dense maps and "
                         "noise calibrations were measured with it) or attention (refined "
                         "eyes and lips)")
+    p.add_argument("--ear-refit-sigma", type=float, default=None, metavar="FACE_SIZES",
+                   help="fit again with the detected ear points at this noise (face sizes; "
+                   "default 0.01, the setting the shipped calibrations were measured with; "
+                   "0: the face-only fit)")
     p.add_argument("--ears", default="lifted", choices=("lifted", "fitted"),
                    help="ear landmarks for the regression: detected and lifted from the photo "
-                   "(the paper's pipeline, default) or the fitted model's own (measured "
-                   "better on synthetic renders, see docs/reconstruction.md)")
+                   "(the paper's pipeline, default) or the fitted model's own, of the same fit "
+                   "with the detected ear points (an ablation, see docs/reconstruction.md)")
     p.add_argument("--ear-model", default="default",
                    help="ear network: default (fine-tuned on the FRL London training people), "
                    "synthetic (synthetic renders only), a cache name or an .onnx file")

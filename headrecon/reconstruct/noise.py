@@ -234,15 +234,16 @@ def observe_views(
     progress: Callable[[int, int], None] | None = None,
 ) -> Observations:
     """Fit every view as :func:`headrecon.reconstruct.reconstruct` does (detect, dense
-    fit, lift the ears) and record the regressor's inputs from both ear sources.
+    fit, find the ears, fit again with them, lift the ears:
+    :func:`headrecon.reconstruct.observe.fit_face_and_ears`) and record the regressor's
+    inputs from both ear sources.
 
     Args:
         views: :class:`~headrecon.evaluation.reconstruction.TestView` values (``head``
             indexes ``truths``).
         truths: (N_heads, V, 3) the true heads on ``model``'s template, mm.
     """
-    from ..ears import NoVisibleEarError, ear_landmarks
-    from ..fitting import fit_image
+    from .observe import fit_face_and_ears
 
     truths = np.asarray(truths, dtype=np.float64)
     if truths.ndim != 3 or truths.shape[1:] != (model.n_vertices, 3):
@@ -258,19 +259,18 @@ def observe_views(
         name = f"head{v.head}@{v.yaw_deg:+.0f}"
         names.append(name)
         try:
-            fitted = fit_image(v.image, model, config=fit_config, cache=cache, name=name)
-            res = fitted.result
+            got = fit_face_and_ears(v.image, model, fit_config=fit_config, cache=cache,
+                                    name=name)
+            res = got.fit.result
             neutral = model.shape.instance(np.asarray(res.parameters(0)["identity"]))
             face = neutral[regressor.face_ids]
             y_f[i] = regressor.features(face, regressor.ears.positions(neutral))
-            try:
-                _, lifted = ear_landmarks(v.image, res, model)
+            if got.lifted is not None:
+                lifted = got.lifted
                 by_name = {nm: p for side in range(2) for nm, p in
                            zip(lifted.names[side], lifted.points[side], strict=True)}
                 y_l[i] = regressor.features(
                     face, np.stack([by_name[nm] for nm in regressor.ears.names]))
-            except NoVisibleEarError:
-                log.warning("%s: no ear visible", name)
         except HeadreconError as e:
             log.warning("%s: %s", name, e)
         if progress is not None:

@@ -3,9 +3,9 @@
 1. Detect the face and its iBUG-68 landmarks (:mod:`headrecon.landmarks2d`).
 2. Fit the head model (identity + expressions, pose, focal, light) to the photo by
    analysis-by-synthesis (:mod:`headrecon.fitting`); only the face drives the fit.
-3. Find the ear landmarks where the fitted head's ears project, lift the visible ear to
-   3D with the fitted camera and depth, and mirror it for the occluded ear
-   (:mod:`headrecon.ears`).
+3. Find the ear landmarks where the fitted head's ears project, fit once more with the
+   visible ear's detected points added (:mod:`.observe`), lift the visible ear to 3D with
+   that fit's camera and depth, and mirror it for the occluded ear (:mod:`headrecon.ears`).
 4. Regress the whole head from the fitted inner face and the ear points
    (:class:`~headrecon.reconstruct.regressor.HeadRegressor`), neutral; the fitted
    expression is added back for the expressive head.
@@ -26,6 +26,7 @@ import numpy as np
 from ..camera import Camera
 from ..mesh import Mesh
 from ..model import Model
+from .observe import EAR_REFIT_SIGMA, fit_face_and_ears
 from .regressor import HeadRegressor, RegressorConfig, cached_regressor, fit_regressor
 
 __all__ = ["Reconstruction", "reconstruct", "check_reconstruct_model"]
@@ -107,6 +108,7 @@ def reconstruct(
     landmarker_config=None,
     device: str | None = None,
     method: str | None = None,
+    ear_refit_sigma: float | None = EAR_REFIT_SIGMA,
 ) -> Reconstruction:
     """Reconstruct the full head in ``image`` (a path or an (H, W, 3) uint8 RGB array).
 
@@ -125,18 +127,20 @@ def reconstruct(
             (:class:`headrecon.landmarks2d.LandmarkerConfig`; default the plain mesh).
         ears: ``"lifted"`` — detect the ear landmarks in the photo and lift them
             (:func:`headrecon.ears.ear_landmarks`, settings ``ear_config``); ``"fitted"`` —
-            skip the ear step and regress from the fitted model's own ear landmarks (an
-            ablation: on synthetic renders the lifted ears were not closer to the truth
-            than the fitted ones, see docs/reconstruction.md).
+            regress from the fitted model's own ear landmarks, of the same fit (the second
+            one, with the detected ear points, as the noise calibration's ``fitted``
+            observation measures them; an ablation, see docs/reconstruction.md).
         device: torch device of the fit (default: the CPU); the regression stays in numpy.
         method: the regression map (:meth:`HeadRegressor.predict`): ``"noisy"``,
             ``"gaussian"``, ``"ridge"`` or ``"lstsq"``; default the regressor's
             :attr:`~HeadRegressor.default_method` (``"noisy"`` when it carries an
             observation-noise calibration). ``"noisy"`` without one is refused.
+        ear_refit_sigma: when an ear is found, fit again with its detected points at this
+            noise (face sizes; :func:`headrecon.reconstruct.observe.fit_face_and_ears`);
+            ``None`` or 0: the face-only fit. The shipped noise calibrations were measured
+            with the default.
     """
-    from ..ears import NoVisibleEarError, ear_landmarks
     from ..errors import InvalidInputError
-    from ..fitting import fit_image
     from ..fitting.image import DEFAULT_LANDMARKS, check_scheme
     from .regressor import METHODS
 
@@ -172,10 +176,15 @@ def reconstruct(
         from ..morphable import MorphableModel
 
         fit_model = MorphableModel(model).to(device)
-    fitted = fit_image(image, fit_model, config=fit_config,
-                       landmarks=landmarks or DEFAULT_LANDMARKS,
-                       landmarker_config=landmarker_config, cache=cache, name=name)
+    t = time.perf_counter()
+    obs = fit_face_and_ears(image, model, fit_model=fit_model, fit_config=fit_config,
+                            landmarks=landmarks or DEFAULT_LANDMARKS,
+                            landmarker_config=landmarker_config, cache=cache, name=name,
+                            ear_config=ear_config, refit_sigma=ear_refit_sigma)
+    fitted = obs.fit
+    lifted = obs.lifted if ears == "lifted" else None
     timings.update(fitted.seconds)
+    timings["ears"] = (time.perf_counter() - t) - sum(fitted.seconds.values())
     res = fitted.result
     ident = np.asarray(res.identity[0], dtype=np.float64)            # (K,)
     expr = _model_order(np.asarray(res.expression[0], dtype=np.float64),
@@ -183,14 +192,6 @@ def reconstruct(
     camera = res.cameras[0]
     neutral = model.shape.instance(ident)
 
-    t = time.perf_counter()
-    lifted = None
-    if ears == "lifted":
-        try:
-            kw = {} if ear_config is None else {"config": ear_config}
-            _, lifted = ear_landmarks(image, res, model, **kw)
-        except NoVisibleEarError:
-            log.warning("%s: no ear visible; regressing from the fitted model's ears", name)
     if lifted is not None:
         # (2, 20, 3) -> the regressor's ear order, by one index array
         row = {n: i for i, n in enumerate(np.asarray(lifted.names).reshape(-1))}
@@ -200,7 +201,6 @@ def reconstruct(
     else:
         ear_points = regressor.ears.positions(neutral)
         ear_source = "model"
-    timings["ears"] = time.perf_counter() - t
 
     t = time.perf_counter()
     # The regressor's default method: with a noise calibration, the conditional with the

@@ -66,3 +66,15 @@ def test_reconstruct_names_missing_ear_landmarks_before_building_the_regressor(
     assert main(["reconstruct", str(EXAMPLE), "-o", str(out), "--model", "no-such-model",
                  "--ear-model", str(tmp_path / "none.onnx")]) == 2
     assert "none.onnx" in capsys.readouterr().err and not out.exists()
+
+
+def test_reconstruct_refuses_a_negative_or_nan_ear_refit_noise_before_any_work(tmp_path, capsys):
+    out = tmp_path / "out"
+    for bad in ("-0.01", "nan"):
+        # the model does not exist: the noise is checked before it is looked up
+        rc = main(["reconstruct", str(EXAMPLE), "-o", str(out), "--model", "no-such-model",
+                   "--ear-refit-sigma", bad])
+        assert rc == 2
+        err = capsys.readouterr().err
+        assert "--ear-refit-sigma" in err and "Traceback" not in err
+    assert not out.exists()

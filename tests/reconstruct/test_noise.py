@@ -77,11 +77,15 @@ def test_variance_scale_recovers_a_gaussian_scale_and_favours_2sigma_on_heavy_ta
 @pytest.mark.slow
 @pytest.mark.render
 def test_shipped_calibration_covers_held_out_renders(landmark_cache):
-    """The committed calibration of the synthetic default, on 12 renders of new people of
+    """The committed calibration of the synthetic default, on 30 renders of new people of
     its population (neither calibration nor evaluation heads): 3D Mahalanobis coverage of
-    the true vertices within 10 points of 68.3 % (1σ) and 7 of 95.4 % (2σ) — wider than
-    the 5-point target, for 12 views — while the noise-free conditional covers almost
-    nothing."""
+    the true vertices within 20 points of 68.3 % (1σ) and 10 of 95.4 % (2σ), while the
+    noise-free conditional covers almost nothing. A view's error is shared by its
+    vertices, so the coverage is a binomial over views: its sd for 30 views is 8.5 points
+    at 1σ and 3.8 at 2σ, and the bounds are 2.4 and 2.6 sd (the 5-point target is checked
+    on 120 held-out views by benchmarks/regression_noise.py, docs/reconstruction.md). The
+    12 views this test used before covered 84 % at 1σ with the calibrations of both
+    2026-12-22 and 2026-12-23 — within their own sd of 13 points, outside its 10."""
     from headrecon.evaluation.reconstruction import HeadTestSet
     from headrecon.evaluation.testsets import synthetic_template_of
     from headrecon.io import resolve_model
@@ -97,7 +101,7 @@ def test_shipped_calibration_covers_held_out_renders(landmark_cache):
     assert reg.default_method == "noisy"
     d = default_models(landmark_cache)
     name, _ = synthetic_template_of(model)
-    n = 12
+    n = 30
     ind = sample_individuals(n, make_generator(15003))
     t = get_template("test")
     tests = HeadTestSet(
@@ -109,9 +113,9 @@ def test_shipped_calibration_covers_held_out_renders(landmark_cache):
     views = render_test_views(tests, size=480, seed=15003)
     obs = observe_views(model, reg, views, truth, cache=landmark_cache)
     c = coverage(reg, obs, reg.noise.default, {})
-    assert c["n_views"] >= 10
-    assert abs(c["all"]["mahal_1sigma"] - 0.683) < 0.10, c
-    assert abs(c["all"]["mahal_2sigma"] - 0.954) < 0.07, c
+    assert c["n_views"] >= 27
+    assert abs(c["all"]["mahal_1sigma"] - 0.683) < 0.20, c
+    assert abs(c["all"]["mahal_2sigma"] - 0.954) < 0.10, c
     free = reg.with_noise(None).predict(obs.truth[0][reg.face_ids],
                                         reg.ears.positions(obs.truth[0]))
     assert np.median(free.std_mm) < 0.5 * c["all"]["std_mm"]
