@@ -40,6 +40,18 @@ def _rot_err_deg(Ra, Rb):
     return float(np.degrees(np.linalg.norm(np.asarray(matrix_to_axis_angle(Ra @ Rb.T)))))
 
 
+def _random_dense_map(model, n_points: int, sigma: float, rng):
+    """A hand-made dense map: ``n_points`` random surface points of the test face (face-mesh
+    points 0..n-1), isotropic covariance ``sigma`` face sizes."""
+    from headrecon.fitting.dense import DenseMap
+
+    tri = model.faces[rng.choice(len(model.faces), n_points, replace=False)]
+    w = rng.dirichlet(np.ones(3), n_points)
+    return DenseMap(point_ids=np.arange(n_points), triangles=tri, weights=w,
+                    covariance=np.broadcast_to(np.eye(2) * sigma ** 2, (n_points, 2, 2)),
+                    model_digest=model.digest(), n_dropped=468 - n_points, source="test")
+
+
 def _truth(model, seed, yaw, expr=(0.4, 0.3, 0.0)):
     g = torch.Generator().manual_seed(seed)
     c = torch.randn(model.shape.n_components, generator=g, dtype=torch.float64).numpy()
@@ -494,16 +506,10 @@ def test_dense_target_fit_recovers_pose_and_identity_from_exact_dense_points(mod
     # path (dense_target -> fit with the map's landmarks) recovers the pose within 0.1 deg
     # and the identity within 0.05 sd (σ small, so the prior's pull is tiny; measured
     # ~0.01 deg / 0.003 sd), like the iBUG-68 path does from exact iBUG points.
-    from headrecon.fitting.dense import DenseMap
     from headrecon.fitting.image import dense_target
 
-    rng = np.random.default_rng(11)
     L = 150
-    tri = model.faces[rng.choice(len(model.faces), L, replace=False)]
-    w = rng.dirichlet(np.ones(3), L)
-    dmap = DenseMap(point_ids=np.arange(L), triangles=tri, weights=w,
-                    covariance=np.broadcast_to(np.eye(2) * 0.002 ** 2, (L, 2, 2)),
-                    model_digest=model.digest(), n_dropped=468 - L, source="test")
+    dmap = _random_dense_map(model, L, 0.002, np.random.default_rng(11))
     c, verts, cam = _truth(model, 3, -12.0)
     pts = np.full((468, 2), np.nan)
     pts[:L] = cam.project(dmap.positions(verts))[0]
@@ -651,17 +657,12 @@ def test_refit_with_points_adds_observed_landmarks_and_keeps_the_face_noise_in_p
     closer, NaN rows are left out, the face points keep their covariance in pixels (the
     target's face size grows with the added points), and nothing observed changes
     nothing."""
-    from headrecon.fitting.dense import DenseMap
     from headrecon.fitting.image import ImageFit, dense_target, refit_with_points
     from headrecon.landmarks import IBUG68
 
     rng = np.random.default_rng(5)
     L = 120
-    tri = model.faces[rng.choice(len(model.faces), L, replace=False)]
-    w = rng.dirichlet(np.ones(3), L)
-    dmap = DenseMap(point_ids=np.arange(L), triangles=tri, weights=w,
-                    covariance=np.broadcast_to(np.eye(2) * 0.02 ** 2, (L, 2, 2)),
-                    model_digest=model.digest(), n_dropped=468 - L, source="test")
+    dmap = _random_dense_map(model, L, 0.02, rng)
     c, verts, cam = _truth(model, 4, 15.0)
     pts = np.full((468, 2), np.nan)
     pts[:L] = cam.project(dmap.positions(verts))[0] + rng.normal(scale=4.0, size=(L, 2))
