@@ -107,7 +107,7 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
     overlay = (photo * (1 - alpha) + res.color * alpha).astype(np.uint8)
     files["overlay.png"] = str(save_png(out / "overlay.png", overlay))
     files["turntable.png"] = str(save_png(out / "turntable.png", turntable(rec.head)))
-    write_config(out, "reconstruct", args)
+    write_config(out, "reconstruct", args, ear_refit_sigma=_refit_sigma(args))
     summary = {"files": files, "ear_source": rec.ear_source, "timings_s": rec.timings}
     return summary, "\n".join([f"wrote {v}" for v in files.values()]
                               + [f"ears: {rec.ear_source}",

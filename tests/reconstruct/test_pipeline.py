@@ -132,3 +132,12 @@ def test_cli_regression_choice_reaches_the_parameters(landmark_cache, tmp_path):
     params = json.loads((out / "parameters.json").read_text())
     assert params["regression"]["method"] == "gaussian"
     assert (out / "std_mm.npy").exists()
+    # the resolved second-fit noise is recorded, and 0 turns the second fit off
+    from headrecon.reconstruct.observe import EAR_REFIT_SIGMA
+
+    cfg = json.loads((out / "reconstruct.config.json").read_text())["config"]
+    assert cfg["ear_refit_sigma"] == EAR_REFIT_SIGMA and "refit" in params["timings_s"]
+    off = tmp_path / "off"
+    assert main(["reconstruct", str(EXAMPLE), "-o", str(off), "--ear-refit-sigma", "0",
+                 "--cache-dir", str(landmark_cache)]) == 0
+    assert "refit" not in json.loads((off / "parameters.json").read_text())["timings_s"]
