@@ -187,24 +187,30 @@ def refit_with_points(image_fit: ImageFit, model: Model | MorphableModel, names,
     size. The face points keep their covariances (rescaled to the larger target's face
     size, in which the fit measures them). Returns ``image_fit`` unchanged when no pixel
     is given or the target has no covariances (scheme ``"ibug68"``: its noise is the
-    config's, with sliding groups)."""
+    config's, with sliding groups).
+
+    Raises:
+        InvalidInputError: ``sigma`` not > 0.
+    """
+    if not sigma > 0:           # also NaN
+        raise InvalidInputError(f"sigma: expected a noise > 0 face sizes, got {sigma}")
+    from .dense import dense_face_size
+
     t = image_fit.target
     px = np.asarray(pixels, dtype=np.float64)
     use = np.isfinite(px).all(1)
     if t is None or t.covariance is None or not use.any():
         return image_fit
     t0 = time.perf_counter()
-    names = tuple(t.names) + tuple(np.asarray(names)[use])
     y = np.concatenate([t.landmarks, px[use]])
-    grown = FitTarget(y, image=t.image, size=t.size, names=names, focal_px=t.focal_px)
-    ratio = t.face_size_px / grown.face_size_px
+    ratio = t.face_size_px / dense_face_size(y)
     n = int(use.sum())
     cov = np.concatenate([t.covariance, np.broadcast_to(np.eye(2) * sigma**2, (n, 2, 2))])
     modes = t.error_modes
     if modes is not None:
         modes = np.concatenate([modes, np.zeros((n, 2, modes.shape[2]))]) * ratio
-    target = FitTarget(y, image=t.image, size=t.size, names=names, focal_px=t.focal_px,
-                       covariance=cov * ratio**2, error_modes=modes)
+    target = replace(t, landmarks=y, names=tuple(t.names) + tuple(np.asarray(names)[use]),
+                     covariance=cov * ratio**2, error_modes=modes)
     result = fit(model, target, config=config, landmarks=image_fit.extra_landmarks)
     seconds = dict(image_fit.seconds or {})
     seconds["refit"] = time.perf_counter() - t0

@@ -21,10 +21,15 @@ from __future__ import annotations
 import logging
 import os
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..model import Model
+
+if TYPE_CHECKING:
+    from ..ears import EarLandmarks2D, EarLandmarks3D
+    from ..fitting.image import ImageFit
 
 __all__ = ["EAR_REFIT_SIGMA", "FaceAndEars", "detected_ear_pixels", "fit_face_and_ears"]
 
@@ -44,15 +49,14 @@ class FaceAndEars:
         fit: the final :class:`~headrecon.fitting.image.ImageFit` (with the ear points
             when they were found and the refit is on, else the face-only fit).
         first: the face-only fit.
-        detections: the 2D ear landmarks (``None``: the ear step was skipped or no ear
-            was visible).
+        detections: the 2D ear landmarks (``None``: no ear was visible).
         lifted: the 3D ear landmarks lifted with ``fit`` (``None`` as ``detections``).
     """
 
-    fit: object
-    first: object
-    detections: object | None = None
-    lifted: object | None = None
+    fit: ImageFit
+    first: ImageFit
+    detections: EarLandmarks2D | None = None
+    lifted: EarLandmarks3D | None = None
 
 
 def detected_ear_pixels(detections, lifted) -> tuple[tuple[str, ...], np.ndarray]:
@@ -74,7 +78,6 @@ def fit_face_and_ears(
     landmarker_config=None,
     cache: str | os.PathLike[str] | None = None,
     name: str = "image",
-    ears: bool = True,
     ear_config=None,
     refit_sigma: float | None = EAR_REFIT_SIGMA,
 ) -> FaceAndEars:
@@ -85,7 +88,6 @@ def fit_face_and_ears(
     Args:
         fit_model: what is fitted (e.g. a :class:`~headrecon.morphable.MorphableModel` on
             a device; default ``model``).
-        ears: False: the face fit only (the fitted-ears ablation).
 
     Raises:
         headrecon.fitting.image.NoFaceError: no face in the photo.
@@ -99,8 +101,6 @@ def fit_face_and_ears(
     first = fit_image(image, fit_model, config=fit_config,
                       landmarks=landmarks or DEFAULT_LANDMARKS,
                       landmarker_config=landmarker_config, cache=cache, name=name)
-    if not ears:
-        return FaceAndEars(first, first)
     kw = {} if ear_config is None else {"config": ear_config}
     try:
         det, lifted = ear_landmarks(image, first.result, model, **kw)

@@ -685,3 +685,13 @@ def test_refit_with_points_adds_observed_landmarks_and_keeps_the_face_noise_in_p
     px2 = again.target.covariance[:L] * again.target.face_size_px ** 2
     np.testing.assert_allclose(px2, target.covariance * target.face_size_px ** 2, rtol=1e-9)
     assert refit_with_points(first, model, pts_named, np.full_like(px, np.nan), 0.002) is first
+
+
+def test_refit_with_points_refuses_a_noise_that_is_not_positive(model):
+    from headrecon.errors import InvalidInputError
+    from headrecon.fitting.image import ImageFit, refit_with_points
+
+    first = ImageFit(None, None, None)
+    for bad in (0.0, -0.01, float("nan")):
+        with pytest.raises(InvalidInputError, match="sigma"):
+            refit_with_points(first, model, ("ibug31",), np.zeros((1, 2)), bad)
