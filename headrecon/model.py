@@ -244,6 +244,13 @@ PROBE_VERTICES = 24
 PROBE_ATOL_MM = 1e-3
 
 
+def probe_rows(n_vertices: int, count: int = PROBE_VERTICES) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` vertex ids evenly spread over ``0..n_vertices-1`` (unique) and their rows
+    ``3i, 3i+1, 3i+2`` in a flattened (3V, k) basis."""
+    ids = np.unique(np.linspace(0, n_vertices - 1, count).round().astype(np.int64))
+    return ids, (3 * ids[:, None] + np.arange(3)).ravel()
+
+
 @dataclass(frozen=True, eq=False)
 class ShapeProbe:
     """A model's identity as derived data needs it, read with a tolerance.
@@ -285,12 +292,10 @@ class ShapeProbe:
             h.update(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
         h.update("\0".join(lm.names).encode())
         h.update(np.ascontiguousarray(lm.triangles, dtype=np.int64).tobytes())
-        ids = np.unique(np.linspace(0, model.n_vertices - 1, PROBE_VERTICES).round()
-                        .astype(np.int64))
+        ids, rows = probe_rows(model.n_vertices)
         parts = [s.mean[ids].ravel(), lm.positions(s.mean).ravel()]
         if modes:
             h.update(np.int64(s.n_components).tobytes())
-            rows = (3 * ids[:, None] + np.arange(3)).ravel()
             parts.append((s.basis[rows] * s.std).ravel())
         return cls(h.hexdigest()[:16], np.concatenate(parts).astype(np.float64))
 

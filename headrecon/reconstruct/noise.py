@@ -55,7 +55,7 @@ import numpy as np
 
 from ..errors import HeadreconError, InvalidInputError
 from ..landmarks2d.landmarker import SINGLE_PASS_KEY, default_points_key
-from ..model import Model, ShapeProbe
+from ..model import Model, ShapeProbe, probe_rows
 
 __all__ = [
     "OBSERVATIONS",
@@ -91,9 +91,7 @@ _FEATURES_PROBE_POINTS = 24
 def features_probe(regressor) -> np.ndarray:
     """(R, k) the regressor's face+ear basis (its input coordinates ``p_fe``) at the rows
     of :data:`_FEATURES_PROBE_POINTS` points spread over the face+ear points."""
-    n = regressor.face_ear.n_vertices
-    ids = np.unique(np.linspace(0, n - 1, _FEATURES_PROBE_POINTS).round().astype(np.int64))
-    rows = (3 * ids[:, None] + np.arange(3)).ravel()
+    _, rows = probe_rows(regressor.face_ear.n_vertices, _FEATURES_PROBE_POINTS)
     return np.asarray(regressor.face_ear.basis[rows], dtype=np.float64)
 
 
