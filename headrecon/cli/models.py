@@ -394,8 +394,11 @@ def _dense_map(args: argparse.Namespace) -> int:
         # the face expressions of the synthetic default (as benchmarks/fit_renders.py
         # fits them); expressions are not part of the model digest
         model = model.replace(expressions=default_models(args.cache_dir).face_expressions())
+    from ..landmarks2d.landmarker import LandmarkerConfig
+
     start = initial_dense_map(model, canonical_face_mesh())
-    cfg = CalibrationConfig(n_renders=args.renders, seed=args.seed)
+    lcfg = LandmarkerConfig(model=args.landmarker)
+    cfg = CalibrationConfig(n_renders=args.renders, seed=args.seed, landmarker=lcfg)
 
     def observe(config, desc):
         it = calibration_iter(model, config, dense_map=start, cache=args.cache_dir)
@@ -413,13 +416,15 @@ def _dense_map(args: argparse.Namespace) -> int:
     dm = refine_dense_map(model, start, obs)
     if args.error_modes:
         dm = error_modes(dm, obs, args.error_modes)
-    out = (Path(args.output) if args.output
-           else cache_dir(args.cache_dir) / "dense_maps" / f"{model.digest()}.npz")
+    # maps of another face mesh get their own name: the default one stays where it is
+    suffix = "" if args.landmarker == "mesh" else f".{args.landmarker}"
+    out = (Path(args.output) if args.output else
+           cache_dir(args.cache_dir) / "dense_maps" / f"{model.digest()}{suffix}.npz")
     dm.save(out)
     write_config(out.parent, f"{out.stem}.dense-map", args, output=str(out))
     summary = {"model": model.info.name, "digest": model.digest(), "output": str(out),
                "kept": len(dm), "dropped": dm.n_dropped, "renders": args.renders,
-               "faces_found": found, "seed": args.seed,
+               "faces_found": found, "seed": args.seed, "detector": dm.detector,
                "error_modes": args.error_modes}
     lines = [f"{model.info.name} (digest {model.digest()}): {len(dm)} of 468 face-mesh "
              f"points kept, {dm.n_dropped} dropped; refined on {found} of {args.renders} "
@@ -442,7 +447,7 @@ def _dense_map(args: argparse.Namespace) -> int:
                  + ", ".join(f"{k} {v['sd_major']:.4f}/{v['sd_minor']:.4f}"
                              for k, v in groups.items()))
     if args.held_out:
-        hcfg = CalibrationConfig(n_renders=args.held_out, seed=args.seed + 1)
+        hcfg = CalibrationConfig(n_renders=args.held_out, seed=args.seed + 1, landmarker=lcfg)
         hobs, hfound = observe(hcfg, "held-out renders")
         before, after = _dense_stats(start, hobs), _dense_stats(dm, hobs)
         summary["held_out"] = {"renders": args.held_out, "faces_found": hfound,
@@ -480,6 +485,12 @@ def _register_dense_map(msub: argparse._SubParsersAction) -> None:
                    help="also measure K correlated detector-error modes on the calibration "
                    "renders (headrecon.fitting.dense.error_modes; default 0: none — on the "
                    "benchmark renders they made the fits worse, docs/fitting.md)")
+    d.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+                   help="face mesh network whose detections the map is refined on "
+                   "(LandmarkerConfig.model; default mesh). A map of 'attention' is written "
+                   "to <cache>/dense_maps/<digest>.attention.npz and found by "
+                   "dense_map_for(model, detector=LandmarkerConfig(model='attention')"
+                   ".points_key)")
     d.add_argument("-o", "--output", default=None, help="output .npz")
     add_cache_flag(d)
     add_json_flag(d)
