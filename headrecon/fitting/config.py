@@ -97,6 +97,12 @@ class FitConfig:
             detector is more precise on photos than on renders); 0: the σ as configured.
         noise_scale_bounds: (lo, hi) bounds of that factor (cumulative over the passes).
         dense_covariance_floor: smallest σ of a measured covariance, face-size units.
+        depth_sigma: σ of the detector's relative depth (MediaPipe's z) of each fixed
+            landmark against the model's, face-size units (:mod:`.solver`); None: the depth
+            is not used (the default: docs/fitting.md). Only targets that carry
+            :attr:`FitTarget.depth` (dense targets) have it.
+        depth_scale: the factor ``a`` between MediaPipe's z and the image scale of the
+            model's depth (module docstring of :mod:`.solver`).
         robust_scale: Geman-McClure scale k in units of σ:
             ``ρ(x) = x² k² / (k² + x²)`` (≈ x² below k σ, saturating at k²).
         use_contour: match iBUG 1-8 / 10-17 to re-selected silhouette vertices (else to
@@ -147,6 +153,8 @@ class FitConfig:
     noise_passes: int = 0
     noise_scale_bounds: tuple[float, float] = (0.25, 4.0)
     dense_covariance_floor: float = 0.005
+    depth_sigma: float | None = None
+    depth_scale: float = 1.0
     robust_scale: float = 3.0
     use_contour: bool = True
     contour_reach_mm: float = 40.0
@@ -172,8 +180,11 @@ class FitConfig:
         for n in ("landmark_sigma", "contour_sigma", "robust_scale", "photometric_sigma",
                   "focal_prior_sigma", "expression_sigma", "focal_factor", "contour_reach_mm",
                   "visibility_every", "learning_rate", "dense_noise_scale",
-                  "dense_mode_noise_scale", "dense_covariance_floor", "lm_tolerance"):
+                  "dense_mode_noise_scale", "dense_covariance_floor", "lm_tolerance",
+                  "depth_scale"):
             pos(n)
+        if self.depth_sigma is not None:
+            pos("depth_sigma")
         for n in ("iterations", "lm_iterations", "photometric_weight", "grazing_power",
                   "noise_passes",
                   "albedo_smoothness", "visibility_tol_mm", "photometric_samples"):
@@ -234,9 +245,9 @@ class FitConfig:
                 elif k in ("expression_bounds", "noise_scale_bounds"):
                     out[k] = (None if v in ("", "none") and k == "expression_bounds"
                               else tuple(float(x) for x in v.split(":")))
-                elif k in ("focal_px", "photometric_region"):
-                    out[k] = None if v in ("", "none") else (float(v) if k == "focal_px"
-                                                             else v)
+                elif k in ("focal_px", "photometric_region", "depth_sigma"):
+                    out[k] = None if v in ("", "none") else (v if k == "photometric_region"
+                                                             else float(v))
                 elif isinstance(cur, str):
                     out[k] = v
                 elif isinstance(cur, int):

@@ -60,8 +60,8 @@ __all__ = ["FitTarget", "FitState", "FitResult", "fit", "fit_iter", "TERMS", "ge
 
 log = logging.getLogger(__name__)
 
-TERMS = ("landmarks", "contour", "photometric", "identity_prior", "expression_prior",
-         "focal_prior")
+TERMS = ("landmarks", "contour", "depth", "photometric", "identity_prior",
+         "expression_prior", "focal_prior")
 FIT_FORMAT_VERSION = 1
 
 
@@ -86,6 +86,9 @@ class FitTarget:
             (with ``covariance``, then the independent rest of the noise): the
             detections are modelled as ``π(X) + s · error_modes @ c + ε``, ``c ~ N(0, I)``
             (:func:`headrecon.fitting.dense.error_modes`); None: independent points.
+        depth: (L,) the detector's relative depth of each landmark, px (MediaPipe's z:
+            larger is farther from the camera, about the scale of x), used by the depth
+            term when ``FitConfig.depth_sigma`` is set; None: no depth.
     """
 
     landmarks: np.ndarray
@@ -95,6 +98,7 @@ class FitTarget:
     focal_px: float | None = None
     covariance: np.ndarray | None = None
     error_modes: np.ndarray | None = None
+    depth: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         names = tuple(str(n) for n in self.names)
@@ -140,6 +144,11 @@ class FitTarget:
                                         "independent part of the noise)")
             modes = as_array(modes, "error_modes", shape=(len(names), 2, None)).copy()
             modes.setflags(write=False)
+        depth = self.depth
+        if depth is not None:
+            depth = as_array(depth, "depth", shape=(len(names),)).copy()
+            depth.setflags(write=False)
+        object.__setattr__(self, "depth", depth)
         object.__setattr__(self, "error_modes", modes)
         object.__setattr__(self, "landmarks", lm)
         object.__setattr__(self, "names", names)
@@ -369,6 +378,9 @@ def _check_targets(targets: FitTarget | Sequence[FitTarget]) -> tuple[FitTarget,
         if (tg.covariance is None) != (targets[0].covariance is None):
             raise InvalidInputError(f"targets[{i}]: expected covariances on every target "
                                     "or on none")
+        if (tg.depth is None) != (targets[0].depth is None):
+            raise InvalidInputError(f"targets[{i}]: expected depths on every target or on "
+                                    "none")
         k0 = None if targets[0].error_modes is None else targets[0].error_modes.shape[2]
         if (None if tg.error_modes is None else tg.error_modes.shape[2]) != k0:
             raise InvalidInputError(f"targets[{i}]: expected the same number of error "
@@ -407,10 +419,14 @@ def landmark_data(problem: FitProblem, targets: tuple[FitTarget, ...], config: F
     modes = None
     if targets[0].error_modes is not None:
         modes = (f(np.stack([t.error_modes for t in targets])) * s)[:, fi]  # px
+    z = w_z = None
+    if cfg.depth_sigma is not None and targets[0].depth is not None and len(fi) > 1:
+        z = f(np.stack([t.depth for t in targets]))[:, fi]
+        w_z = 1.0 / (cfg.depth_sigma * s[:, 0, 0, 0])
     return LandmarkData(y_fixed=y[:, fi], W_fixed=W[:, fi], y_contour=y[:, ci],
                         W_contour=Wc[:, ci], principal=image_center(sizes),
                         log_f0=torch.log(f(f0)), prior_precision=prec, lo=lo, hi=hi,
-                        modes=modes)
+                        modes=modes, z_fixed=z, w_depth=w_z, depth_scale=cfg.depth_scale)
 
 
 def _state(it: int, params: FitParams, losses: Mapping[str, torch.Tensor], *,

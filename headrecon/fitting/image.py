@@ -125,8 +125,11 @@ def dense_target(face, dense_map, image: np.ndarray | None = None, *,
             modes = np.concatenate([modes, np.zeros((17, 2, modes.shape[2]))])
     tg = FitTarget(y, image=image, size=size, names=names)
     ratio = dense_face_size(pts) / tg.face_size_px
+    # MediaPipe's relative depth of the map's points (not of the swapped-in jaw points)
+    depth = (raw[ids[keep], 2] if raw.shape[1] > 2 and not jaw_contour
+             and np.isfinite(raw[ids[keep], 2]).all() else None)
     return FitTarget(y, image=image, size=size, names=names, covariance=cov * ratio ** 2,
-                     error_modes=None if modes is None else modes * ratio)
+                     error_modes=None if modes is None else modes * ratio, depth=depth)
 
 
 def fit_image(image: np.ndarray, model: Model | MorphableModel, *,

@@ -4,6 +4,7 @@ The energy of B independent fits (terms in :mod:`.terms`):
 
     E(θ, R, t, f) = ½ Σ_l ρ(|W_l (π(X_l(θ)) + M_l c - y_l)|²) + ½|c|²   fixed landmarks
                   + ½ Σ_j ρ(|W_j (π(X_c(j)(θ)) - y_j)|²)          jaw contour, c(j) re-selected
+                  + ½ Σ_l ρ(w_z² (ẑ_l - a f/Z̄ (Z_l - Z̄))²)          relative depth (optional)
                   + ½ θᵀ Λ θ + ½ ((log f - log f₀) / σ_f)²         priors, lo ≤ θ ≤ hi
 
 with ``X(θ) = m + A θ`` linear in the stacked coefficients ``θ = [α; w]``, ``Λ = diag(1,
@@ -12,7 +13,11 @@ correlated error (optional; ``M`` (L, 2, k) px, ``c ~ N(0, I)``): the measured m
 which the detections of all points move together from image to image, so the fit can
 explain such a pattern at the cost of ``½|c|²`` instead of bending the shape or pose to it
 (marginalising ``c`` gives the landmark covariance ``D + M Mᵀ``, with ``W_lᵀ W_l = D_l⁻¹``;
-:func:`headrecon.fitting.dense.error_modes`). Every step linearises the
+:func:`headrecon.fitting.dense.error_modes`). The depth term (optional) compares the
+detector's relative depth of each fixed landmark (MediaPipe's z, px, centred over the
+landmarks: ``ẑ_l``) with the camera-frame depth ``Z_l`` of its model point about their
+mean ``Z̄``, at the image scale ``f / Z̄`` times a factor ``a`` (MediaPipe: z "uses
+roughly the same scale as x"). Every step linearises the
 whitened residuals ``r`` in the increments ``δ = (δθ, δr, δt, δc, δ log f)`` — left rotation
 increment ``R ← exp([δr]ₓ) R``; exact pinhole Jacobian
 ``∂(u, v)/∂X_c = [[f/z, 0, -f x/z²], [0, f/z, -f y/z²]]`` chained with
@@ -68,6 +73,9 @@ class LandmarkData:
         prior_precision: (P,) diagonal of Λ. lo, hi: (P,) bounds of θ.
         modes: (B, L, 2, k) px, the detector's correlated error modes ``M`` of the fixed
             landmarks (module docstring), or None.
+        z_fixed: (B, L) px, the detector's relative depth of the fixed landmarks, or None
+            (no depth term). w_depth: (B,) its whitening, 1 / (σ_z px).
+        depth_scale: ``a`` of the depth term (module docstring).
     """
 
     y_fixed: torch.Tensor
@@ -80,13 +88,16 @@ class LandmarkData:
     lo: torch.Tensor
     hi: torch.Tensor
     modes: torch.Tensor | None = None
+    z_fixed: torch.Tensor | None = None
+    w_depth: torch.Tensor | None = None
+    depth_scale: float = 1.0
 
     @property
     def n_modes(self) -> int:
         return 0 if self.modes is None else int(self.modes.shape[-1])
 
     def to(self, dtype: torch.dtype) -> LandmarkData:
-        return LandmarkData(**{k: None if v is None else v.to(dtype)
+        return LandmarkData(**{k: v.to(dtype) if isinstance(v, torch.Tensor) else v
                                for k, v in self.__dict__.items()})
 
 
@@ -202,6 +213,9 @@ def _energies(sys: LandmarkSystems, data: LandmarkData, x: _Point, n_identity: i
         out["contour"] = 0.5 * geman_mcclure((rc ** 2).sum(-1), k).sum(-1)
     else:
         out["contour"] = torch.zeros_like(out["landmarks"])
+    if data.z_fixed is not None:
+        rz, _ = _depth_rows(sys, data, x, jacobian=False)
+        out["depth"] = 0.5 * geman_mcclure(rz ** 2, k).sum(-1)
     kk = n_identity
     prec = data.prior_precision
     out["identity_prior"] = 0.5 * (prec[:kk] * theta[:, :kk] ** 2).sum(1)
@@ -277,6 +291,45 @@ def _linearise(sys: LandmarkSystems, data: LandmarkData, pt: _Point, cfg: LMConf
     return r, torch.cat(cols, -1), w
 
 
+def _depth_rows(sys: LandmarkSystems, data: LandmarkData, pt: _Point, *,
+                jacobian: bool = True, with_focal: bool = True
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Whitened depth residuals ``r_z`` (B, L) of the fixed landmarks (module docstring)
+    and their Jacobian (B, L, n) in the increments ``(δθ, δr, δt, δc[, δ log f])``.
+
+    ``r_l = w (ẑ_l - s D_l)`` with ``D_l = Z_l - Z̄``, ``s = a f / Z̄``; so
+    ``∂r_l = -w (D_l ∂s + s ∂D_l)``, ``∂s = s (∂ log f - ∂Z̄ / Z̄)``, and ``∂Z_l`` is the
+    third row of ``∂X_c`` (see :func:`_linearise`)."""
+    theta, R, t = pt.theta, pt.R, pt.t
+    f = torch.exp(pt.log_f)
+    Xr = sys.landmarks(theta) @ R.transpose(1, 2)
+    Z = Xr[..., 2] + t[:, None, 2]  # (B, L)
+    Zbar = Z.mean(1, keepdim=True)
+    s = data.depth_scale * f[:, None] / Zbar
+    D = Z - Zbar
+    zc = data.z_fixed - data.z_fixed.mean(1, keepdim=True)
+    w = data.w_depth[:, None]
+    r = w * (zc - s * D)
+    if not jacobian:
+        return r, None
+    B, L = Z.shape
+    A = sys.landmarks.basis.expand(B, -1, -1, -1)  # (B, L, 3, P)
+    ez = torch.zeros(B, L, 3, dtype=Z.dtype, device=Z.device)
+    ez[..., 2] = 1.0
+    cols = [torch.einsum("bd,bldp->blp", R[:, 2], A),  # θ
+            -skew(Xr)[..., 2, :],  # δr: third row of -[R X]ₓ
+            ez]  # δt
+    if data.n_modes:
+        cols.append(Z.new_zeros(B, L, data.n_modes))
+    dZ = torch.cat(cols, -1)  # (B, L, n without log f)
+    dZbar = dZ.mean(1, keepdim=True)
+    ds = -s[..., None] * dZbar / Zbar[..., None]  # (B, 1, n)
+    J = -w[..., None] * (D[..., None] * ds + s[..., None] * (dZ - dZbar))
+    if with_focal:  # ∂s/∂ log f = s
+        J = torch.cat([J, (-w * s * D)[..., None]], -1)
+    return r, J
+
+
 def _prior_diagonal(data: LandmarkData, n: int, cfg: LMConfig, like: torch.Tensor
                     ) -> torch.Tensor:
     """(n,) the priors' precisions on the increments (0 for rotation and translation)."""
@@ -297,6 +350,11 @@ def _normal(sys: LandmarkSystems, data: LandmarkData, pt: _Point, cfg: LMConfig
     Jw = J * w[..., None, None]
     H = torch.einsum("bnki,bnkj->bij", Jw, J)
     g = -torch.einsum("bnki,bnk->bi", Jw, r)
+    if data.z_fixed is not None:
+        rz, Jz = _depth_rows(sys, data, pt, with_focal=cfg.focal_sigma is not None)
+        Jzw = Jz * geman_mcclure_weight(rz ** 2, cfg.robust_scale)[..., None]
+        H = H + torch.einsum("bli,blj->bij", Jzw, Jz)
+        g = g - torch.einsum("bli,bl->bi", Jzw, rz)
     g[:, :theta.shape[1]] -= data.prior_precision * theta
     P = theta.shape[1]
     g[:, P + 6:P + 6 + data.n_modes] -= pt.c

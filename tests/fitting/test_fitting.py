@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -204,12 +206,13 @@ def test_kornia_camera_projects_like_headrecon_and_passes_gradcheck():
     assert gradcheck(proj, (f, r, t, X), eps=1e-6, atol=1e-5)
 
 
-def _tiny_problem(cfg):
+def _tiny_problem(cfg, depth=False):
     m = face_model(rows=14, cols=16, n_identity=3)
     c, verts, cam = _truth(m, 1, 8.0)
     y = model_landmarks_2d(m, verts, cam, IBUG68) + 0.5
     layer = _as_layer(m, None, torch.float64)
-    targets = (FitTarget(y, size=(W, H)),)
+    z = np.linspace(-20.0, 20.0, len(IBUG68)) if depth else None
+    targets = (FitTarget(y, size=(W, H), depth=z),)
     prob = FitProblem(layer, IBUG68, cfg)
     data = landmark_data(prob, targets, cfg, layer.n_identity, layer.n_expressions, "cpu",
                          torch.float64)
@@ -242,16 +245,19 @@ def test_photometric_stage_energy_gradients_match_finite_differences_on_a_tiny_m
     assert gradcheck(energy, args, eps=1e-6, atol=1e-4, rtol=1e-4)
 
 
-def test_solver_normal_equations_give_the_exact_energy_gradient():
+@pytest.mark.parametrize("depth", [False, True], ids=["2d", "with-depth"])
+def test_solver_normal_equations_give_the_exact_energy_gradient(depth):
     # -g of the LM system is the gradient of the (robust, contour-selected) energy with
     # respect to the increments (δθ, δr, δt, δ log f), compared with autograd through
-    # E(θ + δθ, exp([δr]x) R, t + δt, f e^δ) at δ = 0 (float64; 1e-6 relative).
+    # E(θ + δθ, exp([δr]x) R, t + δt, f e^δ) at δ = 0 (float64; 1e-6 relative); with the
+    # relative-depth term too.
     from headrecon.camera import axis_angle_to_matrix, matrix_to_axis_angle
     from headrecon.fitting.init import initial_params
     from headrecon.fitting.solver import LMConfig, landmark_energy, normal_equations
 
-    cfg = FitConfig(robust_scale=2.0)
-    layer, prob, data = _tiny_problem(cfg)
+    cfg = FitConfig(robust_scale=2.0, depth_sigma=0.05 if depth else None)
+    layer, prob, data = _tiny_problem(cfg, depth)
+    assert (data.z_fixed is not None) == depth
     sys = prob.systems(torch.float64)
     p0 = initial_params(sys, data, layer.n_identity)
     p0 = p0.replace(identity=p0.identity + 0.3, expression=p0.expression + 0.2)
@@ -268,6 +274,43 @@ def test_solver_normal_equations_give_the_exact_energy_gradient():
     e = sum(landmark_energy(sys, data, p, 2.0, 0.3).values()).sum()
     (grad,) = torch.autograd.grad(e, d)
     torch.testing.assert_close(-g, grad, rtol=1e-6, atol=1e-8)
+
+
+def test_exact_relative_depth_recovers_identity_that_noisy_2d_points_miss(model):
+    # Noisy 2D landmarks (3 px) leave the identity to the prior; the exact relative depth
+    # of the same points (MediaPipe's convention: px at the image scale, centred) adds
+    # what the 2D lacks, so the identity error falls, over 4 heads (measured: 3.88 -> 0.52
+    # sd, summed over heads).
+    g = np.random.default_rng(3)
+    cfg0 = FitConfig(use_contour=False, landmark_sigma=0.03, lm_iterations=60)
+    cfgz = replace(cfg0, depth_sigma=0.002)
+    err0 = errz = 0.0
+    for seed in range(4):
+        c, verts, cam = _truth(model, 10 + seed, 12.0 * (seed - 1.5))
+        X = model.landmarks.subset(IBUG68).positions(verts)
+        Xc = X @ np.asarray(cam.R).T + np.asarray(cam.t)
+        z = F / Xc[:, 2].mean() * (Xc[:, 2] - Xc[:, 2].mean())
+        y = cam.project(X)[0] + g.normal(0.0, 3.0, (len(IBUG68), 2))
+        tg = FitTarget(y, size=(W, H), depth=z)
+        k = model.shape.n_components
+        for cfg in (cfg0, cfgz):
+            res = fit(model, tg, config=cfg, dtype=torch.float64)
+            e = float(np.linalg.norm(res.identity[0] - c[:k]))
+            if cfg is cfg0:
+                err0 += e
+            else:
+                errz += e
+    assert errz < 0.6 * err0, (errz, err0)
+
+
+def test_depth_is_refused_when_not_finite_or_on_some_targets_only(model):
+    y = np.zeros((len(IBUG68), 2)) + np.arange(len(IBUG68))[:, None]
+    with pytest.raises(NonFiniteError):
+        FitTarget(y, size=(W, H), depth=np.full(len(IBUG68), np.nan))
+    a = FitTarget(y, size=(W, H), depth=np.zeros(len(IBUG68)))
+    b = FitTarget(y, size=(W, H))
+    with pytest.raises(InvalidInputError, match="depths on every target"):
+        fit(model, [a, b], config=FitConfig(depth_sigma=0.01))
 
 
 def test_sliding_groups_reach_both_fixed_and_contour_landmarks(model):
