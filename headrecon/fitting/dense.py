@@ -84,8 +84,10 @@ __all__ = [
     "coverage_faces",
     "dense_face_size",
     "dense_map_for",
+    "dense_map_for_landmarker",
     "dense_name",
     "dense_residuals",
+    "find_refined_map",
     "initial_dense_map",
     "mean_digest",
     "mean_probe",
@@ -1029,10 +1031,11 @@ def _load_ref(ref) -> DenseMap:
         return DenseMap.load(p)
 
 
-def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = None,
-                  config: DenseMapConfig | None = None,
-                  detector: str | None = None) -> DenseMap:
-    """The dense map of ``model``: committed, else cached, else built (unrefined).
+def find_refined_map(model: Model, *, cache_dir: str | os.PathLike[str] | None = None,
+                     detector: str | None = None) -> DenseMap | None:
+    """The refined dense map of ``model`` for the detections of ``detector`` (a
+    :attr:`headrecon.landmarks2d.LandmarkerConfig.points_key`; default the default
+    landmarker's), or None; looks only, builds and writes nothing.
 
     In this order: a refined map with the model's :meth:`headrecon.Model.digest`
     (``headrecon/data/dense_maps/<digest>.npz`` — the synthetic default's and
@@ -1041,24 +1044,15 @@ def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = No
     :func:`mean_digest` (a model that differs only in its modes or its non-iBUG landmarks)
     or a matching :func:`mean_probe` (the same model built on another CPU, whose float64
     bytes differ in the last bits): returned re-labelled with this model's digest, and a
-    log line says so; an unrefined
-    map with the digest; else :func:`initial_dense_map` from :func:`canonical_face_mesh`,
-    cached, with a warning that it is unrefined (refine it with ``headrecon models
-    dense-map MODEL``).
-
-    A refined map counts only if it was refined on the detections of ``detector`` (a
-    :attr:`headrecon.landmarks2d.LandmarkerConfig.points_key`; default: the default
-    landmarker's): its covariances and places are those of that detector. Others are
-    passed over with a warning.
+    log line says so. Maps refined on other detections are passed over (with a warning
+    for one named by the digest).
     """
     from ..cache import cache_dir as _cache_dir
 
     _check_model(model)
     want = default_points_key() if detector is None else detector
     digest = model.digest()
-    root = _cache_dir(cache_dir)
-    files = _map_files(root)
-    unrefined = None
+    files = _map_files(_cache_dir(cache_dir))
     for ref in files:
         if ref.name != f"{digest}.npz":
             continue
@@ -1068,11 +1062,9 @@ def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = No
         except (FileFormatError, InvalidInputError) as e:
             log.warning("%s; ignoring it", e)
             continue
-        if not m.refined:
-            unrefined = unrefined or m
-        elif m.detector == want:
+        if m.refined and m.detector == want:
             return m
-        else:
+        if m.refined:
             log.warning("dense map %s was refined on %r detections, not %r; ignoring it "
                         "(refine it again with `headrecon models dense-map`)", ref.name,
                         m.detector, want)
@@ -1087,8 +1079,37 @@ def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = No
             log.info("dense map for %r: reusing %s (%s, a model with the same mean shape "
                      "and topology)", model.info.name, ref.name, m.source)
             return replace(m, model_digest=digest)
-    if unrefined is not None:
-        return unrefined
+    return None
+
+
+def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = None,
+                  config: DenseMapConfig | None = None,
+                  detector: str | None = None) -> DenseMap:
+    """The dense map of ``model``: committed, else cached, else built (unrefined).
+
+    A refined map for the detections of ``detector`` (:func:`find_refined_map`: its
+    covariances and places are those of that detector; default: the default
+    landmarker's); else an unrefined map with the model's digest; else
+    :func:`initial_dense_map` from :func:`canonical_face_mesh`, cached, with a warning
+    that it is unrefined (refine it with ``headrecon models dense-map MODEL``).
+    """
+    from ..cache import cache_dir as _cache_dir
+
+    m = find_refined_map(model, cache_dir=cache_dir, detector=detector)
+    if m is not None:
+        return m
+    digest = model.digest()
+    root = _cache_dir(cache_dir)
+    for ref in _map_files(root):
+        if ref.name != f"{digest}.npz":
+            continue
+        try:
+            m = _load_ref(ref)
+            m.check_model(model)
+        except (FileFormatError, InvalidInputError):
+            continue
+        if not m.refined:
+            return m
     path = root / "dense_maps" / f"{digest}.npz"
     m = initial_dense_map(model, canonical_face_mesh(), config=config)
     if path.exists():  # a map passed over above: never replaced by the unrefined one
@@ -1100,3 +1121,25 @@ def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = No
                 "face sizes); %s — refine it with `headrecon models dense-map %s`",
                 model.info.name, DEFAULT_SIGMA, where, model.info.name)
     return m
+
+
+def dense_map_for_landmarker(model: Model, landmarker_config=None, *,
+                             cache_dir: str | os.PathLike[str] | None = None) -> DenseMap:
+    """The dense map to fit the detections of ``landmarker_config`` with
+    (:class:`headrecon.landmarks2d.LandmarkerConfig`; default the default landmarker):
+    a map refined on that landmarker's detections (``headrecon models dense-map MODEL
+    --landmarker attention``) where there is one, else :func:`dense_map_for` (the
+    default landmarker's), with a warning that its places and covariances were measured
+    on another face mesh."""
+    from ..landmarks2d.landmarker import LandmarkerConfig
+
+    key = (landmarker_config or LandmarkerConfig()).points_key
+    if key != default_points_key():
+        m = find_refined_map(model, cache_dir=cache_dir, detector=key)
+        if m is not None:
+            return m
+        log.warning("no dense map of %r refined on %r detections; using the default face "
+                    "mesh's (refine one with `headrecon models dense-map MODEL "
+                    "--landmarker %s`)", model.info.name, key,
+                    (landmarker_config or LandmarkerConfig()).model)
+    return dense_map_for(model, cache_dir=cache_dir)

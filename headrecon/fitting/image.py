@@ -144,7 +144,8 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
     Args:
         landmarks: ``"dense"`` (default) or ``"ibug68"`` (module docstring).
         dense_map: the model's :class:`~headrecon.fitting.dense.DenseMap` (default
-            :func:`~headrecon.fitting.dense.dense_map_for` the model, cached in ``cache``).
+            :func:`~headrecon.fitting.dense.dense_map_for_landmarker`: the map refined on
+            ``landmarker_config``'s detections, else the default face mesh's).
         landmarker_config: the face mesh network
             (:class:`headrecon.landmarks2d.LandmarkerConfig`; default the plain 468-point
             mesh, with which the dense maps' covariances were measured; ``model=
@@ -167,10 +168,11 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
     face = faces[0]
     extra = None
     if landmarks == "dense":
-        from .dense import dense_map_for
+        from .dense import dense_map_for_landmarker
 
         m = model.model if isinstance(model, MorphableModel) else model
-        dmap = dense_map if dense_map is not None else dense_map_for(m, cache_dir=cache)
+        dmap = (dense_map if dense_map is not None
+                else dense_map_for_landmarker(m, landmarker_config, cache_dir=cache))
         target = dense_target(face, dmap, img)
         extra, ids = dmap.landmarks(), np.asarray(dmap.point_ids)
     else:

@@ -444,6 +444,36 @@ def test_dense_map_for_passes_over_a_map_refined_on_another_detector(tmp_path, c
     assert dense_map_for(model, cache_dir=tmp_path).detector == _DEFAULT_DETECTOR
 
 
+def test_dense_map_for_landmarker_takes_the_map_of_its_detections(tmp_path, caplog):
+    """A map refined on the attention mesh's detections (written beside the default
+    one, as `headrecon models dense-map --landmarker attention` does) serves that
+    landmarker, the default map the default landmarker; with no map of its own the
+    attention landmarker gets the default map and a warning, and nothing is written."""
+    from dataclasses import replace
+
+    from headrecon.fitting.dense import dense_map_for_landmarker, find_refined_map
+    from headrecon.landmarks2d import LandmarkerConfig
+
+    model = _canonical_model(n_modes=4)
+    att = LandmarkerConfig(model="attention")
+    base = initial_dense_map(model, canonical_face_mesh())
+    folder = tmp_path / "dense_maps"
+    default = replace(base, source="refined on 3 renders", detector=_DEFAULT_DETECTOR)
+    default.save(folder / f"{model.digest()}.npz")
+    assert find_refined_map(model, cache_dir=tmp_path, detector=att.points_key) is None
+    with caplog.at_level("WARNING", logger="headrecon.fitting.dense"):
+        got = dense_map_for_landmarker(model, att, cache_dir=tmp_path)
+    assert got.detector == _DEFAULT_DETECTOR and "no dense map" in caplog.text
+    assert sorted(p.name for p in folder.iterdir()) == [f"{model.digest()}.npz"]
+    mine = replace(base, source="refined on 3 renders", covariance=base.covariance * 3.0,
+                   detector=att.points_key)
+    mine.save(folder / f"{model.digest()}.attention.npz")
+    got = dense_map_for_landmarker(model, att, cache_dir=tmp_path)
+    assert got.detector == att.points_key
+    np.testing.assert_array_equal(got.covariance, mine.covariance)
+    assert dense_map_for_landmarker(model, cache_dir=tmp_path).detector == _DEFAULT_DETECTOR
+
+
 def test_committed_synthetic_map_serves_the_synthetic_default(tmp_path):
     """The committed map of the synthetic default's face model is found for the default
     as built here. The PCA basis (and so Model.digest()) changes in the last bits with the
