@@ -182,12 +182,12 @@ def main() -> None:
     ap.add_argument("--landmark-cache", default=os.environ.get("HEADRECON_CACHE"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
-                    help="face mesh network of the detections (LandmarkerConfig.model); "
-                         "the dense maps' covariances were measured with 'mesh'")
-    ap.add_argument("--map-landmarker", choices=("mesh", "attention"), default="mesh",
+                    help="face mesh network of the detections (LandmarkerConfig.model; "
+                         "default mesh, the default of reconstruct; headrecon fit's default "
+                         "is attention)")
+    ap.add_argument("--map-landmarker", choices=("mesh", "attention"), default=None,
                     help="use the dense maps refined on this face mesh's detections "
-                         "(`headrecon models dense-map MODEL --landmarker attention` writes "
-                         "them to the cache; default: mesh, the committed maps)")
+                         "(default: --landmarker's; committed for both)")
     ap.add_argument("--models", default="synthetic,ict",
                     help="models to run, comma-separated (synthetic, ict)")
     ap.add_argument("--dense-jaw", type=int, default=0,
@@ -241,13 +241,13 @@ def main() -> None:
         schemes = [x for x in args.landmarks.split(",") if x]
         for name, model, heads, map_model in load_models(args):
             g = make_generator(args.seed)
-            map_key = LandmarkerConfig(model=args.map_landmarker).points_key
+            map_key = LandmarkerConfig(model=args.map_landmarker or args.landmarker).points_key
             dmap = (dense_map_for(map_model, detector=map_key) if "dense" in schemes
                     else None)
             if dmap is not None and dmap.detector != map_key:
                 raise SystemExit(f"{name}: no dense map refined on {map_key!r} detections; "
                                  f"run `headrecon models dense-map MODEL --landmarker "
-                                 f"{args.map_landmarker}` first")
+                                 f"{args.map_landmarker or args.landmarker}` first")
             if dmap is not None and args.error_modes:
                 dmap = with_error_modes(map_model, dmap, args)
             if dmap is not None:

@@ -181,19 +181,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", required=True,
                    help="output folder (a batch: one folder per photo and manifest.jsonl)")
     p.add_argument("--preset", choices=PRESET_NAMES, default="renders",
-                   help="renders (default): dense landmarks of the plain face mesh, the "
-                        "best on the benchmark renders; photos: iBUG-68 of the attention "
-                        "mesh with 1 noise pass, robust k 2, contour sigma 0.045, nose "
-                        "sliding 30 — the best on the FRL London photos (docs/fitting.md); "
+                   help="renders (default): dense landmarks of the attention face mesh "
+                        "through its own dense maps, the best on the benchmark renders; "
+                        "photos: iBUG-68 of the attention mesh with 1 noise pass, robust "
+                        "k 2, contour sigma 0.045, nose sliding 30 — the best on the FRL "
+                        "London photos (docs/fitting.md); "
                         "--landmarks, --landmarker and --set override it")
     p.add_argument("--landmarks", choices=("dense", "ibug68"), default=None,
                    help="dense: the detector's 468 face-mesh points through the model's "
                         "dense correspondence; ibug68: the 68 iBUG points (default: the "
                         "preset's)")
     p.add_argument("--landmarker", choices=("mesh", "attention"), default=None,
-                   help="face mesh network: the plain 468-point one (the dense maps' noise "
-                        "was measured with it) or the attention one (refined eyes and "
-                        "lips); default: the preset's")
+                   help="face mesh network: the plain 468-point one or the attention one "
+                        "(refined eyes and lips); dense points use the map refined on its "
+                        "detections (`headrecon models dense-map --landmarker`); default: "
+                        "the preset's")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="FitConfig override, repeatable (e.g. noise_passes=2; numbers as "
                         "numbers, booleans 0/1)")

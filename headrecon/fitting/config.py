@@ -35,10 +35,11 @@ class FitPreset:
         return [f"{k}={v}" for k, v in self.overrides.items()]
 
 
-#: ``renders`` (the default): dense landmarks of the plain mesh, the best on the benchmark
-#: renders, with which the dense maps and noise calibrations were measured; ``photos``:
-#: the best on the FRL London photos (docs/fitting.md).
-PRESETS = {"renders": FitPreset("dense", "mesh", {}),
+#: ``renders`` (the default): dense landmarks of the attention mesh through the dense maps
+#: refined on its detections, the best on the benchmark renders (and better than the plain
+#: mesh's dense fit on the FRL photos); ``photos``: the best on the FRL London photos
+#: (docs/fitting.md).
+PRESETS = {"renders": FitPreset("dense", "attention", {}),
            "photos": FitPreset("ibug68", "attention", PHOTO_OVERRIDES)}
 
 

@@ -490,6 +490,14 @@ def test_committed_synthetic_map_serves_the_synthetic_default(tmp_path):
     assert dm.model_digest == face.digest()
     assert len(dm) + dm.n_dropped == DENSE_POINTS and len(dm) >= 460
     assert (dm.covariance[:, 0, 0] > 0).all()
+    # the map refined on the attention mesh's detections (headrecon fit's default) too
+    from headrecon.fitting.dense import dense_map_for_landmarker
+    from headrecon.landmarks2d import LandmarkerConfig
+
+    att = LandmarkerConfig(model="attention")
+    da = dense_map_for_landmarker(face, att, cache_dir=tmp_path / "cache")
+    assert da.refined and da.detector == att.points_key and da.model_digest == face.digest()
+    assert not np.array_equal(da.weights, dm.weights)
     assert not (tmp_path / "cache" / "dense_maps").exists()  # nothing had to be built
 
 
