@@ -1053,6 +1053,7 @@ def find_refined_map(model: Model, *, cache_dir: str | os.PathLike[str] | None =
     want = default_points_key() if detector is None else detector
     digest = model.digest()
     files = _map_files(_cache_dir(cache_dir))
+    passed_over = []
     for ref in files:
         if ref.name != f"{digest}.npz":
             continue
@@ -1065,9 +1066,7 @@ def find_refined_map(model: Model, *, cache_dir: str | os.PathLike[str] | None =
         if m.refined and m.detector == want:
             return m
         if m.refined:
-            log.warning("dense map %s was refined on %r detections, not %r; ignoring it "
-                        "(refine it again with `headrecon models dense-map`)", ref.name,
-                        m.detector, want)
+            passed_over.append((ref.name, m.detector))
     mdig, probe = mean_digest(model), mean_probe(model)
     for ref in files:
         try:
@@ -1079,6 +1078,9 @@ def find_refined_map(model: Model, *, cache_dir: str | os.PathLike[str] | None =
             log.info("dense map for %r: reusing %s (%s, a model with the same mean shape "
                      "and topology)", model.info.name, ref.name, m.source)
             return replace(m, model_digest=digest)
+    for name, det in passed_over:  # said only when no map of the detector was found
+        log.warning("dense map %s was refined on %r detections, not %r; ignoring it "
+                    "(refine it again with `headrecon models dense-map`)", name, det, want)
     return None
 
 
