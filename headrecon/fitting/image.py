@@ -214,8 +214,9 @@ def refit_with_points(image_fit: ImageFit, model: Model | MorphableModel, names,
     modes = t.error_modes
     if modes is not None:
         modes = np.concatenate([modes, np.zeros((n, 2, modes.shape[2]))]) * ratio
+    # the added points have no detector depth, so the refit has no depth term
     target = replace(t, landmarks=y, names=tuple(t.names) + tuple(np.asarray(names)[use]),
-                     covariance=cov * ratio**2, error_modes=modes)
+                     covariance=cov * ratio**2, error_modes=modes, depth=None)
     result = fit(model, target, config=config, landmarks=image_fit.extra_landmarks)
     seconds = dict(image_fit.seconds or {})
     seconds["refit"] = time.perf_counter() - t0

@@ -707,9 +707,11 @@ def test_refit_with_points_adds_observed_landmarks_and_keeps_the_face_noise_in_p
     L = 120
     dmap = _random_dense_map(model, L, 0.02, rng)
     c, verts, cam = _truth(model, 4, 15.0)
-    pts = np.full((468, 2), np.nan)
-    pts[:L] = cam.project(dmap.positions(verts))[0] + rng.normal(scale=4.0, size=(L, 2))
+    pts = np.full((468, 3), np.nan)  # x, y and the detector's relative depth
+    pts[:L, :2] = cam.project(dmap.positions(verts))[0] + rng.normal(scale=4.0, size=(L, 2))
+    pts[:L, 2] = rng.normal(scale=10.0, size=L)
     target = dense_target(pts, dmap, size=(W, H))
+    assert target.depth is not None and target.depth.shape == (L,)
     cfg = FitConfig(focal_px=F)
     first = ImageFit(fit(model, target, config=cfg, landmarks=dmap.landmarks()), None, None,
                      target=target, extra_landmarks=dmap.landmarks())
@@ -718,6 +720,7 @@ def test_refit_with_points_adds_observed_landmarks_and_keeps_the_face_noise_in_p
     px[3] = np.nan
     again = refit_with_points(first, model, pts_named, px, 0.002, config=cfg)
     assert again.target.names == target.names + tuple(n for i, n in enumerate(pts_named) if i != 3)
+    assert again.target.depth is None  # the added points have no depth
 
     def added_error(f):
         got = f.result.cameras[0].project(
