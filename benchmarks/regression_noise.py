@@ -21,7 +21,8 @@ covariance (:func:`headrecon.reconstruct.noise.ball_radii`, the distance reading
 
 Run: ``OMP_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/regression_noise.py
 [--model synthetic-head] [--calibration-heads 60] [--heldout-heads 30] [-o OUT]
-[--write cache|package] [--reuse] [--heads-from MODEL]`` (``--reuse``: the observations
+[--write cache|package] [--reuse] [--heads-from MODEL] [--landmarker mesh|attention]``
+(``--reuse``: the observations
 saved in OUT by an earlier run; ``--heads-from``: both sets are random samples of MODEL,
 a model on the same template — for a combined model, the head model it was built from, so
 that the noise includes what the combined model's span cannot express). Writes
@@ -89,7 +90,8 @@ def _heads(model, n: int, seed: int, cache, source=None):
     return tests, truth
 
 
-def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool, source=None):
+def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool, source=None,
+             landmarker_config=None):
     from tqdm import tqdm
 
     from headrecon.reconstruct.noise import load_observations, observe_views, save_observations
@@ -101,6 +103,7 @@ def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool, so
     views = render_test_views(tests, yaws, size=size, seed=seed)
     with tqdm(total=len(views), desc=f"fitting {path.stem}") as bar:
         obs = observe_views(model, reg, views, truth, cache=cache,
+                            landmarker_config=landmarker_config,
                             progress=lambda d, t: bar.update(1))
     save_observations(obs, path)
     return obs
@@ -138,6 +141,10 @@ def main() -> None:
                     help="render the random samples of this model (same template) instead "
                     "of the model's own: heads outside a combined model's span, e.g. the "
                     "head model it was built from")
+    ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+                    help="face mesh of the fits' detections (LandmarkerConfig.model; the "
+                    "calibration records its points_key and is written beside the default "
+                    "one for attention)")
     args = ap.parse_args()
 
     import logging
@@ -147,6 +154,7 @@ def main() -> None:
     from headrecon.cli.ears import _ensure_ears
     from headrecon.evaluation.reconstruction import EVAL_REGIONS
     from headrecon.io import resolve_model
+    from headrecon.landmarks2d import LandmarkerConfig
     from headrecon.model import ShapeProbe
     from headrecon.reconstruct import RegressorConfig, cached_regressor
     from headrecon.reconstruct.noise import (
@@ -165,6 +173,7 @@ def main() -> None:
     yaws = [float(y) for y in args.yaws.split(",")]
     model = _ensure_ears(resolve_model(args.model, args.cache_dir))
     cfg = RegressorConfig()
+    lcfg = LandmarkerConfig(model=args.landmarker)
     reg = cached_regressor(model, cfg, args.cache_dir).with_noise(None)
     source = (None if args.heads_from is None
               else resolve_model(args.heads_from, args.cache_dir))
@@ -177,7 +186,8 @@ def main() -> None:
         sds = [int(x) for x in seeds.split(",")]
         return _concat([_observe(model, reg, n, sd, yaws, args.size, args.cache_dir,
                                  out / (f"{kind}_obs.npz" if i == 0 else
-                                        f"{kind}_obs_{sd}.npz"), args.reuse, source)
+                                        f"{kind}_obs_{sd}.npz"), args.reuse, source,
+                                 lcfg)
                         for i, sd in enumerate(sds)], sds)
 
     cal = observe("calibration", args.calibration_heads, args.calibration_seed)
@@ -186,11 +196,13 @@ def main() -> None:
     regions = {r: model.region(r) for r in EVAL_REGIONS if r in model.regions}
     noise = fit_noise(reg, cal, model_digest=model.digest(), regressor_key=cfg.key(),
                       regions=regions, probe=ShapeProbe.of(model, modes=True),
+                      detector=lcfg.points_key,
                       source=f"{len(cal)} renders{heads} (seeds {args.calibration_seed}, "
                       f"{args.calibration_heads} each, yaws {yaws}, {args.size} px)")
     directory = (REPO / "headrecon" / "data" / "regression_noise" if args.write == "package"
                  else cache_dir(args.cache_dir) / "regression_noise")
-    path = save_noise(noise, noise_path(noise.model_digest, noise.regressor_key, directory))
+    path = save_noise(noise, noise_path(noise.model_digest, noise.regressor_key, directory,
+                                        noise.detector))
     print(f"wrote {path}")
     noisy = reg.with_noise(noise)
     table = {"model": model.info.name, "calibration": noise.source,

@@ -36,7 +36,11 @@ def _load(args: argparse.Namespace) -> dict:
     find_ear_model(args.ear_model, args.cache_dir)
     model = resolve_model(args.model, args.cache_dir)
     check_reconstruct_model(model)  # before the regressor is built
-    regressor = cached_regressor(model, RegressorConfig(seed=args.seed), args.cache_dir)
+    from ..landmarks2d import LandmarkerConfig
+
+    # the noise calibration measured on the fits of --landmarker's detections
+    regressor = cached_regressor(model, RegressorConfig(seed=args.seed), args.cache_dir,
+                                 detector=LandmarkerConfig(model=args.landmarker).points_key)
     return {"model": model, "regressor": regressor}
 
 

@@ -458,7 +458,11 @@ def evaluate_reconstruction(
         raise InvalidInputError("mode gt_face: these test heads are not known on the models' "
                                 "templates")
     ids = tests.error_vertices
-    regs = {name: (regressors or {}).get(name) or cached_regressor(model, cache=cache)
+    from ..landmarks2d.landmarker import LandmarkerConfig
+
+    key = (landmarker_config or LandmarkerConfig()).points_key
+    regs = {name: (regressors or {}).get(name)
+            or cached_regressor(model, cache=cache, detector=key)
             for name, model in models}
     if method == "noisy":
         bare = [name for name, r in regs.items() if r.noise is None]

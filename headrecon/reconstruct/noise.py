@@ -228,6 +228,7 @@ def observe_views(
     truths: np.ndarray,
     *,
     fit_config=None,
+    landmarker_config=None,
     cache: str | os.PathLike[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> Observations:
@@ -240,6 +241,9 @@ def observe_views(
         views: :class:`~headrecon.evaluation.reconstruction.TestView` values (``head``
             indexes ``truths``).
         truths: (N_heads, V, 3) the true heads on ``model``'s template, mm.
+        landmarker_config: the face mesh of the detections
+            (:class:`headrecon.landmarks2d.LandmarkerConfig`; default the default
+            landmarker); its ``points_key`` is the calibration's ``detector``.
     """
     from .observe import fit_face_and_ears
 
@@ -257,7 +261,8 @@ def observe_views(
         name = f"head{v.head}@{v.yaw_deg:+.0f}"
         names.append(name)
         try:
-            got = fit_face_and_ears(v.image, model, fit_config=fit_config, cache=cache,
+            got = fit_face_and_ears(v.image, model, fit_config=fit_config,
+                                    landmarker_config=landmarker_config, cache=cache,
                                     name=name)
             res = got.fit.result
             neutral = model.shape.instance(np.asarray(res.parameters(0)["identity"]))
@@ -521,9 +526,20 @@ def coverage(regressor, obs: Observations, name: str, regions: dict) -> dict:
 # ----------------------------------------------------------------------------- storage
 
 
-def noise_path(model_digest: str, regressor_key: str, directory) -> Path:
-    """``<directory>/<model digest>-<regressor config digest>.npz``."""
-    return Path(directory) / f"{model_digest}-{regressor_key}.npz"
+def _detector_suffix(detector: str | None) -> str:
+    """``""`` for the default landmarker's detections, else ``".<points key>"`` (``+`` as
+    ``_``): calibrations of another face mesh are kept beside the default one."""
+    if detector is None or detector == default_points_key():
+        return ""
+    return "." + detector.replace("+", "_")
+
+
+def noise_path(model_digest: str, regressor_key: str, directory,
+               detector: str | None = None) -> Path:
+    """``<directory>/<model digest>-<regressor config digest>[.<detector>].npz`` (the
+    suffix only for detections other than the default landmarker's)."""
+    return (Path(directory)
+            / f"{model_digest}-{regressor_key}{_detector_suffix(detector)}.npz")
 
 
 def _package_dir() -> Path:
@@ -546,16 +562,21 @@ def find_noise(model_digest: str, regressor_key: str, cache=None, *,
     want = default_points_key() if detector is None else detector
     dirs = (cache_dir(cache) / "regression_noise", _package_dir())
     for d in dirs:
-        p = noise_path(model_digest, regressor_key, d)
-        if p.exists():
-            noise = _read_for(p, want)
-            if noise is not None:
-                return noise
+        # the detector's own file, then the plain name (files of another detector read
+        # from it are passed over with a warning)
+        names = dict.fromkeys([noise_path(model_digest, regressor_key, d, want),
+                               noise_path(model_digest, regressor_key, d)])
+        for p in names:
+            if p.exists():
+                noise = _read_for(p, want)
+                if noise is not None:
+                    return noise
     if probe is None:
         return None
+    suffix = _detector_suffix(want)
     for d in dirs:
-        for p in sorted(Path(d).glob(f"*-{regressor_key}.npz")):
-            if p.name == noise_path(model_digest, regressor_key, d).name:
+        for p in sorted(Path(d).glob(f"*-{regressor_key}{suffix}.npz")):
+            if p.name == noise_path(model_digest, regressor_key, d, want).name:
                 continue
             noise = _read_for(p, want, warn=False)
             if noise is not None and probe.matches(noise.probe):

@@ -162,7 +162,9 @@ def reconstruct(
 
     t = time.perf_counter()
     if regressor is None:
-        regressor = (cached_regressor(model, RegressorConfig(), cache) if generator is None
+        regressor = (cached_regressor(model, RegressorConfig(), cache,
+                                      detector=_points_key(landmarker_config))
+                     if generator is None
                      else fit_regressor(model, RegressorConfig(), generator))
     timings["regressor"] = time.perf_counter() - t
     if method == "noisy" and regressor.noise is None:
@@ -278,3 +280,10 @@ def _model_order(weights: np.ndarray, names: tuple[str, ...],
     out = np.zeros(len(model_names))
     out[idx >= 0] = weights[idx[idx >= 0]]
     return out
+
+
+def _points_key(landmarker_config) -> str:
+    """The ``points_key`` of ``landmarker_config`` (default: the default landmarker's)."""
+    from ..landmarks2d.landmarker import LandmarkerConfig
+
+    return (landmarker_config or LandmarkerConfig()).points_key

@@ -515,12 +515,14 @@ def load_regressor(path, model: Model, *, check: bool = True) -> HeadRegressor:
     )
 
 
-def cached_regressor(model: Model, config: RegressorConfig | None = None, cache=None
-                     ) -> HeadRegressor:
+def cached_regressor(model: Model, config: RegressorConfig | None = None, cache=None, *,
+                     detector: str | None = None) -> HeadRegressor:
     """The regressor of ``model`` from the cache directory, fitted and stored on first use
     (``<cache>/regressors/<model digest>-<config digest>-v<format>.npz``), with its
-    observation-noise calibration attached when one exists for this model and config
-    (:func:`headrecon.reconstruct.noise.find_noise`)."""
+    observation-noise calibration attached when one exists for this model and config,
+    measured on the detections of ``detector`` (a
+    :attr:`headrecon.landmarks2d.LandmarkerConfig.points_key`; default the default
+    landmarker's: :func:`headrecon.reconstruct.noise.find_noise`)."""
     from ..cache import cache_dir
     from .noise import find_noise
 
@@ -538,7 +540,8 @@ def cached_regressor(model: Model, config: RegressorConfig | None = None, cache=
         path.parent.mkdir(parents=True, exist_ok=True)
         save_regressor(reg, path, model_digest=digest)
         log.info("regressor for %r cached in %s", model.info.name, path)
-    noise = find_noise(digest, cfg.key(), cache, probe=ShapeProbe.of(model, modes=True))
+    noise = find_noise(digest, cfg.key(), cache, detector=detector,
+                       probe=ShapeProbe.of(model, modes=True))
     if noise is None:
         log.info("no observation-noise calibration for %r (digest %s): regressing with the "
                  "noise-free conditional Gaussian (benchmarks/regression_noise.py builds one)",

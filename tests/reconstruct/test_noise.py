@@ -163,6 +163,33 @@ def test_find_noise_uses_a_calibration_only_for_its_detector(tmp_path, caplog):
     assert got is not None and got.detector == "mesh" and path.exists()
 
 
+def test_a_calibration_of_the_attention_mesh_is_kept_beside_the_default_one(tmp_path):
+    """`benchmarks/regression_noise.py --landmarker attention` writes its calibration under
+    a name of its own: both files live side by side and each detector finds its own, also
+    through the shape probe for the same model built elsewhere."""
+    from dataclasses import replace
+
+    from headrecon.landmarks2d import LandmarkerConfig
+    from headrecon.reconstruct.noise import find_noise, load_noise, noise_path, save_noise
+
+    shipped = sorted((Path(__file__).resolve().parents[2] / "headrecon" / "data" /
+                      "regression_noise").glob("*.npz"))[0]
+    noise = load_noise(shipped)
+    att = LandmarkerConfig(model="attention").points_key
+    d = tmp_path / "regression_noise"
+    mine = replace(noise, model_digest="0123456789abcdef", source="default")
+    theirs = replace(mine, detector=att, source="attention")
+    p1 = save_noise(mine, noise_path(mine.model_digest, mine.regressor_key, d))
+    p2 = save_noise(theirs, noise_path(mine.model_digest, mine.regressor_key, d, att))
+    assert p1 != p2 and p1.exists() and p2.exists()
+    assert noise_path("a", "b", d, LandmarkerConfig().points_key) == noise_path("a", "b", d)
+    key = mine.regressor_key
+    assert find_noise(mine.model_digest, key, cache=tmp_path).source == "default"
+    assert find_noise(mine.model_digest, key, cache=tmp_path, detector=att).source == "attention"
+    got = find_noise("fedcba9876543210", key, cache=tmp_path, detector=att, probe=noise.probe)
+    assert got is not None and got.source == "attention"
+
+
 def test_shipped_calibration_serves_the_synthetic_default_as_built_here(landmark_cache):
     """The synthetic default is built from code, and its float64 bytes (so its digest)
     depend on the CPU's SIMD kernels; the shipped calibration is found by its shape probe
