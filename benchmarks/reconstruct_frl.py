@@ -27,7 +27,8 @@ the held-out row measures the default network on unseen ears).
 
 Run: ``OPENBLAS_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python
 benchmarks/reconstruct_frl.py --models M... [--ear-model default|synthetic]
-[--regression noisy|gaussian] [--photos 70] [--out DIR] [--cache-dir DIR]``. Never commit its
+[--regression noisy|gaussian] [--landmarker mesh|attention] [--photos 70] [--out DIR]
+[--cache-dir DIR]``. Never commit its
 outputs (derived from ../shared/data).
 """
 
@@ -72,6 +73,9 @@ def main() -> None:
     ap.add_argument("--regression", choices=("noisy", "gaussian"), default=None,
                     help="the regression map (headrecon reconstruct --regression; default: "
                          "the regressor's, noisy where a calibration is found)")
+    ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+                    help="face mesh of the fit (headrecon reconstruct --landmarker); the "
+                         "noise calibration of that landmarker is used")
     args = ap.parse_args()
 
     from headrecon.cli.ears import _ensure_ears
@@ -79,7 +83,7 @@ def main() -> None:
     from headrecon.ears.definitions import FRL_EAR_INDICES
     from headrecon.ears.train import frl_split, read_tem
     from headrecon.io import resolve_model
-    from headrecon.landmarks2d import load_image
+    from headrecon.landmarks2d import LandmarkerConfig, load_image
     from headrecon.reconstruct import cached_regressor, reconstruct
     from headrecon.render import Renderer
 
@@ -88,14 +92,16 @@ def main() -> None:
         raise SystemExit(f"no photos under {FRL / 'neutral_front'}")
     _, held_out = frl_split(FRL)
     ear_config = EarConfig(network=args.ear_model)
+    lcfg = LandmarkerConfig(model=args.landmarker)
     report = {"photos": len(photos), "normaliser": "outer-eye-corner distance (FRL 18-27)",
               "ear_model": args.ear_model, "regression": args.regression or "default",
+              "landmarker": lcfg.points_key,
               "ear_network_held_out_people": list(held_out),
               "models": {}}
     for spec in args.models:
         model = _ensure_ears(resolve_model(spec, args.cache_dir))
         name = model.info.name
-        reg = cached_regressor(model, cache=args.cache_dir)
+        reg = cached_regressor(model, cache=args.cache_dir, detector=lcfg.points_key)
         ear_names = {s: [f"ear_{s}_{i:02d}" for i in range(1, 11)] for s in ("left", "right")}
         ok, oval, oval_signed, ears, ears_fit, oval_px, ears_px, fails = ([] for _ in range(8))
         renderer = None
@@ -106,7 +112,7 @@ def main() -> None:
             try:
                 rec = reconstruct(img, model, regressor=reg, cache=args.cache_dir,
                                   name=photo.name, ear_config=ear_config,
-                                  method=args.regression)
+                                  landmarker_config=lcfg, method=args.regression)
             except Exception as e:  # noqa: BLE001 - counted and reported
                 fails.append(f"{photo.name}: {e}")
                 continue
