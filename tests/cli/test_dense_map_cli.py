@@ -44,3 +44,24 @@ def test_dense_map_cli_refines_and_reports_held_out_error(tmp_path, capsys, land
     # --error-modes: the detector's correlated error, measured on the same renders
     assert s["error_modes"] == 3 and dm.modes.shape == (len(dm), 2, 3)
     assert np.isfinite(dm.modes).all() and np.isfinite(dm.mode_covariance).all()
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_dense_map_cli_refines_on_the_attention_mesh(tmp_path, capsys, landmark_cache):
+    """``--landmarker attention``: the calibration renders run through the attention face
+    mesh, and the map records its detections' key (what dense_map_for_landmarker
+    matches)."""
+    from headrecon.fitting.dense import DenseMap
+    from headrecon.landmarks2d import LandmarkerConfig
+
+    rc = main(["models", "dense-map", "synthetic-face", "--renders", "6", "--landmarker",
+               "attention", "--cache-dir", str(landmark_cache), "-o",
+               str(tmp_path / "att.npz"), "--json"])
+    assert rc == 0
+    s = json.loads(capsys.readouterr().out)
+    dm = DenseMap.load(tmp_path / "att.npz")
+    key = LandmarkerConfig(model="attention").points_key
+    assert dm.refined and dm.detector == key == s["detector"]
+    assert s["faces_found"] >= 5
+
