@@ -148,9 +148,10 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
             ``landmarker_config``'s detections, else the default face mesh's).
         landmarker_config: the face mesh network
             (:class:`headrecon.landmarks2d.LandmarkerConfig`; default the plain 468-point
-            mesh, with which the dense maps' covariances were measured; ``model=
-            "attention"`` measured better on the FRL photos with ``ibug68``,
-            docs/fitting.md).
+            mesh, which ``reconstruct``'s noise calibrations were measured on; ``model=
+            "attention"`` — ``headrecon fit``'s default, through its own dense maps —
+            measured better on the benchmark renders and, with ``ibug68``, on the FRL
+            photos, docs/fitting.md).
 
     Raises:
         NoFaceError: no face was found (the message names ``name``).
