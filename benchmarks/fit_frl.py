@@ -218,12 +218,16 @@ def main() -> None:
     names = tuple(IBUG68[i] for i in keep)
     dmap = extra = None
     if args.landmarks == "dense":
-        from headrecon.fitting.dense import DenseMap, dense_map_for
+        from headrecon.fitting.dense import DenseMap, dense_map_for_landmarker
         from headrecon.fitting.image import dense_target
+        from headrecon.landmarks2d import LandmarkerConfig
 
-        dmap = DenseMap.load(args.dense_map) if args.dense_map else dense_map_for(model)
+        # the map refined on --landmarker's detections where the cache has one
+        dmap = (DenseMap.load(args.dense_map) if args.dense_map else
+                dense_map_for_landmarker(model, LandmarkerConfig(model=args.landmarker)))
         extra = dmap.landmarks()
-        print(f"dense map: {dmap.source}, {len(dmap.point_ids)} of 468 points")
+        print(f"dense map: {dmap.source} (on {dmap.detector!r} detections), "
+              f"{len(dmap.point_ids)} of 468 points")
     ours, secs = [], []
     fit(layer, FitTarget(lms[0], size=tuple(sizes[0])), config=cfg)  # warm-up
     for p, y, y468 in zip(photos, lms, mesh468, strict=True):
