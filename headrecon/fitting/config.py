@@ -101,7 +101,9 @@ class FitConfig:
         depth_sigma: σ of the detector's relative depth (MediaPipe's z) of each fixed
             landmark against the model's, face-size units (:mod:`.solver`); None: the depth
             is not used (the default: docs/fitting.md). Only targets that carry
-            :attr:`FitTarget.depth` (dense targets) have it.
+            :attr:`FitTarget.depth` (dense targets) have it; it is part of the landmark
+            solve only (``noise_passes`` do not rescale it, the photometric stage does
+            not use it).
         depth_scale: the factor ``a`` between MediaPipe's z and the image scale of the
             model's depth (module docstring of :mod:`.solver`).
         robust_scale: Geman-McClure scale k in units of σ:
