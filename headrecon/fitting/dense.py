@@ -1133,15 +1133,14 @@ def dense_map_for_landmarker(model: Model, landmarker_config=None, *,
     --landmarker attention``) where there is one, else :func:`dense_map_for` (the
     default landmarker's), with a warning that its places and covariances were measured
     on another face mesh."""
-    from ..landmarks2d.landmarker import LandmarkerConfig
+    from ..landmarks2d.landmarker import points_key_of
 
-    key = (landmarker_config or LandmarkerConfig()).points_key
+    key = points_key_of(landmarker_config)
     if key != default_points_key():
         m = find_refined_map(model, cache_dir=cache_dir, detector=key)
         if m is not None:
             return m
         log.warning("no dense map of %r refined on %r detections; using the default face "
                     "mesh's (refine one with `headrecon models dense-map MODEL "
-                    "--landmarker %s`)", model.info.name, key,
-                    (landmarker_config or LandmarkerConfig()).model)
+                    "--landmarker %s`)", model.info.name, key, landmarker_config.model)
     return dense_map_for(model, cache_dir=cache_dir)

@@ -39,7 +39,7 @@ from .detector import FaceDetection
 from .image import as_rgb
 
 __all__ = ["FaceLandmarks", "LandmarkerConfig", "FaceLandmarker", "roi_from_detection",
-           "roi_from_points", "SINGLE_PASS_KEY", "default_points_key"]
+           "roi_from_points", "SINGLE_PASS_KEY", "default_points_key", "points_key_of"]
 
 N_MESH_POINTS = 468
 
@@ -106,6 +106,11 @@ def default_points_key() -> str:
     """:attr:`LandmarkerConfig.points_key` of the default landmarker (what dense maps and
     noise calibrations are looked up for)."""
     return LandmarkerConfig().points_key
+
+
+def points_key_of(config: LandmarkerConfig | None) -> str:
+    """:attr:`LandmarkerConfig.points_key` of ``config`` (None: the default landmarker)."""
+    return default_points_key() if config is None else config.points_key
 
 
 @dataclass(frozen=True, eq=False)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Camera
+from ..landmarks2d.landmarker import points_key_of
 from ..mesh import Mesh
 from ..model import Model
 from .observe import EAR_REFIT_SIGMA, fit_face_and_ears
@@ -163,7 +164,7 @@ def reconstruct(
     t = time.perf_counter()
     if regressor is None:
         regressor = (cached_regressor(model, RegressorConfig(), cache,
-                                      detector=_points_key(landmarker_config))
+                                      detector=points_key_of(landmarker_config))
                      if generator is None
                      else fit_regressor(model, RegressorConfig(), generator))
     timings["regressor"] = time.perf_counter() - t
@@ -280,10 +281,3 @@ def _model_order(weights: np.ndarray, names: tuple[str, ...],
     out = np.zeros(len(model_names))
     out[idx >= 0] = weights[idx[idx >= 0]]
     return out
-
-
-def _points_key(landmarker_config) -> str:
-    """The ``points_key`` of ``landmarker_config`` (default: the default landmarker's)."""
-    from ..landmarks2d.landmarker import LandmarkerConfig
-
-    return (landmarker_config or LandmarkerConfig()).points_key
