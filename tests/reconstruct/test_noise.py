@@ -141,6 +141,13 @@ def test_ict_facekit_calibration_ships_for_the_imported_model(ict_model, tmp_pat
                 name, region, c1, c2)
 
 
+def _shipped_default_calibration() -> Path:
+    """A shipped calibration of the default landmarker's fits (the files of another face
+    mesh carry a suffix, ``<digest>-<config>.<detector>.npz``)."""
+    folder = Path(__file__).resolve().parents[2] / "headrecon" / "data" / "regression_noise"
+    return sorted(p for p in folder.glob("*.npz") if "." not in p.stem)[0]
+
+
 def test_find_noise_uses_a_calibration_only_for_its_detector(tmp_path, caplog):
     """A calibration is measured on one landmarker's detections; one of another (here a
     file that predates the key, which reads as MediaPipe's single pass) is passed over
@@ -149,8 +156,7 @@ def test_find_noise_uses_a_calibration_only_for_its_detector(tmp_path, caplog):
 
     from headrecon.reconstruct.noise import find_noise, load_noise, noise_path, save_noise
 
-    shipped = sorted((Path(__file__).resolve().parents[2] / "headrecon" / "data" /
-                      "regression_noise").glob("*.npz"))[0]
+    shipped = _shipped_default_calibration()
     noise = load_noise(shipped)
     assert noise.detector == "mesh+second-pass+mirror"  # LandmarkerConfig().points_key
     old = replace(noise, model_digest="0123456789abcdef", detector="mesh")
@@ -172,8 +178,7 @@ def test_a_calibration_of_the_attention_mesh_is_kept_beside_the_default_one(tmp_
     from headrecon.landmarks2d import LandmarkerConfig
     from headrecon.reconstruct.noise import find_noise, load_noise, noise_path, save_noise
 
-    shipped = sorted((Path(__file__).resolve().parents[2] / "headrecon" / "data" /
-                      "regression_noise").glob("*.npz"))[0]
+    shipped = _shipped_default_calibration()
     noise = load_noise(shipped)
     att = LandmarkerConfig(model="attention").points_key
     d = tmp_path / "regression_noise"
@@ -205,6 +210,14 @@ def test_shipped_calibration_serves_the_synthetic_default_as_built_here(landmark
     assert reg.noise.model_digest == model.digest()
     assert ShapeProbe.of(model, modes=True).matches(reg.noise.probe)
     np.testing.assert_allclose(features_probe(reg), reg.noise.features_probe, atol=1e-5)
+    # the calibration of the attention mesh's fits ships too, and serves that landmarker
+    from headrecon.landmarks2d import LandmarkerConfig
+
+    att = LandmarkerConfig(model="attention").points_key
+    rega = cached_regressor(model, RegressorConfig(), landmark_cache, detector=att)
+    assert rega.noise is not None and rega.noise.detector == att
+    assert reg.noise.detector == LandmarkerConfig().points_key != att
+    np.testing.assert_allclose(features_probe(rega), rega.noise.features_probe, atol=1e-5)
 
 
 def test_a_calibration_is_refused_for_a_regressor_with_other_components(landmark_cache):
