@@ -375,13 +375,15 @@ def _reconstruction_text(result: dict, out: Path) -> str:
     lines = [f"wrote {out / 'reconstruction.json'}, ced.png, ced_regions.png, error_maps.png",
              f"test heads: {result['test_heads']}; {result['n_views']} views, yaw "
              f"{result['yaws_deg']}",
-             f"{'model':<18}{'mode':<9}{'AUC':>7}{'fine':>7}{'fail %':>8}{'mean mm':>9}"
+             f"{'model':<18}{'mode':<9}{'AUC':>7}{'fine':>7}{'± se':>7}{'fail %':>8}"
+             f"{'mean mm':>9}"
              f"{'face':>7}{'cran':>7}{'ears':>7}{'neck':>7}{'failed':>7}"]
     for s in result["scores"]:
         mm = s["mm"]
         reg = "".join(f"{mm.get(r, {}).get('mean', float('nan')):>7.2f}"
                       for r in EVAL_REGIONS)
         lines.append(f"{s['model']:<18}{s['mode']:<9}{s['auc']:>7.3f}{s['auc_fine']:>7.3f}"
+                     f"{s.get('auc_se', float('nan')):>7.3f}"
                      f"{100 * s['failure_rate']:>8.2f}{mm['all']['mean']:>9.2f}{reg}"
                      f"{s['n_failed']:>7d}")
     return "\n".join(lines)

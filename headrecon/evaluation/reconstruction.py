@@ -287,6 +287,10 @@ class ReconstructionScores:
         seconds: total time of the pipeline for these views.
         vertex_mean_mm: (V_scored,) mean error of each scored ground-truth vertex over the
             views that did not fail (the test heads share one template), mm.
+        auc_se: standard error of ``curve.auc_fine`` over the test heads (each view scores
+            the same vertices, so the pooled AUC is the mean of the views' — each view's
+            ``auc_fine`` is in ``per_view`` — and the views of one head are averaged
+            first: they share the head); NaN with fewer than two heads.
     """
 
     model: str
@@ -299,12 +303,13 @@ class ReconstructionScores:
     per_view: list = field(default_factory=list)
     seconds: float = 0.0
     vertex_mean_mm: np.ndarray | None = None
+    auc_se: float = float("nan")
 
     def summary(self) -> dict:
         return {
             "model": self.model, "mode": self.mode,
             "auc": self.curve.auc_simpson, "auc_fine": self.curve.auc_fine,
-            "failure_rate": self.curve.failure_rate,
+            "auc_se": self.auc_se, "failure_rate": self.curve.failure_rate,
             "regions": {r: {"auc": c.auc_simpson, "auc_fine": c.auc_fine,
                             "failure_rate": c.failure_rate} for r, c in self.regions.items()},
             "mm": self.mm, "n_views": self.n_views, "n_failed": self.n_failed,
@@ -340,7 +345,21 @@ def _score(model_name: str, mode: str, errors: list[HeadErrors], tests: HeadTest
     ok = [e.mm for e in errors if np.isfinite(e.mm).all()]
     vmean = np.mean(ok, axis=0) if ok else None
     return ReconstructionScores(model_name, mode, curve, regions, mm, len(errors), n_failed,
-                                per_view, seconds, vmean)
+                                per_view, seconds, vmean, _auc_se(errors, per_view, max_error))
+
+
+def _auc_se(errors: list[HeadErrors], per_view: list, max_error: float) -> float:
+    """Standard error of the pooled exact AUC over the test heads; writes each view's AUC
+    into its ``per_view`` row (``auc_fine``). Views of one head are averaged first."""
+    by_head: dict = {}
+    for e, row in zip(errors, per_view, strict=True):
+        a = ced_curve(e.normalised, max_error).auc_fine
+        row["auc_fine"] = a
+        by_head.setdefault(row["head"], []).append(a)
+    means = np.array([np.mean(v) for v in by_head.values()])
+    if len(means) < 2:
+        return float("nan")
+    return float(means.std(ddof=1) / np.sqrt(len(means)))
 
 
 def _fitted_view(item: tuple, ctx: dict) -> tuple[HeadErrors, dict]:

@@ -106,6 +106,12 @@ def test_ground_truth_face_beats_the_mean_head(synth, tests_set, regressor):
     # Exact inputs: the noise-free conditional, and the record says so.
     assert sc.methods() == "gaussian" and sc.summary()["method"] == "gaussian"
     assert {v["method"] for v in sc.per_view} == {"gaussian"}
+    # every view scores the same vertices: the pooled exact AUC is the mean of the views',
+    # and its standard error is that of the three heads' AUCs
+    per = np.array([v["auc_fine"] for v in sc.per_view])
+    assert sc.curve.auc_fine == pytest.approx(per.mean(), abs=1e-12)
+    assert sc.auc_se == pytest.approx(per.std(ddof=1) / np.sqrt(3), abs=1e-12)
+    assert sc.summary()["auc_se"] == sc.auc_se > 0
 
 
 def test_method_noisy_needs_a_calibration(synth, tests_set, regressor):
