@@ -12,6 +12,9 @@ A command group; each evaluation is a sub-command:
   ground-truth face, per region and in mm; ``reconstruction.json``, ``ced.png``,
   ``ced_regions.png``, ``error_maps.png``.
 
+- ``evaluate compare RUN_A RUN_B``: the paired AUC difference of two reconstruction runs
+  on the same test views, with its standard error over the heads.
+
 Further evaluations join by adding a ``_register_*`` function and calling it from
 :func:`register`.
 """
@@ -441,6 +444,60 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_reconstruction)
 
 
+def _reconstruction_json(path: str) -> dict:
+    import json
+
+    from ..errors import FileFormatError, InvalidInputError
+
+    p = Path(path)
+    if p.is_dir():
+        p = p / "reconstruction.json"
+    if not p.is_file():
+        raise InvalidInputError(f"{path}: expected an `evaluate reconstruction` output folder "
+                                "or its reconstruction.json, got no such file")
+    try:
+        d = json.loads(p.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise FileFormatError(str(p), f"not JSON ({e})") from None
+    if not isinstance(d, dict) or "scores" not in d:
+        raise FileFormatError(str(p), "not an `evaluate reconstruction` result (no scores)")
+    return d
+
+
+def _run_compare(args: argparse.Namespace) -> int:
+    from ..evaluation.reconstruction import compare_runs
+
+    rows = compare_runs(_reconstruction_json(args.run_a), _reconstruction_json(args.run_b),
+                        model_a=args.model_a, model_b=args.model_b)
+    lines = [f"A: {args.run_a}", f"B: {args.run_b}",
+             f"{'model A':<18}{'model B':<18}{'mode':<9}{'views':>6}{'AUC A':>8}{'AUC B':>8}"
+             f"{'B - A':>8}{'± se':>7}"]
+    for r in rows:
+        lines.append(f"{r['model_a']:<18}{r['model_b']:<18}{r['mode']:<9}{r['n_views']:>6d}"
+                     f"{r['auc_a']:>8.3f}{r['auc_b']:>8.3f}{r['difference']:>+8.4f}"
+                     f"{r['se']:>7.4f}")
+    lines.append("exact AUC on the views both runs scored; B - A paired by view, its standard "
+                 "error over the test heads")
+    emit({"a": args.run_a, "b": args.run_b, "comparisons": rows}, args.json,
+         "\n".join(lines))
+    return 0
+
+
+def _register_compare(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "compare", help="paired AUC difference of two reconstruction evaluations",
+        description="Compare two `headrecon evaluate reconstruction` runs on the same test "
+        "heads view by view: the exact AUC of each and B - A with its standard error over "
+        "the heads (tighter than the runs' own `± se` as far as their errors on the shared "
+        "views are correlated).")
+    p.add_argument("run_a", metavar="RUN_A", help="output folder or reconstruction.json")
+    p.add_argument("run_b", metavar="RUN_B", help="output folder or reconstruction.json")
+    p.add_argument("--model-a", default=None, help="compare only this model of RUN_A ...")
+    p.add_argument("--model-b", default=None, help="... against this model of RUN_B")
+    add_json_flag(p)
+    p.set_defaults(func=_run_compare)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="evaluate models (intrinsic measures, reconstruction)",
                        description="Evaluate morphable models.")
@@ -448,6 +505,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     group.required = True
     _register_intrinsic(group)
     _register_reconstruction(group)
+    _register_compare(group)
     from .evaluate_paper import register_paper  # the paper's experiments: its own module
 
     register_paper(group)

@@ -51,6 +51,7 @@ __all__ = [
     "model_sample_test_set",
     "head_errors",
     "evaluate_reconstruction",
+    "compare_runs",
     "MODES",
     "EVAL_REGIONS",
 ]
@@ -535,3 +536,62 @@ def evaluate_reconstruction(
                        if mode == "fitted" else time.perf_counter() - t0)
             out.append(_score(name, mode, errors, tests, per_view, seconds, max_error))
     return out
+
+
+def compare_runs(a: dict, b: dict, *, model_a: str | None = None,
+                 model_b: str | None = None) -> list[dict]:
+    """Paired AUC differences of two ``evaluate reconstruction`` results on the same test
+    views (``reconstruction.json`` as dicts).
+
+    For every mode scored in both (and every model in both, or ``model_a`` of ``a`` against
+    ``model_b`` of ``b``), over the views both scored (matched by head and yaw): the mean
+    exact AUC of each and the difference B − A with its standard error over the test heads
+    (a head's views averaged first, as :attr:`ReconstructionScores.auc_se`). Pairing by
+    view removes what the two runs' errors share (the same heads being hard or easy).
+
+    Raises:
+        InvalidInputError: different test heads, no per-view AUC (results written before
+            it was recorded), or nothing in common.
+    """
+    if a.get("test_heads") != b.get("test_heads"):
+        raise InvalidInputError(f"runs scored different test heads: {a.get('test_heads')!r} "
+                                f"and {b.get('test_heads')!r}")
+
+    def table(run: dict, only: str | None, label: str) -> dict:
+        out = {}
+        for s in run.get("scores", []):
+            if only is not None and s["model"] != only:
+                continue
+            rows = {}
+            for v in s.get("per_view", []):
+                if "auc_fine" not in v:
+                    raise InvalidInputError(f"run {label}: {s['model']} {s['mode']} has no "
+                                            "per-view AUC (written by an older headrecon); "
+                                            "evaluate it again")
+                rows[(v["head"], float(v["yaw_deg"]))] = float(v["auc_fine"])
+            out[(s["model"] if only is None else "", s["mode"])] = (s["model"], rows)
+        if only is not None and not out:
+            raise InvalidInputError(f"run {label}: no model {only!r}")
+        return out
+
+    ta, tb = table(a, model_a, "A"), table(b, model_b, "B")
+    res = []
+    for key in [k for k in ta if k in tb]:
+        (name_a, ra), (name_b, rb) = ta[key], tb[key]
+        common = [v for v in ra if v in rb]
+        if not common:
+            continue
+        heads: dict = {}
+        for v in common:
+            heads.setdefault(v[0], []).append(rb[v] - ra[v])
+        d = np.array([np.mean(x) for x in heads.values()])
+        se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+        res.append({"model_a": name_a, "model_b": name_b, "mode": key[1],
+                    "auc_a": float(np.mean([ra[v] for v in common])),
+                    "auc_b": float(np.mean([rb[v] for v in common])),
+                    "difference": float(d.mean()), "se": se,
+                    "n_views": len(common), "n_heads": len(d)})
+    if not res:
+        raise InvalidInputError("runs have no model, mode and view in common")
+    return res
+

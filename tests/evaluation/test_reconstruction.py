@@ -267,3 +267,62 @@ def test_cli_scores_a_directory_of_test_meshes(tmp_path, landmark_cache, capsys)
                "--cache-dir", str(landmark_cache)])
     assert rc == 2
     assert "f.obj" in capsys.readouterr().err
+
+
+def _run(test_heads: str, scores: dict) -> dict:
+    """An `evaluate reconstruction` result with per-view AUCs: (model, mode) -> {(head,
+    yaw): auc}."""
+    return {"test_heads": test_heads, "scores": [
+        {"model": m, "mode": mode, "per_view": [
+            {"head": h, "yaw_deg": y, "auc_fine": a} for (h, y), a in views.items()]}
+        for (m, mode), views in scores.items()]}
+
+
+def test_compare_runs_pairs_views_and_gives_the_standard_error_over_heads():
+    from headrecon.errors import InvalidInputError
+    from headrecon.evaluation.reconstruction import compare_runs
+
+    a = {("m", "fitted"): {("h1", -10.0): 0.70, ("h1", 10.0): 0.80, ("h2", 0.0): 0.60,
+                           ("h3", 0.0): 0.90, ("h9", 0.0): 0.50}}
+    b = {("m", "fitted"): {("h1", -10.0): 0.74, ("h1", 10.0): 0.80, ("h2", 0.0): 0.66,
+                           ("h3", 0.0): 0.90}}
+    (r,) = compare_runs(_run("T", a), _run("T", b))
+    # per head: h1 (0.04 + 0) / 2 = 0.02, h2 0.06, h3 0; h9 is only in A
+    d = np.array([0.02, 0.06, 0.0])
+    assert r["n_views"] == 4 and r["n_heads"] == 3
+    assert r["difference"] == pytest.approx(d.mean())
+    assert r["se"] == pytest.approx(d.std(ddof=1) / np.sqrt(3))
+    assert r["auc_a"] == pytest.approx(0.75) and r["auc_b"] == pytest.approx(0.775)
+    # one model of a run against another model of the other
+    two = _run("T", {("x", "fitted"): b[("m", "fitted")], ("m", "fitted"): a[("m", "fitted")]})
+    (r2,) = compare_runs(_run("T", a), two, model_a="m", model_b="x")
+    assert r2["model_b"] == "x" and r2["difference"] == pytest.approx(d.mean())
+    with pytest.raises(InvalidInputError, match="different test heads"):
+        compare_runs(_run("T", a), _run("U", b))
+    with pytest.raises(InvalidInputError, match="nothing|no model, mode"):
+        compare_runs(_run("T", a), _run("T", {("m", "gt_face"): b[("m", "fitted")]}))
+    old = _run("T", b)
+    del old["scores"][0]["per_view"][0]["auc_fine"]
+    with pytest.raises(InvalidInputError, match="no per-view AUC"):
+        compare_runs(_run("T", a), old)
+
+
+def test_cli_evaluate_compare_reads_run_folders_and_refuses_other_files(tmp_path, capsys):
+    import json
+
+    from headrecon.cli.main import main
+
+    views = {("h1", 0.0): 0.7, ("h2", 0.0): 0.8}
+    for name, shift in (("a", 0.0), ("b", 0.01)):
+        (tmp_path / name).mkdir()
+        run = _run("T", {("m", "fitted"): {k: v + shift for k, v in views.items()}})
+        (tmp_path / name / "reconstruction.json").write_text(json.dumps(run))
+    assert main(["evaluate", "compare", str(tmp_path / "a"), str(tmp_path / "b"),
+                 "--json"]) == 0
+    (r,) = json.loads(capsys.readouterr().out)["comparisons"]
+    assert r["difference"] == pytest.approx(0.01) and r["se"] == pytest.approx(0.0, abs=1e-12)
+    (tmp_path / "bad.json").write_text("{not json")
+    assert main(["evaluate", "compare", str(tmp_path / "a"), str(tmp_path / "bad.json")]) != 0
+    assert "not JSON" in capsys.readouterr().err
+    assert main(["evaluate", "compare", str(tmp_path / "a"), str(tmp_path / "none")]) != 0
+    assert "no such file" in capsys.readouterr().err
