@@ -21,7 +21,8 @@ covariance (:func:`headrecon.reconstruct.noise.ball_radii`, the distance reading
 
 Run: ``OMP_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/regression_noise.py
 [--model synthetic-head] [--calibration-heads 60] [--heldout-heads 30] [-o OUT]
-[--write cache|package] [--reuse] [--heads-from MODEL] [--landmarker mesh|attention]``
+[--write cache|package] [--reuse] [--heads-from MODEL] [--landmarker mesh|attention]
+[--ear-refit-sigma S]``
 (``--reuse``: the observations
 saved in OUT by an earlier run; ``--heads-from``: both sets are random samples of MODEL,
 a model on the same template — for a combined model, the head model it was built from, so
@@ -91,7 +92,7 @@ def _heads(model, n: int, seed: int, cache, source=None):
 
 
 def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool, source=None,
-             landmarker_config=None):
+             landmarker_config=None, refit_sigma=None):
     from tqdm import tqdm
 
     from headrecon.reconstruct.noise import load_observations, observe_views, save_observations
@@ -103,7 +104,7 @@ def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool, so
     views = render_test_views(tests, yaws, size=size, seed=seed)
     with tqdm(total=len(views), desc=f"fitting {path.stem}") as bar:
         obs = observe_views(model, reg, views, truth, cache=cache,
-                            landmarker_config=landmarker_config,
+                            landmarker_config=landmarker_config, refit_sigma=refit_sigma,
                             progress=lambda d, t: bar.update(1))
     save_observations(obs, path)
     return obs
@@ -145,7 +146,13 @@ def main() -> None:
                     help="face mesh of the fits' detections (LandmarkerConfig.model; the "
                     "calibration records its points_key and is written beside the default "
                     "one for attention)")
+    ap.add_argument("--ear-refit-sigma", type=float, default=None, metavar="S",
+                    help="the pipeline's second fit with the detected ear points (default "
+                    "its 0.01 face sizes, 0: off); a calibration holds for the value it "
+                    "was measured at — write one of another value to its own --cache-dir")
     args = ap.parse_args()
+    if args.ear_refit_sigma is not None and not args.ear_refit_sigma >= 0:
+        ap.error(f"--ear-refit-sigma: expected >= 0, got {args.ear_refit_sigma}")
 
     import logging
 
@@ -187,7 +194,7 @@ def main() -> None:
         return _concat([_observe(model, reg, n, sd, yaws, args.size, args.cache_dir,
                                  out / (f"{kind}_obs.npz" if i == 0 else
                                         f"{kind}_obs_{sd}.npz"), args.reuse, source,
-                                 lcfg)
+                                 lcfg, args.ear_refit_sigma)
                         for i, sd in enumerate(sds)], sds)
 
     cal = observe("calibration", args.calibration_heads, args.calibration_seed)

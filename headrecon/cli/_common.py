@@ -276,3 +276,19 @@ def worker_setup(config: dict, shared: dict) -> dict:
 def namespace(config: dict, **extra) -> argparse.Namespace:
     """An argparse namespace from a batch config (what the one-input code reads)."""
     return argparse.Namespace(**{**config, **extra})
+
+
+def refit_sigma(args: argparse.Namespace) -> float:
+    """``--ear-refit-sigma`` checked (>= 0, not NaN), or the pipeline's default when unset
+    (:data:`headrecon.reconstruct.observe.EAR_REFIT_SIGMA`)."""
+    from ..errors import InvalidInputError
+    from ..reconstruct.observe import EAR_REFIT_SIGMA
+
+    sigma = getattr(args, "ear_refit_sigma", None)
+    if sigma is None:
+        return EAR_REFIT_SIGMA
+    if not sigma >= 0:      # also NaN
+        raise InvalidInputError(f"--ear-refit-sigma: expected a noise >= 0 face sizes, "
+                                f"got {sigma}")
+    return sigma
+

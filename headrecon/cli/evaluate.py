@@ -263,10 +263,18 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     from ..io.atomic import atomic_write_text
     from ..landmarks2d import LandmarkerConfig
     from ..render import render_test_views
-    from ._common import check_device, dump_json, progress, progress_callback, runner_config
+    from ._common import (
+        check_device,
+        dump_json,
+        progress,
+        progress_callback,
+        refit_sigma,
+        runner_config,
+    )
     from .ears import _ensure_ears
 
     check_device(args.device)
+    refit_sigma(args)  # a bad --ear-refit-sigma stops before any work
     modes = [m for m in args.modes.split(",") if m]
     bad = [m for m in modes if m not in R.MODES]
     if bad or not modes:
@@ -299,6 +307,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
                                        ear_config=EarConfig(network=args.ear_model),
                                        landmarker_config=LandmarkerConfig(
                                            model=args.landmarker),
+                                       ear_refit_sigma=refit_sigma(args),
                                        cache=args.cache_dir,
                                        progress=update, runner=runner_config(args),
                                        device=None if args.device == "cpu" else args.device)
@@ -315,6 +324,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
         "method_option": args.method or "default",
         "painted_features": not args.plain_skin, "ears": args.ears,
         "landmarker": args.landmarker,
+        "ear_refit_sigma": refit_sigma(args),
         "models": [{"name": n, "model": s, "vertices": m.n_vertices,
                     "components": m.shape.n_components}
                    for n, s, m in zip(names, args.models, models, strict=True)],
@@ -426,6 +436,10 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--landmarker", default="mesh", choices=("mesh", "attention"),
                    help="face mesh network of the fit (default mesh, with which the dense "
                    "maps and the noise calibrations were measured)")
+    p.add_argument("--ear-refit-sigma", type=float, default=None, metavar="S",
+                   help="noise (face sizes) of the pipeline's second fit with the detected "
+                   "ear points (headrecon reconstruct --ear-refit-sigma; default its 0.01, "
+                   "0: off); the noise calibrations were measured at the default")
     p.add_argument("--score-region", default="",
                    help="with samples test heads: score only this region (e.g. skin for ICT)")
     p.add_argument("--ear-model", default="default",

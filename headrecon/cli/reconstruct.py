@@ -21,6 +21,7 @@ from ._common import (
     dump_json,
     emit,
     namespace,
+    refit_sigma,
     run_batch_command,
     worker_setup,
     write_config,
@@ -44,19 +45,6 @@ def _load(args: argparse.Namespace) -> dict:
     return {"model": model, "regressor": regressor}
 
 
-def _refit_sigma(args: argparse.Namespace) -> float:
-    from ..errors import InvalidInputError
-    from ..reconstruct.observe import EAR_REFIT_SIGMA
-
-    sigma = getattr(args, "ear_refit_sigma", None)
-    if sigma is None:
-        return EAR_REFIT_SIGMA
-    if not sigma >= 0:      # also NaN
-        raise InvalidInputError(f"--ear-refit-sigma: expected a noise >= 0 face sizes, "
-                                f"got {sigma}")
-    return sigma
-
-
 def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tuple[dict, str]:
     import numpy as np
 
@@ -73,7 +61,7 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
                       landmarker_config=LandmarkerConfig(model=args.landmarker),
                       ear_config=EarConfig(network=args.ear_model),
                       method=getattr(args, "regression", None),
-                      ear_refit_sigma=_refit_sigma(args),
+                      ear_refit_sigma=refit_sigma(args),
                       device=None if args.device == "cpu" else args.device)
     files = {}
     for key, mesh in (("head", rec.head), ("head_expression", rec.head_expression)):
@@ -111,7 +99,7 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
     overlay = (photo * (1 - alpha) + res.color * alpha).astype(np.uint8)
     files["overlay.png"] = str(save_png(out / "overlay.png", overlay))
     files["turntable.png"] = str(save_png(out / "turntable.png", turntable(rec.head)))
-    write_config(out, "reconstruct", args, ear_refit_sigma=_refit_sigma(args))
+    write_config(out, "reconstruct", args, ear_refit_sigma=refit_sigma(args))
     summary = {"files": files, "ear_source": rec.ear_source, "timings_s": rec.timings}
     return summary, "\n".join([f"wrote {v}" for v in files.values()]
                               + [f"ears: {rec.ear_source}",
@@ -135,7 +123,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..runner import Job, is_batch
 
     check_device(args.device)
-    _refit_sigma(args)          # a bad value stops before any work
+    refit_sigma(args)          # a bad value stops before any work
     if is_batch(args.images):
         job = Job(name="reconstruct", run=_batch_one, config=batch_config(args),
                   shared=_shared, setup=worker_setup)

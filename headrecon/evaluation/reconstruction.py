@@ -379,7 +379,9 @@ def _fitted_view(item: tuple, ctx: dict) -> tuple[HeadErrors, dict]:
                           cache=ctx["cache"], name=f"{row['head']}@{yaw:+.0f}",
                           ears=ctx["ears"], ear_config=ctx["ear_config"],
                           device=ctx["device"], method=ctx.get("method"),
-                          landmarker_config=ctx.get("landmarker_config"))
+                          landmarker_config=ctx.get("landmarker_config"),
+                          **({} if ctx.get("ear_refit_sigma") is None
+                             else {"ear_refit_sigma": ctx["ear_refit_sigma"]}))
         row["ear_source"] = rec.ear_source
         row["method"], row["observation"] = rec.method, rec.observation
         e = head_errors(rec.head, model.landmarks, truth, tests.landmarks,
@@ -429,6 +431,7 @@ def evaluate_reconstruction(
     ear_config=None,
     fit_config=None,
     landmarker_config=None,
+    ear_refit_sigma: float | None = None,
     cache=None,
     max_error: float = DEFAULT_THRESHOLD,
     progress: Callable[[str, int, int], None] | None = None,
@@ -457,6 +460,9 @@ def evaluate_reconstruction(
         fit_config, landmarker_config: the fit's :class:`headrecon.fitting.FitConfig` and
             face mesh network (:class:`headrecon.landmarks2d.LandmarkerConfig`); defaults
             as :func:`headrecon.reconstruct.reconstruct`.
+        ear_refit_sigma: the pipeline's refit with the detected ear points
+            (:func:`headrecon.reconstruct.reconstruct`; None: its default, 0: off). The
+            regressors' noise calibrations were measured at the default.
         runner: a :class:`headrecon.runner.RunnerConfig`: the views of mode ``"fitted"``
             of every model run as the tasks of one :func:`headrecon.runner.map_tasks`
             call (default: in this process, one after another); the models, regressors
@@ -497,7 +503,8 @@ def evaluate_reconstruction(
                   "tests": dataclasses.replace(tests, on_model=None),
                   "fit_config": fit_config, "cache": cache, "ears": ears,
                   "ear_config": ear_config, "device": device, "method": method,
-                  "landmarker_config": landmarker_config}
+                  "landmarker_config": landmarker_config,
+                  "ear_refit_sigma": ear_refit_sigma}
     fitted = _fitted_views(models, tests, views, shared, runner, progress) \
         if "fitted" in modes else {}
     out = []

@@ -229,6 +229,7 @@ def observe_views(
     *,
     fit_config=None,
     landmarker_config=None,
+    refit_sigma: float | None = None,
     cache: str | os.PathLike[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> Observations:
@@ -244,8 +245,14 @@ def observe_views(
         landmarker_config: the face mesh of the detections
             (:class:`headrecon.landmarks2d.LandmarkerConfig`; default the default
             landmarker); its ``points_key`` is the calibration's ``detector``.
+        refit_sigma: noise of the second fit with the detected ear points (default
+            :data:`headrecon.reconstruct.observe.EAR_REFIT_SIGMA`, what ``reconstruct``
+            uses; 0: no second fit).
     """
-    from .observe import fit_face_and_ears
+    from .observe import EAR_REFIT_SIGMA, fit_face_and_ears
+
+    if refit_sigma is None:
+        refit_sigma = EAR_REFIT_SIGMA
 
     truths = np.asarray(truths, dtype=np.float64)
     if truths.ndim != 3 or truths.shape[1:] != (model.n_vertices, 3):
@@ -263,7 +270,7 @@ def observe_views(
         try:
             got = fit_face_and_ears(v.image, model, fit_config=fit_config,
                                     landmarker_config=landmarker_config, cache=cache,
-                                    name=name)
+                                    name=name, refit_sigma=refit_sigma)
             res = got.fit.result
             neutral = model.shape.instance(np.asarray(res.parameters(0)["identity"]))
             face = neutral[regressor.face_ids]

@@ -236,6 +236,15 @@ def test_cli_rejects_bad_modes(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+def test_cli_rejects_a_negative_ear_refit_noise_before_any_work(tmp_path, capsys):
+    from headrecon.cli.main import main
+
+    assert main(["evaluate", "reconstruction", "--models", "synthetic-head",
+                 "--ear-refit-sigma", "-1", "-o", str(tmp_path / "x")]) == 2
+    assert "--ear-refit-sigma" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
 def test_test_set_type_is_not_collected():
     assert HeadTestSet.__test__ is False and TestView.__test__ is False
 
