@@ -434,8 +434,9 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
                    help="mode fitted: ear landmarks detected in the image and lifted "
                    "(default), or the fitted model's own (ablation)")
     p.add_argument("--landmarker", default="mesh", choices=("mesh", "attention"),
-                   help="face mesh network of the fit (default mesh, with which the dense "
-                   "maps and the noise calibrations were measured)")
+                   help="face mesh network of the fit (default mesh, reconstruct's; "
+                   "attention uses its own dense maps and noise calibrations where they "
+                   "exist)")
     p.add_argument("--ear-refit-sigma", type=float, default=None, metavar="S",
                    help="noise (face sizes) of the pipeline's second fit with the detected "
                    "ear points (headrecon reconstruct --ear-refit-sigma; default its 0.01, "

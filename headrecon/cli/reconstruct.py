@@ -152,9 +152,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the face fit's landmarks: dense (the detector's 468 points through "
                         "the model's dense correspondence; default) or ibug68")
     p.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
-                   help="face mesh network of the fit: mesh (default; the dense maps and "
-                        "noise calibrations were measured with it) or attention (refined "
-                        "eyes and lips)")
+                   help="face mesh network of the fit: mesh (default; level with attention "
+                        "on the renders and better on the FRL ears, docs/reconstruction.md) "
+                        "or attention (refined eyes and lips; fitted through its own dense "
+                        "map and noise calibration where they exist)")
     p.add_argument("--ear-refit-sigma", type=float, default=None, metavar="FACE_SIZES",
                    help="fit again with the detected ear points at this noise (face sizes; "
                    "default 0.01, the setting the shipped calibrations were measured with; "
