@@ -292,3 +292,12 @@ def refit_sigma(args: argparse.Namespace) -> float:
                                 f"got {sigma}")
     return sigma
 
+
+def add_ear_refit_flag(p: argparse.ArgumentParser) -> None:
+    """``--ear-refit-sigma`` of the commands that run the reconstruction pipeline (read with
+    :func:`refit_sigma`)."""
+    p.add_argument("--ear-refit-sigma", type=float, default=None, metavar="FACE_SIZES",
+                   help="fit again with the detected ear points at this noise (face sizes; "
+                   "default 0.01, the setting the shipped calibrations were measured with; "
+                   "0: the face-only fit)")
+

@@ -29,6 +29,7 @@ from ._common import (
     add_batch_flags,
     add_cache_flag,
     add_device_flag,
+    add_ear_refit_flag,
     add_json_flag,
     emit,
     write_config,
@@ -437,10 +438,7 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
                    help="face mesh network of the fit (default mesh, reconstruct's; "
                    "attention uses its own dense maps and noise calibrations where they "
                    "exist)")
-    p.add_argument("--ear-refit-sigma", type=float, default=None, metavar="S",
-                   help="noise (face sizes) of the pipeline's second fit with the detected "
-                   "ear points (headrecon reconstruct --ear-refit-sigma; default its 0.01, "
-                   "0: off); the noise calibrations were measured at the default")
+    add_ear_refit_flag(p)
     p.add_argument("--score-region", default="",
                    help="with samples test heads: score only this region (e.g. skin for ICT)")
     p.add_argument("--ear-model", default="default",

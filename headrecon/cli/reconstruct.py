@@ -14,6 +14,7 @@ from ._common import (
     add_batch_flags,
     add_cache_flag,
     add_device_flag,
+    add_ear_refit_flag,
     add_json_flag,
     batch_config,
     check_device,
@@ -156,10 +157,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "on the renders and better on the FRL ears, docs/reconstruction.md) "
                         "or attention (refined eyes and lips; fitted through its own dense "
                         "map and noise calibration where they exist)")
-    p.add_argument("--ear-refit-sigma", type=float, default=None, metavar="FACE_SIZES",
-                   help="fit again with the detected ear points at this noise (face sizes; "
-                   "default 0.01, the setting the shipped calibrations were measured with; "
-                   "0: the face-only fit)")
+    add_ear_refit_flag(p)
     p.add_argument("--ears", default="lifted", choices=("lifted", "fitted"),
                    help="ear landmarks for the regression: detected and lifted from the photo "
                    "(the paper's pipeline, default) or the fitted model's own, of the same fit "
