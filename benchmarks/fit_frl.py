@@ -131,6 +131,8 @@ def score(projected: np.ndarray, tem: np.ndarray, outline_ids: np.ndarray,
 
 
 def main() -> None:
+    from headrecon.landmarks2d.landmarker import LANDMARKER_MODELS
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--limit", type=int, default=None, help="first N photos only")
     ap.add_argument("--eos-python", default=None,
@@ -140,7 +142,7 @@ def main() -> None:
                          "(headrecon.fitting.config.PRESETS: iBUG-68 of the attention mesh, "
                          "its FitConfig overrides before any --set)")
     ap.add_argument("--landmarks", choices=("dense", "ibug68"), default="dense")
-    ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+    ap.add_argument("--landmarker", choices=LANDMARKER_MODELS, default="mesh",
                     help="face mesh network of the detections both methods fit "
                          "(LandmarkerConfig.model; attention: refined eyes and lips)")
     ap.add_argument("--dense-map", default=None, metavar="NPZ",

@@ -170,6 +170,8 @@ def with_error_modes(model, dmap, args):
 
 
 def main() -> None:
+    from headrecon.landmarks2d.landmarker import LANDMARKER_MODELS
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--heads", type=int, default=2, help="identities per model")
     ap.add_argument("--first-head", type=int, default=0,
@@ -181,11 +183,11 @@ def main() -> None:
                     help="identity modes of the ICT model that is fitted (renders use all)")
     ap.add_argument("--landmark-cache", default=os.environ.get("HEADRECON_CACHE"))
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+    ap.add_argument("--landmarker", choices=LANDMARKER_MODELS, default="mesh",
                     help="face mesh network of the detections (LandmarkerConfig.model; "
                          "default mesh, the default of reconstruct; headrecon fit's default "
                          "is attention)")
-    ap.add_argument("--map-landmarker", choices=("mesh", "attention"), default=None,
+    ap.add_argument("--map-landmarker", choices=LANDMARKER_MODELS, default=None,
                     help="use the dense maps refined on this face mesh's detections "
                          "(default: --landmarker's; committed for both)")
     ap.add_argument("--models", default="synthetic,ict",

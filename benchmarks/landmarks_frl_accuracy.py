@@ -58,10 +58,12 @@ def main() -> int:
     from headrecon.landmarks2d.maps import mesh_eye_centres
 
     shared = Path(os.environ.get("HEADRECON_SHARED_DATA", REPO.parent / "shared" / "data"))
+    from headrecon.landmarks2d.landmarker import LANDMARKER_MODELS
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frl", default=str(shared / "frl-london"))
     ap.add_argument("--cache-dir", default=None)
-    ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+    ap.add_argument("--landmarker", choices=LANDMARKER_MODELS, default="mesh",
                     help="face mesh model (LandmarkerConfig.model)")
     ap.add_argument("--single-pass", action="store_true",
                     help="MediaPipe's single pass (LandmarkerConfig.single_pass()) instead "

@@ -62,6 +62,8 @@ def outline_distances(mask: np.ndarray, points: np.ndarray) -> tuple[np.ndarray,
 
 
 def main() -> None:
+    from headrecon.landmarks2d.landmarker import LANDMARKER_MODELS
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--models", nargs="+", required=True)
     ap.add_argument("--photos", type=int, default=70)
@@ -73,7 +75,7 @@ def main() -> None:
     ap.add_argument("--regression", choices=("noisy", "gaussian"), default=None,
                     help="the regression map (headrecon reconstruct --regression; default: "
                          "the regressor's, noisy where a calibration is found)")
-    ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+    ap.add_argument("--landmarker", choices=LANDMARKER_MODELS, default="mesh",
                     help="face mesh of the fit (headrecon reconstruct --landmarker); the "
                          "noise calibration of that landmarker is used")
     args = ap.parse_args()

@@ -123,6 +123,8 @@ def _concat(parts: list, seeds: list):
 
 
 def main() -> None:
+    from headrecon.landmarks2d.landmarker import LANDMARKER_MODELS
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", default="synthetic-head")
     ap.add_argument("--calibration-heads", type=int, default=60)
@@ -142,7 +144,7 @@ def main() -> None:
                     help="render the random samples of this model (same template) instead "
                     "of the model's own: heads outside a combined model's span, e.g. the "
                     "head model it was built from")
-    ap.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+    ap.add_argument("--landmarker", choices=LANDMARKER_MODELS, default="mesh",
                     help="face mesh of the fits' detections (LandmarkerConfig.model; the "
                     "calibration records its points_key and is written beside the default "
                     "one for attention)")

@@ -15,6 +15,10 @@ from ..io.atomic import atomic_write_text
 
 T = TypeVar("T")
 
+#: headrecon.landmarks2d.landmarker.LANDMARKER_MODELS, without importing the landmark package
+#: when the CLI builds its parsers (a test keeps the two equal).
+LANDMARKER_MODELS = ("mesh", "attention")
+
 
 def add_json_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")

@@ -26,6 +26,7 @@ import logging
 from pathlib import Path
 
 from ._common import (
+    LANDMARKER_MODELS,
     add_batch_flags,
     add_cache_flag,
     add_device_flag,
@@ -434,7 +435,7 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ears", default="lifted", choices=("lifted", "fitted"),
                    help="mode fitted: ear landmarks detected in the image and lifted "
                    "(default), or the fitted model's own (ablation)")
-    p.add_argument("--landmarker", default="mesh", choices=("mesh", "attention"),
+    p.add_argument("--landmarker", default="mesh", choices=LANDMARKER_MODELS,
                    help="face mesh network of the fit (default mesh, reconstruct's; "
                    "attention uses its own dense maps and noise calibrations where they "
                    "exist)")

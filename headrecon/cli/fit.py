@@ -8,6 +8,7 @@ import argparse
 from pathlib import Path
 
 from ._common import (
+    LANDMARKER_MODELS,
     add_batch_flags,
     add_cache_flag,
     add_device_flag,
@@ -191,7 +192,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="dense: the detector's 468 face-mesh points through the model's "
                         "dense correspondence; ibug68: the 68 iBUG points (default: the "
                         "preset's)")
-    p.add_argument("--landmarker", choices=("mesh", "attention"), default=None,
+    p.add_argument("--landmarker", choices=LANDMARKER_MODELS, default=None,
                    help="face mesh network: the plain 468-point one or the attention one "
                         "(refined eyes and lips); dense points use the map refined on its "
                         "detections (`headrecon models dense-map --landmarker`); default: "

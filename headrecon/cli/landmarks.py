@@ -18,6 +18,7 @@ import argparse
 from pathlib import Path
 
 from ._common import (
+    LANDMARKER_MODELS,
     add_batch_flags,
     add_cache_flag,
     add_device_flag,
@@ -221,7 +222,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--detector", choices=("short", "full", "auto"), default="auto",
                    help="BlazeFace short range, full range, or short then full when the "
                         "short-range one finds no face (default)")
-    p.add_argument("--mesh", choices=("mesh", "attention"), default="mesh",
+    p.add_argument("--mesh", choices=LANDMARKER_MODELS, default="mesh",
                    help="face mesh: MediaPipe's plain 468-point one or the attention one "
                         "(refined eyes and lips, plus 10 iris points in the JSON)")
     p.add_argument("--single-pass", action="store_true",

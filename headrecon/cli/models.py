@@ -7,6 +7,7 @@ import dataclasses
 from pathlib import Path
 
 from ._common import (
+    LANDMARKER_MODELS,
     add_batch_flags,
     add_cache_flag,
     add_json_flag,
@@ -485,7 +486,7 @@ def _register_dense_map(msub: argparse._SubParsersAction) -> None:
                    help="also measure K correlated detector-error modes on the calibration "
                    "renders (headrecon.fitting.dense.error_modes; default 0: none — on the "
                    "benchmark renders they made the fits worse, docs/fitting.md)")
-    d.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+    d.add_argument("--landmarker", choices=LANDMARKER_MODELS, default="mesh",
                    help="face mesh network whose detections the map is refined on "
                    "(LandmarkerConfig.model; default mesh). A map of 'attention' is written "
                    "to <cache>/dense_maps/<digest>.attention.npz and found by "

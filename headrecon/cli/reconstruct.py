@@ -11,6 +11,7 @@ import argparse
 from pathlib import Path
 
 from ._common import (
+    LANDMARKER_MODELS,
     add_batch_flags,
     add_cache_flag,
     add_device_flag,
@@ -152,7 +153,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--landmarks", choices=("dense", "ibug68"), default=None,
                    help="the face fit's landmarks: dense (the detector's 468 points through "
                         "the model's dense correspondence; default) or ibug68")
-    p.add_argument("--landmarker", choices=("mesh", "attention"), default="mesh",
+    p.add_argument("--landmarker", choices=LANDMARKER_MODELS, default="mesh",
                    help="face mesh network of the fit: mesh (default; level with attention "
                         "on the renders and better on the FRL ears, docs/reconstruction.md) "
                         "or attention (refined eyes and lips; fitted through its own dense "

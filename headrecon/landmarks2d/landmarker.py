@@ -39,9 +39,13 @@ from .detector import FaceDetection
 from .image import as_rgb
 
 __all__ = ["FaceLandmarks", "LandmarkerConfig", "FaceLandmarker", "roi_from_detection",
-           "roi_from_points", "SINGLE_PASS_KEY", "default_points_key", "points_key_of"]
+           "roi_from_points", "SINGLE_PASS_KEY", "default_points_key", "points_key_of",
+           "LANDMARKER_MODELS"]
 
 N_MESH_POINTS = 468
+
+#: The face mesh networks of :attr:`LandmarkerConfig.model`.
+LANDMARKER_MODELS = ("mesh", "attention")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -71,7 +75,7 @@ class LandmarkerConfig:
     mirror: bool = True
 
     def __post_init__(self) -> None:
-        if self.model not in ("mesh", "attention"):
+        if self.model not in LANDMARKER_MODELS:
             raise InvalidInputError(f"LandmarkerConfig.model: expected 'mesh' or "
                                     f"'attention', got {self.model!r}")
 

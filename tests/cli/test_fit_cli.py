@@ -100,3 +100,14 @@ def test_fit_cli_photos_preset_and_set_overrides(tmp_path, frl_dir, landmark_cac
     bad = tmp_path / "bad"
     assert main(["fit", *base, "-o", str(bad), "--set", "noise_passes=lots"]) == 2
     assert "noise_passes" in capsys.readouterr().err and not bad.exists()
+
+
+def test_cli_landmarker_choices_are_the_landmarkers():
+    """The CLI's --landmarker choices, kept without importing the landmark package, are
+    the face meshes LandmarkerConfig accepts."""
+    from headrecon.cli._common import LANDMARKER_MODELS as CLI
+    from headrecon.landmarks2d.landmarker import LANDMARKER_MODELS, LandmarkerConfig
+
+    assert CLI == LANDMARKER_MODELS
+    for m in LANDMARKER_MODELS:
+        assert LandmarkerConfig(model=m).model == m
