@@ -176,6 +176,7 @@ def main() -> None:
         noise_path,
         save_noise,
     )
+    from headrecon.reconstruct.observe import EAR_REFIT_SIGMA
 
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
@@ -183,6 +184,7 @@ def main() -> None:
     model = _ensure_ears(resolve_model(args.model, args.cache_dir))
     cfg = RegressorConfig()
     lcfg = LandmarkerConfig(model=args.landmarker)
+    refit = EAR_REFIT_SIGMA if args.ear_refit_sigma is None else args.ear_refit_sigma
     reg = cached_regressor(model, cfg, args.cache_dir).with_noise(None)
     source = (None if args.heads_from is None
               else resolve_model(args.heads_from, args.cache_dir))
@@ -196,7 +198,7 @@ def main() -> None:
         return _concat([_observe(model, reg, n, sd, yaws, args.size, args.cache_dir,
                                  out / (f"{kind}_obs.npz" if i == 0 else
                                         f"{kind}_obs_{sd}.npz"), args.reuse, source,
-                                 lcfg, args.ear_refit_sigma)
+                                 lcfg, refit)
                         for i, sd in enumerate(sds)], sds)
 
     cal = observe("calibration", args.calibration_heads, args.calibration_seed)

@@ -40,6 +40,7 @@ from ..errors import HeadreconError, InvalidInputError
 from ..landmarks import IBUG_OUTER_EYE_CORNERS, LandmarkSet
 from ..mesh import Mesh
 from ..model import Model
+from ..reconstruct.observe import EAR_REFIT_SIGMA
 from .metrics import DEFAULT_THRESHOLD, CEDCurve, ced_curve
 
 __all__ = [
@@ -380,8 +381,7 @@ def _fitted_view(item: tuple, ctx: dict) -> tuple[HeadErrors, dict]:
                           ears=ctx["ears"], ear_config=ctx["ear_config"],
                           device=ctx["device"], method=ctx.get("method"),
                           landmarker_config=ctx.get("landmarker_config"),
-                          **({} if ctx.get("ear_refit_sigma") is None
-                             else {"ear_refit_sigma": ctx["ear_refit_sigma"]}))
+                          ear_refit_sigma=ctx.get("ear_refit_sigma", EAR_REFIT_SIGMA))
         row["ear_source"] = rec.ear_source
         row["method"], row["observation"] = rec.method, rec.observation
         e = head_errors(rec.head, model.landmarks, truth, tests.landmarks,
@@ -431,7 +431,7 @@ def evaluate_reconstruction(
     ear_config=None,
     fit_config=None,
     landmarker_config=None,
-    ear_refit_sigma: float | None = None,
+    ear_refit_sigma: float | None = EAR_REFIT_SIGMA,
     cache=None,
     max_error: float = DEFAULT_THRESHOLD,
     progress: Callable[[str, int, int], None] | None = None,
@@ -460,9 +460,9 @@ def evaluate_reconstruction(
         fit_config, landmarker_config: the fit's :class:`headrecon.fitting.FitConfig` and
             face mesh network (:class:`headrecon.landmarks2d.LandmarkerConfig`); defaults
             as :func:`headrecon.reconstruct.reconstruct`.
-        ear_refit_sigma: the pipeline's refit with the detected ear points
-            (:func:`headrecon.reconstruct.reconstruct`; None: its default, 0: off). The
-            regressors' noise calibrations were measured at the default.
+        ear_refit_sigma: noise of the pipeline's second fit with the detected ear points
+            (:func:`headrecon.reconstruct.reconstruct`'s; None or 0: off). The regressors'
+            noise calibrations were measured at the default.
         runner: a :class:`headrecon.runner.RunnerConfig`: the views of mode ``"fitted"``
             of every model run as the tasks of one :func:`headrecon.runner.map_tasks`
             call (default: in this process, one after another); the models, regressors

@@ -56,6 +56,7 @@ import numpy as np
 from ..errors import HeadreconError, InvalidInputError
 from ..landmarks2d.landmarker import SINGLE_PASS_KEY, default_points_key
 from ..model import Model, ShapeProbe, probe_rows
+from .observe import EAR_REFIT_SIGMA, fit_face_and_ears
 
 __all__ = [
     "OBSERVATIONS",
@@ -229,7 +230,7 @@ def observe_views(
     *,
     fit_config=None,
     landmarker_config=None,
-    refit_sigma: float | None = None,
+    refit_sigma: float | None = EAR_REFIT_SIGMA,
     cache: str | os.PathLike[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> Observations:
@@ -247,13 +248,9 @@ def observe_views(
             landmarker); its ``points_key`` is the calibration's ``detector``.
         refit_sigma: noise of the second fit with the detected ear points (default
             :data:`headrecon.reconstruct.observe.EAR_REFIT_SIGMA`, what ``reconstruct``
-            uses; 0: no second fit).
+            uses; None or 0: no second fit, as in
+            :func:`~headrecon.reconstruct.observe.fit_face_and_ears`).
     """
-    from .observe import EAR_REFIT_SIGMA, fit_face_and_ears
-
-    if refit_sigma is None:
-        refit_sigma = EAR_REFIT_SIGMA
-
     truths = np.asarray(truths, dtype=np.float64)
     if truths.ndim != 3 or truths.shape[1:] != (model.n_vertices, 3):
         raise InvalidInputError(f"truths: expected (N, {model.n_vertices}, 3), "
