@@ -10,14 +10,18 @@ from ..errors import InvalidInputError
 __all__ = ["FitConfig", "FitPreset", "OVERRIDE_HELP", "PHOTO_OVERRIDES", "PRESETS"]
 
 OVERRIDE_HELP = ("override a FitConfig field (repeatable): numbers as numbers, use_contour / "
-                 "optimize_focal 0/1, sliding_landmarks as groups split by ';' of names "
-                 "split by ':' (empty: none), expression_bounds lo:hi or none")
+                 "optimize_focal true/false (or 1/0), sliding_landmarks as groups split by "
+                 "';' of names split by ':' (empty: none), expression_bounds lo:hi or none")
 
 #: FitConfig fields of the ``photos`` preset (``headrecon fit --preset photos``: iBUG-68 of
 #: the attention face mesh): chosen on the first half of the FRL London photos (Surrey Face
 #: Model, held-out hand-placed points) and confirmed on the second, docs/fitting.md.
 PHOTO_OVERRIDES = {"noise_passes": 1, "robust_scale": 2.0, "contour_sigma": 0.045,
                    "sliding_factor": 30.0}
+
+
+_BOOLEANS = {"1": True, "true": True, "yes": True, "on": True,
+             "0": False, "false": False, "no": False, "off": False}
 
 
 @dataclass(frozen=True)
@@ -242,9 +246,9 @@ class FitConfig:
                 if k == "sliding_landmarks":
                     out[k] = tuple(tuple(g.split(":")) for g in v.split(";") if g)
                 elif isinstance(cur, bool):
-                    if v not in ("0", "1", "true", "false"):
+                    if v.lower() not in _BOOLEANS:
                         raise ValueError(v)
-                    out[k] = v in ("1", "true")
+                    out[k] = _BOOLEANS[v.lower()]
                 elif k in ("expression_bounds", "noise_scale_bounds"):
                     out[k] = (None if v in ("", "none") and k == "expression_bounds"
                               else tuple(float(x) for x in v.split(":")))
@@ -260,6 +264,7 @@ class FitConfig:
                 else:
                     out[k] = float(v)
             except ValueError:
+                hint = " (expected true or false)" if isinstance(cur, bool) else ""
                 raise InvalidInputError(f"{item!r}: not a valid value for FitConfig.{k} "
-                                        f"(now {cur!r})") from None
+                                        f"(now {cur!r}){hint}") from None
         return replace(self, **out)

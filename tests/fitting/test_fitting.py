@@ -686,9 +686,12 @@ def test_fit_config_overrides_are_typed_and_validated():
     assert cfg.expression_bounds is None and cfg.focal_px == 900.0
     assert cfg.albedo_update == "first"
     assert FitConfig().with_overrides([]) == FitConfig()
+    for word, value in (("False", False), ("off", False), ("TRUE", True), ("yes", True)):
+        assert FitConfig().with_overrides([f"optimize_focal={word}"]).optimize_focal is value
     for bad, msg in ((["nonsense=1"], "FitConfig field"), (["noise_passes=1.5"], "valid"),
                      (["robust_scale=abc"], "valid"), (["robust_scale=-1"], "> 0"),
-                     (["use_contour=maybe"], "valid"), (["noise_passes"], "FIELD=VALUE"),
+                     (["use_contour=maybe"], "expected true or false"),
+                     (["noise_passes"], "FIELD=VALUE"),
                      (["albedo_update=sometimes"], "albedo_update")):
         with pytest.raises(InvalidInputError, match=msg):
             FitConfig().with_overrides(bad)
