@@ -210,6 +210,11 @@ def main() -> None:
                          "the same renders and detections")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help=_fitconfig.HELP)
+    ap.add_argument("--known-expression", action="store_true",
+                    help="also fit every target with the true expression held (rows tagged "
+                         "[known expression]: the model's mean carries the render's "
+                         "blendshape offsets and the fit has no expression unknowns): how "
+                         "much of the error is identity-expression confusion")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
@@ -238,6 +243,9 @@ def main() -> None:
     for v in args.variant:
         extra = _fitconfig.overrides([x for x in v.split(",") if x], ap)
         configs[f" [{v}]"] = dataclasses.replace(cfg, **extra)
+    known = " [known expression]"
+    if args.known_expression:
+        configs[known] = cfg
     rows = []
     with Renderer(W, H, supersample=3) as r:
         schemes = [x for x in args.landmarks.split(",") if x]
@@ -278,6 +286,12 @@ def main() -> None:
                 oracle = (mean_face.reshape(-1) + A_face @ coef).reshape(-1, 3)
                 oracle_err = np.linalg.norm(similarity_align(oracle, fv) - fv, axis=1).mean()
                 mean_err = np.linalg.norm(similarity_align(mean_face, fv) - fv, axis=1).mean()
+                layer_known = None
+                if args.known_expression:
+                    held = model.instance(np.zeros(model.shape.n_components),
+                                          w_true if Bexp is not None else None)
+                    layer_known = MorphableModel(model.replace(
+                        shape=dataclasses.replace(model.shape, mean=held), expressions=None))
                 for yaw in yaws:
                     cam = Camera.orbit(yaw, 0.0, dist, centre, F, W, H)
                     img = r.render(mesh, cam, lighting=Lighting.random(g)).color
@@ -310,13 +324,14 @@ def main() -> None:
                             srcs.items(), configs.items()):
                         src = src0 + tag
                         y = target.landmarks
-                        out = fit(layer, target, config=vcfg, landmarks=extra)
+                        out = fit(layer_known if tag == known else layer, target,
+                                  config=vcfg, landmarks=extra)
                         Rf = out.cameras[0].R
                         rvec = np.degrees(np.asarray(matrix_to_axis_angle(Rf @ cam.R.T)))
                         pose = float(np.linalg.norm(rvec))
                         vf = out.vertices[0][fid]
                         shape = np.linalg.norm(similarity_align(vf, fv) - fv, axis=1).mean()
-                        w_fit = out.expression[0]
+                        w_fit = w_true if tag == known else out.expression[0]
                         if Bexp is not None and len(names):
                             dexp = np.einsum("e,evd->vd", w_fit - w_true, Bexp[:, fid])
                             expr_v = np.linalg.norm(dexp, axis=1).mean()
