@@ -67,14 +67,19 @@ def check_output_dir(path: str | os.PathLike[str], flag: str = "-o") -> Path:
     return out
 
 
-def check_output_file(path: str | os.PathLike[str], flag: str = "-o") -> Path:
-    """Fail early unless ``path`` can be written as a file: not an existing folder, and
-    its folder exists writable or can be created. Returns it as a Path."""
+def check_output_file(path: str | os.PathLike[str], flag: str = "-o",
+                      suffixes: tuple[str, ...] = ()) -> Path:
+    """Fail early unless ``path`` can be written as a file: not an existing folder, its
+    folder exists writable or can be created, and (with ``suffixes``) its name ends in one
+    of them (case-insensitive, e.g. ``(".png",)``). Returns it as a Path."""
     from ..errors import InvalidInputError
 
     out = Path(path)
     if out.is_dir():
         raise InvalidInputError(f"{flag} {out}: expected a file name, got an existing folder")
+    if suffixes and out.suffix.lower() not in suffixes:
+        raise InvalidInputError(f"{flag} {out}: expected a {' or '.join(suffixes)} file "
+                                f"name, got {out.suffix or 'no extension'}")
     if out.exists():
         if not os.access(out, os.W_OK):
             raise InvalidInputError(f"{flag} {out}: expected a writable file, got a file "

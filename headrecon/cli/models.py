@@ -207,7 +207,7 @@ def _show(args: argparse.Namespace) -> int:
     from ..render import model_variation_sheet, save_png
     from ._common import write_config
 
-    check_output_file(args.output)
+    check_output_file(args.output, suffixes=(".png",))
     model = resolve_model(args.file, args.cache_dir)
     yaws = {"frontal": (0.0,), "profile": (90.0,), "both": (0.0, 90.0)}[args.views]
     size = int(args.tile)
@@ -240,6 +240,15 @@ def _read_one(path: str, _ctx):
     return read_mesh(path)
 
 
+def _named_error(path: str, error: str) -> str:
+    """``PATH: message`` from a task's error (``"FileFormatError: PATH: message"``): the
+    exception's type name and a repeated path are dropped."""
+    kind, sep, rest = error.partition(": ")
+    if sep and kind.isidentifier() and kind.endswith("Error"):
+        error = rest
+    return error if error.startswith(f"{path}: ") else f"{path}: {error}"
+
+
 def _read_meshes(paths: list, runner, template=None, desc: str | None = None) -> list:
     """Read ``paths`` (on the runner); every failure and every mesh whose topology differs
     from ``template`` is named in one error."""
@@ -254,7 +263,7 @@ def _read_meshes(paths: list, runner, template=None, desc: str | None = None) ->
         tasks = progress(tasks, desc=desc, total=len(paths))
     for i, outcome in tasks:
         if outcome.status != "ok":
-            errors.append(f"{paths[i]}: {outcome.error}")
+            errors.append(_named_error(str(paths[i]), str(outcome.error)))
             continue
         if template is not None:
             try:

@@ -97,6 +97,8 @@ def test_build_names_a_mesh_with_nan(meshes, tmp_path, capsys):
     assert main(["models", "build", str(bad), "-o", str(out)]) == 2
     err = capsys.readouterr().err
     assert "m02.ply" in err and "NaN" in err, err
+    line = next(x for x in err.splitlines() if "m02.ply" in x).strip()
+    assert line.count("m02.ply") == 1 and "FileFormatError" not in line, line
     assert not out.exists()
 
 

@@ -209,6 +209,8 @@ def test_models_commands_refuse_unusable_outputs_before_any_work(tmp_path, nativ
         (["models", "build", str(missing), "-o", str(a_file / "m.npz")],
          "got an existing file"),
         (["models", "show", str(missing), "-o", str(tmp_path)], "got an existing folder"),
+        (["models", "show", str(missing), "-o", str(tmp_path / "sheet.txt")],
+         "expected a .png file name, got .txt"),
         (["models", "dense-map", str(missing), "-o", str(a_file / "d.npz")],
          "got an existing file"),
     ]
