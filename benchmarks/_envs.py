@@ -18,6 +18,7 @@ Not part of the package.
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import os
 import shutil
@@ -79,26 +80,37 @@ def venv(name: str, requirements: Sequence[str], *, check: Sequence[str] = (),
     py = _python_of(env)
     want = "\n".join(requirements) + "\n"
     stamp = env / _STAMP
-    if stamp.exists() and stamp.read_text(encoding="utf-8") == want and _imports_ok(py, check):
+
+    def ready() -> bool:
+        return (stamp.exists() and stamp.read_text(encoding="utf-8") == want
+                and _imports_ok(py, check))
+
+    if ready():
         return py
-    if env.exists():
-        log.info("rebuilding %s (requirements changed or env broken)", env)
-        shutil.rmtree(env)
     env.parent.mkdir(parents=True, exist_ok=True)
-    print(f"creating the venv {env} ({' '.join(requirements)}; a minute or two) ...",
-          file=sys.stderr, flush=True)
-    steps = [[python or _base_python(), "-m", "venv", str(env)]]
-    if requirements:
-        steps.append([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check",
-                      *requirements])
-    for cmd in steps:
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        if r.returncode != 0:
-            shutil.rmtree(env, ignore_errors=True)
-            raise RuntimeError(f"{' '.join(cmd)} failed (exit {r.returncode}): "
-                               f"{(r.stderr or r.stdout).strip()[-800:]}")
-    if not _imports_ok(py, check):
-        raise RuntimeError(f"venv {env}: installed {list(requirements)} but "
-                           f"{list(check)} do not import")
-    stamp.write_text(want, encoding="utf-8")
-    return py
+    # two benchmarks started together would build the same env at once and break each
+    # other's pip: the first builds it, the second waits and then finds it ready
+    with open(env.parent / f".{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if ready():
+            return py
+        if env.exists():
+            log.info("rebuilding %s (requirements changed or env broken)", env)
+            shutil.rmtree(env)
+        print(f"creating the venv {env} ({' '.join(requirements)}; a minute or two) ...",
+              file=sys.stderr, flush=True)
+        steps = [[python or _base_python(), "-m", "venv", str(env)]]
+        if requirements:
+            steps.append([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check",
+                          *requirements])
+        for cmd in steps:
+            r = subprocess.run(cmd, capture_output=True, text=True)
+            if r.returncode != 0:
+                shutil.rmtree(env, ignore_errors=True)
+                raise RuntimeError(f"{' '.join(cmd)} failed (exit {r.returncode}): "
+                                   f"{(r.stderr or r.stdout).strip()[-800:]}")
+        if not _imports_ok(py, check):
+            raise RuntimeError(f"venv {env}: installed {list(requirements)} but "
+                               f"{list(check)} do not import")
+        stamp.write_text(want, encoding="utf-8")
+        return py
