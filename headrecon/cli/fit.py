@@ -5,6 +5,7 @@ under DIR, in this process or on Ray; see :mod:`headrecon.runner`)."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 from ._common import (
@@ -130,23 +131,28 @@ PRESET_NAMES = ("renders", "photos")  # headrecon.fitting.config.PRESETS, withou
 
 def apply_preset(args: argparse.Namespace) -> None:
     """Fill ``--landmarks`` / ``--landmarker`` left unset from ``--preset``
-    (:data:`headrecon.fitting.config.PRESETS`) and put the preset's FitConfig overrides
-    before the user's ``--set`` (which win)."""
+    (:data:`headrecon.fitting.config.PRESETS`) and keep its FitConfig overrides
+    (``args.preset_set``) for :func:`fit_config`, where the named flags and ``--set`` win
+    over them."""
     from ..fitting.config import PRESETS
 
     p = PRESETS[args.preset]
     args.landmarks = args.landmarks or p.landmarks
     args.landmarker = args.landmarker or p.landmarker
-    args.set = [*p.override_items(), *(args.set or [])]
+    args.preset_set = p.override_items()
 
 
 def fit_config(args: argparse.Namespace):
-    """The FitConfig of the flags: the named ones, then ``--set`` (after the preset's)."""
+    """The FitConfig of the flags: the preset's overrides, then the named flags the user
+    gave (``--iterations``, ``--photometric-weight``, ``--focal``, ``--no-contour``), then
+    ``--set``."""
     from ..fitting import FitConfig
 
-    cfg = FitConfig(iterations=args.iterations, photometric_weight=args.photometric_weight,
-                    focal_px=args.focal, use_contour=not args.no_contour)
-    return cfg.with_overrides(args.set)
+    named = {"iterations": args.iterations, "photometric_weight": args.photometric_weight,
+             "focal_px": args.focal, "use_contour": False if args.no_contour else None}
+    cfg = FitConfig().with_overrides(getattr(args, "preset_set", []))
+    cfg = dataclasses.replace(cfg, **{k: v for k, v in named.items() if v is not None})
+    return cfg.with_overrides(args.set or [])
 
 
 def _fit(args: argparse.Namespace) -> int:
@@ -183,7 +189,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="output folder (a batch: one folder per photo and manifest.jsonl)")
     p.add_argument("--preset", choices=PRESET_NAMES, default="renders",
                    help="renders (default): dense landmarks of the attention face mesh "
-                        "through its own dense maps, the best on the benchmark renders; "
+                        "through its own dense maps, then 200 photometric steps of weight "
+                        "1000 (about 4 s per photo on 2 cores; --iterations 0 for the "
+                        "landmark fit alone, 0.1 s), the best on the benchmark renders; "
                         "photos: iBUG-68 of the attention mesh with 1 noise pass, robust "
                         "k 2, contour sigma 0.045, nose sliding 30 — the best on the FRL "
                         "London photos (docs/fitting.md); "
@@ -200,11 +208,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="FitConfig override, repeatable (e.g. noise_passes=2; numbers as "
                         "numbers, booleans 0/1)")
-    p.add_argument("--iterations", type=int, default=FitConfigDefaults.iterations,
-                   help="photometric refinement steps after the landmark solve (0: none)")
-    p.add_argument("--photometric-weight", type=float,
-                   default=FitConfigDefaults.photometric_weight,
-                   help="weight of the photometric term (0: landmarks only)")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="photometric refinement steps after the landmark solve (0: none; "
+                        "default: the preset's)")
+    p.add_argument("--photometric-weight", type=float, default=None,
+                   help="weight of the photometric term (0: landmarks only; default: the "
+                        "preset's)")
     p.add_argument("--focal", type=float, default=None,
                    help="initial focal length in pixels (default 1.5 x the long side)")
     p.add_argument("--no-contour", action="store_true",
@@ -216,10 +225,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_json_flag(p)
     add_cache_flag(p)
     p.set_defaults(func=_fit)
-
-
-class FitConfigDefaults:
-    """Defaults shown in --help without importing the fitter (and torch) at parse time."""
-
-    iterations = 0
-    photometric_weight = 50.0

@@ -7,7 +7,8 @@ from dataclasses import asdict, dataclass, fields, replace
 
 from ..errors import InvalidInputError
 
-__all__ = ["FitConfig", "FitPreset", "OVERRIDE_HELP", "PHOTO_OVERRIDES", "PRESETS"]
+__all__ = ["FitConfig", "FitPreset", "OVERRIDE_HELP", "PHOTO_OVERRIDES", "PRESETS",
+           "RENDER_OVERRIDES"]
 
 OVERRIDE_HELP = ("override a FitConfig field (repeatable): numbers as numbers, use_contour / "
                  "optimize_focal true/false (or 1/0), sliding_landmarks as groups split by "
@@ -19,6 +20,12 @@ OVERRIDE_HELP = ("override a FitConfig field (repeatable): numbers as numbers, u
 PHOTO_OVERRIDES = {"noise_passes": 1, "robust_scale": 2.0, "contour_sigma": 0.045,
                    "sliding_factor": 30.0}
 
+
+#: FitConfig fields of the ``renders`` preset (the default of ``headrecon fit``): the
+#: photometric stage after the landmark solve, which lowered the face error on both render
+#: sets of both models and, a little, on the FRL London photos (docs/fitting.md), at about
+#: 50 times the landmark fit's time.
+RENDER_OVERRIDES = {"iterations": 200, "photometric_weight": 1000.0}
 
 _BOOLEANS = {"1": True, "true": True, "yes": True, "on": True,
              "0": False, "false": False, "no": False, "off": False}
@@ -40,10 +47,10 @@ class FitPreset:
 
 
 #: ``renders`` (the default): dense landmarks of the attention mesh through the dense maps
-#: refined on its detections, the best on the benchmark renders (and better than the plain
-#: mesh's dense fit on the FRL photos); ``photos``: the best on the FRL London photos
-#: (docs/fitting.md).
-PRESETS = {"renders": FitPreset("dense", "attention", {}),
+#: refined on its detections, then the photometric stage (:data:`RENDER_OVERRIDES`), the
+#: best on the benchmark renders (and better than the plain mesh's dense fit on the FRL
+#: photos); ``photos``: the best on the FRL London photos (docs/fitting.md).
+PRESETS = {"renders": FitPreset("dense", "attention", RENDER_OVERRIDES),
            "photos": FitPreset("ibug68", "attention", PHOTO_OVERRIDES)}
 
 

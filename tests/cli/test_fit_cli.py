@@ -96,6 +96,14 @@ def test_fit_cli_photos_preset_and_set_overrides(tmp_path, frl_dir, landmark_cac
     assert main(["fit", *base, "-o", str(out2), "--preset", "photos", "--landmarks",
                  "dense"]) == 0
     assert json.loads((out2 / "fit.json").read_text())["landmark_scheme"] == "dense"
+    # the default preset's photometric stage, and a named flag wins over it
+    from headrecon.fitting.config import RENDER_OVERRIDES
+
+    for extra, steps in (([], RENDER_OVERRIDES["iterations"]), (["--iterations", "0"], 0)):
+        out3 = tmp_path / f"renders{len(extra)}"
+        assert main(["fit", *base, "-o", str(out3), "--photometric-weight", "7", *extra]) == 0
+        fc = json.loads((out3 / "fit.config.json").read_text())["config"]["fit_config"]
+        assert (fc["iterations"], fc["photometric_weight"]) == (steps, 7.0), fc
     capsys.readouterr()
     bad = tmp_path / "bad"
     assert main(["fit", *base, "-o", str(bad), "--set", "noise_passes=lots"]) == 2
