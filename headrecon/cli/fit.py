@@ -190,8 +190,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", choices=PRESET_NAMES, default="renders",
                    help="renders (default): dense landmarks of the attention face mesh "
                         "through its own dense maps, then 200 photometric steps of weight "
-                        "1000 (about 4 s per photo on 2 cores; --iterations 0 for the "
-                        "landmark fit alone, 0.1 s), the best on the benchmark renders; "
+                        "1000 on 6000 samples (about 6 s per photo on 2 cores; --iterations "
+                        "0 for the landmark fit alone, 0.1 s), the best on the benchmark "
+                        "renders; "
                         "photos: iBUG-68 of the attention mesh with 1 noise pass, robust "
                         "k 2, contour sigma 0.045, nose sliding 30 — the best on the FRL "
                         "London photos (docs/fitting.md); "

@@ -24,8 +24,8 @@ PHOTO_OVERRIDES = {"noise_passes": 1, "robust_scale": 2.0, "contour_sigma": 0.04
 #: FitConfig fields of the ``renders`` preset (the default of ``headrecon fit``): the
 #: photometric stage after the landmark solve, which lowered the face error on both render
 #: sets of both models and, a little, on the FRL London photos (docs/fitting.md), at about
-#: 50 times the landmark fit's time.
-RENDER_OVERRIDES = {"iterations": 200, "photometric_weight": 1000.0}
+#: 70 times the landmark fit's time.
+RENDER_OVERRIDES = {"iterations": 200, "photometric_weight": 1000.0, "photometric_samples": 6000}
 
 _BOOLEANS = {"1": True, "true": True, "yes": True, "on": True,
              "0": False, "false": False, "no": False, "off": False}
