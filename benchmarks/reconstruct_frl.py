@@ -78,8 +78,14 @@ def main() -> None:
     ap.add_argument("--landmarker", choices=LANDMARKER_MODELS, default="mesh",
                     help="face mesh of the fit (headrecon reconstruct --landmarker); the "
                          "noise calibration of that landmarker is used")
+    ap.add_argument("--photometric", action="store_true",
+                    help="the fit's photometric stage (headrecon reconstruct --photometric), "
+                         "with the noise calibration measured on such fits")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="FitConfig override of the fit (headrecon reconstruct --set)")
     args = ap.parse_args()
 
+    from headrecon.cli._common import pipeline_fit_config
     from headrecon.cli.ears import _ensure_ears
     from headrecon.ears import EarConfig
     from headrecon.ears.definitions import FRL_EAR_INDICES
@@ -87,6 +93,7 @@ def main() -> None:
     from headrecon.io import resolve_model
     from headrecon.landmarks2d import LandmarkerConfig, load_image
     from headrecon.reconstruct import cached_regressor, reconstruct
+    from headrecon.reconstruct.noise import observation_key
     from headrecon.render import Renderer
 
     photos = sorted((FRL / "neutral_front").glob("*_03.jpg"))[: args.photos]
@@ -95,15 +102,17 @@ def main() -> None:
     _, held_out = frl_split(FRL)
     ear_config = EarConfig(network=args.ear_model)
     lcfg = LandmarkerConfig(model=args.landmarker)
+    fcfg = pipeline_fit_config(args)
     report = {"photos": len(photos), "normaliser": "outer-eye-corner distance (FRL 18-27)",
               "ear_model": args.ear_model, "regression": args.regression or "default",
-              "landmarker": lcfg.points_key,
+              "landmarker": lcfg.points_key, "fit_key": observation_key(lcfg, fcfg),
               "ear_network_held_out_people": list(held_out),
               "models": {}}
     for spec in args.models:
         model = _ensure_ears(resolve_model(spec, args.cache_dir))
         name = model.info.name
-        reg = cached_regressor(model, cache=args.cache_dir, detector=lcfg.points_key)
+        reg = cached_regressor(model, cache=args.cache_dir,
+                               detector=observation_key(lcfg, fcfg))
         ear_names = {s: [f"ear_{s}_{i:02d}" for i in range(1, 11)] for s in ("left", "right")}
         ok, oval, oval_signed, ears, ears_fit, oval_px, ears_px, fails = ([] for _ in range(8))
         renderer = None
@@ -114,7 +123,8 @@ def main() -> None:
             try:
                 rec = reconstruct(img, model, regressor=reg, cache=args.cache_dir,
                                   name=photo.name, ear_config=ear_config,
-                                  landmarker_config=lcfg, method=args.regression)
+                                  landmarker_config=lcfg, method=args.regression,
+                                  fit_config=fcfg)
             except Exception as e:  # noqa: BLE001 - counted and reported
                 fails.append(f"{photo.name}: {e}")
                 continue

@@ -92,7 +92,7 @@ def _heads(model, n: int, seed: int, cache, source=None):
 
 
 def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool, source=None,
-             landmarker_config=None, refit_sigma=None):
+             landmarker_config=None, refit_sigma=None, fit_config=None):
     from tqdm import tqdm
 
     from headrecon.reconstruct.noise import load_observations, observe_views, save_observations
@@ -103,7 +103,7 @@ def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool, so
     tests, truth = _heads(model, n, seed, cache, source)
     views = render_test_views(tests, yaws, size=size, seed=seed)
     with tqdm(total=len(views), desc=f"fitting {path.stem}") as bar:
-        obs = observe_views(model, reg, views, truth, cache=cache,
+        obs = observe_views(model, reg, views, truth, cache=cache, fit_config=fit_config,
                             landmarker_config=landmarker_config, refit_sigma=refit_sigma,
                             progress=lambda d, t: bar.update(1))
     save_observations(obs, path)
@@ -152,6 +152,12 @@ def main() -> None:
                     help="the pipeline's second fit with the detected ear points (default "
                     "its 0.01 face sizes, 0: off); a calibration holds for the value it "
                     "was measured at — write one of another value to its own --cache-dir")
+    ap.add_argument("--photometric", action="store_true",
+                    help="fit with the photometric stage of `headrecon fit`'s renders preset, "
+                         "as `reconstruct --photometric` does (its own calibration file)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="FitConfig override of the fits, after --photometric (as "
+                         "`reconstruct --set`)")
     args = ap.parse_args()
     if args.ear_refit_sigma is not None and not args.ear_refit_sigma >= 0:
         ap.error(f"--ear-refit-sigma: expected >= 0, got {args.ear_refit_sigma}")
@@ -160,6 +166,7 @@ def main() -> None:
 
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     from headrecon.cache import cache_dir
+    from headrecon.cli._common import pipeline_fit_config
     from headrecon.cli.ears import _ensure_ears
     from headrecon.evaluation.reconstruction import EVAL_REGIONS
     from headrecon.io import resolve_model
@@ -174,6 +181,7 @@ def main() -> None:
         coverage,
         fit_noise,
         noise_path,
+        observation_key,
         save_noise,
     )
     from headrecon.reconstruct.observe import EAR_REFIT_SIGMA
@@ -184,6 +192,7 @@ def main() -> None:
     model = _ensure_ears(resolve_model(args.model, args.cache_dir))
     cfg = RegressorConfig()
     lcfg = LandmarkerConfig(model=args.landmarker)
+    fcfg = pipeline_fit_config(args)
     refit = EAR_REFIT_SIGMA if args.ear_refit_sigma is None else args.ear_refit_sigma
     reg = cached_regressor(model, cfg, args.cache_dir).with_noise(None)
     source = (None if args.heads_from is None
@@ -198,7 +207,7 @@ def main() -> None:
         return _concat([_observe(model, reg, n, sd, yaws, args.size, args.cache_dir,
                                  out / (f"{kind}_obs.npz" if i == 0 else
                                         f"{kind}_obs_{sd}.npz"), args.reuse, source,
-                                 lcfg, refit)
+                                 lcfg, refit, fcfg)
                         for i, sd in enumerate(sds)], sds)
 
     cal = observe("calibration", args.calibration_heads, args.calibration_seed)
@@ -207,7 +216,7 @@ def main() -> None:
     regions = {r: model.region(r) for r in EVAL_REGIONS if r in model.regions}
     noise = fit_noise(reg, cal, model_digest=model.digest(), regressor_key=cfg.key(),
                       regions=regions, probe=ShapeProbe.of(model, modes=True),
-                      detector=lcfg.points_key,
+                      detector=observation_key(lcfg, fcfg),
                       source=f"{len(cal)} renders{heads} (seeds {args.calibration_seed}, "
                       f"{args.calibration_heads} each, yaws {yaws}, {args.size} px)")
     directory = (REPO / "headrecon" / "data" / "regression_noise" if args.write == "package"

@@ -302,6 +302,31 @@ def refit_sigma(args: argparse.Namespace) -> float:
     return sigma
 
 
+def add_fit_settings_flags(p: argparse.ArgumentParser) -> None:
+    """``--photometric`` and ``--set`` of the commands that run the reconstruction pipeline
+    (read with :func:`pipeline_fit_config`)."""
+    p.add_argument("--photometric", action="store_true",
+                   help="after the landmark fit, the photometric stage of `headrecon fit`'s "
+                        "renders preset (200 steps of weight 1000 on 6000 samples; about 7 s "
+                        "more per photo); the regression then uses the noise calibration "
+                        "measured on such fits (benchmarks/regression_noise.py --photometric)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="FitConfig override of the face fit, repeatable, after --photometric "
+                        "(e.g. iterations=100); a calibration holds only for the settings it "
+                        "was measured with")
+
+
+def pipeline_fit_config(args: argparse.Namespace):
+    """The face fit's :class:`headrecon.fitting.FitConfig` of ``--photometric`` / ``--set``
+    (None when neither is given: the pipeline's default fit)."""
+    from ..fitting.config import RENDER_OVERRIDES, FitConfig
+
+    items = ([f"{k}={v}" for k, v in RENDER_OVERRIDES.items()]
+             if getattr(args, "photometric", False) else [])
+    items += list(getattr(args, "set", None) or [])
+    return FitConfig().with_overrides(items) if items else None
+
+
 def add_ear_refit_flag(p: argparse.ArgumentParser) -> None:
     """``--ear-refit-sigma`` of the commands that run the reconstruction pipeline (read with
     :func:`refit_sigma`)."""

@@ -31,6 +31,7 @@ from ._common import (
     add_cache_flag,
     add_device_flag,
     add_ear_refit_flag,
+    add_fit_settings_flags,
     add_json_flag,
     emit,
     write_config,
@@ -261,6 +262,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     from ..errors import InvalidInputError
     from ..evaluation import reconstruction as R
     from ..evaluation.plots import plot_ced_panels
+    from ..fitting.config import FitConfig
     from ..io import resolve_model
     from ..io.atomic import atomic_write_text
     from ..landmarks2d import LandmarkerConfig
@@ -268,6 +270,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     from ._common import (
         check_device,
         dump_json,
+        pipeline_fit_config,
         progress,
         progress_callback,
         refit_sigma,
@@ -276,7 +279,8 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     from .ears import _ensure_ears
 
     check_device(args.device)
-    refit_sigma(args)  # a bad --ear-refit-sigma stops before any work
+    refit_sigma(args)  # a bad --ear-refit-sigma or --set stops before any work
+    fit_config = pipeline_fit_config(args)
     modes = [m for m in args.modes.split(",") if m]
     bad = [m for m in modes if m not in R.MODES]
     if bad or not modes:
@@ -310,6 +314,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
                                        landmarker_config=LandmarkerConfig(
                                            model=args.landmarker),
                                        ear_refit_sigma=refit_sigma(args),
+                                       fit_config=fit_config,
                                        cache=args.cache_dir,
                                        progress=update, runner=runner_config(args),
                                        device=None if args.device == "cpu" else args.device)
@@ -326,6 +331,9 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
         "method_option": args.method or "default",
         "painted_features": not args.plain_skin, "ears": args.ears,
         "landmarker": args.landmarker,
+        "fit_overrides": {} if fit_config is None else {
+            k: v for k, v in fit_config.to_dict().items()
+            if FitConfig().to_dict()[k] != v},
         "ear_refit_sigma": refit_sigma(args),
         "models": [{"name": n, "model": s, "vertices": m.n_vertices,
                     "components": m.shape.n_components}
@@ -440,6 +448,7 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
                    "attention uses its own dense maps and noise calibrations where they "
                    "exist)")
     add_ear_refit_flag(p)
+    add_fit_settings_flags(p)
     p.add_argument("--score-region", default="",
                    help="with samples test heads: score only this region (e.g. skin for ICT)")
     p.add_argument("--ear-model", default="default",

@@ -16,6 +16,7 @@ from ._common import (
     add_cache_flag,
     add_device_flag,
     add_ear_refit_flag,
+    add_fit_settings_flags,
     add_json_flag,
     batch_config,
     check_device,
@@ -23,6 +24,7 @@ from ._common import (
     dump_json,
     emit,
     namespace,
+    pipeline_fit_config,
     refit_sigma,
     run_batch_command,
     worker_setup,
@@ -40,10 +42,14 @@ def _load(args: argparse.Namespace) -> dict:
     model = resolve_model(args.model, args.cache_dir)
     check_reconstruct_model(model)  # before the regressor is built
     from ..landmarks2d import LandmarkerConfig
+    from ..reconstruct.noise import observation_key
 
-    # the noise calibration measured on the fits of --landmarker's detections
+    # the noise calibration measured on fits like these: --landmarker's detections and the
+    # fit settings of --photometric / --set
     regressor = cached_regressor(model, RegressorConfig(seed=args.seed), args.cache_dir,
-                                 detector=LandmarkerConfig(model=args.landmarker).points_key)
+                                 detector=observation_key(
+                                     LandmarkerConfig(model=args.landmarker),
+                                     pipeline_fit_config(args)))
     return {"model": model, "regressor": regressor}
 
 
@@ -59,7 +65,8 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
 
     out.mkdir(parents=True, exist_ok=True)
     rec = reconstruct(image, model, regressor=regressor, cache=args.cache_dir,
-                      ears=args.ears, landmarks=args.landmarks,
+                      fit_config=pipeline_fit_config(args), ears=args.ears,
+                      landmarks=args.landmarks,
                       landmarker_config=LandmarkerConfig(model=args.landmarker),
                       ear_config=EarConfig(network=args.ear_model),
                       method=getattr(args, "regression", None),
@@ -125,7 +132,8 @@ def _run(args: argparse.Namespace) -> int:
     from ..runner import Job, is_batch
 
     check_device(args.device)
-    refit_sigma(args)          # a bad value stops before any work
+    refit_sigma(args)          # bad values stop before any work
+    pipeline_fit_config(args)
     if is_batch(args.images):
         job = Job(name="reconstruct", run=_batch_one, config=batch_config(args),
                   shared=_shared, setup=worker_setup)
@@ -159,6 +167,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "or attention (refined eyes and lips; fitted through its own dense "
                         "map and noise calibration where they exist)")
     add_ear_refit_flag(p)
+    add_fit_settings_flags(p)
     p.add_argument("--ears", default="lifted", choices=("lifted", "fitted"),
                    help="ear landmarks for the regression: detected and lifted from the photo "
                    "(the paper's pipeline, default) or the fitted model's own, of the same fit "

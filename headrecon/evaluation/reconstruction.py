@@ -484,9 +484,9 @@ def evaluate_reconstruction(
         raise InvalidInputError("mode gt_face: these test heads are not known on the models' "
                                 "templates")
     ids = tests.error_vertices
-    from ..landmarks2d.landmarker import points_key_of
+    from ..reconstruct.noise import observation_key
 
-    key = points_key_of(landmarker_config)
+    key = observation_key(landmarker_config, fit_config)
     regs = {name: (regressors or {}).get(name)
             or cached_regressor(model, cache=cache, detector=key)
             for name, model in models}

@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import HeadreconError, InvalidInputError
-from ..landmarks2d.landmarker import SINGLE_PASS_KEY, default_points_key
+from ..landmarks2d.landmarker import SINGLE_PASS_KEY, default_points_key, points_key_of
 from ..model import Model, ShapeProbe, probe_rows
 from .observe import EAR_REFIT_SIGMA, fit_face_and_ears
 
@@ -528,6 +528,31 @@ def coverage(regressor, obs: Observations, name: str, regions: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------- storage
+
+
+def observation_key(landmarker_config=None, fit_config=None) -> str:
+    """What a calibration's fits were: the detections'
+    :attr:`~headrecon.landmarks2d.LandmarkerConfig.points_key` (``landmarker_config``;
+    None: the default landmarker), then, when ``fit_config`` (a
+    :class:`headrecon.fitting.FitConfig`) differs from ``FitConfig()``, ``+fit-`` and the
+    first 8 hex digits of the SHA-256 of the fields that differ (sorted JSON). A fit with
+    other settings has other errors (the photometric stage's faces are closer), so its
+    calibration is its own; the default fit's key is the points key alone, the name
+    calibrations had before fits had settings."""
+    import hashlib
+    import json
+
+    from ..fitting.config import FitConfig
+
+    key = points_key_of(landmarker_config)
+    if fit_config is None:
+        return key
+    base, mine = FitConfig().to_dict(), fit_config.to_dict()
+    diff = {k: v for k, v in mine.items() if base.get(k) != v}
+    if not diff:
+        return key
+    text = json.dumps(diff, sort_keys=True, default=str)
+    return f"{key}+fit-{hashlib.sha256(text.encode()).hexdigest()[:8]}"
 
 
 def _detector_suffix(detector: str | None) -> str:

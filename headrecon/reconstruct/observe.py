@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -48,7 +48,8 @@ class FaceAndEars:
     Attributes:
         fit: the final :class:`~headrecon.fitting.image.ImageFit` (with the ear points
             when they were found and the refit is on, else the face-only fit).
-        first: the face-only fit.
+        first: the face-only fit (the landmark fit alone when a photometric stage was
+            asked for and ``fit`` is the second fit, which has it).
         detections: the 2D ear landmarks (``None``: no ear was visible).
         lifted: the 3D ear landmarks lifted with ``fit`` (``None`` as ``detections``).
     """
@@ -94,24 +95,43 @@ def fit_face_and_ears(
     """
     from ..ears import NoVisibleEarError, ear_landmarks
     from ..ears.pipeline import lift_ear_landmarks
-    from ..fitting import fit_image
+    from ..fitting import fit, fit_image
     from ..fitting.image import DEFAULT_LANDMARKS, refit_with_points
 
     fit_model = model if fit_model is None else fit_model
-    first = fit_image(image, fit_model, config=fit_config,
+    photometric = fit_config is not None and fit_config.iterations > 0
+    # With a photometric stage and a second fit to come, the first fit (which only places
+    # the ear crops and lifts the ears when there is no second fit) is the landmark fit:
+    # the stage runs once, in the fit that is kept.
+    first_config = (replace(fit_config, iterations=0) if photometric and refit_sigma
+                    else fit_config)
+    first = fit_image(image, fit_model, config=first_config,
                       landmarks=landmarks or DEFAULT_LANDMARKS,
                       landmarker_config=landmarker_config, cache=cache, name=name)
     kw = {} if ear_config is None else {"config": ear_config}
+
+    def full(f):
+        """``f`` itself, or (when its fit skipped the photometric stage) fitted again to
+        its target with it."""
+        if first_config is fit_config:
+            return f
+        result = fit(fit_model, f.target, config=fit_config, landmarks=f.extra_landmarks)
+        return replace(f, result=result)
+
     try:
         det, lifted = ear_landmarks(image, first.result, model, **kw)
     except NoVisibleEarError:
         log.warning("%s: no ear visible; regressing from the fitted model's ears", name)
+        first = full(first)
         return FaceAndEars(first, first)
     fitted = first
     if refit_sigma:
         names, px = detected_ear_pixels(det, lifted)
         fitted = refit_with_points(first, fit_model, names, px, refit_sigma,
                                    config=fit_config)
-        if fitted is not first:
+        if fitted is first and first_config is not fit_config:  # no ear point to add
+            fitted = first = full(first)
+            lifted = lift_ear_landmarks(det, fitted.result, model, **kw)
+        elif fitted is not first:
             lifted = lift_ear_landmarks(det, fitted.result, model, **kw)
     return FaceAndEars(fitted, first, det, lifted)

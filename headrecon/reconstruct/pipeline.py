@@ -24,9 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Camera
-from ..landmarks2d.landmarker import points_key_of
 from ..mesh import Mesh
 from ..model import Model
+from .noise import observation_key
 from .observe import EAR_REFIT_SIGMA, fit_face_and_ears
 from .regressor import HeadRegressor, RegressorConfig, cached_regressor, fit_regressor
 
@@ -164,7 +164,8 @@ def reconstruct(
     t = time.perf_counter()
     if regressor is None:
         regressor = (cached_regressor(model, RegressorConfig(), cache,
-                                      detector=points_key_of(landmarker_config))
+                                      detector=observation_key(landmarker_config,
+                                                               fit_config))
                      if generator is None
                      else fit_regressor(model, RegressorConfig(), generator))
     timings["regressor"] = time.perf_counter() - t
