@@ -543,9 +543,15 @@ def cached_regressor(model: Model, config: RegressorConfig | None = None, cache=
     noise = find_noise(digest, cfg.key(), cache, detector=detector,
                        probe=ShapeProbe.of(model, modes=True))
     if noise is None:
-        log.info("no observation-noise calibration for %r (digest %s): regressing with the "
-                 "noise-free conditional Gaussian (benchmarks/regression_noise.py builds one)",
-                 model.info.name, digest)
+        from ..landmarks2d.landmarker import default_points_key
+
+        # a fit other than the default one (another face mesh, other fit settings) is
+        # worth a warning: its user chose it and would expect its calibration
+        (log.info if detector in (None, default_points_key()) else log.warning)(
+            "no observation-noise calibration for %r (digest %s) measured on fits %r: "
+            "regressing with the noise-free conditional Gaussian "
+            "(benchmarks/regression_noise.py builds one)", model.info.name, digest,
+            detector or default_points_key())
     else:
         try:
             reg = reg.with_noise(noise)

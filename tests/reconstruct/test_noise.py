@@ -195,6 +195,47 @@ def test_a_calibration_of_the_attention_mesh_is_kept_beside_the_default_one(tmp_
     assert got is not None and got.source == "attention"
 
 
+def test_fits_with_other_settings_have_a_calibration_of_their_own(tmp_path):
+    """`--photometric` / `--set` fits are calibrated apart from the default fit: the key
+    adds a digest of the settings that differ from FitConfig() (none: the plain points
+    key, the name of every calibration measured before), and the default fit's file is
+    not used for them."""
+    from dataclasses import replace
+
+    from headrecon.fitting.config import RENDER_OVERRIDES, FitConfig
+    from headrecon.landmarks2d import LandmarkerConfig
+    from headrecon.reconstruct.noise import (
+        find_noise,
+        load_noise,
+        noise_path,
+        observation_key,
+        save_noise,
+    )
+
+    att = LandmarkerConfig(model="attention")
+    assert observation_key() == LandmarkerConfig().points_key
+    assert observation_key(att) == observation_key(att, FitConfig()) == att.points_key
+    photo = observation_key(att, FitConfig(**RENDER_OVERRIDES))
+    assert photo.startswith(att.points_key + "+fit-") and len(photo) == len(att.points_key) + 13
+    assert photo == observation_key(att, FitConfig(**RENDER_OVERRIDES))     # stable
+    assert photo != observation_key(att, FitConfig(**{**RENDER_OVERRIDES, "iterations": 100}))
+    assert photo != observation_key(None, FitConfig(**RENDER_OVERRIDES))
+
+    noise = replace(load_noise(_shipped_default_calibration()), model_digest="0123456789abcdef")
+    d = tmp_path / "regression_noise"
+    save_noise(replace(noise, detector=att.points_key, source="landmark fit"),
+               noise_path(noise.model_digest, noise.regressor_key, d, att.points_key))
+    key = noise.regressor_key
+    assert find_noise(noise.model_digest, key, cache=tmp_path, detector=photo) is None
+    p = save_noise(replace(noise, detector=photo, source="photometric"),
+                   noise_path(noise.model_digest, key, d, photo))
+    assert "_fit-" in p.name
+    assert find_noise(noise.model_digest, key, cache=tmp_path, detector=photo).source == \
+        "photometric"
+    assert find_noise(noise.model_digest, key, cache=tmp_path,
+                      detector=att.points_key).source == "landmark fit"
+
+
 def test_shipped_calibration_serves_the_synthetic_default_as_built_here(landmark_cache):
     """The synthetic default is built from code, and its float64 bytes (so its digest)
     depend on the CPU's SIMD kernels; the shipped calibration is found by its shape probe

@@ -141,3 +141,33 @@ def test_cli_regression_choice_reaches_the_parameters(landmark_cache, tmp_path):
     assert main(["reconstruct", str(EXAMPLE), "-o", str(off), "--ear-refit-sigma", "0",
                  "--cache-dir", str(landmark_cache)]) == 0
     assert "refit" not in json.loads((off / "parameters.json").read_text())["timings_s"]
+
+
+def test_a_photometric_face_fit_runs_its_stage_once_in_the_fit_kept(landmark_cache, tmp_path,
+                                                                     caplog):
+    """`reconstruct --photometric` / `--set`: the first fit (which places the ear crops) is
+    the landmark fit, the second fit with the ear points has the photometric stage; the
+    regression looks for the calibration of these settings and, finding none for the
+    synthetic default, regresses noise-free with a warning naming the fits' key."""
+    import logging
+
+    from headrecon.cli.main import main
+    from headrecon.fitting import FitConfig
+    from headrecon.landmarks2d import load_image
+    from headrecon.reconstruct.observe import fit_face_and_ears
+
+    model = default_models(landmark_cache).head_model
+    cfg = FitConfig(iterations=3, photometric_weight=1000.0)
+    got = fit_face_and_ears(load_image(EXAMPLE), model, fit_config=cfg, cache=landmark_cache)
+    assert got.fit is not got.first and got.lifted is not None
+    assert float(got.first.result.losses["photometric"][0]) == 0.0
+    assert float(got.fit.result.losses["photometric"][0]) > 0.0
+
+    out = tmp_path / "p"
+    with caplog.at_level(logging.WARNING):
+        assert main(["reconstruct", str(EXAMPLE), "-o", str(out), "--set", "iterations=3",
+                     "--set", "photometric_weight=1000", "--cache-dir",
+                     str(landmark_cache)]) == 0
+    params = json.loads((out / "parameters.json").read_text())
+    assert params["regression"]["method"] == "gaussian"
+    assert "+fit-" in caplog.text and "noise-free" in caplog.text
