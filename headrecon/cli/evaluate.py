@@ -262,7 +262,6 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     from ..errors import InvalidInputError
     from ..evaluation import reconstruction as R
     from ..evaluation.plots import plot_ced_panels
-    from ..fitting.config import FitConfig
     from ..io import resolve_model
     from ..io.atomic import atomic_write_text
     from ..landmarks2d import LandmarkerConfig
@@ -331,9 +330,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
         "method_option": args.method or "default",
         "painted_features": not args.plain_skin, "ears": args.ears,
         "landmarker": args.landmarker,
-        "fit_overrides": {} if fit_config is None else {
-            k: v for k, v in fit_config.to_dict().items()
-            if FitConfig().to_dict()[k] != v},
+        "fit_overrides": {} if fit_config is None else fit_config.overrides(),
         "ear_refit_sigma": refit_sigma(args),
         "models": [{"name": n, "model": s, "vertices": m.n_vertices,
                     "components": m.shape.n_components}

@@ -234,6 +234,24 @@ class FitConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def overrides(self) -> dict:
+        """The fields that differ from ``FitConfig()``, name -> value."""
+        base = asdict(FitConfig())
+        return {k: v for k, v in asdict(self).items() if base[k] != v}
+
+    def key(self) -> str:
+        """``""`` for the default settings, else the first 8 hex digits of the SHA-256 of
+        :meth:`overrides` (sorted JSON): what results measured on fits with these settings
+        (noise calibrations, fit corrections) are stored under."""
+        import hashlib
+        import json
+
+        diff = self.overrides()
+        if not diff:
+            return ""
+        text = json.dumps(diff, sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:8]
+
     def with_overrides(self, items: list[str] | tuple[str, ...]) -> FitConfig:
         """A copy with ``FIELD=VALUE`` strings applied, each typed like the field
         (:data:`OVERRIDE_HELP`; e.g. ``["noise_passes=2", "robust_scale=2"]``).

@@ -534,25 +534,14 @@ def observation_key(landmarker_config=None, fit_config=None) -> str:
     """What a calibration's fits were: the detections'
     :attr:`~headrecon.landmarks2d.LandmarkerConfig.points_key` (``landmarker_config``;
     None: the default landmarker), then, when ``fit_config`` (a
-    :class:`headrecon.fitting.FitConfig`) differs from ``FitConfig()``, ``+fit-`` and the
-    first 8 hex digits of the SHA-256 of the fields that differ (sorted JSON). A fit with
-    other settings has other errors (the photometric stage's faces are closer), so its
-    calibration is its own; the default fit's key is the points key alone, the name
-    calibrations had before fits had settings."""
-    import hashlib
-    import json
-
-    from ..fitting.config import FitConfig
-
+    :class:`headrecon.fitting.FitConfig`) differs from ``FitConfig()``, ``+fit-`` and its
+    :meth:`~headrecon.fitting.FitConfig.key`. A fit with other settings has other errors
+    (the photometric stage's faces are closer), so its calibration is its own; the default
+    fit's key is the points key alone, the name calibrations had before fits had
+    settings."""
     key = points_key_of(landmarker_config)
-    if fit_config is None:
-        return key
-    base, mine = FitConfig().to_dict(), fit_config.to_dict()
-    diff = {k: v for k, v in mine.items() if base.get(k) != v}
-    if not diff:
-        return key
-    text = json.dumps(diff, sort_keys=True, default=str)
-    return f"{key}+fit-{hashlib.sha256(text.encode()).hexdigest()[:8]}"
+    k = "" if fit_config is None else fit_config.key()
+    return f"{key}+fit-{k}" if k else key
 
 
 def _detector_suffix(detector: str | None) -> str:
