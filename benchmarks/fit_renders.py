@@ -169,6 +169,49 @@ def with_error_modes(model, dmap, args):
     return out
 
 
+def learned_correction(model, dmap, lcfg, vcfg, n, metric, cache):
+    """The fit correction of ``model``'s fits with ``vcfg`` on ``lcfg``'s detections,
+    learned on ``n`` calibration renders (cached)."""
+    from tqdm import tqdm
+
+    from headrecon.cache import cache_dir
+    from headrecon.fitting.correction import (
+        correction_path,
+        learn_correction,
+        load_correction,
+        save_correction,
+    )
+    from headrecon.reconstruct.noise import observation_key
+    from headrecon.render.calibration import (
+        CalibrationConfig,
+        calibration_iter,
+        correction_data,
+    )
+
+    key = observation_key(lcfg, vcfg)
+    path = correction_path(model.digest(), f"{key}.r{n}", cache_dir(cache) / "fit_corrections")
+    if path.exists():
+        corr = load_correction(path)
+    else:
+        cal = CalibrationConfig(n_renders=n, landmarker=lcfg)
+        with tqdm(total=n, desc=f"correction renders ({model.info.name})") as bar:
+            data = correction_data(model, calibration_iter(model, cal, dense_map=dmap,
+                                                           cache=cache),
+                                   fit_config=vcfg, dense_map=dmap,
+                                   progress=lambda k: bar.update(1))
+        corr = learn_correction(data, model_digest=model.digest(), fit_key=key,
+                                expression_names=tuple(model.expression_names),
+                                metric=metric, source=f"{n} calibration renders (seed "
+                                f"{cal.seed})")
+        save_correction(corr, path)
+    h = corr.heldout
+    print(f"{model.info.name}: fit correction from {corr.n_renders} renders, ridges "
+          f"{corr.ridges}; cross-validated on them: pose {h['pose_deg'][0]:.2f} -> "
+          f"{h['pose_deg'][1]:.2f} deg, face coefficient error {h['coefficients'][0]:.2f} "
+          f"-> {h['coefficients'][1]:.2f} mm RMS")
+    return corr
+
+
 def main() -> None:
     from headrecon.landmarks2d.landmarker import LANDMARKER_MODELS
 
@@ -215,6 +258,13 @@ def main() -> None:
                          "[known expression]: the model's mean carries the render's "
                          "blendshape offsets and the fit has no expression unknowns): how "
                          "much of the error is identity-expression confusion")
+    ap.add_argument("--correction-renders", type=int, default=0, metavar="N",
+                    help="also score every detector fit corrected by a fit correction "
+                         "(headrecon.fitting.correction) learned on N calibration renders "
+                         "of the fitting model's own samples (headrecon.render.calibration, "
+                         "seed 1217: other heads and poses than these renders), fitted with "
+                         "the same settings; rows tagged +corr; cached per model, settings "
+                         "and N under the cache's fit_corrections/")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
@@ -272,6 +322,17 @@ def main() -> None:
             mean_face = model.shape.mean[fid]
             res_by_src: dict[str, list] = {f"{sc}/{src}{tag}": [] for sc in schemes
                                            for src in ("gt", "det") for tag in configs}
+            corrections = {}
+            if args.correction_renders and dmap is not None:
+                # the metric: the face rows' Gram matrix (coefficient error -> mm^2 / vertex)
+                metric = A_face.T @ A_face / len(fid)
+                for tag, vcfg in configs.items():
+                    if tag == known:
+                        continue
+                    corrections[tag] = learned_correction(model, dmap, lcfg, vcfg,
+                                                          args.correction_renders, metric,
+                                                          args.landmark_cache)
+                    res_by_src[f"dense/det{tag} +corr"] = []
             for mesh, expression in heads(args.heads, g):
                 v_true = mesh.vertices
                 w_true = np.array([expression.get(n, 0.0) for n in names])
@@ -322,27 +383,31 @@ def main() -> None:
                                                  dmap.landmarks())
                     for (src0, (target, extra)), (tag, vcfg) in itertools.product(
                             srcs.items(), configs.items()):
-                        src = src0 + tag
                         y = target.landmarks
-                        out = fit(layer_known if tag == known else layer, target,
-                                  config=vcfg, landmarks=extra)
-                        Rf = out.cameras[0].R
-                        rvec = np.degrees(np.asarray(matrix_to_axis_angle(Rf @ cam.R.T)))
-                        pose = float(np.linalg.norm(rvec))
-                        vf = out.vertices[0][fid]
-                        shape = np.linalg.norm(similarity_align(vf, fv) - fv, axis=1).mean()
-                        w_fit = w_true if tag == known else out.expression[0]
-                        if Bexp is not None and len(names):
-                            dexp = np.einsum("e,evd->vd", w_fit - w_true, Bexp[:, fid])
-                            expr_v = np.linalg.norm(dexp, axis=1).mean()
-                        else:
-                            expr_v = np.nan
-                        res_by_src[src].append(dict(
-                            yaw=yaw, pose=pose, rvec=rvec, shape=shape,
-                            lm_err=((y - gt68) / out_face_size(y)) if src0 == "ibug68/det"
-                            else None, oracle=oracle_err,
-                            mean=mean_err,
-                            w_fit=w_fit, w_true=w_true, expr_v=expr_v))
+                        fitted = fit(layer_known if tag == known else layer, target,
+                                     config=vcfg, landmarks=extra)
+                        scored = [(src0 + tag, fitted)]
+                        if src0 == "dense/det" and tag in corrections:  # the same fit, corrected
+                            scored.append((src0 + tag + " +corr",
+                                           corrections[tag].apply(fitted, model)))
+                        for src, out in scored:
+                            Rf = out.cameras[0].R
+                            rvec = np.degrees(np.asarray(matrix_to_axis_angle(Rf @ cam.R.T)))
+                            pose = float(np.linalg.norm(rvec))
+                            vf = out.vertices[0][fid]
+                            shape = np.linalg.norm(similarity_align(vf, fv) - fv, axis=1).mean()
+                            w_fit = w_true if tag == known else out.expression[0]
+                            if Bexp is not None and len(names):
+                                dexp = np.einsum("e,evd->vd", w_fit - w_true, Bexp[:, fid])
+                                expr_v = np.linalg.norm(dexp, axis=1).mean()
+                            else:
+                                expr_v = np.nan
+                            res_by_src[src].append(dict(
+                                yaw=yaw, pose=pose, rvec=rvec, shape=shape,
+                                lm_err=((y - gt68) / out_face_size(y)) if src0 == "ibug68/det"
+                                else None, oracle=oracle_err,
+                                mean=mean_err,
+                                w_fit=w_fit, w_true=w_true, expr_v=expr_v))
             for src, lst in res_by_src.items():
                 if not lst:
                     rows.append((name, src, 0, None))
