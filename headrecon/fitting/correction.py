@@ -51,7 +51,8 @@ def head_angles(R: np.ndarray) -> np.ndarray:
     """(B, 2) yaw and pitch (radians) of heads with cam_from_model rotations ``R`` (B, 3,
     3): the model's +z (out of the face) in the camera frame, ``f = R[:, :, 2]``; yaw =
     atan2(f_x, −f_z) (positive: the nose to the image's right, as
-    :meth:`headrecon.camera.Camera.orbit`), pitch = asin(f_y) (positive: tilted down)."""
+    :meth:`headrecon.camera.Camera.orbit`), pitch = asin(f_y) (positive: tilted down);
+    the orbit's own angles when one of them is 0."""
     f = np.asarray(R, dtype=np.float64)[..., :, 2]
     return np.stack([np.arctan2(f[..., 0], -f[..., 2]),
                      np.arcsin(np.clip(f[..., 1], -1.0, 1.0))], -1)
@@ -310,17 +311,17 @@ def load_correction(path: str | os.PathLike[str]) -> FitCorrection:
             meta = json.loads(str(z["meta"]))
             A, C = np.asarray(z["coefficients"]), np.asarray(z["rotation"])
     except (OSError, KeyError, ValueError) as e:
-        raise FileFormatError(f"{path}: expected a headrecon fit correction (.npz): {e}") \
+        raise FileFormatError(path, f"expected a headrecon fit correction (.npz): {e}") \
             from e
     if meta.get("kind") != "headrecon.FitCorrection" or \
             meta.get("format_version") != FORMAT_VERSION:
-        raise FileFormatError(f"{path}: expected a headrecon.FitCorrection of format "
-                              f"{FORMAT_VERSION}, got {meta.get('kind')!r} "
-                              f"{meta.get('format_version')!r}")
+        raise FileFormatError(path, f"expected a headrecon.FitCorrection of format "
+                                    f"{FORMAT_VERSION}, got {meta.get('kind')!r} "
+                                    f"{meta.get('format_version')!r}")
     k, e = int(meta["n_identity"]), len(meta["expression_names"])
     if A.shape[1] != k + e or C.shape != (A.shape[0], 3):
-        raise FileFormatError(f"{path}: maps of shapes {A.shape}, {C.shape} do not fit "
-                              f"{k} identity modes and {e} expressions")
+        raise FileFormatError(path, f"maps of shapes {A.shape}, {C.shape} do not fit "
+                                    f"{k} identity modes and {e} expressions")
     return FitCorrection(meta["model_digest"], meta["fit_key"], k,
                          tuple(meta["expression_names"]), A, C, tuple(meta["ridges"]),
                          int(meta["n_renders"]), meta.get("heldout", {}),
