@@ -141,7 +141,9 @@ def progress(it: Iterable[T], desc: str, total: int | None = None) -> Iterator[T
 
 
 def progress_callback():
-    """A ``progress(stage, done, total)`` callback drawing one tqdm bar per stage."""
+    """A ``progress(stage, done, total)`` callback drawing one tqdm bar per stage; its
+    ``close()`` removes the bars still drawn (call it when the work stops early, so that
+    an error message does not follow a half-drawn bar)."""
     from tqdm import tqdm
 
     bars: dict[str, tqdm] = {}
@@ -155,6 +157,11 @@ def progress_callback():
         if done >= total:
             bar.close()
 
+    def close() -> None:
+        for bar in bars.values():
+            bar.close()
+
+    update.close = close
     return update
 
 

@@ -313,10 +313,14 @@ def _build(args: argparse.Namespace) -> int:
         def read(batch):
             return [m.vertices for m in _read_meshes(list(batch), runner, template)]
 
+        bars = progress_callback()
         source = ShapeSource(items=tuple(str(p) for p in paths), read=read,
                              n_vertices=template.n_vertices, batch_size=args.batch_size,
-                             progress=progress_callback())
-        model = build_model(source, template.faces, block_size=args.block_size, **opts)
+                             progress=bars)
+        try:
+            model = build_model(source, template.faces, block_size=args.block_size, **opts)
+        finally:   # an error in a pass is printed after its bar is gone
+            bars.close()
     save_model(model, out)
     write_config(out.parent, "models-build", args,
                  n_components=model.shape.n_components)
