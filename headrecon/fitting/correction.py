@@ -1,10 +1,16 @@
 """A fit's output corrected by what renders with known geometry show about its errors.
 
+An experiment, measured and not adopted: ``fit``, ``reconstruct`` and the presets do not
+use it (docs/fitting.md, "A learned correction of the fit's output": learned on renders
+unlike the test renders it shifts their pitch; a conditional mean carries the prior of the
+renders it was learned on). ``benchmarks/fit_renders.py --correction-renders N`` scores it.
+
 The landmark fit of a model to detector points is not the truth plus unbiased noise: on
 renders of ICT-FaceKit samples the fitted head's pitch is off by 2.1° (standard deviation
-over 750 renders) and that error is predicted from the fitted identity and expression
-themselves (to 0.9°), because the detector's points shift with the face's shape and
-expression in ways the per-point noise model does not describe. A fit correction learns
+over 750 renders like the benchmark's) and that error is predicted from the fitted
+identity and expression themselves (to 0.9°), because the detector's points shift with the
+face's shape and expression in ways the per-point noise model does not describe. A fit
+correction learns
 that relation on calibration renders of the model's own samples
 (:mod:`headrecon.render.calibration`, fitted with the same settings and detector) and
 maps every later fit to the conditional mean of the truth given the fit's output, linear
