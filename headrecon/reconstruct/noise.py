@@ -616,8 +616,9 @@ def _read_for(path: Path, detector: str, *, warn: bool = True) -> ObservationNoi
     if noise.detector == detector:
         return noise
     if warn:
-        log.warning("%s: measured on %r detections, not %r; ignored (measure it again with "
-                    "benchmarks/regression_noise.py)", path, noise.detector, detector)
+        log.warning("%s: measured on fits %r (detections + fit settings), not %r; ignored "
+                    "(measure it again with benchmarks/regression_noise.py)", path,
+                    noise.detector, detector)
     return None
 
 

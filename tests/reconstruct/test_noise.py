@@ -164,7 +164,7 @@ def test_find_noise_uses_a_calibration_only_for_its_detector(tmp_path, caplog):
                                       tmp_path / "regression_noise"))
     with caplog.at_level("WARNING", logger="headrecon.reconstruct.noise"):
         assert find_noise(old.model_digest, old.regressor_key, cache=tmp_path) is None
-    assert "'mesh' detections" in caplog.text
+    assert "fits 'mesh'" in caplog.text
     got = find_noise(old.model_digest, old.regressor_key, cache=tmp_path, detector="mesh")
     assert got is not None and got.detector == "mesh" and path.exists()
 
