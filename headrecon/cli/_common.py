@@ -316,7 +316,9 @@ def add_fit_settings_flags(p: argparse.ArgumentParser) -> None:
                    help="after the landmark fit, the photometric stage of `headrecon fit`'s "
                         "renders preset (200 steps of weight 1000 on 6000 samples; about 7 s "
                         "more per photo); the regression then uses the noise calibration "
-                        "measured on such fits (benchmarks/regression_noise.py --photometric)")
+                        "measured on such fits (benchmarks/regression_noise.py --photometric). "
+                        "Better heads on renders, worse ears and outlines on the FRL London "
+                        "photos (docs/reconstruction.md): off by default")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="FitConfig override of the face fit, repeatable, after --photometric "
                         "(e.g. iterations=100); a calibration holds only for the settings it "
