@@ -113,3 +113,16 @@ def test_wrong_topology_and_missing_region_are_errors(tiny, tmp_path, capsys):
                       "synthetic", "-o", tmp_path / "o", "--regions", "nose",
                       "--cache-dir", cache)
     assert rc == 2 and "'nose'" in err
+
+
+def test_reconstruction_fit_settings_are_checked_before_any_work(tmp_path, capsys):
+    """`evaluate reconstruction --set` with an unknown field, and `reconstruct --set` with
+    a bad value, stop with exit code 2 naming it, before a model is loaded or a view
+    rendered (no output folder is made)."""
+    out = tmp_path / "o"
+    rc, _, err = _run(capsys, "evaluate", "reconstruction", "--models", "synthetic-head",
+                      "--photometric", "--set", "no_such_field=1", "-o", out)
+    assert rc == 2 and "no_such_field" in err and not out.exists()
+    rc, _, err = _run(capsys, "reconstruct", "photo.jpg", "-o", out, "--set",
+                      "iterations=many")
+    assert rc == 2 and "iterations" in err and not out.exists()
