@@ -118,6 +118,7 @@ def fit_face_and_ears(
         result = fit(fit_model, f.target, config=fit_config, landmarks=f.extra_landmarks)
         return replace(f, result=result)
 
+    ear_fit = first   # the fit the ears were found and lifted with
     try:
         det, lifted = ear_landmarks(image, first.result, model, **kw)
     except NoVisibleEarError:
@@ -129,9 +130,8 @@ def fit_face_and_ears(
         names, px = detected_ear_pixels(det, lifted)
         fitted = refit_with_points(first, fit_model, names, px, refit_sigma,
                                    config=fit_config)
-        if fitted is first and first_config is not fit_config:  # no ear point to add
+        if fitted is first:  # no ear point to add: the first fit is kept, with its stage
             fitted = first = full(first)
-            lifted = lift_ear_landmarks(det, fitted.result, model, **kw)
-        elif fitted is not first:
+        if fitted.result is not ear_fit.result:  # lift with the fit that is kept
             lifted = lift_ear_landmarks(det, fitted.result, model, **kw)
     return FaceAndEars(fitted, first, det, lifted)
