@@ -12,7 +12,8 @@ __all__ = ["FitConfig", "FitPreset", "OVERRIDE_HELP", "PHOTO_OVERRIDES", "PRESET
 
 OVERRIDE_HELP = ("override a FitConfig field (repeatable): numbers as numbers, use_contour / "
                  "optimize_focal true/false (or 1/0), sliding_landmarks as groups split by "
-                 "';' of names split by ':' (empty: none), expression_bounds lo:hi or none")
+                 "';' of names split by ':' (empty: none), photometric_hold as names split by "
+                 "':', expression_bounds lo:hi or none")
 
 #: FitConfig fields of the ``photos`` preset (``headrecon fit --preset photos``: iBUG-68 of
 #: the attention face mesh): chosen on the first half of the FRL London photos (Surrey Face
@@ -26,6 +27,9 @@ PHOTO_OVERRIDES = {"noise_passes": 1, "robust_scale": 2.0, "contour_sigma": 0.04
 #: sets of both models and, a little, on the FRL London photos (docs/fitting.md), at about
 #: 70 times the landmark fit's time.
 RENDER_OVERRIDES = {"iterations": 200, "photometric_weight": 1000.0, "photometric_samples": 6000}
+
+#: what :attr:`FitConfig.photometric_hold` may name.
+PHOTOMETRIC_HOLDS = ("focal", "distance", "identity", "expression")
 
 _BOOLEANS = {"1": True, "true": True, "yes": True, "on": True,
              "0": False, "false": False, "no": False, "off": False}
@@ -145,6 +149,11 @@ class FitConfig:
         visibility_every: recompute visibility (z-buffer) every this many steps.
         visibility_tol_mm: depth tolerance of the z-buffer test (plus one cell's depth
             extent).
+        photometric_hold: parameters the photometric stage holds at the landmark solve's
+            values, any of ``"focal"``, ``"distance"`` (the translation's z, camera frame),
+            ``"identity"`` and ``"expression"``: shading carries little evidence of the
+            head's size against its distance, so ``("focal", "distance")`` leaves the image
+            scale to the landmarks (docs/reconstruction.md, photometric fits on photos).
         seed: seeds the choice of photometric samples.
     """
 
@@ -182,6 +191,7 @@ class FitConfig:
     expression_bounds: tuple[float, float] | None = (0.0, 1.0)
     visibility_every: int = 5
     visibility_tol_mm: float = 3.0
+    photometric_hold: tuple[str, ...] = ()
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -214,6 +224,11 @@ class FitConfig:
                 raise InvalidInputError(
                     "FitConfig.sliding_landmarks: expected groups of at least 2 names, "
                     f"got {g!r}")
+        bad = [h for h in self.photometric_hold if h not in PHOTOMETRIC_HOLDS]
+        if isinstance(self.photometric_hold, str) or bad:
+            raise InvalidInputError(
+                f"FitConfig.photometric_hold: expected names from {', '.join(PHOTOMETRIC_HOLDS)}"
+                f", got {self.photometric_hold!r}")
         if self.focal_px is not None and not self.focal_px > 0:
             raise InvalidInputError(f"FitConfig.focal_px: expected > 0, got {self.focal_px}")
         if self.expression_bounds is not None:
@@ -270,6 +285,8 @@ class FitConfig:
             try:
                 if k == "sliding_landmarks":
                     out[k] = tuple(tuple(g.split(":")) for g in v.split(";") if g)
+                elif k == "photometric_hold":
+                    out[k] = tuple(h for h in v.split(":") if h and h != "none")
                 elif isinstance(cur, bool):
                     if v.lower() not in _BOOLEANS:
                         raise ValueError(v)

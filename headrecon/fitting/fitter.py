@@ -331,8 +331,9 @@ class FitResult:
         cfg["sliding_landmarks"] = tuple(tuple(g) for g in cfg.get("sliding_landmarks", ()))
         if cfg.get("expression_bounds") is not None:
             cfg["expression_bounds"] = tuple(cfg["expression_bounds"])
-        if "noise_scale_bounds" in cfg:
-            cfg["noise_scale_bounds"] = tuple(cfg["noise_scale_bounds"])
+        for k in ("noise_scale_bounds", "photometric_hold"):
+            if k in cfg:
+                cfg[k] = tuple(cfg[k])
         return cls(
             state=state, initial=FitState.from_dict(d["initial"]),
             history=MappingProxyType({}),

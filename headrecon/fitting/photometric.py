@@ -241,9 +241,16 @@ def refine_iter(ph: Photometric, start: FitParams
         "log_focal": start.log_focal.detach().clone().requires_grad_(True),
     }
     E = start.expression.shape[1]
+    held = set(cfg.photometric_hold)
+    if not cfg.optimize_focal:
+        held.add("focal")
+    names = {"log_focal": "focal", "identity": "identity", "expression": "expression"}
     groups = [{"params": [opt_vars[k]], "lr": _LR[k] * cfg.learning_rate}
-              for k in opt_vars if not (k == "log_focal" and not cfg.optimize_focal)
+              for k in opt_vars if names.get(k) not in held
               and not (k == "expression" and E == 0)]
+    # the distance (camera-frame z) held: the translation steps in x and y only
+    t_mask = torch.tensor([1.0, 1.0, 0.0 if "distance" in held else 1.0], dtype=dt,
+                          device=dev)
     opt = torch.optim.Adam(groups, betas=(0.9, 0.99))
     base_lr = [g["lr"] for g in groups]
     lo, hi = (None, None) if cfg.expression_bounds is None else cfg.expression_bounds
@@ -251,7 +258,7 @@ def refine_iter(ph: Photometric, start: FitParams
     def current() -> FitParams:
         return FitParams(identity=opt_vars["identity"], expression=opt_vars["expression"],
                          axis_angle=opt_vars["axis_angle"],
-                         translation=t0 + opt_vars["translation"] * t_scale,
+                         translation=t0 + opt_vars["translation"] * t_mask * t_scale,
                          log_focal=opt_vars["log_focal"])
 
     vis = albedo = None

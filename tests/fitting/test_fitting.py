@@ -440,6 +440,32 @@ def test_batch_of_two_equals_two_single_fits(model):
             np.testing.assert_allclose(v[i], one.losses[k][0], rtol=1e-7, atol=1e-9)
 
 
+def test_photometric_hold_keeps_the_named_parameters_at_the_landmark_solve(model):
+    c, verts, cam = _truth(model, 4, -15.0)
+    g = np.random.default_rng(3)
+    img = g.integers(60, 200, (H, W, 3)).astype(np.uint8)
+    tg = FitTarget(model_landmarks_2d(model, verts, cam, IBUG68), image=img)
+    lm = fit(model, tg, config=FitConfig(), dtype=torch.float64)
+    cfg = FitConfig(iterations=8, photometric_samples=300,
+                    photometric_hold=("focal", "distance", "identity"))
+    held = fit(model, tg, config=cfg, dtype=torch.float64)
+    free = fit(model, tg, config=replace(cfg, photometric_hold=()), dtype=torch.float64)
+    np.testing.assert_allclose(held.state.focal_px, lm.state.focal_px, rtol=1e-12)
+    np.testing.assert_allclose(held.state.translation[:, 2], lm.state.translation[:, 2],
+                               rtol=1e-12)
+    np.testing.assert_allclose(held.identity, lm.identity, atol=1e-12)
+    # the rest still moves, and without the hold the same stage moves all of them
+    assert not np.allclose(held.state.translation[:, :2], lm.state.translation[:, :2])
+    assert not np.allclose(held.state.axis_angle, lm.state.axis_angle)
+    assert not np.allclose(free.identity, lm.identity)
+    assert not np.allclose(free.state.focal_px, lm.state.focal_px)
+    assert FitConfig().with_overrides(["photometric_hold=focal:distance"]).photometric_hold \
+        == ("focal", "distance")
+    assert FitConfig().with_overrides(["photometric_hold=none"]).photometric_hold == ()
+    with pytest.raises(InvalidInputError, match="photometric_hold"):
+        FitConfig().with_overrides(["photometric_hold=focal:size"])
+
+
 def test_bad_inputs_raise_headrecon_errors(model):
     y = np.zeros((68, 2))
     y[5] = np.nan
