@@ -154,7 +154,8 @@ def main() -> None:
                     "was measured at — write one of another value to its own --cache-dir")
     ap.add_argument("--photometric", action="store_true",
                     help="fit with the photometric stage of `headrecon fit`'s renders preset, "
-                         "as `reconstruct --photometric` does (its own calibration file)")
+                         "image scale held, as `reconstruct --photometric` does (its own "
+                         "calibration file)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="FitConfig override of the fits, after --photometric (as "
                          "`reconstruct --set`)")

@@ -315,10 +315,12 @@ def add_fit_settings_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--photometric", action="store_true",
                    help="after the landmark fit, the photometric stage of `headrecon fit`'s "
                         "renders preset (200 steps of weight 1000 on 6000 samples; about 7 s "
-                        "more per photo); the regression then uses the noise calibration "
-                        "measured on such fits (benchmarks/regression_noise.py --photometric). "
-                        "Better heads on renders, worse ears and outlines on the FRL London "
-                        "photos (docs/reconstruction.md): off by default")
+                        "more per photo) with the image scale (focal length, distance) held "
+                        "at the landmark fit's; the regression then uses the noise "
+                        "calibration measured on such fits (benchmarks/regression_noise.py "
+                        "--photometric). Better heads on renders at the same ears on the "
+                        "FRL London photos, a wider outline (docs/reconstruction.md): off "
+                        "by default")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="FitConfig override of the face fit, repeatable, after --photometric "
                         "(e.g. iterations=100); a calibration holds only for the settings it "
@@ -328,12 +330,14 @@ def add_fit_settings_flags(p: argparse.ArgumentParser) -> None:
 def pipeline_fit_config(args: argparse.Namespace):
     """The face fit's :class:`headrecon.fitting.FitConfig` of ``--photometric`` / ``--set``
     (None when neither is given: the pipeline's default fit)."""
-    from ..fitting.config import RENDER_OVERRIDES, FitConfig
+    from ..fitting.config import PIPELINE_PHOTOMETRIC_OVERRIDES, FitConfig
 
-    items = ([f"{k}={v}" for k, v in RENDER_OVERRIDES.items()]
-             if getattr(args, "photometric", False) else [])
-    items += list(getattr(args, "set", None) or [])
-    return FitConfig().with_overrides(items) if items else None
+    photometric = getattr(args, "photometric", False)
+    items = list(getattr(args, "set", None) or [])
+    if not (photometric or items):
+        return None
+    base = FitConfig(**PIPELINE_PHOTOMETRIC_OVERRIDES) if photometric else FitConfig()
+    return base.with_overrides(items)
 
 
 def add_ear_refit_flag(p: argparse.ArgumentParser) -> None:

@@ -7,8 +7,8 @@ from dataclasses import asdict, dataclass, fields, replace
 
 from ..errors import InvalidInputError
 
-__all__ = ["FitConfig", "FitPreset", "OVERRIDE_HELP", "PHOTO_OVERRIDES", "PRESETS",
-           "RENDER_OVERRIDES"]
+__all__ = ["FitConfig", "FitPreset", "OVERRIDE_HELP", "PHOTO_OVERRIDES",
+           "PIPELINE_PHOTOMETRIC_OVERRIDES", "PRESETS", "RENDER_OVERRIDES"]
 
 OVERRIDE_HELP = ("override a FitConfig field (repeatable): numbers as numbers, use_contour / "
                  "optimize_focal true/false (or 1/0), sliding_landmarks as groups split by "
@@ -27,6 +27,14 @@ PHOTO_OVERRIDES = {"noise_passes": 1, "robust_scale": 2.0, "contour_sigma": 0.04
 #: sets of both models and, a little, on the FRL London photos (docs/fitting.md), at about
 #: 70 times the landmark fit's time.
 RENDER_OVERRIDES = {"iterations": 200, "photometric_weight": 1000.0, "photometric_samples": 6000}
+
+#: FitConfig fields of the reconstruction pipeline's photometric fit (``headrecon
+#: reconstruct --photometric``): the ``renders`` stage with the image scale (focal length
+#: and distance) held at the landmark solve's. On the FRL London photos the free stage
+#: shrank the head's image scale and with it moved the ears and the outline; held, the ears
+#: are as good as the landmark fit's, at the free stage's gain on the renders
+#: (docs/reconstruction.md).
+PIPELINE_PHOTOMETRIC_OVERRIDES = {**RENDER_OVERRIDES, "photometric_hold": ("focal", "distance")}
 
 #: what :attr:`FitConfig.photometric_hold` may name.
 PHOTOMETRIC_HOLDS = ("focal", "distance", "identity", "expression")

@@ -78,3 +78,24 @@ def test_reconstruct_refuses_a_negative_or_nan_ear_refit_noise_before_any_work(t
         err = capsys.readouterr().err
         assert "--ear-refit-sigma" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_pipeline_photometric_fit_holds_the_image_scale_and_takes_set_after_it():
+    """`--photometric` of the pipeline is the renders preset's stage with focal length and
+    distance held (a calibration is keyed by these settings); `--set` applies after it;
+    neither flag: the default fit (None)."""
+    import argparse
+
+    from headrecon.cli._common import add_fit_settings_flags, pipeline_fit_config
+    from headrecon.fitting.config import RENDER_OVERRIDES, FitConfig
+
+    ap = argparse.ArgumentParser()
+    add_fit_settings_flags(ap)
+    assert pipeline_fit_config(ap.parse_args([])) is None
+    cfg = pipeline_fit_config(ap.parse_args(["--photometric"]))
+    assert cfg == FitConfig(**RENDER_OVERRIDES, photometric_hold=("focal", "distance"))
+    cfg = pipeline_fit_config(ap.parse_args(["--photometric", "--set", "photometric_hold=none",
+                                             "--set", "iterations=50"]))
+    assert cfg.photometric_hold == () and cfg.iterations == 50
+    assert pipeline_fit_config(ap.parse_args(["--set", "noise_passes=1"])) == FitConfig(
+        noise_passes=1)
