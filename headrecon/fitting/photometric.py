@@ -233,21 +233,21 @@ def refine_iter(ph: Photometric, start: FitParams
     # translation is stepped in units of the initial distance
     t_scale = start.translation[:, 2:3].abs().clamp(min=1.0).detach()
     t0 = start.translation.detach().clone()
-    opt_vars = {
-        "axis_angle": start.axis_angle.detach().clone().requires_grad_(True),
-        "translation": torch.zeros_like(t0).requires_grad_(True),
-        "identity": start.identity.detach().clone().requires_grad_(True),
-        "expression": start.expression.detach().clone().requires_grad_(True),
-        "log_focal": start.log_focal.detach().clone().requires_grad_(True),
-    }
-    E = start.expression.shape[1]
     held = set(cfg.photometric_hold)
     if not cfg.optimize_focal:
         held.add("focal")
+    E = start.expression.shape[1]
+    if E == 0:
+        held.add("expression")
     names = {"log_focal": "focal", "identity": "identity", "expression": "expression"}
-    groups = [{"params": [opt_vars[k]], "lr": _LR[k] * cfg.learning_rate}
-              for k in opt_vars if names.get(k) not in held
-              and not (k == "expression" and E == 0)]
+    start_values = {"axis_angle": start.axis_angle, "translation": torch.zeros_like(t0),
+                    "identity": start.identity, "expression": start.expression,
+                    "log_focal": start.log_focal}
+    # held parameters stay constants of the energy (no gradient, no optimiser group)
+    opt_vars = {k: v.detach().clone().requires_grad_(names.get(k) not in held)
+                for k, v in start_values.items()}
+    groups = [{"params": [v], "lr": _LR[k] * cfg.learning_rate}
+              for k, v in opt_vars.items() if v.requires_grad]
     # the distance (camera-frame z) held: the translation steps in x and y only
     t_mask = torch.tensor([1.0, 1.0, 0.0 if "distance" in held else 1.0], dtype=dt,
                           device=dev)
