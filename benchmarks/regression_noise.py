@@ -22,7 +22,7 @@ covariance (:func:`headrecon.reconstruct.noise.ball_radii`, the distance reading
 Run: ``OMP_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/regression_noise.py
 [--model synthetic-head] [--calibration-heads 60] [--heldout-heads 30] [-o OUT]
 [--write cache|package] [--reuse] [--heads-from MODEL] [--landmarker mesh|attention]
-[--ear-refit-sigma S]``
+[--ear-refit-sigma S] [--observe-only]``
 (``--reuse``: the observations
 saved in OUT by an earlier run; ``--heads-from``: both sets are random samples of MODEL,
 a model on the same template — for a combined model, the head model it was built from, so
@@ -139,6 +139,12 @@ def main() -> None:
     ap.add_argument("-o", "--output", default="regression_noise_out")
     ap.add_argument("--write", choices=("cache", "package"), default="cache")
     ap.add_argument("--reuse", action="store_true")
+    ap.add_argument("--observe-only", action="store_true",
+                    help="render, fit and save the views of the given seeds in OUT, then "
+                    "stop (no calibration written): to split a long calibration across "
+                    "processes, each with its own seeds and -o, whose *_obs*.npz files a "
+                    "final --reuse run reads once gathered in one OUT (each file named by "
+                    "its seed: the first seed's has no suffix)")
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--heads-from", default=None,
                     help="render the random samples of this model (same template) instead "
@@ -214,6 +220,10 @@ def main() -> None:
     cal = observe("calibration", args.calibration_heads, args.calibration_seed)
     held = observe("heldout", args.heldout_heads, args.heldout_seed)
     fit_seconds = time.perf_counter() - t0
+    if args.observe_only:
+        print(f"observed {len(cal)} calibration and {len(held)} held-out views in {out} "
+              f"({fit_seconds:.0f} s); no calibration written (--observe-only)")
+        return
     regions = {r: model.region(r) for r in EVAL_REGIONS if r in model.regions}
     noise = fit_noise(reg, cal, model_digest=model.digest(), regressor_key=cfg.key(),
                       regions=regions, probe=ShapeProbe.of(model, modes=True),
