@@ -31,12 +31,15 @@ that the noise includes what the combined model's span cannot express). Writes
 
 Heads per set: ``--calibration-heads`` from each of the comma-separated
 ``--calibration-seed`` (default four seeds: 240 views), ``--heldout-heads`` from each
-``--heldout-seed`` (default four: 120 views). A view's error is shared by the vertices of a
+``--heldout-seed`` (default eight: 240 views). A view's error is shared by the vertices of a
 region, so a region's coverage is nearly the share of views whose region lies inside (each
 view mostly 0 or 100 %): the sampling spread is that of a binomial over views, not
 vertices — about 7 points at 1σ and 3 at 2σ for 30 views (docs/reconstruction.md) —
 which the 5-point target cannot be read against with 30 views, and which left the 60-view
-calibration's 2σ level resting on its 3 tail views.
+calibration's 2σ level resting on its 3 tail views. Measured over eight 30-view sets, a
+region's 1σ share spreads by 4–9 points (one standard deviation), 1.5–3 points on 240
+views: on the earlier default of 120 held-out views, regions of well-calibrated models fell
+outside the 5-point band (ICT skin cranium 63.6 % on 120 views, 67.7 % on 240).
 """
 
 from __future__ import annotations
@@ -132,7 +135,8 @@ def main() -> None:
     ap.add_argument("--calibration-seed", default="15001,15011,15021,15031",
                     help="comma-separated: --calibration-heads heads from each seed, "
                     "observed and saved per seed (so --reuse keeps the earlier seeds' fits)")
-    ap.add_argument("--heldout-seed", default="15002,15012,15022,15032",
+    ap.add_argument("--heldout-seed",
+                    default="15002,15012,15022,15032,15042,15052,15062,15072",
                     help="comma-separated, as --calibration-seed")
     ap.add_argument("--yaws", default="-20,-10,0,10,20")
     ap.add_argument("--size", type=int, default=640)
@@ -241,6 +245,8 @@ def main() -> None:
              "default": noise.default,
              "variance_scale": {n: {r: float(v[ids].mean()) for r, ids in regions.items()}
                                 for n, v in noise.variance_scale.items()},
+             "tail_scale": {n: {r: float(v[ids].mean()) for r, ids in regions.items()}
+                            for n, v in noise.tail_scale.items()},
              "loo_mean_mm": noise.loo_mean_mm, "fit_seconds": fit_seconds,
              "calibration_loo_coverage": noise.loo_coverage, "coverage": {}}
     for name in OBSERVATIONS:
@@ -256,7 +262,8 @@ def main() -> None:
     table["coverage"]["gaussian (R=0), fitted ears"] = coverage(
         reg.with_noise(free), held, "fitted", regions)
     (out / "coverage.json").write_text(json.dumps(table, indent=2) + "\n")
-    print(f"default observation: {noise.default}; variance scales {table['variance_scale']}")
+    print(f"default observation: {noise.default}; variance scales (1σ) "
+          f"{table['variance_scale']}; 2σ factors on them {table['tail_scale']}")
     print(f"calibration views' own coverage ({noise.n_views} views, leave-one-out noise, "
           f"fitted scales), 3D Mahalanobis:")
     print(f"{'observation':<30}{'region':<9}{'1σ mah':>8}{'2σ mah':>8}")
@@ -286,23 +293,28 @@ def _reliability(reg, obs, name, regions, path: Path, quantile) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from headrecon.reconstruct.noise import _errors, _usable
+    from headrecon.reconstruct.noise import SIGMA_LEVELS, _errors, _usable
 
     noise = reg.noise
     rows = np.flatnonzero(_usable(obs, name))
     b, c = noise.of(name)
     e = _errors(reg, obs, name, b, c, rows, noise.residual_var)
     s = noise.variance_scale[name][None]
+    s2 = s * noise.tail(name)[None]
     levels = np.linspace(0.02, 0.99, 50)
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
     ax.plot([0, 1], [0, 1], "k--", lw=1, label="calibrated")
     for r, ids in {"all": np.arange(reg.head.n_vertices), **regions}.items():
         ratio = e["mahal"][:, ids] / s[:, ids]
-        ax.plot(levels, [np.mean(ratio <= quantile(p)) for p in levels], label=r)
+        (line,) = ax.plot(levels, [np.mean(ratio <= quantile(p)) for p in levels], label=r)
+        # The written 2σ ball has its own factor (ObservationNoise.tail_scale).
+        p2 = SIGMA_LEVELS[1]
+        ax.plot([p2], [np.mean(e["mahal"][:, ids] / s2[:, ids] <= quantile(p2))], "o",
+                color=line.get_color(), ms=4)
     ratio = e["iso"] / s
     ax.plot(levels, [np.mean(ratio <= quantile(p)) for p in levels], "k:",
             label="all, isotropic std_mm")
-    ax.set_xlabel("nominal coverage (3D Mahalanobis, χ²₃)")
+    ax.set_xlabel("nominal coverage (3D Mahalanobis, χ²₃; dots: the 2σ level's own scale)")
     ax.set_ylabel("observed share of true vertices")
     ax.set_title(f"{reg.head.n_vertices}-vertex head, {len(rows)} held-out renders, {name}",
                  fontsize=9)

@@ -23,10 +23,16 @@ synthetic default, against 240 views) after views with a gross error (median + 3
 (the truth minus its projection on the head model, per vertex, mean over the views: what
 no coefficient can explain) and is scaled by one factor per observation and region
 (face, cranium, ears, neck) fitted on leave-one-out predictions of the calibration views
-(the noise and the residual both without the scored view), so that the 1σ and 2σ coverage
-(3D Mahalanobis distance under each vertex's 3x3 covariance, χ²₃ quantiles) match
-68.3 % and 95.4 %, each level weighted by its binomial variance (:func:`_best_scale`);
-the calibration views' own coverage under those scales is kept (``loo_coverage``). A
+(the noise and the residual both without the scored view), so that the 1σ coverage (3D
+Mahalanobis distance under each vertex's 3x3 covariance, χ²₃ quantile) matches 68.3 %,
+and a second factor per region on top of it for the 2σ level, so that the 2σ coverage
+matches 95.4 % (:func:`_level_scale`; ``tail_scale``). The errors have heavier tails than
+a Gaussian's: with one factor for both levels (a fit weighted by each level's binomial
+variance, until 2026-12-24) CFHM-reg's photometric fits covered the held-out ears 73.5 % at
+1σ on 240 views, 5.2 points over, with 2σ on target (docs/reconstruction.md). So the
+written ``std_mm`` and 1σ ball are the 1σ-calibrated ones and the 2σ ball is wider than a
+Gaussian's by ``√tail_scale``. The calibration views' own coverage under those scales is
+kept (``loo_coverage``). A
 view's error is shared by the vertices of a region (per view, a region is mostly all
 inside or all outside its 2σ), so the coverage is a binomial over views, not vertices: the
 shipped calibration uses 240 views, since with 60 the 2σ scale of a region rested on its
@@ -112,7 +118,7 @@ class ObservationNoise:
         residual_var: (V,) the head model's per-vertex residual variance (trace of the
             3x3 covariance), mm².
         variance_scale: observation -> (V,) factor on the predicted per-vertex variance
-            (one value per region).
+            (one value per region), fitted at the 1σ level.
         default: the observation used when lifted ears are given with the model's ears.
         n_views: calibration views used.
         source: what the views were (for reports).
@@ -132,6 +138,10 @@ class ObservationNoise:
             (:func:`features_probe`): ``b`` and ``R`` are in those coordinates, so
             :meth:`check` refuses a regressor whose components differ (in sign, say);
             ``None`` in older files.
+        tail_scale: observation -> (V,) further factor on the variance at the 2σ level
+            (one value per region; the 2σ ball's radius grows by its root). Absent in
+            files written before 2026-12-24, whose one ``variance_scale`` served both
+            levels: read as 1.
     """
 
     model_digest: str
@@ -149,6 +159,7 @@ class ObservationNoise:
     detector: str = ""
     probe: ShapeProbe | None = None
     features_probe: np.ndarray | None = None
+    tail_scale: dict = field(default_factory=dict)
 
     def of(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """``(b, R)`` of observation ``name``."""
@@ -167,11 +178,30 @@ class ObservationNoise:
         iso = (self.residual_var[:, None, None] / 3 + 1e-9) * np.eye(3)
         return self.variance_scale[name][:, None, None] * (posterior_cov + iso)
 
+    def tail(self, name: str) -> np.ndarray:
+        """(V,) the 2σ level's factor on top of ``variance_scale`` (ones when the file
+        has none)."""
+        t = self.tail_scale.get(name)
+        return np.ones_like(self.residual_var) if t is None else t
+
+    def level_scales(self, name: str) -> np.ndarray:
+        """(V, 2) the variance factors of the 1σ and 2σ levels."""
+        s = self.variance_scale[name]
+        return np.stack([s, s * self.tail(name)], axis=1)
+
+    def total_radii(self, name: str, posterior_cov: np.ndarray) -> np.ndarray:
+        """(V, 2) radii, mm, of the calibrated 1σ and 2σ balls (:func:`ball_radii` of
+        :meth:`total_covariance`, the 2σ one times ``√tail``)."""
+        r = ball_radii(self.total_covariance(name, posterior_cov))
+        r[:, 1] *= np.sqrt(self.tail(name))
+        return r
+
     def check(self, regressor) -> None:
         """Raise :class:`InvalidInputError` unless this noise fits ``regressor``."""
         k, v = regressor.face_ear.n_components, regressor.head.n_vertices
         if self.n_features != k or len(self.residual_var) != v or any(
-                np.shape(s) != (v,) for s in self.variance_scale.values()):
+                np.shape(s) != (v,) for s in (*self.variance_scale.values(),
+                                              *self.tail_scale.values())):
             raise InvalidInputError(
                 f"observation noise: expected {k} features and {v} vertices for this "
                 f"regressor, got {self.n_features} and {len(self.residual_var)}")
@@ -422,7 +452,7 @@ def fit_noise(
     res2 = ((obs.truth - regressor.head.instance(obs.p_true)) ** 2).sum(-1)  # (n, V)
     residual_var = res2.mean(0)
     q = [chi2_3_quantile(p) for p in SIGMA_LEVELS]
-    bias, covs, scales, loo, loo_cov = {}, {}, {}, {}, {}
+    bias, covs, scales, tails, loo, loo_cov = {}, {}, {}, {}, {}, {}
     for name in OBSERVATIONS:
         ok = np.flatnonzero(_usable(obs, name))
         if len(ok) < 5:
@@ -432,19 +462,22 @@ def fit_noise(
         e = obs.y(name)[ok] - np.tile(f_true[ok], m)
         bias[name], covs[name] = _estimate(e)
         ratio, dist = _loo_ratios(regressor, obs, name, e, ok, res2)
-        scale = np.full(regressor.head.n_vertices, _best_scale(ratio, q))
-        for ids in (regions or {}).values():
-            scale[np.asarray(ids)] = _best_scale(ratio[:, ids], q)
-        scales[name] = scale
+        level = np.empty((regressor.head.n_vertices, len(q)))
+        for ids in (np.arange(regressor.head.n_vertices), *(regions or {}).values()):
+            ids = np.asarray(ids)
+            level[ids] = [_level_scale(ratio[:, ids], qq, p)
+                          for qq, p in zip(q, SIGMA_LEVELS, strict=True)]
+        scales[name], tails[name] = level[:, 0], level[:, 1] / level[:, 0]
         loo[name] = float(np.mean(dist))
-        loo_cov[name] = _loo_coverage(ratio, scale, q, regions or {})
-        log.info("noise %s: %d views, LOO head error %.2f mm, variance scale %.2f-%.2f",
-                 name, len(ok), loo[name], scales[name].min(), scales[name].max())
+        loo_cov[name] = _loo_coverage(ratio, level, q, regions or {})
+        log.info("noise %s: %d views, LOO head error %.2f mm, variance scale %.2f-%.2f "
+                 "(2σ: x%.2f-%.2f)", name, len(ok), loo[name], scales[name].min(),
+                 scales[name].max(), tails[name].min(), tails[name].max())
     default = min(OBSERVATIONS, key=lambda nm: loo[nm])
     return ObservationNoise(model_digest, regressor_key, regressor.face_ear.n_components,
                             bias, covs, residual_var, scales, default, len(obs), source, loo,
                             loo_cov, default_points_key() if detector is None else detector,
-                            probe, features_probe(regressor))
+                            probe, features_probe(regressor), tails)
 
 
 def _loo_ratios(regressor, obs: Observations, name: str, e: np.ndarray, ok: np.ndarray,
@@ -465,27 +498,24 @@ def _loo_ratios(regressor, obs: Observations, name: str, e: np.ndarray, ok: np.n
     return np.stack(ratio), np.stack(dist)
 
 
-def _loo_coverage(ratio: np.ndarray, scale: np.ndarray, q: list, regions: dict) -> dict:
+def _loo_coverage(ratio: np.ndarray, level: np.ndarray, q: list, regions: dict) -> dict:
     """Region -> [1σ, 2σ] Mahalanobis coverage of the leave-one-out ``ratio`` (views, V)
-    under the fitted ``scale`` (V,): the calibration views' own coverage (the noise left
-    out, the scale not)."""
-    inside = ratio[..., None] <= np.asarray(q)[None, None] * scale[None, :, None]
+    under the fitted scales ``level`` (V, 2) of the two levels: the calibration views' own
+    coverage (the noise left out, the scales not)."""
+    inside = ratio[..., None] <= np.asarray(q)[None, None] * level[None]
     return {r: [float(v) for v in inside[:, np.asarray(ids)].mean(axis=(0, 1))]
             for r, ids in {"all": np.arange(ratio.shape[1]), **regions}.items()}
 
 
-def _best_scale(ratio: np.ndarray, q: list) -> float:
-    """The factor ``g`` on the variance whose 1σ and 2σ coverage of the squared
-    normalised errors ``ratio`` is closest to the nominal ``p``, each level's squared
-    deviation weighted by ``1 / (p (1 − p))`` (a coverage's binomial variance: a point at
-    2σ, p = 0.954, weighs 4.9× one at 1σ). With heavier tails than a Gaussian's no single
-    factor meets both; unweighted least squares split the miss evenly, which left the 2σ
-    coverage of the neck several points short (docs/reconstruction.md)."""
+def _level_scale(ratio: np.ndarray, qq: float, p: float) -> float:
+    """The factor ``g`` on the variance whose coverage of the squared normalised errors
+    ``ratio`` at quantile ``qq`` (``ratio <= qq g``) is closest to ``p``, on a log grid
+    of 600 values in [0.05, 50]. One per level: with heavier tails than a Gaussian's no
+    single factor meets both 1σ and 2σ (the module docstring)."""
     grid = np.exp(np.linspace(np.log(0.05), np.log(50), 600))
     r = np.sort(ratio.reshape(-1))
-    loss = sum((np.searchsorted(r, qq * grid, side="right") / len(r) - p) ** 2 / (p * (1 - p))
-               for qq, p in zip(q, SIGMA_LEVELS, strict=True))
-    return float(grid[int(np.argmin(loss))])
+    c = np.searchsorted(r, qq * grid, side="right") / len(r)
+    return float(grid[int(np.argmin(np.abs(c - p)))])
 
 
 def coverage(regressor, obs: Observations, name: str, regions: dict) -> dict:
@@ -506,19 +536,20 @@ def coverage(regressor, obs: Observations, name: str, regions: dict) -> dict:
     rows = np.flatnonzero(_usable(obs, name))
     bias, cov = noise.of(name)
     r = _errors(regressor, obs, name, bias, cov, rows, noise.residual_var)
-    s = noise.variance_scale[name]
+    s = noise.level_scales(name)  # (V, 2)
     q = [chi2_3_quantile(p) for p in SIGMA_LEVELS]
     std = noise.total_std(name, r["std"])
-    radii = ball_radii(s[:, None, None] * r["cov"])
+    radii = ball_radii(s[:, 0, None, None] * r["cov"])
+    radii[:, 1] *= np.sqrt(s[:, 1] / s[:, 0])
     inside = r["dist"][..., None] <= radii[None]  # (n, V, 2)
     out = {"n_views": len(rows)}
     for reg_name, ids in {"all": np.arange(regressor.head.n_vertices), **regions}.items():
         ids = np.asarray(ids)
         out[reg_name] = {
-            "iso_1sigma": float(np.mean(r["iso"][:, ids] <= q[0] * s[ids])),
-            "iso_2sigma": float(np.mean(r["iso"][:, ids] <= q[1] * s[ids])),
-            "mahal_1sigma": float(np.mean(r["mahal"][:, ids] <= q[0] * s[ids])),
-            "mahal_2sigma": float(np.mean(r["mahal"][:, ids] <= q[1] * s[ids])),
+            "iso_1sigma": float(np.mean(r["iso"][:, ids] <= q[0] * s[ids, 0])),
+            "iso_2sigma": float(np.mean(r["iso"][:, ids] <= q[1] * s[ids, 1])),
+            "mahal_1sigma": float(np.mean(r["mahal"][:, ids] <= q[0] * s[ids, 0])),
+            "mahal_2sigma": float(np.mean(r["mahal"][:, ids] <= q[1] * s[ids, 1])),
             "ball_1sigma": float(np.mean(inside[:, ids, 0])),
             "ball_2sigma": float(np.mean(inside[:, ids, 1])),
             "mean_mm": float(r["dist"][:, ids].mean()),
@@ -644,6 +675,8 @@ def save_noise(noise: ObservationNoise, path) -> Path:
         arrays[f"bias{i}"] = noise.bias[name]
         arrays[f"cov{i}"] = noise.cov[name]
         arrays[f"scale{i}"] = np.asarray(noise.variance_scale[name], np.float32)
+        if name in noise.tail_scale:
+            arrays[f"tail{i}"] = np.asarray(noise.tail_scale[name], np.float32)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path, suffix=".npz") as tmp:
@@ -676,7 +709,9 @@ def load_noise(path) -> ObservationNoise:
             meta["default"], int(meta["n_views"]), meta.get("source", ""),
             dict(meta.get("loo_mean_mm", {})), dict(meta.get("loo_coverage", {})),
             meta.get("detector", SINGLE_PASS_KEY), ShapeProbe.from_arrays(a),
-            a.get("features_probe"))
+            a.get("features_probe"),
+            {n: a[f"tail{i}"].astype(np.float64) for i, n in enumerate(names)
+             if f"tail{i}" in a})
     except KeyError as e:
         raise InvalidInputError(f"{path}: expected a regression-noise entry {e}, got none"
                                 ) from None

@@ -107,8 +107,9 @@ class HeadPrediction:
             ``"noisy"``), else ``None``.
         radius_mm: for ``"noisy"``, (V, 2) the radius of the ball around each vertex
             that holds the true vertex with probability 68.3 % (1σ) and 95.4 % (2σ)
-            under the calibrated 3x3 covariance
-            (:func:`~headrecon.reconstruct.noise.ball_radii`), mm; else ``None``.
+            under the calibrated 3x3 covariance of each level
+            (:meth:`~headrecon.reconstruct.noise.ObservationNoise.total_radii`), mm; else
+            ``None``.
     """
 
     vertices: np.ndarray
@@ -309,11 +310,9 @@ class HeadRegressor:
         p_h, post = self.condition(dict(zip(obs, np.split(y, len(obs)), strict=True)), cov)
         memo = self._std_memo.get(name)
         if memo is None:
-            from .noise import ball_radii
-
-            cov3 = noise.total_covariance(name, self.vertex_covariance(post))
             memo = self._std_memo[name] = (
-                noise.total_std(name, self.vertex_std(post)), ball_radii(cov3))
+                noise.total_std(name, self.vertex_std(post)),
+                noise.total_radii(name, self.vertex_covariance(post)))
         std, radius = memo
         return HeadPrediction(self.head.instance(p_h), p_h, std.copy(), "noisy", name, post,
                               radius.copy())

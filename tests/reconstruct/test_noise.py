@@ -9,7 +9,7 @@ import pytest
 
 from headrecon.reconstruct.noise import (
     SIGMA_LEVELS,
-    _best_scale,
+    _level_scale,
     ball_radii,
     chi2_3_quantile,
     shrunk_covariance,
@@ -58,20 +58,21 @@ def test_ball_radii_of_isotropic_and_one_directional_errors(rng):
         ball_radii(np.eye(3))
 
 
-def test_variance_scale_recovers_a_gaussian_scale_and_favours_2sigma_on_heavy_tails(rng):
+def test_level_scales_recover_a_gaussian_scale_and_meet_both_levels_on_heavy_tails(rng):
     q = [chi2_3_quantile(p) for p in SIGMA_LEVELS]
-    # Gaussian errors with 2.5x the modelled variance: the scale is found.
+    # Gaussian errors with 2.5x the modelled variance: both levels find the scale.
     ratio = 2.5 * (rng.standard_normal((4000, 3)) ** 2).sum(1)
-    assert _best_scale(ratio, q) == pytest.approx(2.5, rel=0.06)
-    # Heavy tails (a scale mixture: 20 % of the errors 3x larger): no single scale meets
-    # both levels; the binomially weighted fit misses 2σ by less than 1σ, in standard
-    # errors and in points.
+    for qq, p in zip(q, SIGMA_LEVELS, strict=True):
+        assert _level_scale(ratio, qq, p) == pytest.approx(2.5, rel=0.06)
+    # Heavy tails (a scale mixture: 20 % of the errors 3x larger): no single factor meets
+    # both levels, one per level does, and the 2σ one is the larger.
     big = rng.random(4000) < 0.2
     ratio = (rng.standard_normal((4000, 3)) ** 2).sum(1) * np.where(big, 9.0, 1.0)
-    g = _best_scale(ratio, q)
-    c1, c2 = (np.mean(ratio <= qq * g) for qq in q)
-    assert abs(c2 - SIGMA_LEVELS[1]) < abs(c1 - SIGMA_LEVELS[0])
-    assert abs(c2 - SIGMA_LEVELS[1]) < 0.03
+    g1, g2 = (_level_scale(ratio, qq, p) for qq, p in zip(q, SIGMA_LEVELS, strict=True))
+    assert g2 > 1.3 * g1
+    for qq, g, p in zip(q, (g1, g2), SIGMA_LEVELS, strict=True):
+        assert abs(np.mean(ratio <= qq * g) - p) < 0.01
+    assert np.mean(ratio <= q[0] * g2) > SIGMA_LEVELS[0] + 0.05  # g2 alone over-covers 1σ
 
 
 @pytest.mark.slow

@@ -163,15 +163,28 @@ def test_regressor_and_noise_round_trip(regressor, synth, tmp_path):
         np.testing.assert_array_equal(back.joint[k], v)
     from dataclasses import replace
 
-    n = replace(_noise(regressor, 2.0, residual=1.5),
-                loo_coverage={"lifted": {"all": [0.7, 0.94], "neck": [0.66, 0.9]}})
+    base = _noise(regressor, 2.0, residual=1.5)
+    v = regressor.head.n_vertices
+    n = replace(base, loo_coverage={"lifted": {"all": [0.7, 0.94], "neck": [0.66, 0.9]}},
+                tail_scale={name: np.linspace(1.0, 1.3, v) for name in base.cov})
     n2 = load_noise(save_noise(n, tmp_path / "n.npz"))
     assert n2.default == n.default
     assert n2.loo_coverage == n.loo_coverage
     for name in n.cov:
         np.testing.assert_allclose(n2.variance_scale[name], n.variance_scale[name])
+        np.testing.assert_allclose(n2.tail_scale[name], n.tail_scale[name], rtol=1e-6)
         np.testing.assert_array_equal(n2.cov[name], n.cov[name])
     np.testing.assert_allclose(n2.residual_var, n.residual_var, rtol=1e-6)
+    # A file without the 2σ factors (written before them) reads as factor 1, and the 2σ
+    # radius grows by the factor's root.
+    old = load_noise(save_noise(base, tmp_path / "old.npz"))
+    assert old.tail_scale == {}
+    np.testing.assert_array_equal(old.tail("lifted"), np.ones(v))
+    cov = np.tile(np.diag([1.0, 2.0, 3.0]), (v, 1, 1))
+    r_old, r_new = old.total_radii("lifted", cov), n2.total_radii("lifted", cov)
+    np.testing.assert_allclose(r_new[:, 0], r_old[:, 0])
+    np.testing.assert_allclose(r_new[:, 1], r_old[:, 1] * np.sqrt(n.tail_scale["lifted"]),
+                               rtol=1e-6)
 
 
 SEED = 3
