@@ -90,7 +90,8 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
                         "max": float(rec.std_mm.max())}
     if rec.radius_mm is not None:
         # The distance reading: per vertex the radii of the 1σ / 2σ (68.3 / 95.4 %) balls
-        # of the calibrated 3x3 covariance (std_mm read as isotropic under-covers at 2σ).
+        # of the calibrated 3x3 covariance, each level with its own variance factor
+        # (ObservationNoise.tail_scale; std_mm read as isotropic under-covers at 2σ).
         with atomic_path(out / "radius_mm.npy", suffix=".npy") as tmp:
             np.save(tmp, rec.radius_mm.astype(np.float32))
         files["radius_mm.npy"] = str(out / "radius_mm.npy")
