@@ -84,7 +84,7 @@ def test_shipped_calibration_covers_held_out_renders(landmark_cache):
     noise-free conditional covers almost nothing. A view's error is shared by its
     vertices, so the coverage is a binomial over views: its sd for 30 views is 8.5 points
     at 1σ and 3.8 at 2σ, and the bounds are 2.4 and 2.6 sd (the 5-point target is checked
-    on 120 held-out views by benchmarks/regression_noise.py, docs/reconstruction.md). The
+    on 240 held-out views by benchmarks/regression_noise.py, docs/reconstruction.md). The
     12 views this test used before covered 84 % at 1σ with the calibrations of both
     2026-12-22 and 2026-12-23 — within their own sd of 13 points, outside its 10."""
     from headrecon.evaluation.reconstruction import HeadTestSet
