@@ -175,8 +175,11 @@ class ObservationNoise:
     def total_covariance(self, name: str, posterior_cov: np.ndarray) -> np.ndarray:
         """(V, 3, 3) calibrated per-vertex covariance, mm², from the posterior's
         (V, 3, 3): plus the residual (isotropic), times the region's variance scale."""
-        iso = (self.residual_var[:, None, None] / 3 + 1e-9) * np.eye(3)
-        return self.variance_scale[name][:, None, None] * (posterior_cov + iso)
+        return self.variance_scale[name][:, None, None] * (posterior_cov + self._iso())
+
+    def _iso(self) -> np.ndarray:
+        """(V, 3, 3) the residual as an isotropic covariance."""
+        return (self.residual_var[:, None, None] / 3 + 1e-9) * np.eye(3)
 
     def tail(self, name: str) -> np.ndarray:
         """(V,) the 2σ level's factor on top of ``variance_scale`` (ones when the file
@@ -190,9 +193,15 @@ class ObservationNoise:
         return np.stack([s, s * self.tail(name)], axis=1)
 
     def total_radii(self, name: str, posterior_cov: np.ndarray) -> np.ndarray:
-        """(V, 2) radii, mm, of the calibrated 1σ and 2σ balls (:func:`ball_radii` of
-        :meth:`total_covariance`, the 2σ one times ``√tail``)."""
-        r = ball_radii(self.total_covariance(name, posterior_cov))
+        """(V, 2) radii, mm, of the calibrated 1σ and 2σ balls from the posterior's
+        (V, 3, 3) covariance (plus the residual, :meth:`level_radii`)."""
+        return self.level_radii(name, posterior_cov + self._iso())
+
+    def level_radii(self, name: str, cov: np.ndarray) -> np.ndarray:
+        """(V, 2) radii, mm, of the 1σ and 2σ balls of the unscaled (V, 3, 3) ``cov``
+        (posterior plus residual): :func:`ball_radii` of the 1σ-scaled covariance, the
+        2σ radius times ``√tail``."""
+        r = ball_radii(self.variance_scale[name][:, None, None] * cov)
         r[:, 1] *= np.sqrt(self.tail(name))
         return r
 
@@ -539,8 +548,7 @@ def coverage(regressor, obs: Observations, name: str, regions: dict) -> dict:
     s = noise.level_scales(name)  # (V, 2)
     q = [chi2_3_quantile(p) for p in SIGMA_LEVELS]
     std = noise.total_std(name, r["std"])
-    radii = ball_radii(s[:, 0, None, None] * r["cov"])
-    radii[:, 1] *= np.sqrt(s[:, 1] / s[:, 0])
+    radii = noise.level_radii(name, r["cov"])
     inside = r["dist"][..., None] <= radii[None]  # (n, V, 2)
     out = {"n_views": len(rows)}
     for reg_name, ids in {"all": np.arange(regressor.head.n_vertices), **regions}.items():
