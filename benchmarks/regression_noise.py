@@ -23,10 +23,11 @@ Run: ``OMP_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/regre
 [--model synthetic-head] [--calibration-heads 60] [--heldout-heads 30] [-o OUT]
 [--write cache|package] [--reuse] [--heads-from MODEL] [--landmarker mesh|attention]
 [--ear-refit-sigma S] [--observe-only]``
-(``--reuse``: the observations
-saved in OUT by an earlier run; ``--heads-from``: both sets are random samples of MODEL,
-a model on the same template — for a combined model, the head model it was built from, so
-that the noise includes what the combined model's span cannot express). Writes
+(``--reuse``: the observations saved in OUT by an earlier run, refused if their record —
+``*_obs*.npz.json``: model, heads, seed, views, fits — differs from this run's;
+``--heads-from``: both sets are random samples of MODEL, a model on the same template —
+for a combined model, the head model it was built from, so that the noise includes what
+the combined model's span cannot express). Writes
 ``OUT/coverage.json``, ``OUT/reliability.png``, ``OUT/*_obs.npz``.
 
 Heads per set: ``--calibration-heads`` from each of the comma-separated
@@ -96,12 +97,36 @@ def _heads(model, n: int, seed: int, cache, source=None):
 
 def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool, source=None,
              landmarker_config=None, refit_sigma=None, fit_config=None):
+    """The views of ``n`` heads from ``seed``, fitted and saved in ``path``, with what they
+    were (model, heads, fits) beside it in ``<path>.json``; ``reuse`` reads them back,
+    refusing a file saved for something else (a file without its record, written before
+    2026-12-24, is read with a warning)."""
     from tqdm import tqdm
 
-    from headrecon.reconstruct.noise import load_observations, observe_views, save_observations
+    from headrecon.atomic import atomic_write_text
+    from headrecon.reconstruct.noise import (
+        load_observations,
+        observation_key,
+        observe_views,
+        save_observations,
+    )
     from headrecon.render import render_test_views
 
+    record = {"model": model.digest(), "heads_from": None if source is None else source.digest(),
+              "heads": n, "seed": seed, "yaws": list(yaws), "size": size,
+              "fits": observation_key(landmarker_config, fit_config),
+              "ear_refit_sigma": refit_sigma}
+    side = path.with_name(path.name + ".json")
     if reuse and path.exists():
+        if not side.exists():
+            print(f"warning: {path}: no record of what these views are ({side.name}); "
+                  "reused as they are")
+        else:
+            saved = json.loads(side.read_text())
+            diff = {k: (saved.get(k), v) for k, v in record.items() if saved.get(k) != v}
+            if diff:
+                raise SystemExit(f"--reuse: {path} holds other views than this run asks "
+                                 f"for (saved, asked): {diff}; use another -o")
         return load_observations(path)
     tests, truth = _heads(model, n, seed, cache, source)
     views = render_test_views(tests, yaws, size=size, seed=seed)
@@ -110,6 +135,7 @@ def _observe(model, reg, n, seed, yaws, size, cache, path: Path, reuse: bool, so
                             landmarker_config=landmarker_config, refit_sigma=refit_sigma,
                             progress=lambda d, t: bar.update(1))
     save_observations(obs, path)
+    atomic_write_text(side, json.dumps(record, indent=1) + "\n")
     return obs
 
 
@@ -146,9 +172,9 @@ def main() -> None:
     ap.add_argument("--observe-only", action="store_true",
                     help="render, fit and save the views of the given seeds in OUT, then "
                     "stop (no calibration written): to split a long calibration across "
-                    "processes, each with its own seeds and -o, whose *_obs*.npz files a "
-                    "final --reuse run reads once gathered in one OUT (each file named by "
-                    "its seed: the first seed's has no suffix)")
+                    "processes, each with its own seeds and -o, whose *_obs*.npz files (with "
+                    "their .json records) a final --reuse run reads once gathered in one OUT "
+                    "(each file named by its seed: the first seed's has no suffix)")
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--heads-from", default=None,
                     help="render the random samples of this model (same template) instead "
