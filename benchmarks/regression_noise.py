@@ -325,8 +325,8 @@ def _reliability(reg, obs, name, regions, path: Path, quantile) -> None:
     rows = np.flatnonzero(_usable(obs, name))
     b, c = noise.of(name)
     e = _errors(reg, obs, name, b, c, rows, noise.residual_var)
-    s = noise.variance_scale[name][None]
-    s2 = s * noise.tail(name)[None]
+    levels_of = noise.level_scales(name)  # (V, 2): 1σ, 2σ
+    s, s2 = levels_of[None, :, 0], levels_of[None, :, 1]
     levels = np.linspace(0.02, 0.99, 50)
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
     ax.plot([0, 1], [0, 1], "k--", lw=1, label="calibrated")
