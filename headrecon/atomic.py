@@ -1,7 +1,9 @@
 """Atomic file output: write to a temporary file beside the target, then rename.
 
 A crash or an error half-way never leaves a truncated output, and an existing file is
-only replaced once the new one is complete.
+only replaced once the new one is complete. The file gets the permissions a plain
+``open(path, "w")`` would give it (``0o666`` less the process's umask), not the ``0o600`` of
+the temporary file it was written as.
 """
 
 from __future__ import annotations
@@ -12,7 +14,25 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text"]
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "default_file_mode"]
+
+
+def default_file_mode() -> int:
+    """``0o666`` less the process's umask: the mode ``open(path, "w")`` creates files with.
+
+    Read from ``/proc/self/status`` where it can be (setting and restoring the umask to
+    read it is not thread-safe), else by the ``os.umask`` round trip.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return 0o666 & ~int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 @contextlib.contextmanager
@@ -31,6 +51,7 @@ def atomic_path(path: str | os.PathLike[str], suffix: str | None = None) -> Iter
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        os.chmod(tmp_path, default_file_mode())  # mkstemp made it 0o600
         os.replace(tmp_path, target)
     finally:
         if tmp_path.exists():
