@@ -33,6 +33,21 @@ def require_data(*parts: str) -> Path:
     return path
 
 
+def require_program(*names: str, why: str) -> str:
+    """The first of ``names`` found on PATH; fail (CI) or skip (elsewhere) when none is
+    (scripts/setup.sh installs the system programs the tests use where it may)."""
+    import shutil
+
+    for name in names:
+        found = shutil.which(name)
+        if found:
+            return found
+    msg = f"needs {' or '.join(names)} on PATH ({why}; scripts/setup.sh installs it as root)"
+    if IN_CI:
+        pytest.fail(msg)
+    pytest.skip(msg)
+
+
 @pytest.fixture(scope="session")
 def ict_dir() -> Path:
     """The unpacked ``FaceXModel/`` folder of ICT-FaceKit (extracted once, then reused)."""
