@@ -109,6 +109,11 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
     overlay = (photo * (1 - alpha) + res.color * alpha).astype(np.uint8)
     files["overlay.png"] = str(save_png(out / "overlay.png", overlay))
     files["turntable.png"] = str(save_png(out / "turntable.png", turntable(rec.head)))
+    from ..render.viewer import write_viewer
+
+    files["viewer.html"] = str(write_viewer(
+        out, rec.head, rec.head_expression, rec.std_mm, photo, overlay=overlay,
+        title=Path(image).name, facts={"model": str(args.model), "ears": rec.ear_source}))
     write_config(out, "reconstruct", args, ear_refit_sigma=refit_sigma(args))
     summary = {"files": files, "ear_source": rec.ear_source, "timings_s": rec.timings}
     return summary, "\n".join([f"wrote {v}" for v in files.values()]
@@ -138,7 +143,12 @@ def _run(args: argparse.Namespace) -> int:
     if is_batch(args.images):
         job = Job(name="reconstruct", run=_batch_one, config=batch_config(args),
                   shared=_shared, setup=worker_setup)
-        return run_batch_command(job, args.images, args)
+        rc = run_batch_command(job, args.images, args)
+        from ..render.viewer import write_batch_index
+        from ..runner import MANIFEST, read_manifest
+
+        write_batch_index(args.output, read_manifest(Path(args.output) / MANIFEST))
+        return rc
     args.image = args.images[0]
     check_output_dir(args.output)
     from ..landmarks2d import _onnx

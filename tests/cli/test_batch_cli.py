@@ -3,6 +3,7 @@ a corrupt file and a photo without a face (needs the landmark networks)."""
 
 from __future__ import annotations
 
+import html
 import json
 import shutil
 from pathlib import Path
@@ -110,3 +111,24 @@ def test_fit_on_two_ray_workers_equals_serial(tmp_path, face_npz, landmark_cache
         b = json.loads((tmp_path / "par" / f"face{i}" / "fit.json").read_text())
         np.testing.assert_allclose(b["identity"], a["identity"], atol=1e-6)
         np.testing.assert_allclose(b["camera"]["t"], a["camera"]["t"], atol=1e-6)
+
+
+def test_reconstruct_folder_writes_a_viewer_per_head_and_an_index(tmp_path, landmark_cache):
+    """Each finished folder has its viewer.html; index.html beside the manifest links to it
+    and lists the failed inputs with their errors, also after a rerun that skips."""
+    photos = _photos(tmp_path / "in")
+    out = tmp_path / "out"
+    argv = ["reconstruct", str(photos), "-o", str(out), "--cache-dir", str(landmark_cache)]
+    assert main(argv) == 1  # the corrupt file and the photo without a face failed
+    assert _status(out) == {"face0.png": "ok", "corrupt.png": "failed",
+                            "noface.png": "failed"}
+    assert (out / "face0" / "viewer.html").stat().st_size > 0
+    index = (out / "index.html").read_text(encoding="utf-8")
+    assert '<a href="face0/viewer.html">' in index and 'src="face0/turntable.png"' in index
+    assert "1 done, 2 failed" in index
+    errors = {Path(r["input"]).name: r["error"] for r in read_manifest(out / MANIFEST)}
+    assert "expected a face" in errors["noface.png"]
+    for name in ("noface.png", "corrupt.png"):
+        assert f"<td>{photos / name}</td>" in index and html.escape(errors[name]) in index
+    assert main(argv) == 1  # face0 skipped: still in the grid
+    assert "1 done, 2 failed" in (out / "index.html").read_text(encoding="utf-8")

@@ -132,6 +132,15 @@ def test_cli_regression_choice_reaches_the_parameters(landmark_cache, tmp_path):
     params = json.loads((out / "parameters.json").read_text())
     assert params["regression"]["method"] == "gaussian"
     assert (out / "std_mm.npy").exists()
+    # the 3D viewer beside the files, carrying the same head and std
+    from headrecon.io import read_mesh
+    from headrecon.render.viewer import read_viewer_data
+
+    view = read_viewer_data((out / "viewer.html").read_text(encoding="utf-8"))
+    np.testing.assert_allclose(view["vertices"], read_mesh(out / "head.ply").vertices,
+                               atol=1e-3)  # float32 in the page, mm
+    np.testing.assert_allclose(view["std_mm"], np.load(out / "std_mm.npy"))
+    assert set(view["images"]) == {"photo", "overlay"} and "vertices_expression" in view
     # the resolved second-fit noise is recorded, and 0 turns the second fit off
     from headrecon.reconstruct.observe import EAR_REFIT_SIGMA
 
