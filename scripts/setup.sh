@@ -7,8 +7,8 @@
 #
 # torch stays the CPU build; for a GPU see docs/scale-out.md (CUDA torch, onnxruntime-gpu).
 #
-# - installs the system libraries for headless OpenGL rendering (EGL + Mesa) when they
-#   are missing and we may use apt-get;
+# - installs the system libraries for headless OpenGL rendering (EGL + Mesa) and Chromium
+#   (the viewer test's browser) when they are missing and we may use apt-get;
 # - creates .venv with Python >= 3.11;
 # - installs torch's CPU build first (a plain `torch` requirement would pull a multi-GB
 #   CUDA build), then this package with its dev extras, in editable mode;
@@ -33,6 +33,20 @@ if ((${#need[@]})); then
         apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
     else
         log "warning: missing system packages ${need[*]} (rendering needs them); install them with your package manager"
+    fi
+fi
+
+# --- a browser for the viewer test (tests/render/test_viewer.py) -------------------
+# headless Chromium opens a viewer.html and screenshots it; without one that test skips
+# (and fails under CI=true). Debian's `chromium` package, where apt-get may be used.
+if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1 \
+    && ! command -v google-chrome >/dev/null 2>&1; then
+    if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+        log "installing chromium (the viewer test's browser)"
+        { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } \
+            || log "warning: could not install chromium; the viewer test will skip (fail under CI=true)"
+    else
+        log "note: no chromium on PATH; the viewer test will skip (fail under CI=true)"
     fi
 fi
 
