@@ -252,6 +252,18 @@ def _latest(records: Iterable[Mapping]) -> list[Mapping]:
     return list(last.values())
 
 
+def _task_summary(folder: Path) -> dict:
+    """The summary a finished folder's task file keeps (a skipped input's record has
+    none); empty when unreadable."""
+    from ..runner import TASK_FILE
+
+    try:
+        summary = json.loads((folder / TASK_FILE).read_text(encoding="utf-8"))["summary"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    return summary if isinstance(summary, dict) else {}
+
+
 def _href(out_dir: Path, folder: Path, name: str) -> str | None:
     """A relative, URL-quoted link to ``folder/name`` from ``out_dir``, when it exists."""
     if not (folder / name).is_file():
@@ -276,7 +288,7 @@ def batch_index_html(out_dir: str | os.PathLike[str], records: Iterable[Mapping]
         thumb = _href(out, folder, "turntable.png")
         img = (f'<img src="{thumb}" alt="{html.escape(folder.name)} turntable" '
                f'loading="lazy">' if thumb else "<p>(no turntable.png)</p>")
-        summary = r.get("summary") or {}
+        summary = r.get("summary") or _task_summary(folder)
         secs = (r.get("seconds") or {}).get("task")
         meta = [f"input {Path(str(r['input'])).name}"]
         if summary.get("ear_source"):

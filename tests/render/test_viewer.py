@@ -24,6 +24,7 @@ from headrecon.render.viewer import (
     write_batch_index,
     write_viewer,
 )
+from headrecon.runner import TASK_FILE
 
 from ..conftest import require_program
 
@@ -205,7 +206,8 @@ def _record(tmp_path, name, status, error=None):
     folder = tmp_path / name
     return {"input": f"/photos/{name}.jpg", "status": status,
             "output": str(folder) if status != "failed" else None, "error": error,
-            "seconds": {"task": 2.5}, "summary": {"ear_source": "lifted-right"}}
+            "seconds": {"task": 2.5} if status == "ok" else {},
+            "summary": {"ear_source": "lifted-right"} if status == "ok" else None}
 
 
 def test_batch_index_shows_the_latest_run_of_each_input(tmp_path):
@@ -213,6 +215,8 @@ def test_batch_index_shows_the_latest_run_of_each_input(tmp_path):
         (tmp_path / name).mkdir()
         (tmp_path / name / VIEWER_FILE).write_text("<html></html>")
         (tmp_path / name / "turntable.png").write_bytes(b"png")
+    # a skipped input's record has no summary: its folder's task file has
+    (tmp_path / "ann" / TASK_FILE).write_text(json.dumps({"summary": {"ear_source": "model"}}))
     records = [_record(tmp_path, "ann", "ok"),
                _record(tmp_path, "bo b", "failed", "FileFormatError: <corrupt> & cut"),
                _record(tmp_path, "cy", "failed", "InvalidInputError: expected a face"),
@@ -223,6 +227,7 @@ def test_batch_index_shows_the_latest_run_of_each_input(tmp_path):
     page = path.read_text(encoding="utf-8")
     assert '<a href="ann/viewer.html">' in page and '<a href="bo%20b/viewer.html">' in page
     assert 'src="ann/turntable.png"' in page and "done in an earlier run" in page
+    assert "ears model" in page and "ears lifted-right" in page  # ann's, bo b's
     assert "/photos/cy.jpg" in page and "expected a face" in page
     assert "corrupt" not in page  # bo b's failure was superseded by its rerun
     assert "2 done, 1 failed" in page and "://" not in page
