@@ -136,6 +136,8 @@ def viewer_html(
     if max_photo_px < 1:
         raise InvalidInputError(f"max_photo_px: expected >= 1, got {max_photo_px}")
     nv = head.n_vertices
+    if not head.n_faces:
+        raise InvalidInputError("head: expected a mesh with faces, got none")
     if nv >= 2**32:  # pragma: no cover - far beyond any head
         raise InvalidInputError(f"head: expected < 2**32 vertices, got {nv}")
     data: dict = {"format": VIEWER_FORMAT, "title": str(title),
@@ -152,13 +154,13 @@ def viewer_html(
     rows = {"vertices": f"{nv}", "faces": f"{head.n_faces}"}
     if std_mm is not None:
         std = as_array(std_mm, "std_mm", shape=(nv,))
-        if std.size and std.min() < 0:
+        if std.min() < 0:
             raise InvalidInputError(f"std_mm: expected values >= 0, got {std.min()}")
         data["std_mm"] = _b64(std, "<f4")
-        lo, hi = (float(std.min()), float(std.max())) if std.size else (0.0, 1.0)
+        lo, hi = float(std.min()), float(std.max())
         # the colour map's top at the 95th percentile: the neck's cut and the ears' tips
         # would otherwise leave the rest of the head in one colour
-        top = float(np.percentile(std, STD_TOP_PERCENTILE)) if std.size else hi
+        top = float(np.percentile(std, STD_TOP_PERCENTILE))
         data["std_range"] = [lo, top if top > lo else lo + 1.0]
         data["std_clipped"] = hi > top
         rows["std, median"] = f"{np.median(std):.2f} mm"

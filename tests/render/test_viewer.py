@@ -134,6 +134,8 @@ def test_viewer_refuses_mismatched_meshes_and_bad_values():
         viewer_html(head, photo=np.zeros((10, 10, 3)))
     with pytest.raises(InvalidInputError, match="Mesh"):
         viewer_html(head.vertices)
+    with pytest.raises(InvalidInputError, match="faces"):
+        viewer_html(Mesh(head.vertices, np.zeros((0, 3), np.int64)))
 
 
 # ----------------------------------------------------------------------------- Chromium
