@@ -178,10 +178,12 @@ def _viridis_ends(shot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def test_chromium_draws_the_head_in_its_uncertainty_colours_face_on(tmp_path):
     """At yaw = pitch = 0 the viewer looks at the face (+z): the subject's left (+x) on the
     image's right, so a std growing with x is purple on the left, yellow on the right;
-    the shading view draws the same head in skin colour, without the map's ends."""
+    the shading view draws the same head in skin colour, without the map's ends; the
+    expression (here the head moved 40 mm to its left) replaces the neutral head."""
     head = _ellipsoid()
+    moved = head.with_vertices(head.vertices + [40.0, 0.0, 0.0])
     std = head.vertices[:, 0] - head.vertices[:, 0].min()       # 0 at the right ear
-    page = write_viewer(tmp_path, head, None, std, _photo(), title="ellipsoid")
+    page = write_viewer(tmp_path, head, moved, std, _photo(), title="ellipsoid")
     shot = screenshot(page, tmp_path / "shot.png", "#yaw=0&pitch=0")
     drawn = _drawn(shot)
     # the ellipsoid's outline fills 2/3 of the canvas height: about a third of the box
@@ -199,6 +201,13 @@ def test_chromium_draws_the_head_in_its_uncertainty_colours_face_on(tmp_path):
     assert low.sum() < 50 and high.sum() < 50
     r, g, b = np.moveaxis(shading[CANVAS_BOX][_drawn(shading)].astype(int), -1, 0)
     assert np.mean((r > g) & (g > b)) > 0.9  # skin: red over green over blue
+
+    expression = screenshot(page, tmp_path / "expression.png",
+                            "#view=shading&expression=1&yaw=0&pitch=0")
+    # the framing is the neutral head's: 40 mm at about 1.9 px/mm (the canvas's 638 px
+    # over 2 tan(15°) times the camera's 625 mm distance)
+    shift = np.nonzero(_drawn(expression))[1].mean() - np.nonzero(_drawn(shading))[1].mean()
+    assert 60 < shift < 95, shift
 
 
 # ----------------------------------------------------------------------------- index
