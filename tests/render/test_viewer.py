@@ -5,8 +5,10 @@ batch index shows the heads and the failures of the latest run."""
 from __future__ import annotations
 
 import base64
+import html
 import io
 import json
+import re
 import subprocess
 from pathlib import Path
 
@@ -208,6 +210,39 @@ def test_chromium_draws_the_head_in_its_uncertainty_colours_face_on(tmp_path):
     # over 2 tan(15°) times the camera's 625 mm distance)
     shift = np.nonzero(_drawn(expression))[1].mean() - np.nonzero(_drawn(shading))[1].mean()
     assert 60 < shift < 95, shift
+
+
+def test_chromium_reads_out_the_std_of_the_front_surface_under_a_point(tmp_path):
+    """``headrecon.probe(x, y)`` (the cursor's read-out) names the vertex nearest the
+    camera under a canvas point: with std growing towards the face (+z), the canvas's
+    centre of a face-on ellipsoid reads the face's tip (180 mm), not its back (0 mm);
+    a point beside the head reads nothing."""
+    browser = require_program("chromium", "chromium-browser", "google-chrome",
+                              why="the viewer test opens viewer.html in a real browser")
+    head = _ellipsoid()
+    std = head.vertices[:, 2] - head.vertices[:, 2].min()
+    page = viewer_html(head, std_mm=std)
+    # a script of the test's own, run after the viewer's: its answers into the DOM
+    probe = ("<script>const c = document.getElementById('view'); document.body.dataset.probe ="
+             " JSON.stringify([headrecon.probe(c.clientWidth / 2, c.clientHeight / 2),"
+             " headrecon.probe(5, 5)]);</script>")
+    path = tmp_path / "probe.html"
+    path.write_text(page.replace("</body>", probe + "\n</body>"), encoding="utf-8")
+    cmd = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
+           "--enable-unsafe-swiftshader", "--no-first-run",
+           f"--user-data-dir={tmp_path / 'chromium-profile'}", "--virtual-time-budget=5000",
+           f"--window-size={WINDOW[0]},{WINDOW[1]}", "--dump-dom",
+           path.as_uri() + "#yaw=0&pitch=0"]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    assert run.returncode == 0, run.stderr[-2000:]
+    found = re.search(r'data-probe="([^"]*)"', run.stdout)
+    assert found, run.stdout[-500:]
+    centre, beside = json.loads(html.unescape(found.group(1)))
+    tip = int(np.argmax(std))
+    assert beside is None
+    # within 6 px (about 3 mm) of the tip: its neighbours on the 40 x 60 grid
+    assert centre["std_mm"] > 170 and np.linalg.norm(
+        head.vertices[centre["vertex"]] - head.vertices[tip]) < 10
 
 
 # ----------------------------------------------------------------------------- index

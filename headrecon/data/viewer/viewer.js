@@ -7,7 +7,7 @@
 // (V,) as base64 float32, and the photos as data: URIs.
 //
 // Controls: drag rotates about the head, shift-drag or right-drag pans, the wheel zooms,
-// a double click resets. The URL's hash picks the start: #view=shading|uncertainty,
+// a double click resets; in the uncertainty view the std under the cursor is read out. The URL's hash picks the start: #view=shading|uncertainty,
 // &expression=0|1, &yaw=DEG, &pitch=DEG.
 (function () {
   "use strict";
@@ -93,6 +93,7 @@
     photos: document.querySelectorAll("input[name=photo]"),
     reset: document.getElementById("reset"),
     message: document.getElementById("message"),
+    probe: document.getElementById("probe"),
   };
   if (!data.vertices_expression) ui.expression.disabled = true;
   if (!data.std_mm) {
@@ -242,6 +243,39 @@
     return [m4, m3];
   }
 
+  let last = null;  // the shape and matrices of the last frame drawn
+
+  // The vertex under a point of the canvas (CSS px from its top-left corner): of the
+  // vertices drawn within PROBE_PX of it, the nearest to the camera (-1: none).
+  const PROBE_PX = 6;
+  function probeAt(px, py) {
+    if (!last) return -1;
+    const v = shapes[last.key], m = last.view, p = last.proj;
+    const w = ui.canvas.clientWidth, h = ui.canvas.clientHeight;
+    let best = -1, bestDepth = Infinity;
+    for (let i = 0; i < v.length; i += 3) {
+      const x = v[i], y = v[i + 1], z = v[i + 2];
+      const ex = m[0] * x + m[4] * y + m[8] * z + m[12];
+      const ey = m[1] * x + m[5] * y + m[9] * z + m[13];
+      const depth = -(m[2] * x + m[6] * y + m[10] * z + m[14]);  // clip w
+      if (depth <= 0) continue;
+      const sx = (0.5 + 0.5 * (p[0] * ex) / depth) * w;
+      const sy = (0.5 - 0.5 * (p[5] * ey) / depth) * h;
+      if ((sx - px) ** 2 + (sy - py) ** 2 <= PROBE_PX ** 2 && depth < bestDepth) {
+        best = i / 3;
+        bestDepth = depth;
+      }
+    }
+    return best;
+  }
+  // for scripts (and tests): {vertex, std_mm} under a canvas point, or null
+  window.headrecon = {
+    probe(px, py) {
+      const i = probeAt(px, py);
+      return i < 0 ? null : { vertex: i, std_mm: data.std_mm ? std[i] : null };
+    },
+  };
+
   function draw() {
     const dpr = window.devicePixelRatio || 1;
     const w = Math.max(1, Math.round(ui.canvas.clientWidth * dpr));
@@ -257,9 +291,11 @@
     ui.bar.hidden = mode !== 1;
     const [m4, m3] = view();
     const near = Math.max(cam.dist - 3 * radius, cam.dist * 0.02);
+    const proj = perspective(FOV, w / h, near, cam.dist + 3 * radius);
+    last = { key, view: m4, proj };
     gl.uniformMatrix4fv(loc.uView, false, m4);
     gl.uniformMatrix3fv(loc.uNormal, false, m3);
-    gl.uniformMatrix4fv(loc.uProj, false, perspective(FOV, w / h, near, cam.dist + 3 * radius));
+    gl.uniformMatrix4fv(loc.uProj, false, proj);
     gl.uniform1i(loc.uMode, mode);
     gl.uniform2f(loc.uRange, range[0], range[1]);
     gl.uniform3f(loc.uBase, 0.78, 0.62, 0.52);
@@ -283,7 +319,14 @@
     ui.canvas.setPointerCapture(e.pointerId);
   });
   ui.canvas.addEventListener("pointermove", (e) => {
-    if (!drag) return;
+    if (!drag) {
+      if (data.std_mm && !ui.bar.hidden) {
+        const r = ui.canvas.getBoundingClientRect();
+        const i = probeAt(e.clientX - r.left, e.clientY - r.top);
+        ui.probe.textContent = i < 0 ? "" : `under the cursor: ${std[i].toFixed(1)} mm`;
+      }
+      return;
+    }
     const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
     drag.x = e.clientX;
     drag.y = e.clientY;
@@ -298,6 +341,7 @@
     redraw();
   });
   ui.canvas.addEventListener("pointerup", () => { drag = null; });
+  ui.canvas.addEventListener("pointerleave", () => { ui.probe.textContent = ""; });
   ui.canvas.addEventListener("wheel", (e) => {
     e.preventDefault();
     cam.dist = Math.max(0.3 * radius, Math.min(20 * radius, cam.dist * Math.exp(e.deltaY * 0.001)));
