@@ -7,8 +7,10 @@ meshes and the uncertainty inline as base64 little-endian arrays in a
 ``<script type="application/json" id="headrecon-data">`` block, the photos as ``data:``
 URIs (browsers refuse ``fetch()`` and module imports of local files, so nothing is read
 beside it). It shows the head shaded or coloured by its per-vertex std (mm; viridis from
-the smallest std to the 95th percentile, with its scale bar), with or without the expression,
-orbit / pan / zoom, and the photo (or the fit's overlay) beside it.
+the smallest std to the 95th percentile, with its scale bar, and the std under the
+cursor read out), with or without the expression, orbit / pan / zoom, and the photo (or
+the fit's overlay) beside it. Plain WebGL rather than three.js: three.js r188 ships no
+minified build, and its module and core (2.1 MB) would go into every page.
 
 The data block (format version :data:`VIEWER_FORMAT`; :func:`read_viewer_data` decodes it)::
 
