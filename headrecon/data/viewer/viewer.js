@@ -95,6 +95,7 @@
     message: document.getElementById("message"),
     probe: document.getElementById("probe"),
   };
+  const probeHint = ui.probe.textContent;
   if (!data.vertices_expression) ui.expression.disabled = true;
   if (!data.std_mm) {
     for (const r of ui.views) if (r.value === "uncertainty") r.disabled = true;
@@ -323,7 +324,7 @@
       if (data.std_mm && !ui.bar.hidden) {
         const r = ui.canvas.getBoundingClientRect();
         const i = probeAt(e.clientX - r.left, e.clientY - r.top);
-        ui.probe.textContent = i < 0 ? "" : `under the cursor: ${std[i].toFixed(1)} mm`;
+        ui.probe.textContent = i < 0 ? probeHint : `under the cursor: ${std[i].toFixed(1)} mm`;
       }
       return;
     }
@@ -341,7 +342,7 @@
     redraw();
   });
   ui.canvas.addEventListener("pointerup", () => { drag = null; });
-  ui.canvas.addEventListener("pointerleave", () => { ui.probe.textContent = ""; });
+  ui.canvas.addEventListener("pointerleave", () => { ui.probe.textContent = probeHint; });
   ui.canvas.addEventListener("wheel", (e) => {
     e.preventDefault();
     cam.dist = Math.max(0.3 * radius, Math.min(20 * radius, cam.dist * Math.exp(e.deltaY * 0.001)));
