@@ -1,4 +1,5 @@
-"""docs/guide/: every command in a ``bash`` block runs, as written, in page order.
+"""docs/guide/ and the README's walkthrough: every command in a ``bash`` block runs, as
+written, in page order.
 
 Each page runs in its own temporary folder (the commands' ``out/...`` paths land there) with
 the checkout's ``assets/`` beside it, this interpreter's ``bin/`` first on ``PATH`` (so
@@ -24,8 +25,21 @@ BLOCK = re.compile(r"^```bash\n(.*?)^```", re.S | re.M)
 MAX_LINES = 150
 
 
+README_WALKTHROUGH = "## Your own photo"
+
+
+def page_text(page: Path) -> str:
+    """The page's text; for the README only its walkthrough section."""
+    text = page.read_text(encoding="utf-8")
+    if page.name == "README.md" and page.parent == REPO:
+        start = text.index(README_WALKTHROUGH)
+        end = text.find("\n## ", start + 1)
+        text = text[start:end if end > 0 else None]
+    return text
+
+
 def bash_blocks(page: Path) -> list[str]:
-    return BLOCK.findall(page.read_text(encoding="utf-8"))
+    return BLOCK.findall(page_text(page))
 
 
 def test_every_page_is_short_and_linked_from_the_index():
@@ -37,7 +51,8 @@ def test_every_page_is_short_and_linked_from_the_index():
             assert f"({page.name})" in index, f"{page.name} is not linked from docs/guide/README.md"
 
 
-@pytest.mark.parametrize("page", [p for p in PAGES if bash_blocks(p)], ids=lambda p: p.stem)
+@pytest.mark.parametrize("page", [p for p in [*PAGES, REPO / "README.md"] if bash_blocks(p)],
+                         ids=lambda p: p.parent.name + "/" + p.stem)
 def test_guide_commands_run_as_written(page, tmp_path, request, landmark_cache):
     blocks = bash_blocks(page)
     script = "\n".join(blocks)
