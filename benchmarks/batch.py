@@ -263,10 +263,10 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from headrecon.runner import ray_available
+    from headrecon.runner import RAY_INSTALL_HINT, ray_available
 
     if not ray_available():
-        sys.exit("benchmarks/batch.py needs ray: pip install 'headrecon[ray]'")
+        sys.exit(f"benchmarks/batch.py needs ray: {RAY_INSTALL_HINT}")
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="headrecon-batch-"))
     work.mkdir(parents=True, exist_ok=True)
     print(f"cpus {os.cpu_count()}, load average {os.getloadavg()[0]:.2f} (before), "

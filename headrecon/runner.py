@@ -22,8 +22,13 @@ CPUs Ray schedules. Each task asks Ray for one CPU; each worker runs with ``thre
 torch / BLAS / onnxruntime / llvmpipe (Mesa's software OpenGL) threads (default 1: two
 jobs of two threads each on two cores
 were measured 4-6x slower than one thread each). Ray is optional (``pip install
-'headrecon[ray]'``); without it a request for workers logs how to install it and runs
-in-process. The output folder must be on a file system every node sees.
+'headrecon[ray]'``). Any ``workers >= 1`` (one included: a worker process apart from the
+driver, with its own thread settings) or an ``address`` is a request for Ray: without Ray
+installed, :func:`map_tasks` and :func:`run_batch` raise
+:class:`~headrecon.errors.DependencyError` naming :data:`RAY_INSTALL_HINT` before any work
+(:func:`require_ray`), never a quiet in-process run. In-process is what ``workers=0`` and no
+``address`` (the defaults) ask for. The output folder must be on a file system every node
+sees.
 
 Example:
     >>> from headrecon.runner import Job, RunnerConfig, run_batch      # doctest: +SKIP
@@ -52,7 +57,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import InvalidInputError
+from .errors import DependencyError, InvalidInputError
 
 __all__ = [
     "BatchRecord",
@@ -71,6 +76,7 @@ __all__ = [
     "ray_available",
     "read_manifest",
     "replace_folder",
+    "require_ray",
     "run_batch",
     "task_key",
 ]
@@ -92,9 +98,10 @@ class RunnerConfig:
     """Where and how tasks run.
 
     Attributes:
-        workers: local Ray workers to start (0: in-process, one item after another).
+        workers: local Ray workers to start (0: in-process, one item after another; any
+            N >= 1 needs Ray, see :func:`require_ray`).
         address: a running Ray cluster to join (``"auto"``, ``"HOST:6379"``); overrides
-            ``workers``.
+            ``workers``; needs Ray.
         force: redo inputs whose outputs are already complete.
         threads: torch / BLAS / onnxruntime / llvmpipe threads per Ray worker (default 1);
             in-process runs keep the process's settings unless it is given.
@@ -395,11 +402,37 @@ def _ray_execute(token, fn, item, setup, config, boxed_ref, threads) -> TaskOutc
 
 
 def ray_available() -> bool:
+    """Whether the ``ray`` package imports in this process."""
     try:
         import ray  # noqa: F401
     except ImportError:
         return False
     return True
+
+
+def require_ray(runner: RunnerConfig, request: str | None = None) -> None:
+    """Stop, before any work, a request for Ray (``workers >= 1`` or an ``address``) that
+    this environment cannot serve; nothing happens for an in-process runner.
+
+    Args:
+        runner: the execution settings.
+        request: how the caller spelled the request, for the message (a CLI passes
+            ``"--workers 2"``); default ``"RunnerConfig(workers=2)"`` or the address.
+
+    Raises:
+        DependencyError: Ray is asked for and ``ray`` does not import; the message holds
+            :data:`RAY_INSTALL_HINT`.
+    """
+    if not runner.distributed or ray_available():
+        return
+    if request is None:
+        request = (f"RunnerConfig(address={runner.address!r})" if runner.address
+                   else f"RunnerConfig(workers={runner.workers})")
+    raise DependencyError(
+        f"{request} asks for Ray: expected the ray package, got none importable in "
+        f"{sys.executable}; install it with {RAY_INSTALL_HINT} (in a checkout: "
+        f"HEADRECON_EXTRAS=ray bash scripts/setup.sh), or leave out workers and address "
+        f"to run in this process, one input after another")
 
 
 def _worker_env(threads: int) -> dict:
@@ -477,8 +510,8 @@ def map_tasks(
     setup: Callable[[Mapping, Any], Any] | None = None,
     config: Mapping | None = None,
 ) -> Iterator[tuple[int, TaskOutcome]]:
-    """Run ``fn(item, context)`` for every item; yield ``(index, TaskOutcome)`` as each
-    finishes.
+    """Run ``fn(item, context)`` for every item; the returned iterator yields
+    ``(index, TaskOutcome)`` as each finishes.
 
     Args:
         fn: a module-level function (Ray sends it by reference); its return value must be
@@ -487,13 +520,17 @@ def map_tasks(
         setup: ``setup(config, shared) -> context``, once per worker process (default:
             the context is ``shared``).
         config: JSON-able settings handed to ``setup``.
+
+    Raises:
+        DependencyError: ``runner`` asks for Ray and it is not installed (raised by this
+            call, before any task runs; :func:`require_ray`).
     """
     runner = runner or RunnerConfig()
-    config = dict(config or {})
-    if runner.distributed and not ray_available():
-        log.warning("ray is not installed: running in this process, one input after "
-                    "another (for workers: %s)", RAY_INSTALL_HINT)
-        runner = RunnerConfig(force=runner.force, threads=runner.threads)
+    require_ray(runner)
+    return _map_tasks(fn, items, runner, shared, setup, dict(config or {}))
+
+
+def _map_tasks(fn, items, runner: RunnerConfig, shared, setup, config: dict) -> Iterator:
     token = uuid.uuid4().hex
     if not runner.distributed:
         try:
@@ -562,8 +599,13 @@ def run_batch(
     ``output/manifest.jsonl``.
 
     ``progress(record)`` is called on the driver after each input (skipped ones first).
+
+    Raises:
+        DependencyError: ``runner`` asks for Ray and it is not installed (before the
+            inputs are read or ``job.shared`` is built; :func:`require_ray`).
     """
     runner = runner or RunnerConfig()
+    require_ray(runner)
     t0 = time.perf_counter()
     files = expand_inputs(inputs, job.suffixes)
     out = Path(output)

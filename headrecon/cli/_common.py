@@ -201,10 +201,13 @@ def add_batch_flags(p: argparse.ArgumentParser, force: bool = True,
     """--workers, --address, --threads and (``force``) --force (see headrecon.runner)."""
     g = p.add_argument_group(title)
     g.add_argument("--workers", type=int, default=0,
-                   help="start a local Ray with N workers for this command (0: in this "
-                   "process; needs pip install 'headrecon[ray]')")
+                   help="start a local Ray with N workers for this command (any N >= 1 "
+                   "needs Ray: pip install 'headrecon[ray]'; without Ray the command stops "
+                   "before any work; 0, the default: in this process, one input after "
+                   "another)")
     g.add_argument("--address", default=None,
-                   help="join a running Ray cluster (e.g. auto or HOST:6379) instead")
+                   help="join a running Ray cluster (e.g. auto or HOST:6379) instead "
+                   "(needs Ray too)")
     g.add_argument("--threads", type=int, default=None,
                    help="torch/BLAS/onnxruntime/llvmpipe threads per worker (default: 1 per "
                    "Ray worker; in-process: the process's own settings)")
@@ -219,6 +222,20 @@ def runner_config(args: argparse.Namespace):
 
     return RunnerConfig(workers=args.workers, address=args.address,
                         force=getattr(args, "force", False), threads=args.threads)
+
+
+def check_batch_flags(args: argparse.Namespace) -> None:
+    """Stop a command whose batch flags cannot be served before it does anything (the
+    entry point calls this for every command with :func:`add_batch_flags`): bad values,
+    and ``--workers N`` (N >= 1) or ``--address`` without Ray installed
+    (:func:`headrecon.runner.require_ray`; a :class:`~headrecon.errors.DependencyError`
+    naming the install command)."""
+    from .. import runner as _runner
+
+    cfg = runner_config(args)
+    request = (f"--address {args.address}" if args.address
+               else f"--workers {args.workers}")
+    _runner.require_ray(cfg, request)
 
 
 def batch_config(args: argparse.Namespace) -> dict:

@@ -49,6 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
+        if hasattr(args, "workers"):  # a command with the batch flags (add_batch_flags)
+            from ._common import check_batch_flags
+
+            check_batch_flags(args)  # before the command loads or reads anything
         return int(args.func(args) or 0)
     except HeadreconError as exc:
         print(f"headrecon {args.command}: error: {exc}", file=sys.stderr)

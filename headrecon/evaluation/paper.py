@@ -624,6 +624,10 @@ def run_synthetic(out: str | Path, config: PaperConfig | None = None, *, cache_d
     from ..synthetic.paper import paper_regime
     from .reconstruction import synthetic_head_test_set
 
+    if runner is not None:  # Ray asked for and missing: stop before the long build
+        from ..runner import require_ray
+
+        require_ray(runner)
     cfg = config or PaperConfig()
     say = _say(progress)
     out = Path(out)
@@ -728,6 +732,10 @@ def run_real(out: str | Path, head: Model, face: Model, config: PaperConfig | No
     from ..combine import prepare, scans_from_face_model
     from .reconstruction import EVAL_REGIONS, HeadTestSet
 
+    if runner is not None:  # Ray asked for and missing: stop before the long build
+        from ..runner import require_ray
+
+        require_ray(runner)
     cfg = config or PaperConfig()
     say = _say(progress)
     out = Path(out)

@@ -483,6 +483,10 @@ def evaluate_reconstruction(
     if "gt_face" in modes and tests.on_model is None:
         raise InvalidInputError("mode gt_face: these test heads are not known on the models' "
                                 "templates")
+    if runner is not None:  # Ray asked for and missing: stop before any regressor
+        from ..runner import require_ray
+
+        require_ray(runner)
     ids = tests.error_vertices
     from ..reconstruct.noise import observation_key
 

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
-import logging
+import re
 from pathlib import Path
 
 import pytest
 
 from headrecon import runner as R
-from headrecon.errors import InvalidInputError
+from headrecon.errors import DependencyError, HeadreconError, InvalidInputError
 from tests.runner import _jobs
 
 
@@ -111,13 +111,30 @@ def test_map_tasks_records_an_exception_and_goes_on():
     assert got[1].status == "failed" and "expected item >= 0, got -2" in got[1].error
 
 
-def test_workers_without_ray_say_how_to_install_and_run_in_process(tmp_path, monkeypatch,
-                                                                    caplog):
+@pytest.mark.parametrize("runner", [R.RunnerConfig(workers=1), R.RunnerConfig(workers=2),
+                                    R.RunnerConfig(address="127.0.0.1:1")],
+                         ids=["workers1", "workers2", "address"])
+def test_asking_for_ray_without_it_stops_before_any_work(tmp_path, monkeypatch, runner):
+    """No quiet fallback: workers >= 1 or an address without Ray raise the install command
+    from the call itself (map_tasks) and before inputs or shared objects (run_batch)."""
     monkeypatch.setattr(R, "ray_available", lambda: False)
-    with caplog.at_level(logging.WARNING, logger="headrecon.runner"):
-        got = dict(R.map_tasks(_jobs.square, [2], shared=0, runner=R.RunnerConfig(workers=2)))
-    assert got[0].value == 4
-    assert R.RAY_INSTALL_HINT in caplog.text
+    calls = []
+    with pytest.raises(DependencyError, match=re.escape(R.RAY_INSTALL_HINT)) as err:
+        R.map_tasks(calls.append, [1, 2], runner=runner)
+    assert "asks for Ray" in str(err.value) and not calls
+    assert isinstance(err.value, HeadreconError)
+    files = _inputs(tmp_path / "in", {"a.txt": "alpha"})
+    with pytest.raises(DependencyError, match=re.escape(R.RAY_INSTALL_HINT)):
+        R.run_batch(_job(tmp_path), files, tmp_path / "out", runner)
+    assert not (tmp_path / "out").exists()
+    assert not list((tmp_path / "logs").glob("shared-*"))  # the shared objects: not built
+
+
+def test_in_process_needs_no_ray(monkeypatch):
+    monkeypatch.setattr(R, "ray_available", lambda: False)
+    got = dict(R.map_tasks(_jobs.square, [2, 3], shared=1))
+    assert got[0].value == 5 and got[1].value == 10
+    R.require_ray(R.RunnerConfig())  # nothing asked: nothing raised
 
 
 def test_runner_config_rejects_bad_values():
