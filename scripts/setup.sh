@@ -2,8 +2,13 @@
 # Set up headrecon in a virtual environment at .venv in this checkout.
 #
 #   bash scripts/setup.sh          # runtime + dev tools (idempotent; fast when done)
-#   HEADRECON_EXTRAS=ray bash scripts/setup.sh   # also Ray for batches (~250 MB; the tests
-#                                               # of the Ray path skip without it)
+#   HEADRECON_EXTRAS=ray bash scripts/setup.sh   # also Ray, for --workers / --address
+#                                               # (~250 MB; docs/scale-out.md)
+#
+# Without Ray, batches run in this process only: --workers N (N >= 1) and --address stop
+# before any work with the install command, and the Ray tests skip (under CI=true they
+# fail; scripts/test.sh installs the ray extra there). Several extras: a comma list
+# (HEADRECON_EXTRAS=ray,gpu).
 #
 # torch stays the CPU build; for a GPU see docs/scale-out.md (CUDA torch, onnxruntime-gpu).
 #

@@ -1,8 +1,14 @@
 """Shared fixtures.
 
 Third-party data is read from ``../shared/data`` beside the checkout (override with
-``HEADRECON_SHARED_DATA``). A test that needs it *fails* under ``CI=true`` when it is
-missing, and skips with a message saying what is missing elsewhere.
+``HEADRECON_SHARED_DATA``). A test whose prerequisite is missing (that data, Ray, the
+landmark networks, offscreen OpenGL) *fails* under ``CI=true`` and skips with a message
+saying what is missing elsewhere: one helper, :func:`unavailable`, decides.
+
+Ray: a test that needs it takes the ``needs_ray`` fixture (a module:
+``pytestmark = pytest.mark.usefixtures("needs_ray")``) and gets the ``ray`` marker, so
+``pytest -m ray`` runs them all; ``scripts/test.sh`` installs the ``ray`` extra under
+``CI=true``.
 """
 
 from __future__ import annotations
@@ -10,6 +16,7 @@ from __future__ import annotations
 import os
 import tarfile
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 import pytest
@@ -22,15 +29,39 @@ TEST_CACHE = Path(os.environ.get("HEADRECON_TEST_CACHE", REPO / ".cache" / "test
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 
 
+def unavailable(msg: str) -> NoReturn:
+    """A test's prerequisite is missing: fail under ``CI=true`` (CI runs every test),
+    skip with ``msg`` elsewhere."""
+    if IN_CI:
+        pytest.fail(f"{msg} (CI=true: a missing prerequisite fails)")
+    pytest.skip(msg)
+
+
 def require_data(*parts: str) -> Path:
     """Path under the shared data folder; fail (CI) or skip (elsewhere) when missing."""
     path = SHARED_DATA.joinpath(*parts)
     if not path.exists():
-        msg = f"needs {path} (third-party data from ../shared/data; see tests/conftest.py)"
-        if IN_CI:
-            pytest.fail(msg)
-        pytest.skip(msg)
+        unavailable(f"needs {path} (third-party data from ../shared/data; see "
+                    f"tests/conftest.py)")
     return path
+
+
+def require_ray():
+    """The ``ray`` module; fail (CI) or skip (elsewhere) when it does not import."""
+    from headrecon.runner import RAY_INSTALL_HINT
+
+    try:
+        import ray
+    except ImportError as exc:
+        unavailable(f"needs ray ({RAY_INSTALL_HINT}; in a checkout HEADRECON_EXTRAS=ray "
+                    f"bash scripts/setup.sh): {exc}")
+    return ray
+
+
+@pytest.fixture
+def needs_ray():
+    """The ``ray`` module (:func:`require_ray`); its tests get the ``ray`` marker."""
+    return require_ray()
 
 
 @pytest.fixture(scope="session")
@@ -106,10 +137,7 @@ def mediapipe_wheel() -> Path:
     try:
         return download_mediapipe_wheel(TEST_CACHE / "mediapipe-wheel")
     except DependencyError as exc:
-        msg = f"needs the mediapipe 0.10.21 wheel from PyPI: {exc}"
-        if IN_CI:
-            pytest.fail(msg)
-        pytest.skip(msg)
+        unavailable(f"needs the mediapipe 0.10.21 wheel from PyPI: {exc}")
 
 
 @pytest.fixture(scope="session")
@@ -122,9 +150,7 @@ def landmark_cache(mediapipe_wheel) -> Path:
     try:
         setup_landmark_models(cache, wheel=mediapipe_wheel)
     except DependencyError as exc:  # the 'convert' extra (tflite) is not installed
-        if IN_CI:
-            pytest.fail(str(exc))
-        pytest.skip(str(exc))
+        unavailable(str(exc))
     return cache
 
 
@@ -145,8 +171,11 @@ def dtype(request) -> torch.dtype:
 
 
 def pytest_collection_modifyitems(config, items):
-    """Everything under tests/ that touches shared data gets the ``data`` marker."""
+    """Everything under tests/ that touches shared data gets the ``data`` marker; what
+    needs Ray, the ``ray`` marker."""
     for item in items:
-        fixtures = getattr(item, "fixturenames", ())
-        if {"ict_dir", "sfm_dir", "frl_dir"} & set(fixtures):
+        fixtures = set(getattr(item, "fixturenames", ()))
+        if {"ict_dir", "sfm_dir", "frl_dir"} & fixtures:
             item.add_marker(pytest.mark.data)
+        if "needs_ray" in fixtures:
+            item.add_marker(pytest.mark.ray)

@@ -97,8 +97,7 @@ def test_fit_rejects_an_unknown_device(tmp_path, face_npz, landmark_cache, capsy
     assert rc == 2 and "device" in capsys.readouterr().err
 
 
-def test_fit_on_two_ray_workers_equals_serial(tmp_path, face_npz, landmark_cache):
-    pytest.importorskip("ray", reason="needs ray (pip install 'headrecon[ray]')")
+def test_fit_on_two_ray_workers_equals_serial(needs_ray, tmp_path, face_npz, landmark_cache):
     photos = _photos(tmp_path / "in", copies=3)
     base = ["--model", str(face_npz), "--iterations", "3", "--no-overlay", "--cache-dir",
             str(landmark_cache)]

@@ -78,14 +78,12 @@ def _gl_or_skip():
     from headrecon.errors import DependencyError
     from headrecon.render import Renderer
 
-    from ..conftest import IN_CI
+    from ..conftest import unavailable
 
     try:
         Renderer(8, 8).close()
     except DependencyError as exc:
-        if IN_CI:
-            pytest.fail(f"rendering must work in CI: {exc}")
-        pytest.skip(f"no offscreen OpenGL: {exc}")
+        unavailable(f"no offscreen OpenGL: {exc}")
 
 
 def test_register_template_without_landmarks_rejects_a_scan_without_a_face(

@@ -12,7 +12,7 @@ from headrecon.errors import DependencyError
 from headrecon.io import read_mesh, write_mesh
 from headrecon.mesh import Mesh
 
-from ..conftest import IN_CI
+from ..conftest import unavailable
 
 
 def _gl_or_skip():
@@ -21,9 +21,7 @@ def _gl_or_skip():
     try:
         Renderer(8, 8).close()
     except DependencyError as exc:
-        if IN_CI:
-            pytest.fail(f"rendering must work in CI: {exc}")
-        pytest.skip(f"no offscreen OpenGL: {exc}")
+        unavailable(f"no offscreen OpenGL: {exc}")
 
 
 def test_a_scan_without_a_face_writes_nothing_and_exits_1(tmp_path, landmark_cache, capsys):

@@ -12,7 +12,7 @@ import pytest
 from headrecon.errors import DependencyError
 from headrecon.mesh import Mesh
 
-from ..conftest import IN_CI, REPO
+from ..conftest import REPO, unavailable
 
 
 def read_obj_mm(path: Path, scale: float = 10.0) -> Mesh:
@@ -41,9 +41,7 @@ def make_renderer():
         try:
             r = Renderer(width, height, supersample=supersample)
         except DependencyError as exc:
-            if IN_CI:
-                pytest.fail(f"rendering must work in CI: {exc}")
-            pytest.skip(f"no offscreen OpenGL: {exc}")
+            unavailable(f"no offscreen OpenGL: {exc}")
         made.append(r)
         return r
 

@@ -11,7 +11,7 @@ from headrecon.ears.crop import CROP_SIZE
 from headrecon.ears.train import EarCropSet, RenderConfig
 from headrecon.errors import DependencyError
 
-from ..conftest import IN_CI
+from ..conftest import unavailable
 from ..ears._standin import standin_model
 
 pytestmark = pytest.mark.render
@@ -24,9 +24,7 @@ def _crops(seed: int) -> EarCropSet:
         return render_ear_crops(standin_model(), 2, torch.Generator().manual_seed(seed),
                                 RenderConfig(image_size=160, views_per_head=2))
     except DependencyError as exc:
-        if IN_CI:
-            pytest.fail(f"rendering must work in CI: {exc}")
-        pytest.skip(f"no offscreen OpenGL: {exc}")
+        unavailable(f"no offscreen OpenGL: {exc}")
 
 
 def test_ear_crops_show_the_ear_at_its_points():

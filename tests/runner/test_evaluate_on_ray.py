@@ -1,5 +1,5 @@
 """``evaluate_reconstruction`` with its fitted views on two Ray workers scores the same as
-in-process (skipped without ray: pip install 'headrecon[ray]')."""
+in-process (needs ray: skipped without it, failed under CI=true; tests/conftest.py)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from headrecon.render import render_test_views
 from headrecon.runner import RunnerConfig
 from headrecon.synthetic import DefaultConfig, default_models
 
-pytest.importorskip("ray", reason="needs ray (pip install 'headrecon[ray]')")
+pytestmark = pytest.mark.usefixtures("needs_ray")
 
 SMALL = DefaultConfig(n_head=80, n_face=40, n_test=4, head_components=30, face_components=20,
                       seed=5)

@@ -155,3 +155,17 @@ def test_final_folder_and_is_batch(tmp_path):
     assert R.is_batch([str(tmp_path)])
     assert R.is_batch([str(tmp_path / "*.png")])
     assert R.is_batch([str(tmp_path / "a.png"), str(tmp_path / "a.png")])
+
+
+@pytest.mark.parametrize("ci", [True, False], ids=["ci", "elsewhere"])
+def test_a_ray_test_without_ray_fails_in_ci_and_skips_elsewhere(monkeypatch, ci):
+    """The Ray tests' guard (tests/conftest.py ``needs_ray``) is the shared-data one."""
+    import sys
+
+    from tests import conftest
+
+    monkeypatch.setattr(conftest, "IN_CI", ci)
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    outcome = pytest.fail.Exception if ci else pytest.skip.Exception
+    with pytest.raises(outcome, match=re.escape(R.RAY_INSTALL_HINT)):
+        conftest.require_ray()

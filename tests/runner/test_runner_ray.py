@@ -1,4 +1,5 @@
-"""headrecon.runner on Ray (skipped where ray is not installed: pip install 'headrecon[ray]')."""
+"""headrecon.runner on Ray (needs ray: skipped without it, failed under CI=true; see
+tests/conftest.py ``needs_ray``)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 from headrecon import runner as R
 from tests.runner.test_runner import _inputs, _job, _outputs
 
-pytest.importorskip("ray", reason="needs ray (pip install 'headrecon[ray]')")
+pytestmark = pytest.mark.usefixtures("needs_ray")
 
 
 def test_two_workers_match_serial_survive_a_dead_worker_and_resume(tmp_path):
