@@ -45,6 +45,7 @@ import argparse
 import contextlib
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -176,6 +177,10 @@ def _two_node_cluster(tmp: Path):
     port = _free_port()
     common = ["--num-cpus", "1", "--block", "--disable-usage-stats",
               "--object-store-memory", str(400 * 2**20)]
+    # Ray 2.61's `ray start` needs an authentication token; the nodes, this process's
+    # ray.init and the `headrecon --address` driver read it from the environment
+    saved_token = os.environ.get("RAY_AUTH_TOKEN")
+    os.environ.setdefault("RAY_AUTH_TOKEN", secrets.token_hex(32))
     # workers at nice 0 as the local Ray of --workers (docs/scale-out.md)
     env = {**os.environ, "RAY_worker_niceness": "0"}
     logs = [open(tmp / "ray-head.log", "w"), open(tmp / "ray-node.log", "w")]
@@ -215,6 +220,8 @@ def _two_node_cluster(tmp: Path):
                 p.kill()
         for f in logs:
             f.close()
+        if saved_token is None:
+            os.environ.pop("RAY_AUTH_TOKEN", None)
 
 
 def _kill_after_first(out: Path, killed: list[int]) -> threading.Thread:
