@@ -296,8 +296,20 @@ def _kill_node2_worker_in_its_second_photo(proc: subprocess.Popen, out: Path,
     return {}
 
 
+@pytest.fixture
+def offscreen_gl() -> None:
+    """reconstruct renders an overlay and a turntable: offscreen OpenGL must work."""
+    from headrecon.errors import DependencyError
+    from headrecon.render import Renderer
+
+    try:
+        Renderer(8, 8).close()
+    except DependencyError as exc:
+        unavailable(f"no offscreen OpenGL: {exc}")
+
+
 def test_reconstruct_on_a_two_node_cluster_matches_serial_and_resumes_after_a_kill(
-        tmp_path, landmark_cache, ray_cluster):
+        offscreen_gl, tmp_path, landmark_cache, ray_cluster):
     photos = _photos(tmp_path / "photos")
     base = [photos, "--cache-dir", landmark_cache]
     t0 = time.perf_counter()
