@@ -148,11 +148,11 @@ def _worker_memory(records: list[dict]) -> dict[int, float]:
 def _ray_start_seconds() -> float:
     import ray
 
-    from headrecon.runner import _worker_env
+    from headrecon.runner import worker_env
 
     t = time.perf_counter()
     ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING",
-             runtime_env={"env_vars": _worker_env(1)}, _system_config={"worker_niceness": 0})
+             runtime_env={"env_vars": worker_env(1)}, _system_config={"worker_niceness": 0})
 
     @ray.remote(num_cpus=1)
     def noop() -> int:

@@ -192,7 +192,7 @@ def main() -> None:
         print("    SFM samples, face  " + " ".join(
             f"{x:6.3f}" for x in row["sfm_samples_over_face_mm"]))
     out = Path(args.out)
-    from headrecon.cli._common import dump_json
+    from headrecon.io.jsonable import dump_json
 
     atomic_write_text(out / "combine_real.json", dump_json(report) + "\n")
     print(f"wrote {out / 'combine_real.json'}; total {time.perf_counter() - t_all:.0f} s")

@@ -255,7 +255,7 @@ def main() -> None:
         "table": table,
         "curves": [c.to_dict() for c in curves],
     }
-    from headrecon.cli._common import dump_json
+    from headrecon.io.jsonable import dump_json
 
     atomic_write_text(out / "intrinsic.json", dump_json(result) + "\n")
     atomic_write_text(out / "bespoke.json", json.dumps(bes_rows, indent=1) + "\n")
@@ -264,9 +264,9 @@ def main() -> None:
 
 
 def _plot_bespoke(rows: list[dict], path: Path) -> None:
-    from headrecon.evaluation.plots import _pyplot, _save
+    from headrecon.evaluation.plots import pyplot, save_figure
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(rows), figsize=(4.2 * len(rows), 3.6), squeeze=False)
     for ax, row in zip(axes[0], rows, strict=True):
         for name in ("bespoke", "random subset", "global cfhm-ref", "head"):
@@ -276,7 +276,7 @@ def _plot_bespoke(rows: list[dict], path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
     plt.close(fig)
 
 

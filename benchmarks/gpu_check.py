@@ -142,7 +142,7 @@ def fit_section(dev: str, n: int, n_cpu: int, iterations: int, size: int) -> boo
 
 def reconstruct_section(dev: str, n: int, size: int) -> None:
     from headrecon.io import resolve_model
-    from headrecon.landmarks2d import _onnx
+    from headrecon.landmarks2d import configure_onnx, onnx_providers_in_use
     from headrecon.reconstruct import cached_regressor, reconstruct
 
     model = resolve_model("synthetic-head")
@@ -151,17 +151,17 @@ def reconstruct_section(dev: str, n: int, size: int) -> None:
     images = [views[i % len(views)].image for i in range(n)]
     rates = {}
     for d in ("cpu", dev):
-        _onnx.configure(device=d)
+        configure_onnx(device=d)
         reconstruct(images[0], model, regressor=reg, device=d)  # warm-up, sessions
         t = time.perf_counter()
         for im in images:
             reconstruct(im, model, regressor=reg, device=d)
         rates[d] = n / (time.perf_counter() - t)
-    providers = sorted({p for s in _onnx._SESSIONS.values() for p in s.get_providers()})
+    providers = onnx_providers_in_use()
     print(f"reconstruct ({n} photos, one after another): cpu {rates['cpu']:.2f} photos/s, "
           f"{dev} {rates[dev]:.2f} photos/s, ratio {dev}/cpu {rates[dev] / rates['cpu']:.2f}; "
           f"onnxruntime providers used {providers}")
-    _onnx.configure(device="cpu")
+    configure_onnx(device="cpu")
 
 
 def main() -> None:

@@ -39,7 +39,7 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    from headrecon.cli.ears import _ensure_ears
+    from headrecon.ears import ensure_ear_landmarks
     from headrecon.evaluation.reconstruction import synthetic_head_test_set
     from headrecon.io import resolve_model
     from headrecon.landmarks2d import load_image
@@ -48,7 +48,7 @@ def main() -> None:
 
     print(f"cpus {os.cpu_count()}, torch threads {args.threads}, load average "
           f"{os.getloadavg()[0]:.1f}", flush=True)
-    model = _ensure_ears(resolve_model(args.model, args.cache_dir))
+    model = ensure_ear_landmarks(resolve_model(args.model, args.cache_dir))
     print(f"model {model.info.name}: {model.n_vertices} vertices, {model.shape.n_components} "
           f"identity modes, {len(model.expression_names)} expressions", flush=True)
     with tempfile.TemporaryDirectory() as tmp:

@@ -85,11 +85,10 @@ def main() -> None:
                     help="FitConfig override of the fit (headrecon reconstruct --set)")
     args = ap.parse_args()
 
-    from headrecon.cli._common import pipeline_fit_config
-    from headrecon.cli.ears import _ensure_ears
-    from headrecon.ears import EarConfig
+    from headrecon.ears import EarConfig, ensure_ear_landmarks
     from headrecon.ears.definitions import FRL_EAR_INDICES
     from headrecon.ears.train import frl_split, read_tem
+    from headrecon.fitting import pipeline_fit_config
     from headrecon.io import resolve_model
     from headrecon.landmarks2d import LandmarkerConfig, load_image
     from headrecon.reconstruct import cached_regressor, reconstruct
@@ -102,14 +101,14 @@ def main() -> None:
     _, held_out = frl_split(FRL)
     ear_config = EarConfig(network=args.ear_model)
     lcfg = LandmarkerConfig(model=args.landmarker)
-    fcfg = pipeline_fit_config(args)
+    fcfg = pipeline_fit_config(photometric=args.photometric, overrides=args.set)
     report = {"photos": len(photos), "normaliser": "outer-eye-corner distance (FRL 18-27)",
               "ear_model": args.ear_model, "regression": args.regression or "default",
               "landmarker": lcfg.points_key, "fit_key": observation_key(lcfg, fcfg),
               "ear_network_held_out_people": list(held_out),
               "models": {}}
     for spec in args.models:
-        model = _ensure_ears(resolve_model(spec, args.cache_dir))
+        model = ensure_ear_landmarks(resolve_model(spec, args.cache_dir))
         name = model.info.name
         reg = cached_regressor(model, cache=args.cache_dir,
                                detector=observation_key(lcfg, fcfg))

@@ -203,9 +203,9 @@ def main() -> None:
 
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     from headrecon.cache import cache_dir
-    from headrecon.cli._common import pipeline_fit_config
-    from headrecon.cli.ears import _ensure_ears
+    from headrecon.ears import ensure_ear_landmarks
     from headrecon.evaluation.reconstruction import EVAL_REGIONS
+    from headrecon.fitting import pipeline_fit_config
     from headrecon.io import resolve_model
     from headrecon.landmarks2d import LandmarkerConfig
     from headrecon.model import ShapeProbe
@@ -226,10 +226,10 @@ def main() -> None:
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     yaws = [float(y) for y in args.yaws.split(",")]
-    model = _ensure_ears(resolve_model(args.model, args.cache_dir))
+    model = ensure_ear_landmarks(resolve_model(args.model, args.cache_dir))
     cfg = RegressorConfig()
     lcfg = LandmarkerConfig(model=args.landmarker)
-    fcfg = pipeline_fit_config(args)
+    fcfg = pipeline_fit_config(photometric=args.photometric, overrides=args.set)
     refit = EAR_REFIT_SIGMA if args.ear_refit_sigma is None else args.ear_refit_sigma
     reg = cached_regressor(model, cfg, args.cache_dir).with_noise(None)
     source = (None if args.heads_from is None
@@ -319,12 +319,11 @@ def _reliability(reg, obs, name, regions, path: Path, quantile) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from headrecon.reconstruct.noise import SIGMA_LEVELS, _errors, _usable
+    from headrecon.reconstruct.noise import SIGMA_LEVELS, view_errors
 
     noise = reg.noise
-    rows = np.flatnonzero(_usable(obs, name))
-    b, c = noise.of(name)
-    e = _errors(reg, obs, name, b, c, rows, noise.residual_var)
+    e = view_errors(reg, obs, name)._asdict()
+    rows = e["rows"]
     levels_of = noise.level_scales(name)  # (V, 2): 1σ, 2σ
     s, s2 = levels_of[None, :, 0], levels_of[None, :, 1]
     levels = np.linspace(0.02, 0.99, 50)

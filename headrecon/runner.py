@@ -79,6 +79,7 @@ __all__ = [
     "require_ray",
     "run_batch",
     "task_key",
+    "worker_env",
 ]
 
 log = logging.getLogger(__name__)
@@ -435,9 +436,17 @@ def require_ray(runner: RunnerConfig, request: str | None = None) -> None:
         f"to run in this process, one input after another")
 
 
-def _worker_env(threads: int) -> dict:
-    """Environment of the Ray workers: thread counts, and this process's headrecon first
-    on the path (a development checkout beside an installed copy)."""
+def worker_env(threads: int) -> dict[str, str]:
+    """Environment variables of the Ray workers (what :func:`map_tasks` gives a cluster's
+    job as its ``runtime_env``): ``threads`` for each thread count (torch/OpenMP, OpenBLAS,
+    MKL, llvmpipe), this process's headrecon first on ``PYTHONPATH`` (a development
+    checkout beside an installed copy), and this process's ``PYOPENGL_PLATFORM`` and
+    ``HEADRECON_CACHE`` where set.
+
+    Example::
+
+        ray.init(runtime_env={"env_vars": worker_env(1)})
+    """
     import headrecon
 
     root = str(Path(headrecon.__file__).resolve().parents[1])
@@ -457,7 +466,7 @@ def _ray_map(token, fn, items, setup, config, shared, runner: RunnerConfig) -> I
     threads = runner.threads or 1
     own = not ray.is_initialized()
     if own:
-        env = _worker_env(threads)
+        env = worker_env(threads)
         kw: dict = {"logging_level": logging.WARNING, "log_to_driver": True}
         if runner.address:
             # a cluster's workers get the settings through the job's runtime environment

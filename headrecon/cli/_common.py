@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import os
 import sys
 from collections.abc import Iterable, Iterator
@@ -12,6 +10,7 @@ from pathlib import Path
 from typing import TypeVar
 
 from ..io.atomic import atomic_write_text
+from ..io.jsonable import dump_json, to_jsonable  # noqa: F401 (the commands import them here)
 
 T = TypeVar("T")
 
@@ -91,29 +90,6 @@ def check_output_file(path: str | os.PathLike[str], flag: str = "-o",
         return out
     _writable_parent(out, flag)
     return out
-
-
-def to_jsonable(obj: object) -> object:
-    """Dataclasses, numpy arrays/scalars and paths to JSON-friendly values."""
-    import numpy as np
-
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
-def dump_json(obj: object) -> str:
-    return json.dumps(to_jsonable(obj), indent=2, sort_keys=False)
 
 
 def emit(result: object, as_json: bool, text: str | None = None) -> None:
@@ -347,14 +323,10 @@ def add_fit_settings_flags(p: argparse.ArgumentParser) -> None:
 def pipeline_fit_config(args: argparse.Namespace):
     """The face fit's :class:`headrecon.fitting.FitConfig` of ``--photometric`` / ``--set``
     (None when neither is given: the pipeline's default fit)."""
-    from ..fitting.config import PIPELINE_PHOTOMETRIC_OVERRIDES, FitConfig
+    from ..fitting.config import pipeline_fit_config as config
 
-    photometric = getattr(args, "photometric", False)
-    items = list(getattr(args, "set", None) or [])
-    if not (photometric or items):
-        return None
-    base = FitConfig(**PIPELINE_PHOTOMETRIC_OVERRIDES) if photometric else FitConfig()
-    return base.with_overrides(items)
+    return config(photometric=getattr(args, "photometric", False),
+                  overrides=list(getattr(args, "set", None) or []))
 
 
 def add_ear_refit_flag(p: argparse.ArgumentParser) -> None:

@@ -24,17 +24,10 @@ import numpy as np
 from ._common import add_cache_flag, add_json_flag, emit, write_config
 
 
-def _ensure_ears(model):
-    from ..ears import with_ear_landmarks
-
-    if "ear_left_01" in model.landmarks and "ear_right_20" in model.landmarks:
-        return model
-    return with_ear_landmarks(model)
-
-
 def read_fit_json(path, model_spec: str | None = None, cache_dir=None):
     """``(camera, vertices (V, 3), model)`` from a FIT.json (see the module docstring)."""
     from ..camera import Camera
+    from ..ears import ensure_ear_landmarks
     from ..errors import FileFormatError, HeadreconError
     from ..io import resolve_model
     from ..io.fit import read_fit_document
@@ -59,7 +52,7 @@ def read_fit_json(path, model_spec: str | None = None, cache_dir=None):
         spec = spec.get("spec") or spec.get("name") or spec.get("path")
     if not spec:
         raise FileFormatError(p, "expected 'model' (a model spec) or the --model option")
-    model = _ensure_ears(resolve_model(spec, cache_dir))
+    model = ensure_ear_landmarks(resolve_model(spec, cache_dir))
     n = model.shape.n_vertices
     if "vertices" in doc:
         v = np.asarray(doc["vertices"], dtype=np.float64)
@@ -162,6 +155,7 @@ def _train(args: argparse.Namespace) -> int:
     import torch
 
     from ..cache import cache_dir
+    from ..ears import ensure_ear_landmarks
     from ..ears.network import EarNet
     from ..ears.train import (
         EarCropSet,
@@ -184,7 +178,7 @@ def _train(args: argparse.Namespace) -> int:
             model = load_ict_facekit(args.model.split(":", 1)[1])
         else:
             model = resolve_model(args.model, args.cache_dir)
-        model = _ensure_ears(model)
+        model = ensure_ear_landmarks(model)
         rcfg = RenderConfig(views_per_head=args.views)
         data = render_ear_crops(model, args.heads, g, rcfg)
         sets.append(data)

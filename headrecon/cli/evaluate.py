@@ -258,7 +258,7 @@ def _topology_error(m, model):
 
 
 def _run_reconstruction(args: argparse.Namespace) -> int:
-    from ..ears import EarConfig
+    from ..ears import EarConfig, ensure_ear_landmarks
     from ..errors import InvalidInputError
     from ..evaluation import reconstruction as R
     from ..evaluation.plots import plot_ced_panels
@@ -275,7 +275,6 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
         refit_sigma,
         runner_config,
     )
-    from .ears import _ensure_ears
 
     check_device(args.device)
     refit_sigma(args)  # a bad --ear-refit-sigma or --set stops before any work
@@ -287,7 +286,7 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     yaws = _parse_floats(",".join(args.yaws), "--yaws")
     if args.n_heads < 1:
         raise InvalidInputError(f"--n-heads: expected >= 1, got {args.n_heads}")
-    models = [_ensure_ears(resolve_model(s, args.cache_dir))
+    models = [ensure_ear_landmarks(resolve_model(s, args.cache_dir))
               for s in progress(args.models, "loading models")]
     names = _names(args.models, models)
     spec = args.test_heads

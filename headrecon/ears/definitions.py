@@ -64,6 +64,7 @@ __all__ = [
     "ear_landmarks_from_geometry",
     "ict_ear_landmarks",
     "with_ear_landmarks",
+    "ensure_ear_landmarks",
 ]
 
 EAR_SIDES = ("left", "right")
@@ -390,3 +391,17 @@ def with_ear_landmarks(model):
     ears = ict_ear_landmarks(model)
     keep = [n for n in model.landmarks.names if not n.startswith("ear_")]
     return replace(model, landmarks=model.landmarks.subset(keep).merge(ears))
+
+
+def ensure_ear_landmarks(model):
+    """``model`` itself when it already has ear landmarks (``ear_left_01`` and
+    ``ear_right_20``, e.g. a native model saved with them), else
+    :func:`with_ear_landmarks` of it (a new Model; the reconstruction pipeline needs them).
+
+    Example::
+
+        model = ensure_ear_landmarks(resolve_model("ict-facekit:FaceXModel"))
+    """
+    if "ear_left_01" in model.landmarks and "ear_right_20" in model.landmarks:
+        return model
+    return with_ear_landmarks(model)

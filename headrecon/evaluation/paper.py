@@ -570,14 +570,14 @@ def _say(progress: Progress) -> Callable[[str], None]:
 
 
 def _plots(out: Path, prefix: str, curves, bespoke, scores, face_only, title: str) -> dict:
-    from .plots import _pyplot, _save, plot_ced_panels, plot_intrinsic
+    from .plots import plot_ced_panels, plot_intrinsic, pyplot, save_figure
 
     files = {}
     p = out / f"{prefix}_fig5a_intrinsic.png"
     plot_intrinsic(curves, p, title=f"{title}: Fig. 5a")
     files["fig5a"] = p.name
     if bespoke:
-        plt = _pyplot()
+        plt = pyplot()
         fig, axes = plt.subplots(1, len(bespoke), figsize=(4.2 * len(bespoke), 3.6),
                                  squeeze=False)
         for ax, row in zip(axes[0], bespoke, strict=True):
@@ -590,7 +590,7 @@ def _plots(out: Path, prefix: str, curves, bespoke, scores, face_only, title: st
         fig.suptitle(f"{title}: Fig. 5b (bespoke CFHM-ref)")
         fig.tight_layout()
         p = out / f"{prefix}_fig5b_bespoke.png"
-        _save(fig, p)
+        save_figure(fig, p)
         plt.close(fig)
         files["fig5b"] = p.name
     titles = {"fitted": "(a) fitted face (Table 1)", "gt_face": "(b) ground-truth face "

@@ -12,10 +12,13 @@ from collections.abc import Sequence
 from .intrinsic import IntrinsicCurves
 from .metrics import CEDCurve
 
-__all__ = ["plot_intrinsic", "plot_ced", "plot_ced_panels", "plot_image_rows"]
+__all__ = ["plot_intrinsic", "plot_ced", "plot_ced_panels", "plot_image_rows", "pyplot",
+           "save_figure"]
 
 
-def _pyplot():
+def pyplot():
+    """``matplotlib.pyplot`` on the non-interactive Agg backend (files only, no display;
+    matplotlib is imported here, not with the package)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -24,7 +27,9 @@ def _pyplot():
     return plt
 
 
-def _save(fig, path: str | os.PathLike[str]) -> None:
+def save_figure(fig, path: str | os.PathLike[str]) -> None:
+    """Write ``fig`` to ``path`` (format from the suffix, 120 dpi, tight box) atomically:
+    a reader never sees a half-written file."""
     from ..atomic import atomic_path
 
     with atomic_path(path) as tmp:
@@ -35,7 +40,7 @@ def plot_intrinsic(
     curves: Sequence[IntrinsicCurves], path: str | os.PathLike[str], title: str = ""
 ) -> None:
     """Compactness, generalization and specificity against the number of components."""
-    plt = _pyplot()
+    plt = pyplot()
     regions = sorted({r for c in curves for r in c.generalization_regions})
     n = 3 + len(regions)
     ncol = min(n, 3)
@@ -64,7 +69,7 @@ def plot_intrinsic(
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -85,11 +90,11 @@ def plot_ced(
     curves: dict[str, CEDCurve], path: str | os.PathLike[str], title: str = "", xlabel: str = ""
 ) -> None:
     """Cumulative error distributions, one line per method, AUC / failure in the legend."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5.2, 4.0))
     _draw_ced(ax, curves, xlabel, title)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -99,7 +104,7 @@ def plot_ced_panels(
 ) -> None:
     """Several CED plots in a grid (e.g. the paper's Fig. 8 a and b): panel title ->
     {method: curve}; ``columns`` per row (default: all in one row)."""
-    plt = _pyplot()
+    plt = pyplot()
     n = len(panels)
     ncol = min(n, columns or n)
     nrow = -(-n // ncol)
@@ -112,7 +117,7 @@ def plot_ced_panels(
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -120,7 +125,7 @@ def plot_image_rows(rows: dict[str, object], path: str | os.PathLike[str], title
                     colorbar: tuple[str, float] | None = None) -> None:
     """Images stacked in rows, each with a label on its left (e.g. error maps per model);
     ``colorbar`` = (label, max value) adds a shared viridis scale from 0."""
-    plt = _pyplot()
+    plt = pyplot()
     n = len(rows)
     first = next(iter(rows.values()))
     h, w = first.shape[:2]
@@ -139,5 +144,5 @@ def plot_image_rows(rows: dict[str, object], path: str | os.PathLike[str], title
         fig.colorbar(sm, ax=axes[:, 0].tolist(), label=label, fraction=0.03)
     if title:
         fig.suptitle(title)
-    _save(fig, path)
+    save_figure(fig, path)
     plt.close(fig)

@@ -16,7 +16,7 @@ kornia (the camera), OpenCV (PnP) and onnxruntime (landmarks) are imported when 
 """
 
 from ..camera import kornia_camera
-from .config import FitConfig
+from .config import FitConfig, pipeline_fit_config
 from .contour import ContourLines, contour_lines, model_landmarks_2d, select_contour
 from .fitter import (
     FIT_FORMAT_VERSION,
@@ -49,5 +49,6 @@ __all__ = [
     "kornia_camera",
     "linear_landmark_fit",
     "model_landmarks_2d",
+    "pipeline_fit_config",
     "select_contour",
 ]

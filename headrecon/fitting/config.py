@@ -8,7 +8,8 @@ from dataclasses import asdict, dataclass, fields, replace
 from ..errors import InvalidInputError
 
 __all__ = ["FitConfig", "FitPreset", "OVERRIDE_HELP", "PHOTO_OVERRIDES",
-           "PIPELINE_PHOTOMETRIC_OVERRIDES", "PRESETS", "RENDER_OVERRIDES"]
+           "PIPELINE_PHOTOMETRIC_OVERRIDES", "PRESETS", "RENDER_OVERRIDES",
+           "pipeline_fit_config"]
 
 OVERRIDE_HELP = ("override a FitConfig field (repeatable): numbers as numbers, use_contour / "
                  "optimize_focal true/false (or 1/0), sliding_landmarks as groups split by "
@@ -318,3 +319,24 @@ class FitConfig:
                 raise InvalidInputError(f"{item!r}: not a valid value for FitConfig.{k} "
                                         f"(now {cur!r}){hint}") from None
         return replace(self, **out)
+
+
+def pipeline_fit_config(*, photometric: bool = False,
+                        overrides: list[str] | tuple[str, ...] = ()) -> FitConfig | None:
+    """The reconstruction pipeline's face-fit config for ``headrecon reconstruct
+    --photometric`` / ``--set FIELD=VALUE``: :data:`PIPELINE_PHOTOMETRIC_OVERRIDES` when
+    ``photometric``, then ``overrides`` (:meth:`FitConfig.with_overrides`); None when
+    neither is given (the pipeline's own default fit).
+
+    Example::
+
+        cfg = pipeline_fit_config(photometric=True, overrides=["noise_passes=1"])
+
+    Raises:
+        InvalidInputError: a bad override (see :meth:`FitConfig.with_overrides`).
+    """
+    items = list(overrides)
+    if not (photometric or items):
+        return None
+    base = FitConfig(**PIPELINE_PHOTOMETRIC_OVERRIDES) if photometric else FitConfig()
+    return base.with_overrides(items)

@@ -22,6 +22,8 @@ from functools import cache as _memo
 
 import numpy as np
 
+from ._onnx import configure as configure_onnx
+from ._onnx import providers_in_use as onnx_providers_in_use
 from .convert import ConvertedModels, find_landmark_models, setup_landmark_models
 from .crop import RotatedRect
 from .detector import (
@@ -51,11 +53,13 @@ __all__ = [
     "LandmarkerConfig",
     "RotatedRect",
     "as_rgb",
+    "configure_onnx",
     "detect_faces",
     "find_landmark_models",
     "landmarks",
     "load_image",
     "mesh_to_ibug68",
+    "onnx_providers_in_use",
     "setup_landmark_models",
 ]
 

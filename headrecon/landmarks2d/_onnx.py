@@ -28,6 +28,14 @@ def configure(*, threads: int | None = None, device: str | None = None) -> None:
         _DEFAULTS["device"] = str(device).split(":")[0]
 
 
+def providers_in_use() -> list[str]:
+    """The onnxruntime execution providers of this process's sessions so far, sorted
+    (e.g. ``["CPUExecutionProvider", "CUDAExecutionProvider"]``; ``[]`` before any)."""
+    with _LOCK:
+        sessions = list(_SESSIONS.values())
+    return sorted({p for s in sessions for p in s.get_providers()})
+
+
 def _providers(ort) -> list[str]:
     if _DEFAULTS["device"] == "cuda" and "CUDAExecutionProvider" in \
             ort.get_available_providers():

@@ -56,6 +56,7 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -72,6 +73,8 @@ __all__ = [
     "fit_noise",
     "shrunk_covariance",
     "coverage",
+    "ViewErrors",
+    "view_errors",
     "chi2_3_quantile",
     "ball_radii",
     "noise_path",
@@ -527,6 +530,41 @@ def _level_scale(ratio: np.ndarray, qq: float, p: float) -> float:
     return float(grid[int(np.argmin(np.abs(c - p)))])
 
 
+class ViewErrors(NamedTuple):
+    """Per-view, per-vertex errors of a calibrated regressor's predictions (model frame,
+    mm; n = usable views, V = template vertices), from :func:`view_errors`."""
+
+    #: (n,) indices into the observations of the views with finite features.
+    rows: np.ndarray
+    #: (n, V) 3D distance of the predicted vertex from the true one, mm.
+    dist: np.ndarray
+    #: (n, V) squared error over the per-axis variance of the unscaled isotropic std.
+    iso: np.ndarray
+    #: (n, V) squared Mahalanobis distance under the unscaled 3x3 covariance ``cov``.
+    mahal: np.ndarray
+    #: (V,) posterior std of each vertex (root of the trace), mm.
+    std: np.ndarray
+    #: (V, 3, 3) unscaled posterior covariance plus the isotropic residual, mm².
+    cov: np.ndarray
+
+
+def view_errors(regressor, obs: Observations, name: str) -> ViewErrors:
+    """The errors :func:`coverage` scores, per view and vertex: the regressor's noisy
+    prediction (with its attached calibration's bias and covariance of observation
+    ``name``) on every view of ``obs`` with finite features, against the true heads.
+
+    Raises:
+        InvalidInputError: the regressor has no observation-noise calibration.
+    """
+    noise = regressor.noise
+    if noise is None:
+        raise InvalidInputError("regressor: expected an observation-noise calibration")
+    rows = np.flatnonzero(_usable(obs, name))
+    bias, cov = noise.of(name)
+    return ViewErrors(rows=rows, **_errors(regressor, obs, name, bias, cov, rows,
+                                           noise.residual_var))
+
+
 def coverage(regressor, obs: Observations, name: str, regions: dict) -> dict:
     """Share of true vertices within the predicted 1σ and 2σ on views ``obs`` with
     the attached noise, per region (ids into the model's template) and ``"all"``.
@@ -540,11 +578,8 @@ def coverage(regressor, obs: Observations, name: str, regions: dict) -> dict:
     distance-only reading). Also the mean per-vertex error (mm) and the mean ``std_mm``.
     """
     noise = regressor.noise
-    if noise is None:
-        raise InvalidInputError("regressor: expected an observation-noise calibration")
-    rows = np.flatnonzero(_usable(obs, name))
-    bias, cov = noise.of(name)
-    r = _errors(regressor, obs, name, bias, cov, rows, noise.residual_var)
+    e = view_errors(regressor, obs, name)
+    r, rows = e._asdict(), e.rows
     s = noise.level_scales(name)  # (V, 2)
     q = [chi2_3_quantile(p) for p in SIGMA_LEVELS]
     std = noise.total_std(name, r["std"])
