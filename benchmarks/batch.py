@@ -30,7 +30,7 @@ Sections (each prints its figures):
    in this process (one thread) and on 2 workers in the same run: wall time of each and
    the largest difference of the per-view errors.
 
-Run: ``PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/batch.py [--views 10] [--all-yaws]
+Run: ``.venv/bin/python -m benchmarks batch [--views 10] [--all-yaws]
 [--frl 4]
 [--eval-heads 8] [--fault-photos 12] [--skip threads,cluster,faults,evaluate,one-worker,
 default-threads]``. The
@@ -432,4 +432,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("batch", main))

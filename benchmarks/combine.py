@@ -17,7 +17,7 @@ resident, ``traced`` = Python-tracked allocations above the start):
   face-model sample, with stage 3 by transfer (the default for face-topology scans) and by
   NICP onto the merged mesh (the paper's; ``--stage3-nicp``).
 
-Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/combine.py [--ict DIR]
+Run: ``.venv/bin/python -m benchmarks combine [--ict DIR]
 [--sfm DIR] [--n-random-heads 500] [--stage3-nicp]``. Prints ``gp seconds: X`` and
 ``gp peak memory MB: Y`` (Y = the RSS high-water mark during the GP step).
 """
@@ -28,6 +28,7 @@ import argparse
 import json
 import logging
 import os
+import sys
 
 import torch
 
@@ -104,4 +105,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("combine", main))

@@ -22,7 +22,7 @@ over its own region:
 Both source models are scored beside the combinations (each is exact on its own samples
 with all its modes: a check of the protocol, not a result).
 
-Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/combine_real.py
+Run: ``.venv/bin/python -m benchmarks combine_real
 [--n-scans 20] [--n-test 50] [--save-models DIR]``; writes
 ``.cache/bench/combine_real/combine_real.json``. ``--save-models`` also writes the head
 model and the three combinations (with the ICT ear landmarks and expressions) as native
@@ -36,6 +36,7 @@ import argparse
 import json
 import logging
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -201,4 +202,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("combine_real", main))

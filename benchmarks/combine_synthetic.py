@@ -30,7 +30,7 @@ pair is built and scored side by side (stage 1: the face template onto each rand
 barycentric transfer or NICP; stage 3: the head template onto each merged mesh by transfer
 or the paper's NICP with centre-of-mass weights and ear landmarks).
 
-Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/combine_synthetic.py
+Run: ``.venv/bin/python -m benchmarks combine_synthetic
 [--n-scans 100] [--samples 5000] [--reg-stages transfer/transfer]
 [--out .cache/bench/combine_synthetic]``. Writes
 ``intrinsic.json``, ``intrinsic.png``, ``bespoke.json``, ``bespoke.png`` there.
@@ -42,6 +42,7 @@ import argparse
 import json
 import logging
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -281,4 +282,6 @@ def _plot_bespoke(rows: list[dict], path: Path) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("combine_synthetic", main))

@@ -35,6 +35,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
@@ -255,4 +256,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("ears", main))

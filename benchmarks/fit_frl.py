@@ -37,6 +37,7 @@ import argparse
 import logging
 import os
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -279,4 +280,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("fit_frl", main))

@@ -54,6 +54,7 @@ import dataclasses
 import itertools
 import logging
 import os
+import sys
 
 import numpy as np
 
@@ -456,4 +457,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("fit_renders", main))

@@ -345,4 +345,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    import _results
+
+    sys.exit(_results.run("formats_peers", main))

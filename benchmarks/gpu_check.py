@@ -22,7 +22,7 @@ Sections, each on the CPU and on the GPU of the same machine:
 Prints ``PASS``/``FAIL`` per equality check and exits 1 when one fails.
 
 Run on a GPU machine (CUDA torch; ``onnxruntime-gpu`` for the networks, see
-docs/scale-out.md): ``PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/gpu_check.py``.
+docs/scale-out.md): ``.venv/bin/python -m benchmarks gpu_check``.
 ``--cpu-only`` runs every section with the CPU on both sides (a smoke test of the script
 where there is no GPU: the ratios are then meaningless).
 """
@@ -202,4 +202,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("gpu_check", main))

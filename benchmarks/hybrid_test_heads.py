@@ -18,7 +18,7 @@ Writes ``DIR/hybridNNN.obj`` (ICT skin topology, mm); evaluate with
 ``headrecon evaluate reconstruction --models ict-skin.npz ... --test-heads DIR``.
 Never commit the output (derived from ../shared/data).
 
-Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/hybrid_test_heads.py
+Run: ``.venv/bin/python -m benchmarks hybrid_test_heads
 --head-model ict-skin.npz --out DIR [--n 30]``.
 """
 
@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -83,4 +84,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("hybrid_test_heads", main))

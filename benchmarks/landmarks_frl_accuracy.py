@@ -116,4 +116,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    import _results
+
+    sys.exit(_results.run("landmarks_frl_accuracy", main))

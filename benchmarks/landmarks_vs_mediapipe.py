@@ -257,4 +257,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    import _results
+
+    sys.exit(_results.run("landmarks_vs_mediapipe", main))

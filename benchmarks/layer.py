@@ -13,6 +13,7 @@ Prints one line per batch size: ``ratio to bare GEMM (batch B): X`` (>= 0.8 is t
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
@@ -79,4 +80,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("layer", main))

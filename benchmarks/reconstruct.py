@@ -10,7 +10,7 @@ written). The regressor is built once per model and cached; its build time is pr
 separately (it is not a per-image cost). The first image pays for loading the networks and
 is reported apart; ``seconds per image`` is the mean over the others.
 
-Run: ``PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/reconstruct.py [--threads 2]
+Run: ``.venv/bin/python -m benchmarks reconstruct [--threads 2]
 [--model M] [--views 10]``. Prints ``seconds per image: X`` and the time per stage.
 """
 
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -90,4 +91,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("reconstruct", main))

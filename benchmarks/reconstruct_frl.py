@@ -25,8 +25,8 @@ all photos and over the 20 people held out of the ear network's fine-tuning
 (``headrecon.ears.train.frl_split``; the other 50 photos were its training data, so only
 the held-out row measures the default network on unseen ears).
 
-Run: ``OPENBLAS_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python
-benchmarks/reconstruct_frl.py --models M... [--ear-model default|synthetic]
+Run: ``.venv/bin/python -m benchmarks reconstruct_frl
+--models M... [--ear-model default|synthetic]
 [--regression noisy|gaussian] [--landmarker mesh|attention] [--photos 70] [--out DIR]
 [--cache-dir DIR]``. Never commit its
 outputs (derived from ../shared/data).
@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -201,4 +202,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("reconstruct_frl", main))

@@ -19,7 +19,7 @@ covariance ``std_mm²/3 · I`` (the written per-vertex ``std_mm``); ``ball`` —
 distance against the written radii ``radius_mm`` of the 1σ / 2σ balls of the same 3x3
 covariance (:func:`headrecon.reconstruct.noise.ball_radii`, the distance reading).
 
-Run: ``OMP_NUM_THREADS=1 PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/regression_noise.py
+Run: ``.venv/bin/python -m benchmarks regression_noise
 [--model synthetic-head] [--calibration-heads 60] [--heldout-heads 30] [-o OUT]
 [--write cache|package] [--reuse] [--heads-from MODEL] [--landmarker mesh|attention]
 [--ear-refit-sigma S] [--observe-only]``

@@ -4,7 +4,7 @@ The head is ICT-FaceKit's neutral mesh when it can be found (``$HEADRECON_TEST_C
 ``.cache/tests`` unpacked by the test fixtures, or ``../shared/data/ict-facekit``), else a
 latitude-longitude sphere of about the same vertex count; the first line says which.
 
-    PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/render.py [--frames 30]
+    .venv/bin/python -m benchmarks render [--frames 30]
 
 Prints ``render fps (V vertices, 640x480): X`` for the same mesh re-rendered at changing
 yaws (the turntable case), then the same with a new vertex set each frame (the
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tarfile
 import tempfile
 import time
@@ -125,4 +126,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("render", main))

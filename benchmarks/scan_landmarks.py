@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import sys
 import time
 
 import numpy as np
@@ -180,4 +181,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    import _results
+
+    sys.exit(_results.run("scan_landmarks", main))

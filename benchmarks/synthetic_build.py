@@ -7,6 +7,7 @@ process so that in-process template caches do not flatter the warm load.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -35,6 +36,7 @@ def run(cache: str, mode: str) -> dict:
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help
     with tempfile.TemporaryDirectory() as cache:
         cold = run(cache, "cold")
         warm = run(cache, "warm")
@@ -45,4 +47,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import _results
+
+    sys.exit(_results.run("synthetic_build", main))
