@@ -86,7 +86,7 @@ def machine() -> dict[str, str]:
         info["numpy"] = np.__version__
     torch = sys.modules.get("torch")
     if torch is not None:
-        info["torch"] = f"{torch.__version__} ({torch.get_num_threads()} threads)"
+        info["torch"] = f"{torch.__version__}, threads {torch.get_num_threads()}"
         gpu = "none"
         with contextlib.suppress(Exception):
             if torch.cuda.is_available():
@@ -109,7 +109,8 @@ def result_header(name: str, *, command: str | None = None,
              f"- date: {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}",
              f"- commit: {git_commit()}"]
     if seconds is not None:
-        lines.append(f"- wall time: {seconds:.1f} s")
+        lines.append(f"- wall time: {seconds:.1f} s (the measured block: main, after the "
+                     "module's imports)")
     lines += [f"- {k}: {v}" for k, v in machine().items()]
     return "\n".join(lines) + "\n"
 
