@@ -111,3 +111,20 @@ def test_gpu_check_script_runs_with_the_cpu_on_both_sides():
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "gpu_check: PASS" in out.stdout
     assert out.stdout.count("PASS") >= 4  # two layer batches, the fit, the total
+
+
+def test_public_onnx_settings_are_the_sessions_ones():
+    """``headrecon.landmarks2d.configure_onnx`` is the module's ``configure``; no sessions
+    yet in a fresh process means no providers in use."""
+    import subprocess
+    import sys
+
+    from headrecon.landmarks2d import configure_onnx, onnx_providers_in_use
+
+    assert configure_onnx is _onnx.configure
+    assert onnx_providers_in_use() == sorted({p for s in _onnx._SESSIONS.values()
+                                              for p in s.get_providers()})
+    out = subprocess.run([sys.executable, "-c", "from headrecon.landmarks2d import "
+                          "onnx_providers_in_use as f; print(f())"], capture_output=True,
+                         text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -9,6 +9,7 @@ from headrecon.ears import (
     EAR_POINTS,
     FRL_EAR_INDICES,
     ear_names,
+    ensure_ear_landmarks,
     ict_ear_landmarks,
     with_ear_landmarks,
 )
@@ -48,6 +49,19 @@ def test_ibug_mirror_is_an_involution():
 @pytest.fixture(scope="module")
 def ict(ict_model):
     return with_ear_landmarks(ict_model)
+
+
+def test_ensure_ear_landmarks_adds_them_once(ict_model, ict):
+    """A model without ear landmarks gets the ICT rule's; one that has them is returned
+    itself (a native model saved with them keeps its own)."""
+    assert ensure_ear_landmarks(ict) is ict
+    keep = [n for n in ict_model.landmarks.names if not n.startswith("ear_")]
+    from dataclasses import replace
+
+    bare = replace(ict_model, landmarks=ict_model.landmarks.subset(keep))
+    got = ensure_ear_landmarks(bare)
+    assert got is not bare
+    assert set(ear_names("left")) | set(ear_names("right")) <= set(got.landmarks.names)
 
 
 def test_ict_ears_are_on_the_correct_sides_and_plausible(ict):

@@ -770,3 +770,16 @@ def test_refit_with_points_refuses_a_noise_that_is_not_positive(model):
     for bad in (0.0, -0.01, float("nan")):
         with pytest.raises(InvalidInputError, match="sigma"):
             refit_with_points(first, model, ("ibug31",), np.zeros((1, 2)), bad)
+
+
+def test_pipeline_fit_config_is_none_by_default_and_holds_the_scale_when_photometric():
+    from headrecon.fitting import pipeline_fit_config
+    from headrecon.fitting.config import PIPELINE_PHOTOMETRIC_OVERRIDES
+
+    assert pipeline_fit_config() is None
+    assert pipeline_fit_config(photometric=True) == FitConfig(**PIPELINE_PHOTOMETRIC_OVERRIDES)
+    cfg = pipeline_fit_config(photometric=True, overrides=["iterations=50"])
+    assert cfg.iterations == 50 and cfg.photometric_hold == ("focal", "distance")
+    assert pipeline_fit_config(overrides=("noise_passes=1",)) == FitConfig(noise_passes=1)
+    with pytest.raises(InvalidInputError, match="no_such_field"):
+        pipeline_fit_config(overrides=["no_such_field=1"])

@@ -91,7 +91,7 @@ def test_shipped_calibration_covers_held_out_renders(landmark_cache):
     from headrecon.evaluation.testsets import synthetic_template_of
     from headrecon.io import resolve_model
     from headrecon.reconstruct import RegressorConfig, cached_regressor
-    from headrecon.reconstruct.noise import coverage, observe_views
+    from headrecon.reconstruct.noise import coverage, observe_views, view_errors
     from headrecon.render import render_test_views
     from headrecon.rng import make_generator
     from headrecon.synthetic import default_models, get_template, sample_individuals
@@ -117,6 +117,9 @@ def test_shipped_calibration_covers_held_out_renders(landmark_cache):
     assert c["n_views"] >= 27
     assert abs(c["all"]["mahal_1sigma"] - 0.683) < 0.20, c
     assert abs(c["all"]["mahal_2sigma"] - 0.954) < 0.10, c
+    e = view_errors(reg, obs, reg.noise.default)  # what coverage scores, per view
+    assert len(e.rows) == c["n_views"] and e.dist.shape == (len(e.rows), reg.head.n_vertices)
+    assert e.dist.mean() == pytest.approx(c["all"]["mean_mm"])
     free = reg.with_noise(None).predict(obs.truth[0][reg.face_ids],
                                         reg.ears.positions(obs.truth[0]))
     assert np.median(free.std_mm) < 0.5 * c["all"]["std_mm"]

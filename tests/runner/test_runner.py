@@ -169,3 +169,16 @@ def test_a_ray_test_without_ray_fails_in_ci_and_skips_elsewhere(monkeypatch, ci)
     outcome = pytest.fail.Exception if ci else pytest.skip.Exception
     with pytest.raises(outcome, match=re.escape(R.RAY_INSTALL_HINT)):
         conftest.require_ray()
+
+
+def test_worker_env_sets_every_thread_count_and_puts_this_headrecon_first(monkeypatch):
+    import headrecon
+
+    monkeypatch.setenv("PYTHONPATH", "/elsewhere")
+    monkeypatch.setenv("PYOPENGL_PLATFORM", "egl")
+    env = R.worker_env(3)
+    for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "LP_NUM_THREADS"):
+        assert env[v] == "3"
+    root = str(Path(headrecon.__file__).resolve().parents[1])
+    assert env["PYTHONPATH"].split(":") == [root, "/elsewhere"]
+    assert env["PYOPENGL_PLATFORM"] == "egl"
