@@ -37,6 +37,10 @@ class ModelInfo:
         licence: the licence of the data the model was built from.
         provenance: where it came from and how it was made.
         extra: any further JSON-serialisable facts (build parameters, ...).
+        source_id: the declared provenance that keys everything built for the model
+            (:mod:`headrecon.provenance`): ``"<importer>@<version>:<hex>"`` over the source
+            files' SHA-256, or ``"<recipe>@<version>:<hex>"`` for a built model; empty
+            when undeclared.
     """
 
     name: str = "unnamed"
@@ -45,9 +49,11 @@ class ModelInfo:
     licence: str = "unknown"
     provenance: str = ""
     extra: Mapping[str, object] = field(default_factory=dict)
+    source_id: str = ""
 
     def to_dict(self) -> dict:
         return {
+            "source_id": self.source_id,
             "name": self.name,
             "source_format": self.source_format,
             "units": self.units,
@@ -169,6 +175,15 @@ class Model:
             if sub.size:
                 regions[k] = sub
         info = replace(self.info, name=name or f"{self.info.name}-marginal")
+        if self.info.source_id:
+            import hashlib
+
+            from .provenance import recipe_source_id
+
+            h = hashlib.sha256(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
+            info = replace(info, source_id=recipe_source_id(
+                "marginal", "1", {"vertex_ids_sha256": h.hexdigest()},
+                [self.info.source_id]))
         return Model(
             shape=self.shape.marginal(ids),
             expressions=None if self.expressions is None else self.expressions.marginal(ids),
@@ -205,6 +220,7 @@ class Model:
             "bbox_mm": [float(x) for x in (s.mean.max(0) - s.mean.min(0))],
             "has_uv": self.uv is not None,
             "provenance": self.info.provenance,
+            "source_id": self.info.source_id,
         }
 
 

@@ -300,8 +300,18 @@ def _build(args: argparse.Namespace) -> int:
                                     f"{getattr(args, name)}")
     paths = expand_inputs(args.meshes, MESH_SUFFIXES)
     runner = runner_config(args)
+    import os
+
+    from ..provenance import files_source_id
+
+    root = os.path.commonpath([os.path.abspath(p) for p in paths]) if len(paths) > 1 else None
+    recipe = {"components": args.components, "variance": args.variance,
+              "align": not args.no_align, "scale": args.scale}
     info = ModelInfo(name=args.name or out.stem, source_format="native",
-                     provenance=f"headrecon models build from {len(paths)} meshes")
+                     provenance=f"headrecon models build from {len(paths)} meshes",
+                     source_id=files_source_id("models-build", "1",
+                                               [os.path.abspath(p) for p in paths], root,
+                                               recipe))
     opts = dict(n_components=args.components, variance_ratio=args.variance,
                 align=not args.no_align, scale=args.scale, info=info)
     if args.in_memory:

@@ -18,6 +18,7 @@ import numpy as np
 from ..errors import InvalidInputError
 from ..model import Model, ModelInfo
 from ..pca import fit_pca
+from ..provenance import recipe_source_id, source_id_of
 from .expressions import transfer_blendshapes
 from .gp import gp_blend
 from .ref import RefConfig, cfhm_ref_pass_iter
@@ -32,6 +33,9 @@ from .scans import FaceScan, scans_from_face_model
 from .setup import CombinationSetup, SetupConfig, prepare
 
 __all__ = ["CombinationResult", "cfhm_gp", "cfhm_reg", "cfhm_ref", "combine", "METHODS"]
+
+#: Bump when a combination makes another model from the same inputs and settings.
+COMBINE_VERSION = "1"
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +81,14 @@ def _finish(
     else:
         expressions, expr_src = None, None
     report["expressions_from"] = expr_src
+    # The recipe: the inputs' declared ids and the method's discrete settings (counts,
+    # choices); timings and fitted floats are left out (they are measurements).
+    recipe = {k: v for k, v in report.items()
+              if isinstance(v, (str, int, bool)) and not k.startswith("seconds")}
     info = ModelInfo(
+        source_id=recipe_source_id(
+            f"cfhm-{method}", COMBINE_VERSION, recipe,
+            [source_id_of(head), source_id_of(face), source_id_of(tpl)]),
         name=f"cfhm-{method}",
         source_format="headrecon-combine",
         licence=f"derived from {head.info.name} ({head.info.licence}) and "

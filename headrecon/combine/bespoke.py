@@ -10,6 +10,7 @@ expressions, landmarks and regions.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from dataclasses import replace
 
@@ -69,7 +70,13 @@ def bespoke_model(
     extra = dict(parent.info.extra)
     extra["bespoke"] = {"label": label, "n_scans": int(len(sel)),
                         "of_scans": int(len(recon)), "parent": parent.info.name}
+    from ..provenance import recipe_source_id, source_id_of
+
+    h = hashlib.sha256(np.ascontiguousarray(sel, dtype=np.int64).tobytes()).hexdigest()
     info = replace(parent.info, name=f"{parent.info.name}-{label}",
+                   source_id=recipe_source_id(
+                       "bespoke", "1", {"label": label, "scans_sha256": h,
+                                        "n_components": k}, [source_id_of(parent)]),
                    provenance=f"bespoke {label!r} model: PCA of {len(sel)} of the "
                    f"{len(recon)} reconstructions of {parent.info.provenance}",
                    extra=extra)

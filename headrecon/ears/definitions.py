@@ -387,6 +387,14 @@ def with_ear_landmarks(model):
     for ICT-FaceKit models from :func:`headrecon.io.load_ict_facekit`)."""
     from dataclasses import replace
 
+    from ..provenance import recipe_source_id
+
     ears = ict_ear_landmarks(model)
     keep = [n for n in model.landmarks.names if not n.startswith("ear_")]
-    return replace(model, landmarks=model.landmarks.subset(keep).merge(ears))
+    # derived deterministically from the model: its source id says so (the artifacts of a
+    # model with and without the ear landmarks differ)
+    info = model.info
+    if info.source_id:
+        info = replace(info, source_id=recipe_source_id("ear-landmarks", "1", {},
+                                                        [info.source_id]))
+    return replace(model, landmarks=model.landmarks.subset(keep).merge(ears), info=info)

@@ -190,7 +190,11 @@ def lift_model(model: Model, bmap, template: Model, expressions=None, name: str 
     mean = bmap.apply(model.shape.mean)
     u, s = orthonormal_factor(interpolate_basis(model.shape, bmap))
     shape = PCAModel(mean, u, s**2, template.faces)
-    info = model.info.__class__(**{**model.info.to_dict(), "name": name,
+    from ..provenance import recipe_source_id, source_id_of
+
+    lifted = recipe_source_id("lift", "1", {"name": name},
+                              [source_id_of(model), source_id_of(template)])
+    info = model.info.__class__(**{**model.info.to_dict(), "name": name, "source_id": lifted,
                                    "provenance": f"{model.info.provenance} — carried onto "
                                    f"the {template.n_vertices}-vertex combined template by "
                                    "barycentric interpolation",

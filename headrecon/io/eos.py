@@ -64,6 +64,7 @@ from ..errors import FileFormatError, HeadreconError, ModelNotFoundError
 from ..landmarks import LandmarkSet, ibug_name
 from ..model import Model, ModelInfo
 from ..pca import PCAModel
+from ..provenance import files_source_id
 from ._common import pca_from_basis
 from .atomic import atomic_path
 from .mesh_io import _read_bytes
@@ -81,6 +82,10 @@ __all__ = [
     "save_eos",
     "eos_from_model",
 ]
+
+#: Bump when the import changes the model it makes from the same files (its source id,
+#: :mod:`headrecon.provenance`, keys the artifacts built for it).
+IMPORTER_VERSION = "1"
 
 log = logging.getLogger(__name__)
 
@@ -473,6 +478,9 @@ def load_sfm(
             uv=uv,
             uv_faces=uv_faces,
             info=ModelInfo(
+                source_id=files_source_id(
+                    "sfm", IMPORTER_VERSION,
+                    [q for q in (bin_path, blendshapes, landmarks, contours) if q is not None]),
                 name=bin_path.stem,
                 source_format="sfm",
                 licence="non-commercial (Surrey Face Model)",

@@ -47,6 +47,7 @@ import numpy as np
 from ..blendshapes import Blendshapes
 from ..errors import FileFormatError, HeadreconError
 from ..model import Model, ModelInfo
+from ..provenance import files_source_id
 from ._common import checked, faces_from, pca_from_scaled_modes
 from .mesh_io import _read_bytes
 
@@ -56,6 +57,10 @@ except ImportError:  # numpy < 2
     from numpy.core import multiarray as _multiarray
 
 __all__ = ["load_flame", "read_flame_arrays", "restricted_unpickle"]
+
+#: Bump when the import changes the model it makes from the same files (its source id,
+#: :mod:`headrecon.provenance`, keys the artifacts built for it).
+IMPORTER_VERSION = "1"
 
 
 class _Inert:
@@ -244,6 +249,10 @@ def load_flame(
             shape=shape,
             expressions=expressions,
             info=ModelInfo(
+                source_id=files_source_id(
+                    "flame", IMPORTER_VERSION, [path],
+                    settings={"n_shape": ns, "scale": scale,
+                              "orthonormalize": orthonormalize}),
                 name=name, source_format="flame",
                 licence="FLAME (MPI non-commercial scientific research licence)",
                 provenance=f"FLAME {path.name} imported by headrecon from {path}",

@@ -68,10 +68,16 @@ from ..blendshapes import Blendshapes
 from ..errors import FileFormatError, HeadreconError, ModelNotFoundError
 from ..landmarks import LandmarkSet, ibug_name
 from ..model import Model, ModelInfo
+from ..provenance import files_source_id
 from ._common import pca_from_scaled_modes
 from .mesh_io import _parse_obj, _read_bytes, read_obj_vertices
 
 __all__ = ["load_ict_facekit", "ICT_SEGMENTS", "ICT_N_VERTICES"]
+
+#: Bump when the import changes the model it makes from the same files (its source id,
+#: :mod:`headrecon.provenance`, keys the artifacts built for it).
+IMPORTER = "ict-facekit"
+IMPORTER_VERSION = "1"
 
 log = logging.getLogger(__name__)
 
@@ -280,7 +286,11 @@ def load_ict_facekit(
                 raise FileFormatError(root / INDICES, f"{key}: vertex ids outside [0, {n})")
             regions[region] = v
 
+    read = [root / INDICES, root / NEUTRAL, *(p for _, p in ids),
+            *(root / f"{name}.obj" for name in names)]
+    settings = {} if orthonormalize is None else {"orthonormalize": bool(orthonormalize)}
     info = ModelInfo(
+        source_id=files_source_id(IMPORTER, IMPORTER_VERSION, read, root, settings),
         name="ict-facekit",
         source_format="ict-facekit",
         licence="MIT (ICT-FaceKit)",

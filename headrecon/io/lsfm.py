@@ -27,10 +27,15 @@ import numpy as np
 
 from ..errors import FileFormatError, HeadreconError
 from ..model import Model, ModelInfo
+from ..provenance import files_source_id
 from ._common import checked, faces_from, flat_to_vertices, pca_from_basis
 from ._mat import get, read_mat
 
 __all__ = ["load_lsfm"]
+
+#: Bump when the import changes the model it makes from the same files (its source id,
+#: :mod:`headrecon.provenance`, keys the artifacts built for it).
+IMPORTER_VERSION = "1"
 
 
 def _orient(path: Path, comp: np.ndarray, n3: int, name: str) -> np.ndarray:
@@ -64,7 +69,9 @@ def load_lsfm(path: str | os.PathLike[str], *, scale: float = 1.0, name: str = "
         return Model(
             shape=shape,
             regions={"face": np.arange(len(mean_v))},
-            info=ModelInfo(name=name, source_format="lsfm",
+            info=ModelInfo(source_id=files_source_id("lsfm", IMPORTER_VERSION, [path],
+                                                     settings={"scale": scale}),
+                           name=name, source_format="lsfm",
                            licence="LSFM (non-commercial research licence)",
                            provenance=f"LSFM .mat imported by headrecon from {path}",
                            extra={"scale": scale, **facts}),

@@ -23,11 +23,16 @@ from pathlib import Path
 
 from ..errors import FileFormatError, HeadreconError
 from ..model import Model, ModelInfo
+from ..provenance import files_source_id
 from ._common import checked, faces_from, flat_to_vertices, pca_from_basis
 from ._mat import get, read_mat
 from .lsfm import _orient
 
 __all__ = ["load_lyhm"]
+
+#: Bump when the import changes the model it makes from the same files (its source id,
+#: :mod:`headrecon.provenance`, keys the artifacts built for it).
+IMPORTER_VERSION = "1"
 
 _FACE_KEYS = ("faces", "tri", "fcs", "trilist", "F", "shp.faces", "shp.tri", "shp.fcs",
               "shp.trilist")
@@ -50,7 +55,9 @@ def load_lyhm(path: str | os.PathLike[str], *, scale: float = 1.0, name: str = "
     try:
         return Model(
             shape=shape,
-            info=ModelInfo(name=name, source_format="lyhm",
+            info=ModelInfo(source_id=files_source_id("lyhm", IMPORTER_VERSION, [path],
+                                                     settings={"scale": scale}),
+                           name=name, source_format="lyhm",
                            licence="LYHM (academic licence, University of York)",
                            provenance=f"LYHM .mat imported by headrecon from {path}",
                            extra={"scale": scale, **facts}),

@@ -14,14 +14,19 @@ Layout (format version 1)::
     uv, uv_faces          (T, 2) float64, (F, 3) int64      (optional)
 
 ``metadata.json`` holds ``format`` ("headrecon-model"), ``format_version``, ``units``,
-``info`` (name, source_format, licence, provenance, extra), ``expression_names``,
+``info`` (name, source_format, licence, provenance, extra, source_id), ``expression_names``,
 ``landmark_names`` and ``region_names``. Files are read with ``allow_pickle=False`` and
 written atomically.
+
+``info.source_id`` (:mod:`headrecon.provenance`) keys the model's artifacts (empty: the
+model declared none). Files written before it existed (no ``source_id`` key) load with a
+source id derived from the file's SHA-256 (a WARNING says so once per file).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import zipfile
 from pathlib import Path
@@ -36,6 +41,8 @@ from ..model import Model, ModelInfo
 from ..pca import ORTHONORMAL_TOL, PCAModel
 
 __all__ = ["save_model", "load_model", "FORMAT_NAME", "FORMAT_VERSION"]
+
+log = logging.getLogger(__name__)
 
 # What zipfile/np.load raise on a corrupt archive: a flipped bit in a zip header can
 # announce an unknown compression method (NotImplementedError) or encryption
@@ -93,6 +100,23 @@ def _get(npz, key: str, path: Path) -> np.ndarray:
         raise FileFormatError(path, f"array {key!r} is corrupt: {exc}") from exc
 
 
+_WARNED: set[str] = set()
+
+
+def _undeclared_source_id(path: Path) -> str:
+    """The source id of a native file written before models declared one: the file's own
+    SHA-256 (WARNING once per file)."""
+    from ..provenance import files_source_id
+
+    sid = files_source_id("native-file", "1", [path])
+    if str(path) not in _WARNED:
+        _WARNED.add(str(path))
+        log.warning("%s declares no source id (written by an older headrecon); using its "
+                    "file's SHA-256 (%s): artifacts built for the model it was saved from "
+                    "are not found until it is re-imported or re-saved with one", path, sid)
+    return sid
+
+
 def load_model(path: str | os.PathLike[str], *, check: bool = True) -> Model:
     """Read a native model.
 
@@ -145,7 +169,9 @@ def load_model(path: str | os.PathLike[str], *, check: bool = True) -> Model:
             regions = {n: _get(npz, f"regions/{n}", path) for n in meta.get("region_names", [])}
             uv = _get(npz, "uv", path) if "uv" in npz.files else None
             uv_faces = _get(npz, "uv_faces", path) if "uv_faces" in npz.files else None
-            info = meta.get("info", {})
+            info = dict(meta.get("info", {}))
+            if "source_id" not in info:  # written before models declared one
+                info["source_id"] = _undeclared_source_id(path)
             model = Model(
                 shape=shape,
                 expressions=expressions,

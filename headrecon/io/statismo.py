@@ -60,10 +60,15 @@ import numpy as np
 from ..blendshapes import Blendshapes
 from ..errors import DependencyError, FileFormatError, HeadreconError
 from ..model import Model, ModelInfo
+from ..provenance import files_source_id
 from ._common import checked, faces_from, flat_to_vertices, pca_from_basis
 from .atomic import atomic_path
 
 __all__ = ["load_statismo", "save_statismo", "SUPPORTED_VERSIONS"]
+
+#: Bump when the import changes the model it makes from the same files (its source id,
+#: :mod:`headrecon.provenance`, keys the artifacts built for it).
+IMPORTER_VERSION = "1"
 
 log = logging.getLogger(__name__)
 
@@ -290,7 +295,9 @@ def load_statismo(
         return Model(
             shape=shape,
             expressions=expressions,
-            info=ModelInfo(name=name or path.stem, source_format="statismo",
+            info=ModelInfo(source_id=files_source_id("statismo", IMPORTER_VERSION, [path],
+                                                     settings={"scale": scale}),
+                           name=name or path.stem, source_format="statismo",
                            licence="see the model's own licence (statismo/BFM files carry "
                            "none)", provenance=f"statismo HDF5 imported by headrecon from "
                            f"{path}", extra=extra),

@@ -47,8 +47,8 @@ from .population import (
 )
 from .templates import Template, get_template
 
-__all__ = ["DefaultConfig", "SyntheticDefault", "TestHeads", "default_models", "toy_model",
-           "BUILD_VERSION"]
+__all__ = ["DefaultConfig", "SyntheticDefault", "TestHeads", "default_models",
+           "default_source_id", "toy_model", "BUILD_VERSION"]
 
 log = logging.getLogger(__name__)
 
@@ -172,12 +172,22 @@ class SyntheticDefault:
 # ----------------------------------------------------------------------------- build
 
 
+def default_source_id(config: DefaultConfig, role: str) -> str:
+    """The declared source id of the default's ``role`` model (``"head"``, ``"face"``):
+    its recipe (the build config, the role) and :data:`BUILD_VERSION` — the same on any
+    machine and thread count, although the float64 bytes of the PCA are not."""
+    from ..provenance import recipe_source_id
+
+    return recipe_source_id("synthetic-default", BUILD_VERSION,
+                            {"config": asdict(config), "role": role})
+
+
 def _model(shape: PCAModel, template: _TemplateData, expressions: Blendshapes | None, name: str,
-           provenance: str, extra: dict) -> Model:
+           provenance: str, extra: dict, source_id: str) -> Model:
     return Model(shape=shape, expressions=expressions, landmarks=template.landmarks,
                  regions=dict(template.regions),
                  info=ModelInfo(name=name, source_format="synthetic", licence=LICENCE,
-                                provenance=provenance, extra=extra))
+                                provenance=provenance, extra=extra, source_id=source_id))
 
 
 _PROV_HEAD = ("Synthetic (headrecon.synthetic): PCA of {n} procedural heads on the coarse "
@@ -279,9 +289,11 @@ def _assemble(config: DefaultConfig, arrays: Mapping[str, np.ndarray], build_s: 
     extra = {"build_version": BUILD_VERSION, **asdict(config),
              "synthetic_config": asdict(config)}
     head = _model(pca("head", head_t.faces), head_t, expr, "synthetic-head",
-                  _PROV_HEAD.format(n=n_h), {**extra, "synthetic_template": "head"})
+                  _PROV_HEAD.format(n=n_h), {**extra, "synthetic_template": "head"},
+                  default_source_id(config, "head"))
     face = _model(pca("face", face_t.faces), face_t, None, "synthetic-face",
-                  _PROV_FACE.format(n=n_f), {**extra, "synthetic_template": "face"})
+                  _PROV_FACE.format(n=n_f), {**extra, "synthetic_template": "face"},
+                  default_source_id(config, "face"))
     labels = Labels(np.asarray(arrays["group"], np.int64), np.asarray(arrays["sex"]),
                     np.asarray(arrays["age"]))
     ind = Individuals(np.asarray(arrays["latents"]), labels, np.asarray(arrays["seeds"], np.int64))
@@ -401,4 +413,12 @@ def toy_model(n_individuals: int = 40, n_components: int = 12, seed: int = 0) ->
                  info=ModelInfo(name="synthetic-toy", source_format="synthetic", licence=LICENCE,
                                 provenance=f"Synthetic toy model: PCA of {n_individuals} "
                                            "procedural heads on a 865-vertex template.",
-                                extra={"build_version": BUILD_VERSION, "seed": seed}))
+                                extra={"build_version": BUILD_VERSION, "seed": seed},
+                                source_id=_toy_source_id(n_individuals, n_components, seed)))
+
+
+def _toy_source_id(n_individuals: int, n_components: int, seed: int) -> str:
+    from ..provenance import recipe_source_id
+
+    return recipe_source_id("synthetic-toy", BUILD_VERSION, {
+        "n_individuals": n_individuals, "n_components": n_components, "seed": seed})

@@ -39,6 +39,7 @@ from ..errors import InvalidInputError
 from ..mesh import Mesh
 from ..model import Model, ModelInfo
 from ..pca import PCAModel
+from ..provenance import recipe_source_id
 from .default import BUILD_VERSION, LICENCE, DefaultConfig, SyntheticDefault, default_models
 from .population import Individuals
 from .templates import get_template
@@ -182,7 +183,9 @@ def paper_regime(config: PaperRegimeConfig | None = None, cache_dir=None) -> Pap
         provenance=f"Synthetic combined template S_t: the '{COMBINED_TEMPLATE}' template "
         "at the head population's mean (headrecon.synthetic.paper). No scan data.",
         extra={"synthetic_template": COMBINED_TEMPLATE, "synthetic_config": asdict(build_cfg),
-               "build_version": BUILD_VERSION, "paper_regime": asdict(cfg)})
+               "build_version": BUILD_VERSION, "paper_regime": asdict(cfg)},
+        source_id=recipe_source_id("synthetic-paper-template", BUILD_VERSION,
+                                   {"paper_regime": asdict(cfg)}))
     template = Model(shape=shape, expressions=None, landmarks=t.landmarks,
                      regions=dict(t.regions), info=info)
     scans = d.face_individuals.take(np.arange(cfg.n_scans))
