@@ -174,13 +174,7 @@ def learned_correction(model, dmap, lcfg, vcfg, n, metric, cache):
     learned on ``n`` calibration renders (cached)."""
     from tqdm import tqdm
 
-    from headrecon.cache import cache_dir
-    from headrecon.fitting.correction import (
-        correction_path,
-        learn_correction,
-        load_correction,
-        save_correction,
-    )
+    from headrecon.fitting.correction import build_correction, learn_correction
     from headrecon.reconstruct.noise import observation_key
     from headrecon.render.calibration import (
         CalibrationConfig,
@@ -189,21 +183,21 @@ def learned_correction(model, dmap, lcfg, vcfg, n, metric, cache):
     )
 
     key = observation_key(lcfg, vcfg)
-    path = correction_path(model.digest(), f"{key}.r{n}", cache_dir(cache) / "fit_corrections")
-    if path.exists():
-        corr = load_correction(path)
-    else:
+
+    def learn():
         cal = CalibrationConfig(n_renders=n, landmarker=lcfg)
         with tqdm(total=n, desc=f"correction renders ({model.info.name})") as bar:
             data = correction_data(model, calibration_iter(model, cal, dense_map=dmap,
                                                            cache=cache),
                                    fit_config=vcfg, dense_map=dmap,
                                    progress=lambda k: bar.update(1))
-        corr = learn_correction(data, model_digest=model.digest(), fit_key=key,
+        return learn_correction(data, model_digest=model.digest(), fit_key=key,
                                 expression_names=tuple(model.expression_names),
                                 metric=metric, source=f"{n} calibration renders (seed "
                                 f"{cal.seed})")
-        save_correction(corr, path)
+
+    # the artifact store: keyed by the model's source id, the fits' key and the renders
+    corr = build_correction(model, key, learn, cache, settings={"n_renders": n})
     h = corr.heldout
     print(f"{model.info.name}: fit correction from {corr.n_renders} renders, ridges "
           f"{corr.ridges}; cross-validated on them: pose {h['pose_deg'][0]:.2f} -> "
@@ -263,8 +257,8 @@ def main() -> None:
                          "(headrecon.fitting.correction) learned on N calibration renders "
                          "of the fitting model's own samples (headrecon.render.calibration, "
                          "seed 1217: other heads and poses than these renders), fitted with "
-                         "the same settings; rows tagged +corr; cached per model, settings "
-                         "and N under the cache's fit_corrections/")
+                         "the same settings; rows tagged +corr; an artifact of the cache's "
+                         "store per model, settings and N (kind fit-correction)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
 

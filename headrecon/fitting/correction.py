@@ -42,7 +42,8 @@ import numpy as np
 
 from ..errors import FileFormatError, InvalidInputError
 
-__all__ = ["CorrectionData", "FitCorrection", "RIDGES", "correction_path", "find_correction",
+__all__ = ["CorrectionData", "FitCorrection", "RIDGES", "CORRECTION_KIND", "build_correction",
+           "correction_settings", "find_correction",
            "head_angles", "learn_correction", "load_correction", "save_correction"]
 
 log = logging.getLogger(__name__)
@@ -184,12 +185,17 @@ class FitCorrection:
                 np.einsum("bij,bjk->bik", undo, np.asarray(R, np.float64)))
 
     def check(self, model, fit_key: str) -> None:
-        """Raise :class:`InvalidInputError` unless this correction is for ``model``'s
-        fits of key ``fit_key``."""
-        if self.model_digest != model.digest():
-            raise InvalidInputError(f"fit correction: measured for model digest "
-                                    f"{self.model_digest}, got {model.info.name!r} "
-                                    f"({model.digest()})")
+        """Raise :class:`InvalidInputError` unless this correction fits ``model``'s fits
+        of key ``fit_key``: its identity modes and expressions (it is found by the
+        model's declared source id; ``model_digest`` is a record only)."""
+        names = tuple(model.expression_names)
+        if (self.n_identity != model.shape.n_components
+                or tuple(self.expression_names) != names):
+            raise InvalidInputError(f"fit correction: measured for a model of "
+                                    f"{self.n_identity} identity modes and expressions "
+                                    f"{list(self.expression_names)[:3]}..., got "
+                                    f"{model.info.name!r} with {model.shape.n_components} "
+                                    f"and {list(names)[:3]}...")
         if self.fit_key != fit_key:
             raise InvalidInputError(f"fit correction: measured on fits {self.fit_key!r}, "
                                     f"these are {fit_key!r}")
@@ -278,9 +284,14 @@ def learn_correction(data: CorrectionData, *, model_digest: str, fit_key: str,
 # ----------------------------------------------------------------------------- storage
 
 
-def correction_path(model_digest: str, fit_key: str, directory) -> Path:
-    """``<directory>/<model digest>.<fit key, + as _>.npz``."""
-    return Path(directory) / f"{model_digest}.{fit_key.replace('+', '_')}.npz"
+#: The artifact kind of a fit correction (:mod:`headrecon.artifacts`).
+CORRECTION_KIND = "fit-correction"
+
+
+def correction_settings(fit_key: str, **settings) -> dict:
+    """The settings that key a correction: the fits' key and any further settings of its
+    calibration (e.g. ``n_renders``)."""
+    return {"fit_key": fit_key, **settings}
 
 
 def save_correction(corr: FitCorrection, path: str | os.PathLike[str]) -> Path:
@@ -334,14 +345,41 @@ def load_correction(path: str | os.PathLike[str]) -> FitCorrection:
                          meta.get("source", ""))
 
 
-def find_correction(model, fit_key: str, cache=None) -> FitCorrection | None:
-    """The cached correction (``<cache>/fit_corrections/``) of ``model``'s fits of key
-    ``fit_key``, or None."""
-    from ..cache import cache_dir
+def find_correction(model, fit_key: str, cache=None, *, settings: dict | None = None,
+                    store=None) -> FitCorrection | None:
+    """The stored correction of ``model``'s fits of key ``fit_key`` (artifact
+    :data:`CORRECTION_KIND`, keyed by the model's declared source id and
+    :func:`correction_settings`), checked against the model, or None."""
+    from ..artifacts import default_store
+    from ..provenance import source_id_of
 
-    path = correction_path(model.digest(), fit_key, cache_dir(cache) / "fit_corrections")
-    if not path.exists():
-        return None
-    corr = load_correction(path)
-    corr.check(model, fit_key)
+    store = default_store(cache) if store is None else store
+    art = store.get(CORRECTION_KIND, source_id_of(model),
+                    correction_settings(fit_key, **(settings or {})))
+    return None if art is None else _checked(art, model, fit_key)
+
+
+def build_correction(model, fit_key: str, learn, cache=None, *,
+                     settings: dict | None = None, store=None) -> FitCorrection:
+    """The stored correction of ``model``'s fits of key ``fit_key``, learned by
+    ``learn()`` (returns a :class:`FitCorrection`) and stored when there is none — once,
+    when processes ask together (:meth:`~headrecon.artifacts.ArtifactStore.build_once`)."""
+    from ..artifacts import default_store
+    from ..provenance import source_id_of
+
+    store = default_store(cache) if store is None else store
+    art = store.build_once(CORRECTION_KIND, source_id_of(model),
+                           correction_settings(fit_key, **(settings or {})),
+                           lambda tmp: save_correction(learn(), tmp))
+    return _checked(art, model, fit_key)
+
+
+def _checked(art, model, fit_key: str) -> FitCorrection:
+    from ..artifacts import ArtifactError
+
+    corr = load_correction(art.path)
+    try:
+        corr.check(model, fit_key)
+    except InvalidInputError as e:
+        raise ArtifactError(f"fit correction artifact {art.path}: {e}") from None
     return corr

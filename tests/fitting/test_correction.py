@@ -8,7 +8,6 @@ import torch
 from headrecon.camera import Camera, axis_angle_to_matrix, matrix_to_axis_angle
 from headrecon.fitting.correction import (
     CorrectionData,
-    correction_path,
     head_angles,
     learn_correction,
     load_correction,
@@ -101,8 +100,7 @@ def test_files_round_trip_and_bad_ones_are_refused(rng, tmp_path):
 
     corr = learn_correction(_biased_fits(40, rng), model_digest="abc", fit_key="m+fit-1",
                             expression_names=("a", "b", "c"))
-    path = save_correction(corr, correction_path("abc", "m+fit-1", tmp_path))
-    assert path.name == "abc.m_fit-1.npz"
+    path = save_correction(corr, tmp_path / "c.npz")
     back = load_correction(path)
     np.testing.assert_array_equal(back.coefficients, corr.coefficients)
     np.testing.assert_array_equal(back.rotation, corr.rotation)
@@ -113,8 +111,36 @@ def test_files_round_trip_and_bad_ones_are_refused(rng, tmp_path):
     bad.write_bytes(b"not a zip")
     with pytest.raises(FileFormatError, match="bad.npz"):
         load_correction(bad)
-    with pytest.raises(InvalidInputError, match="digest"):
+    with pytest.raises(InvalidInputError, match="identity modes"):
         back.check(face_model(rows=8, cols=8, n_identity=2), "m+fit-1")
     with pytest.raises(InvalidInputError, match="at least"):
         learn_correction(_biased_fits(5, rng), model_digest="a", fit_key="k",
                          expression_names=("a", "b", "c"))
+
+
+def test_a_correction_is_learned_once_into_the_store_and_found_by_source_id(rng, tmp_path):
+    """Keyed by the model's declared source id, the fits' key and the renders; learned
+    on first use, then read; another number of renders is another artifact."""
+    from types import SimpleNamespace
+
+    from headrecon.fitting.correction import build_correction, find_correction
+
+    corr = learn_correction(_biased_fits(40, rng), model_digest="abc", fit_key="m+fit-1",
+                            expression_names=("a", "b", "c"))
+    model = SimpleNamespace(info=SimpleNamespace(source_id="test@1:stub", name="stub"),
+                            shape=SimpleNamespace(n_components=corr.n_identity),
+                            expression_names=("a", "b", "c"))
+    calls = []
+
+    def learn():
+        calls.append(1)
+        return corr
+
+    assert find_correction(model, "m+fit-1", tmp_path, settings={"n_renders": 40}) is None
+    a = build_correction(model, "m+fit-1", learn, tmp_path, settings={"n_renders": 40})
+    b = build_correction(model, "m+fit-1", learn, tmp_path, settings={"n_renders": 40})
+    assert len(calls) == 1
+    np.testing.assert_array_equal(a.coefficients, b.coefficients)
+    got = find_correction(model, "m+fit-1", tmp_path, settings={"n_renders": 40})
+    np.testing.assert_array_equal(got.rotation, corr.rotation)
+    assert find_correction(model, "m+fit-1", tmp_path, settings={"n_renders": 80}) is None
