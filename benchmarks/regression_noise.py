@@ -8,9 +8,10 @@ own random samples from those seeds. Each head is rendered once (yaw cycling thr
 ``--yaws``, :func:`headrecon.render.render_test_views`), fitted (dense landmarks) and its
 ears lifted as ``headrecon reconstruct`` does (:func:`headrecon.reconstruct.noise.observe_views`).
 The calibration views give the noise (:func:`headrecon.reconstruct.noise.fit_noise`),
-written to ``<cache>/regression_noise/`` or, with ``--write package``, to
-``headrecon/data/regression_noise/`` (the synthetic default's and ICT-FaceKit's ship
-there). The held-out views give the coverage table (3D, in correspondence on the model's
+written to the artifact store (kind ``noise``, keyed by the model's source id, the
+regressor config and the fits' key): ``<cache>/artifacts/noise/`` or, with ``--write
+package``, ``headrecon/data/artifacts/noise/`` (the synthetic default's and ICT-FaceKit's
+ship there). The held-out views give the coverage table (3D, in correspondence on the model's
 template, model frame; χ²₃ quantiles), per region, for every observation and for the noise-free
 conditional, and a reliability plot. Two measures: ``mah`` — the squared 3D Mahalanobis
 distance of the true vertex under the predicted 3x3 covariance against the χ²₃ quantiles
@@ -202,7 +203,6 @@ def main() -> None:
     import logging
 
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
-    from headrecon.cache import cache_dir
     from headrecon.cli._common import pipeline_fit_config
     from headrecon.cli.ears import _ensure_ears
     from headrecon.evaluation.reconstruction import EVAL_REGIONS
@@ -217,9 +217,8 @@ def main() -> None:
         chi2_3_quantile,
         coverage,
         fit_noise,
-        noise_path,
         observation_key,
-        save_noise,
+        store_noise,
     )
     from headrecon.reconstruct.observe import EAR_REFIT_SIGMA
 
@@ -260,11 +259,12 @@ def main() -> None:
                       detector=observation_key(lcfg, fcfg),
                       source=f"{len(cal)} renders{heads} (seeds {args.calibration_seed}, "
                       f"{args.calibration_heads} each, yaws {yaws}, {args.size} px)")
-    directory = (REPO / "headrecon" / "data" / "regression_noise" if args.write == "package"
-                 else cache_dir(args.cache_dir) / "regression_noise")
-    path = save_noise(noise, noise_path(noise.model_digest, noise.regressor_key, directory,
-                                        noise.detector))
-    print(f"wrote {path}")
+    from headrecon.artifacts import SHIPPED_ROOT, ArtifactStore, default_store
+
+    store = (ArtifactStore(SHIPPED_ROOT, read_only=()) if args.write == "package"
+             else default_store(args.cache_dir))
+    art = store_noise(noise, model, cfg, store=store)
+    print(f"wrote {art.path} (artifact noise {art.key} of {art.source_id})")
     noisy = reg.with_noise(noise)
     table = {"model": model.info.name, "calibration": noise.source,
              "heldout": f"{len(held)} renders{heads} (seeds {args.heldout_seed})",

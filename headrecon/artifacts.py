@@ -264,6 +264,8 @@ class ArtifactStore:
                         rec = json.loads(p.read_text(encoding="utf-8"))
                     except (OSError, ValueError):
                         continue
+                    if not isinstance(rec, dict) or "record_version" not in rec:
+                        continue  # another JSON file beside the artifacts (a CLI config)
                     yield {**rec, "root": str(root)}
 
     # ------------------------------------------------------------------ writing

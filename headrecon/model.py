@@ -152,9 +152,10 @@ class Model:
         return x
 
     def digest(self) -> str:
-        """A short stable digest of the shape this model describes (see
-        :func:`model_digest`); caches of derived data (regressors, dense maps) are keyed
-        by it."""
+        """A short digest of the float64 arrays of this model (see :func:`model_digest`).
+        It changes with the BLAS thread count and the CPU that computed them, so nothing
+        is keyed by it: artifacts are keyed by the declared ``info.source_id``
+        (:mod:`headrecon.artifacts`); files record it for information only."""
         return model_digest(self)
 
     # ------------------------------------------------------------------ new models
@@ -275,9 +276,10 @@ class ShapeProbe:
     synthetic default is built from code on first use, and numpy's and torch's SIMD
     kernels round differently on AVX2 and AVX-512 — gets another digest although it is the
     same model to 1e-7 (measured: the head model's residual variance on 240 population
-    heads agreed with the shipped calibration's to 6e-8, relative). Files keyed by the
-    digest (dense maps, noise calibrations) also carry a probe, and a lookup that finds no
-    file with the digest accepts one whose probe matches.
+    heads agreed with the shipped calibration's to 6e-8, relative). Artifacts are found by
+    the model's declared source id (:mod:`headrecon.artifacts`); those built from the
+    model's geometry (dense maps, noise calibrations, regressors) carry a probe, checked
+    when they are loaded: a mismatch is an error, never a fallback.
 
     Attributes:
         structure: 16 hex digits of SHA-1 over the integers: vertex count, triangles,

@@ -332,7 +332,8 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
         "landmarker": args.landmarker,
         "fit_overrides": {} if fit_config is None else fit_config.overrides(),
         "ear_refit_sigma": refit_sigma(args),
-        "models": [{"name": n, "model": s, "vertices": m.n_vertices,
+        "models": [{"name": n, "model": s, "source_id": m.info.source_id,
+                    "vertices": m.n_vertices,
                     "components": m.shape.n_components}
                    for n, s, m in zip(names, args.models, models, strict=True)],
         "scores": [{**sc.summary(), "per_view": sc.per_view} for sc in scores],

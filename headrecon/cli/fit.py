@@ -71,6 +71,7 @@ def _fit_one(args: argparse.Namespace, model, layer, out: Path) -> tuple[dict, s
         "image": str(args.image),
         "model": str(args.model),
         "landmark_scheme": fitted.scheme,
+        "artifacts": [dict(a) for a in fitted.artifacts],
         "landmarks": {"names": list(res.landmark_names),
                       "target_px": res.landmarks_2d[0].tolist(),
                       "fitted_px": res.landmarks_fitted[0].tolist(),

@@ -392,7 +392,6 @@ def _dense_map(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from ..cache import cache_dir
     from ..fitting.dense import (
         DENSE_GROUPS,
         canonical_face_mesh,
@@ -440,17 +439,21 @@ def _dense_map(args: argparse.Namespace) -> int:
     dm = refine_dense_map(model, start, obs)
     if args.error_modes:
         dm = error_modes(dm, obs, args.error_modes)
-    # maps of another face mesh get their own name: the default one stays where it is
-    suffix = "" if args.landmarker == "mesh" else f".{args.landmarker}"
-    out = (Path(args.output) if args.output else
-           cache_dir(args.cache_dir) / "dense_maps" / f"{model.digest()}{suffix}.npz")
-    dm.save(out)
+    # without -o: into the artifact store, keyed by the model's source id and the
+    # detections (a map of another face mesh has its own key)
+    if args.output:
+        out = dm.save(Path(args.output))
+    else:
+        from ..fitting.dense import store_refined_map
+
+        out = store_refined_map(dm, model, cache_dir=args.cache_dir).path
     write_config(out.parent, f"{out.stem}.dense-map", args, output=str(out))
-    summary = {"model": model.info.name, "digest": model.digest(), "output": str(out),
+    summary = {"model": model.info.name, "source_id": model.info.source_id,
+               "output": str(out),
                "kept": len(dm), "dropped": dm.n_dropped, "renders": args.renders,
                "faces_found": found, "seed": args.seed, "detector": dm.detector,
                "error_modes": args.error_modes}
-    lines = [f"{model.info.name} (digest {model.digest()}): {len(dm)} of 468 face-mesh "
+    lines = [f"{model.info.name} ({model.info.source_id}): {len(dm)} of 468 face-mesh "
              f"points kept, {dm.n_dropped} dropped; refined on {found} of {args.renders} "
              f"renders (seed {args.seed})"]
     ev = np.linalg.eigvalsh(dm.covariance)
@@ -495,8 +498,9 @@ def _register_dense_map(msub: argparse._SubParsersAction) -> None:
         "dense-map", help="map the detector's 468 face-mesh points onto a model",
         description="Register MediaPipe's canonical face mesh onto the model's mean (NICP), "
         "then refine the map on renders of model samples run through the detector and "
-        "measure each point's 2D error covariance. Written to <cache>/dense_maps/<model "
-        "digest>.npz (where headrecon.fitting.dense.dense_map_for looks) unless -o.")
+        "measure each point's 2D error covariance. Written to the artifact store "
+        "(<cache>/artifacts/dense-map/, keyed by the model's source id and the detections: "
+        "where headrecon.fitting.dense.dense_map_for looks) unless -o.")
     d.add_argument("model", help="model: native .npz, cached name or synthetic-face")
     d.add_argument("--renders", type=int, default=60, help="calibration renders (default 60)")
     d.add_argument("--held-out", type=int, default=0, metavar="N",
@@ -511,10 +515,9 @@ def _register_dense_map(msub: argparse._SubParsersAction) -> None:
                    "benchmark renders they made the fits worse, docs/fitting.md)")
     d.add_argument("--landmarker", choices=LANDMARKER_MODELS, default="mesh",
                    help="face mesh network whose detections the map is refined on "
-                   "(LandmarkerConfig.model; default mesh). A map of 'attention' is written "
-                   "to <cache>/dense_maps/<digest>.attention.npz and found by "
-                   "dense_map_for(model, detector=LandmarkerConfig(model='attention')"
-                   ".points_key)")
+                   "(LandmarkerConfig.model; default mesh). A map of 'attention' has a key "
+                   "of its own and is found by dense_map_for(model, "
+                   "detector=LandmarkerConfig(model='attention').points_key)")
     d.add_argument("-o", "--output", default=None, help="output .npz")
     add_cache_flag(d)
     add_json_flag(d)

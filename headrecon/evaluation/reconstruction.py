@@ -293,6 +293,8 @@ class ReconstructionScores:
             the same vertices, so the pooled AUC is the mean of the views' — each view's
             ``auc_fine`` is in ``per_view`` — and the views of one head are averaged
             first: they share the head); NaN with fewer than two heads.
+        artifacts: the stored artifacts the model's regressor came from
+            (``HeadRegressor.artifacts``), listed in the evaluation JSON.
     """
 
     model: str
@@ -306,6 +308,7 @@ class ReconstructionScores:
     seconds: float = 0.0
     vertex_mean_mm: np.ndarray | None = None
     auc_se: float = float("nan")
+    artifacts: tuple = ()
 
     def summary(self) -> dict:
         return {
@@ -316,6 +319,7 @@ class ReconstructionScores:
                             "failure_rate": c.failure_rate} for r, c in self.regions.items()},
             "mm": self.mm, "n_views": self.n_views, "n_failed": self.n_failed,
             "seconds": self.seconds, "method": self.methods(),
+            "artifacts": [dict(a) for a in self.artifacts],
         }
 
     def methods(self) -> str:
@@ -541,7 +545,9 @@ def evaluate_reconstruction(
                 row["mean_mm"] = float(fin.mean()) if fin.size else float("inf")
             seconds = (sum(row.get("seconds") or 0.0 for row in per_view)
                        if mode == "fitted" else time.perf_counter() - t0)
-            out.append(_score(name, mode, errors, tests, per_view, seconds, max_error))
+            out.append(dataclasses.replace(
+                _score(name, mode, errors, tests, per_view, seconds, max_error),
+                artifacts=tuple(reg.artifacts)))
     return out
 
 

@@ -33,11 +33,11 @@ A map is built once per model and keyed by :meth:`headrecon.Model.digest`:
    a truncated Gaussian). Measured (docs/fitting.md): the face oval carries the largest
    covariances, elongated along the outline on the synthetic face, ICT-FaceKit and the
    Surrey model (the detector slides them), across it on the coarse synthetic head.
-3. :func:`dense_map_for`: a committed map in ``headrecon/data/dense_maps/<digest>.npz``,
-   else the cache's ``<cache>/dense_maps/<digest>.npz``, else a refined map with the same
-   :func:`mean_digest` or a matching :func:`mean_probe` (the same mean built on another
-   CPU), else the initial map (built, cached and returned, with a log line
-   saying it is unrefined).
+3. :func:`dense_map_for`: the refined map of the model's declared source id and the
+   detector in the artifact store (:mod:`headrecon.artifacts`; the cache's, then the
+   shipped ``headrecon/data/artifacts/dense-map/``), its shape probe checked on loading,
+   else the initial map (built once into the store and returned, with a warning saying
+   it is unrefined).
 
 The render + detect side that produces :class:`DenseObservations` lives at the edge
 (:mod:`headrecon.render.calibration`, CLI ``headrecon models dense-map``).
@@ -55,7 +55,6 @@ import math
 import os
 import zipfile
 from dataclasses import dataclass, field, replace
-from importlib import resources
 from pathlib import Path
 from typing import NamedTuple
 
@@ -88,6 +87,8 @@ __all__ = [
     "dense_name",
     "dense_residuals",
     "find_refined_map",
+    "refined_settings",
+    "store_refined_map",
     "initial_dense_map",
     "mean_digest",
     "mean_probe",
@@ -181,9 +182,11 @@ class DenseMap:
         detector: :attr:`headrecon.landmarks2d.LandmarkerConfig.points_key` of the
             detections a refined map was refined on (maps written before the key was
             recorded read as :data:`LEGACY_DETECTOR`); ``""`` for an unrefined map.
-        probe: :func:`mean_probe` of the model (``None`` in older files): what
-            :func:`dense_map_for` compares, within a tolerance, when neither digest
-            matches — the same model built on another CPU has other digests.
+        probe: :func:`mean_probe` of the model (``None`` in older files): checked by
+            :meth:`check_model` within a tolerance (the map is found by the model's
+            declared source id, never by a digest).
+        artifact: the store's record of the file it was read from (``Artifact.to_dict()``:
+            kind, key, path...; not saved), for results to list.
     """
 
     point_ids: np.ndarray
@@ -199,6 +202,7 @@ class DenseMap:
     mode_covariance: np.ndarray | None = None
     detector: str = ""
     probe: ShapeProbe | None = None
+    artifact: dict | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         ids = as_array(self.point_ids, "point_ids", shape=(None,), dtype=np.int64)
@@ -267,12 +271,14 @@ class DenseMap:
         return self.landmarks().positions(vertices)
 
     def check_model(self, model: Model) -> None:
-        """Raise :class:`InvalidInputError` unless the map was built for ``model``."""
-        digest = model.digest()
-        if digest != self.model_digest:
+        """Raise :class:`InvalidInputError` unless the map fits ``model``: its shape probe
+        (:func:`mean_probe`: the mean, topology, regions and iBUG-68 landmarks, within
+        1e-3 mm) matches, or, for a map without one, its vertex ids are the model's."""
+        if self.probe is not None and not self.probe.matches(mean_probe(model)):
             raise InvalidInputError(
-                f"dense map: built for model digest {self.model_digest}, got model "
-                f"{model.info.name!r} with digest {digest}")
+                f"dense map: built for a model of another mean shape or topology than "
+                f"{model.info.name!r} (its shape probe differs; made for digest "
+                f"{self.model_digest})")
         if len(self) and self.triangles.max() >= model.n_vertices:
             raise InvalidInputError(f"dense map: vertex ids beyond the model's "
                                     f"{model.n_vertices} vertices")
@@ -1012,117 +1018,106 @@ def error_modes(dense_map: DenseMap, observations: DenseObservations, n_modes: i
     return replace(dense_map, modes=modes, mode_covariance=cov)
 
 
-# ----------------------------------------------------------------------------- cache
-def _map_files(cache_root: Path) -> list:
-    """Committed maps first (package data), then cached ones."""
-    out = []
-    ref = resources.files("headrecon").joinpath("data/dense_maps")
-    if ref.is_dir():
-        out += sorted((p for p in ref.iterdir() if p.name.endswith(".npz")),
-                      key=lambda p: p.name)
-    folder = cache_root / "dense_maps"
-    if folder.is_dir():
-        out += sorted(folder.glob("*.npz"))
-    return out
+# ----------------------------------------------------------------------------- store
+#: Artifact kinds (:mod:`headrecon.artifacts`): a map refined on renders (settings: the
+#: detections' points key) and the initial NICP map (settings: the DenseMapConfig).
+REFINED_KIND = "dense-map"
+INITIAL_KIND = "dense-map-initial"
 
 
-def _load_ref(ref) -> DenseMap:
-    with resources.as_file(ref) as p:
-        return DenseMap.load(p)
+def refined_settings(detector: str | None = None) -> dict:
+    """The settings that key a refined map: the detections' points key (default: the
+    default landmarker's)."""
+    return {"detector": default_points_key() if detector is None else detector}
+
+
+def _load_artifact(art, model: Model) -> DenseMap:
+    """The map in artifact ``art``, checked against ``model`` (its shape probe).
+
+    Raises:
+        ArtifactError: the file is not a dense map, or one of a model of another mean
+            shape or topology, naming the file and the model.
+    """
+    from ..artifacts import ArtifactError
+
+    try:
+        m = DenseMap.load(art.path)
+        m.check_model(model)
+    except (FileFormatError, InvalidInputError) as e:
+        raise ArtifactError(f"dense map artifact {art.path} of {model.info.name!r} "
+                            f"({art.source_id}): {e}") from None
+    return replace(m, artifact=art.to_dict())
 
 
 def find_refined_map(model: Model, *, cache_dir: str | os.PathLike[str] | None = None,
-                     detector: str | None = None) -> DenseMap | None:
+                     detector: str | None = None, store=None) -> DenseMap | None:
     """The refined dense map of ``model`` for the detections of ``detector`` (a
     :attr:`headrecon.landmarks2d.LandmarkerConfig.points_key`; default the default
     landmarker's), or None; looks only, builds and writes nothing.
 
-    In this order: a refined map with the model's :meth:`headrecon.Model.digest`
-    (``headrecon/data/dense_maps/<digest>.npz`` — the synthetic default's and
-    ICT-FaceKit's — then ``<cache>/dense_maps/<digest>.npz``, where ``headrecon models
-    dense-map`` writes); a refined committed or cached map with the same
-    :func:`mean_digest` (a model that differs only in its modes or its non-iBUG landmarks)
-    or a matching :func:`mean_probe` (the same model built on another CPU, whose float64
-    bytes differ in the last bits): returned re-labelled with this model's digest, and a
-    log line says so. Maps refined on other detections are passed over (with a warning
-    for one named by the digest).
+    Artifact kind :data:`REFINED_KIND` keyed by the model's declared source id
+    (:func:`headrecon.provenance.source_id_of`) and :func:`refined_settings`: in the cache's
+    store (``<cache>/artifacts/dense-map/``, where ``headrecon models dense-map`` writes),
+    then the shipped one (``headrecon/data/artifacts/dense-map/``: the synthetic default's
+    and ICT-FaceKit's). The map's shape probe (:func:`mean_probe`) is checked on loading.
+
+    Raises:
+        ArtifactError: the stored map belongs to a model of another shape.
     """
-    from ..cache import cache_dir as _cache_dir
+    from ..artifacts import default_store
+    from ..provenance import source_id_of
 
     _check_model(model)
-    want = default_points_key() if detector is None else detector
-    digest = model.digest()
-    files = _map_files(_cache_dir(cache_dir))
-    passed_over = []
-    for ref in files:
-        if ref.name != f"{digest}.npz":
-            continue
-        try:
-            m = _load_ref(ref)
-            m.check_model(model)
-        except (FileFormatError, InvalidInputError) as e:
-            log.warning("%s; ignoring it", e)
-            continue
-        if m.refined and m.detector == want:
-            return m
-        if m.refined:
-            passed_over.append((ref.name, m.detector))
-    mdig, probe = mean_digest(model), mean_probe(model)
-    for ref in files:
-        try:
-            m = _load_ref(ref)
-        except FileFormatError:
-            continue
-        if (m.refined and m.detector == want
-                and (m.mean_digest == mdig or probe.matches(m.probe))):
-            log.info("dense map for %r: reusing %s (%s, a model with the same mean shape "
-                     "and topology)", model.info.name, ref.name, m.source)
-            return replace(m, model_digest=digest)
-    for name, det in passed_over:  # said only when no map of the detector was found
-        log.warning("dense map %s was refined on %r detections, not %r; ignoring it "
-                    "(refine it again with `headrecon models dense-map`)", name, det, want)
-    return None
+    store = default_store(cache_dir) if store is None else store
+    art = store.get(REFINED_KIND, source_id_of(model), refined_settings(detector))
+    return None if art is None else _load_artifact(art, model)
+
+
+def store_refined_map(dense_map: DenseMap, model: Model, *,
+                      cache_dir: str | os.PathLike[str] | None = None, store=None):
+    """Write a refined map of ``model`` to the artifact store (keyed by its detector);
+    returns the :class:`~headrecon.artifacts.Artifact`."""
+    from ..artifacts import default_store
+    from ..provenance import source_id_of
+
+    if not dense_map.refined:
+        raise InvalidInputError(f"dense map: expected a refined map, got {dense_map.source!r}")
+    dense_map.check_model(model)
+    store = default_store(cache_dir) if store is None else store
+    return store.put(REFINED_KIND, source_id_of(model), refined_settings(dense_map.detector),
+                     lambda tmp: dense_map.save(tmp))
 
 
 def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = None,
                   config: DenseMapConfig | None = None,
-                  detector: str | None = None) -> DenseMap:
-    """The dense map of ``model``: committed, else cached, else built (unrefined).
+                  detector: str | None = None, store=None) -> DenseMap:
+    """The dense map of ``model``: the refined one, else the initial one (built once).
 
     A refined map for the detections of ``detector`` (:func:`find_refined_map`: its
     covariances and places are those of that detector; default: the default
-    landmarker's); else an unrefined map with the model's digest; else
-    :func:`initial_dense_map` from :func:`canonical_face_mesh`, cached, with a warning
-    that it is unrefined (refine it with ``headrecon models dense-map MODEL``).
-    """
-    from ..cache import cache_dir as _cache_dir
+    landmarker's); else :func:`initial_dense_map` from :func:`canonical_face_mesh`
+    (artifact :data:`INITIAL_KIND`, keyed by the source id and ``config``; built once
+    when processes ask together), with a warning that it is unrefined (refine it with
+    ``headrecon models dense-map MODEL``)."""
+    from dataclasses import asdict
 
-    m = find_refined_map(model, cache_dir=cache_dir, detector=detector)
+    from ..artifacts import default_store
+    from ..provenance import source_id_of
+
+    store = default_store(cache_dir) if store is None else store
+    m = find_refined_map(model, detector=detector, store=store)
     if m is not None:
         return m
-    digest = model.digest()
-    root = _cache_dir(cache_dir)
-    for ref in _map_files(root):
-        if ref.name != f"{digest}.npz":
-            continue
-        try:
-            m = _load_ref(ref)
-            m.check_model(model)
-        except (FileFormatError, InvalidInputError):
-            continue
-        if not m.refined:
-            return m
-    path = root / "dense_maps" / f"{digest}.npz"
-    m = initial_dense_map(model, canonical_face_mesh(), config=config)
-    if path.exists():  # a map passed over above: never replaced by the unrefined one
-        where = "not cached"
-    else:
-        m.save(path)
-        where = f"cached in {path}"
+    cfg = config or DenseMapConfig()
+
+    def build(tmp):
+        initial_dense_map(model, canonical_face_mesh(), config=cfg).save(tmp)
+
+    art = store.build_once(INITIAL_KIND, source_id_of(model), {"config": asdict(cfg)}, build)
     log.warning("dense map for %r is the unrefined NICP map (isotropic covariance %.3g "
-                "face sizes); %s — refine it with `headrecon models dense-map %s`",
-                model.info.name, DEFAULT_SIGMA, where, model.info.name)
-    return m
+                "face sizes; %s) — refine it with `headrecon models dense-map %s`",
+                model.info.name, cfg.default_sigma, art.path, model.info.name)
+    return _load_artifact(art, model)
 
 
 def dense_map_for_landmarker(model: Model, landmarker_config=None, *,

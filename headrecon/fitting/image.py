@@ -49,6 +49,8 @@ class ImageFit:
         target: the :class:`FitTarget` fitted; ``extra_landmarks`` the landmark
             definitions it needed beyond the model's (the dense map's), for
             :func:`refit_with_points`.
+        artifacts: the stored artifacts the fit used (``Artifact.to_dict()``: the dense
+            map), listed in ``fit.json``.
     """
 
     result: FitResult
@@ -59,6 +61,7 @@ class ImageFit:
     point_ids: np.ndarray | None = None
     target: FitTarget | None = None
     extra_landmarks: LandmarkSet | None = None
+    artifacts: tuple = ()
 
 
 def check_scheme(landmarks: str) -> str:
@@ -168,6 +171,7 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
                           f"({img.shape[1]}x{img.shape[0]} px)")
     face = faces[0]
     extra = None
+    used: tuple = ()
     if landmarks == "dense":
         from .dense import dense_map_for_landmarker
 
@@ -176,13 +180,15 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
                 else dense_map_for_landmarker(m, landmarker_config, cache_dir=cache))
         target = dense_target(face, dmap, img)
         extra, ids = dmap.landmarks(), np.asarray(dmap.point_ids)
+        used = () if dmap.artifact is None else (dict(dmap.artifact),)
     else:
         target = FitTarget(np.asarray(face.ibug68, dtype=np.float64), image=img, names=IBUG68)
         ids = np.arange(68)
     t1 = time.perf_counter()
     result = fit(model, target, config=config, landmarks=extra)
     return ImageFit(result, face, img, {"detect": t1 - t0, "fit": time.perf_counter() - t1},
-                    scheme=landmarks, point_ids=ids, target=target, extra_landmarks=extra)
+                    scheme=landmarks, point_ids=ids, target=target, extra_landmarks=extra,
+                    artifacts=used)
 
 
 def refit_with_points(image_fit: ImageFit, model: Model | MorphableModel, names, pixels,

@@ -74,8 +74,10 @@ __all__ = [
     "coverage",
     "chi2_3_quantile",
     "ball_radii",
-    "noise_path",
+    "NOISE_KIND",
+    "noise_settings",
     "find_noise",
+    "store_noise",
     "features_probe",
     "save_noise",
     "load_noise",
@@ -583,82 +585,71 @@ def observation_key(landmarker_config=None, fit_config=None) -> str:
     return f"{key}+fit-{k}" if k else key
 
 
-def _detector_suffix(detector: str | None) -> str:
-    """``""`` for the default landmarker's detections, else ``".<points key>"`` (``+`` as
-    ``_``): calibrations of another face mesh are kept beside the default one."""
-    if detector is None or detector == default_points_key():
-        return ""
-    return "." + detector.replace("+", "_")
+#: The artifact kind of an observation-noise calibration (:mod:`headrecon.artifacts`).
+NOISE_KIND = "noise"
 
 
-def noise_path(model_digest: str, regressor_key: str, directory,
-               detector: str | None = None) -> Path:
-    """``<directory>/<model digest>-<regressor config digest>[.<detector>].npz`` (the
-    suffix only for detections other than the default landmarker's)."""
-    return (Path(directory)
-            / f"{model_digest}-{regressor_key}{_detector_suffix(detector)}.npz")
+def noise_settings(regressor_config=None, detector: str | None = None) -> dict:
+    """The settings that key a calibration: the regressor config it was measured for
+    (:class:`~headrecon.reconstruct.RegressorConfig`, default ``RegressorConfig()``) and
+    the fits' :func:`observation_key` (default: the default landmarker's)."""
+    from dataclasses import asdict
+
+    from .regressor import RegressorConfig
+
+    cfg = RegressorConfig() if regressor_config is None else regressor_config
+    return {"regressor": asdict(cfg), "detector": default_points_key() if detector is None
+            else detector}
 
 
-def _package_dir() -> Path:
-    return Path(__file__).resolve().parent.parent / "data" / "regression_noise"
+def find_noise(model, regressor_config=None, cache=None, *, detector: str | None = None,
+               store=None):
+    """The calibration of ``model`` for ``regressor_config`` measured on the fits of
+    ``detector`` (:func:`noise_settings`), as ``(ObservationNoise, Artifact)``, or
+    ``None`` when the artifact store has none (the cache's, then the shipped one:
+    ``headrecon/data/artifacts/noise/``). Looks only.
 
+    The store is keyed by the model's declared source id
+    (:func:`headrecon.provenance.source_id_of`); the file's recorded shape probe is a check:
 
-def find_noise(model_digest: str, regressor_key: str, cache=None, *,
-               detector: str | None = None, probe: ShapeProbe | None = None
-               ) -> ObservationNoise | None:
-    """The calibration for this model and regressor config: from
-    ``<cache>/regression_noise/`` (built by ``benchmarks/regression_noise.py``), else the
-    one shipped in ``headrecon/data/regression_noise/`` (the synthetic default's and
-    ICT-FaceKit's), else — with ``probe``, the model's ``ShapeProbe.of(model,
-    modes=True)`` — one for the same regressor config whose recorded probe matches (the
-    same model built on another CPU: other float64 bytes, another digest; returned with
-    ``model_digest``), else ``None``. Only one measured on the detections of ``detector``
-    (default: the default landmarker's) counts; others are passed over with a warning."""
-    from ..cache import cache_dir
+    Raises:
+        ArtifactError: the calibration's shape probe or detector does not match (a source
+            id reused for another model), naming the file and the model.
+    """
+    from ..artifacts import ArtifactError, default_store
+    from ..provenance import source_id_of
 
-    want = default_points_key() if detector is None else detector
-    dirs = (cache_dir(cache) / "regression_noise", _package_dir())
-    for d in dirs:
-        # the detector's own file, then the plain name (files of another detector read
-        # from it are passed over with a warning)
-        names = dict.fromkeys([noise_path(model_digest, regressor_key, d, want),
-                               noise_path(model_digest, regressor_key, d)])
-        for p in names:
-            if p.exists():
-                noise = _read_for(p, want)
-                if noise is not None:
-                    return noise
-    if probe is None:
+    store = default_store(cache) if store is None else store
+    settings = noise_settings(regressor_config, detector)
+    art = store.get(NOISE_KIND, source_id_of(model), settings)
+    if art is None:
         return None
-    suffix = _detector_suffix(want)
-    for d in dirs:
-        for p in sorted(Path(d).glob(f"*-{regressor_key}{suffix}.npz")):
-            if p.name == noise_path(model_digest, regressor_key, d, want).name:
-                continue
-            noise = _read_for(p, want, warn=False)
-            if noise is not None and probe.matches(noise.probe):
-                log.info("observation noise: using %s (measured for digest %s, a model "
-                         "with the same shape probe)", p, noise.model_digest)
-                return replace(noise, model_digest=model_digest)
-    return None
+    noise = load_noise(art.path)
+    if noise.detector != settings["detector"]:
+        raise ArtifactError(f"{art.path}: noise calibration of {model.info.name!r} measured "
+                            f"on fits {noise.detector!r}, its key says "
+                            f"{settings['detector']!r}")
+    if noise.probe is not None and not ShapeProbe.of(model, modes=True).matches(noise.probe):
+        raise ArtifactError(f"{art.path}: noise calibration keyed by {model.info.name!r}'s "
+                            f"source id {source_id_of(model)} was measured on a model with "
+                            "another shape (shape probe differs)")
+    return noise, art
 
 
-def _read_for(path: Path, detector: str, *, warn: bool = True) -> ObservationNoise | None:
-    """The calibration in ``path`` if it reads and was measured on ``detector``'s
-    detections, else ``None`` (with a warning when ``warn``)."""
-    try:
-        noise = load_noise(path)
-    except InvalidInputError as e:
-        if warn:
-            log.warning("%s; ignored", e)
-        return None
-    if noise.detector == detector:
-        return noise
-    if warn:
-        log.warning("%s: measured on fits %r (detections + fit settings), not %r; ignored "
-                    "(measure it again with benchmarks/regression_noise.py)", path,
-                    noise.detector, detector)
-    return None
+def store_noise(noise: ObservationNoise, model, regressor_config=None, cache=None, *,
+                store=None):
+    """Write ``noise`` (measured for ``model`` and ``regressor_config``, on the fits of
+    ``noise.detector``) to the artifact store; returns the :class:`~headrecon.artifacts.
+    Artifact`."""
+    from ..artifacts import default_store
+    from ..provenance import source_id_of
+
+    store = default_store(cache) if store is None else store
+    if noise.probe is None:
+        noise = replace(noise, probe=ShapeProbe.of(model, modes=True))
+    return store.put(NOISE_KIND, source_id_of(model),
+                     noise_settings(regressor_config, noise.detector),
+                     lambda tmp: save_noise(noise, tmp))
 
 
 def save_noise(noise: ObservationNoise, path) -> Path:

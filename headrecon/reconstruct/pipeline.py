@@ -63,6 +63,8 @@ class Reconstruction:
             hold the true vertex with 68.3 % (1σ) and 95.4 % (2σ) probability under the
             calibrated 3x3 covariance, mm (the distance reading of the uncertainty:
             ``std_mm`` read as an isotropic std under-covers at 2σ); else ``None``.
+        artifacts: the stored artifacts the reconstruction used (``Artifact.to_dict()``:
+            the regressor, its noise calibration), listed in ``parameters.json``.
     """
 
     head: Mesh
@@ -79,6 +81,14 @@ class Reconstruction:
     method: str = ""
     observation: str = ""
     radius_mm: np.ndarray | None = None
+    artifacts: tuple = ()
+
+    @property
+    def uncertainty(self) -> str:
+        """``"calibrated"`` when ``std_mm`` includes a measured observation noise (method
+        ``"noisy"``), else ``"uncalibrated"`` (the noise-free conditional's σ, which
+        under-states the error)."""
+        return "calibrated" if self.method == "noisy" else "uncalibrated"
 
     def parameters(self) -> dict:
         """JSON-friendly parameters (the only place the arrays become lists)."""
@@ -90,6 +100,8 @@ class Reconstruction:
             "camera": self.camera.to_dict(),
             "ear_source": self.ear_source,
             "regression": {"method": self.method, "observation": self.observation},
+            "uncertainty": self.uncertainty,
+            "artifacts": [dict(a) for a in self.artifacts],
             "timings_s": self.timings,
         }
 
@@ -217,6 +229,11 @@ def reconstruct(
     if model.expressions is not None and expr.size:
         with_expr = model.expressions.apply(pred.vertices, expr)
     timings["regress"] = time.perf_counter() - t
+    if pred.method != "noisy":
+        log.warning("%s: the per-vertex σ of %r is uncalibrated (method %r, no measured "
+                    "observation noise): it under-states the error; parameters.json says "
+                    "\"uncertainty\": \"uncalibrated\"", name or "reconstruction",
+                    model.info.name, pred.method)
     return Reconstruction(
         head=head,
         head_expression=model.mesh(with_expr),
@@ -232,6 +249,7 @@ def reconstruct(
         method=pred.method,
         observation=pred.observation,
         radius_mm=pred.radius_mm,
+        artifacts=tuple(regressor.artifacts),
     )
 
 

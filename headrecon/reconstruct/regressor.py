@@ -23,7 +23,7 @@ directions towards the prior and adds the input noise to the predicted covarianc
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -138,6 +138,8 @@ class HeadRegressor:
             from: ``mean_h`` (K,), ``mean_y`` (k,), ``hh`` (K, K), ``hy`` (K, k),
             ``yy`` (k, k).
         noise: the measured observation noise (method ``"noisy"``), or ``None``.
+        artifacts: the stored artifacts it came from (``Artifact.to_dict()``: kind, key,
+            path...; :func:`cached_regressor`), for the results to list.
     """
 
     head: PCAModel
@@ -151,6 +153,7 @@ class HeadRegressor:
     holdout_vertex_mm: dict
     joint: dict = field(default_factory=dict)
     noise: object | None = None
+    artifacts: tuple = ()
     # Per observation the calibrated per-vertex std (the posterior covariance does not
     # depend on the input) and the scaled head basis; a fresh dict for every copy
     # (``with_noise``).
@@ -166,8 +169,6 @@ class HeadRegressor:
         """This regressor with ``noise`` (an
         :class:`~headrecon.reconstruct.noise.ObservationNoise` for its features, or
         ``None``) attached."""
-        from dataclasses import replace
-
         if noise is not None:
             noise.check(self)
         return replace(self, noise=noise)
@@ -436,9 +437,11 @@ _FORMAT = "headrecon-regressor/2"
 _JOINT = ("mean_h", "mean_y", "hh", "hy", "yy")
 
 
-def save_regressor(reg: HeadRegressor, path, *, model_digest: str = "") -> None:
+def save_regressor(reg: HeadRegressor, path, *, model_digest: str = "",
+                   probe: ShapeProbe | None = None) -> None:
     """Write everything but the head PCA (which belongs to the model) to ``path`` (.npz,
-    atomic, no pickles)."""
+    atomic, no pickles); ``probe``: the model's ``ShapeProbe.of(model, modes=True)``,
+    checked by :func:`load_regressor`."""
     import json
 
     from ..atomic import atomic_path
@@ -471,6 +474,8 @@ def save_regressor(reg: HeadRegressor, path, *, model_digest: str = "") -> None:
         **{f"joint_{k}": reg.joint[k] for k in _JOINT},
         "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
     }
+    if probe is not None:
+        arrays |= probe.to_arrays()
     with atomic_path(path, suffix=".npz") as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
@@ -494,7 +499,14 @@ def load_regressor(path, model: Model, *, check: bool = True) -> HeadRegressor:
         raise InvalidInputError(f"{path}: not a headrecon regressor file ({e})") from None
     if meta.get("format") != _FORMAT:
         raise InvalidInputError(f"{path}: expected format {_FORMAT}, got {meta.get('format')!r}")
-    if check and meta["model_digest"] != model.digest():
+    probe = ShapeProbe.from_arrays(a)
+    a.pop("probe", None)
+    a.pop("probe_structure", None)
+    if check and probe is not None:
+        if not probe.matches(ShapeProbe.of(model, modes=True)):
+            raise InvalidInputError(f"{path}: built for a model of another shape than "
+                                    f"{model.info.name!r} (its shape probe differs)")
+    elif check and meta["model_digest"] and meta["model_digest"] != model.digest():
         raise InvalidInputError(
             f"{path}: built for another model than {model.info.name!r} (digest "
             f"{meta['model_digest']} != {model.digest()})"
@@ -514,46 +526,65 @@ def load_regressor(path, model: Model, *, check: bool = True) -> HeadRegressor:
     )
 
 
+#: The artifact kind of a fitted regressor (:mod:`headrecon.artifacts`).
+REGRESSOR_KIND = "regressor"
+
+
+def regressor_settings(config: RegressorConfig | None = None) -> dict:
+    """The settings that key a regressor artifact: its config and the file format."""
+    return {"config": asdict(config or RegressorConfig()), "format": _FORMAT}
+
+
 def cached_regressor(model: Model, config: RegressorConfig | None = None, cache=None, *,
-                     detector: str | None = None) -> HeadRegressor:
-    """The regressor of ``model`` from the cache directory, fitted and stored on first use
-    (``<cache>/regressors/<model digest>-<config digest>-v<format>.npz``), with its
-    observation-noise calibration attached when one exists for this model and config,
-    measured on the detections of ``detector`` (a
-    :attr:`headrecon.landmarks2d.LandmarkerConfig.points_key`; default the default
-    landmarker's: :func:`headrecon.reconstruct.noise.find_noise`)."""
-    from ..cache import cache_dir
+                     detector: str | None = None, store=None) -> HeadRegressor:
+    """The regressor of ``model`` from the artifact store (:mod:`headrecon.artifacts`,
+    keyed by the model's declared source id and :func:`regressor_settings`), fitted and
+    stored on first use (once, when processes build it together), with its
+    observation-noise calibration attached when the store has one for this model and
+    config measured on the fits of ``detector`` (:func:`headrecon.reconstruct.noise.
+    find_noise`; default the default landmarker's). ``HeadRegressor.artifacts`` lists
+    both artifacts.
+
+    Raises:
+        ArtifactError: a stored artifact belongs to a model of another shape (its shape
+            probe differs), named with the model.
+    """
+    from ..artifacts import ArtifactError, default_store
+    from ..provenance import source_id_of
     from .noise import find_noise
 
     cfg = config or RegressorConfig()
-    digest = model.digest()
-    path = cache_dir(cache) / "regressors" / f"{digest}-{cfg.key()}-v{_FORMAT[-1]}.npz"
-    reg = None
-    if path.exists():
-        try:
-            reg = load_regressor(path, model)
-        except InvalidInputError as e:
-            log.warning("%s; refitting", e)
-    if reg is None:
-        reg = fit_regressor(model, cfg)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        save_regressor(reg, path, model_digest=digest)
-        log.info("regressor for %r cached in %s", model.info.name, path)
-    noise = find_noise(digest, cfg.key(), cache, detector=detector,
+    store = default_store(cache) if store is None else store
+    sid = source_id_of(model)
+
+    def build(tmp):
+        log.info("fitting the regressor of %r (%s)", model.info.name, sid)
+        save_regressor(fit_regressor(model, cfg), tmp, model_digest=model.digest(),
                        probe=ShapeProbe.of(model, modes=True))
-    if noise is None:
+
+    art = store.build_once(REGRESSOR_KIND, sid, regressor_settings(cfg), build)
+    try:
+        reg = load_regressor(art.path, model)
+    except InvalidInputError as e:
+        raise ArtifactError(f"regressor artifact {art.path} for {model.info.name!r} "
+                            f"({sid}): {e}") from None
+    used = [art.to_dict()]
+    found = find_noise(model, cfg, cache, detector=detector, store=store)
+    if found is None:
         from ..landmarks2d.landmarker import default_points_key
 
         # a fit other than the default one (another face mesh, other fit settings) is
         # worth a warning: its user chose it and would expect its calibration
         (log.info if detector in (None, default_points_key()) else log.warning)(
-            "no observation-noise calibration for %r (digest %s) measured on fits %r: "
-            "regressing with the noise-free conditional Gaussian "
-            "(benchmarks/regression_noise.py builds one)", model.info.name, digest,
+            "no observation-noise calibration for %r (%s) measured on fits %r: "
+            "regressing with the noise-free conditional Gaussian, uncalibrated "
+            "(benchmarks/regression_noise.py builds one)", model.info.name, sid,
             detector or default_points_key())
     else:
+        noise, noise_art = found
         try:
             reg = reg.with_noise(noise)
+            used.append(noise_art.to_dict())
         except InvalidInputError as e:
             log.warning("%s; using the noise-free conditional", e)
-    return reg
+    return replace(reg, artifacts=tuple(used))

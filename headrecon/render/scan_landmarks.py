@@ -479,20 +479,11 @@ def _fuse_all(obs: np.ndarray, views, scan: _Scan, cfg: ScanLandmarkConfig):
 
 # ----------------------------------------------------------------------------- model side
 def _dense_map(model):
-    """The model's dense map; a model given ear landmarks (e.g. ICT-FaceKit through
-    :func:`headrecon.ears.with_ear_landmarks`) has another digest than the one its map
-    was refined for, so the refined map of the model without them is preferred."""
+    """The model's dense map (:func:`headrecon.fitting.dense.dense_map_for`, found by the
+    model's declared source id; ICT-FaceKit's ships for the import with and without the
+    ear landmarks)."""
     from ..fitting.dense import dense_map_for
 
-    names = [n for n in model.landmarks.names if not n.startswith("ear_")]
-    if len(names) < len(model.landmarks.names):
-        base = model.replace(landmarks=model.landmarks.subset(names))
-        try:
-            dm = dense_map_for(base)
-        except InvalidInputError:
-            dm = None
-        if dm is not None and dm.refined:
-            return dm
     return dense_map_for(model)
 
 

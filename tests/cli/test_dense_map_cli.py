@@ -30,7 +30,8 @@ def test_dense_map_cli_refines_and_reports_held_out_error(tmp_path, capsys, land
     s = json.loads(capsys.readouterr().out)
     model = resolve_model("synthetic-face", cache)
     dm = DenseMap.load(tmp_path / "map.npz")
-    assert dm.refined and dm.model_digest == model.digest() == s["digest"]
+    assert dm.refined and s["source_id"] == model.info.source_id
+    dm.check_model(model)  # its shape probe is this model's
     assert s["kept"] == len(dm) and s["kept"] + s["dropped"] == 468
     assert s["faces_found"] >= 8 and s["held_out"]["faces_found"] >= 5
     h = s["held_out"]
@@ -38,7 +39,7 @@ def test_dense_map_cli_refines_and_reports_held_out_error(tmp_path, capsys, land
     assert h["refined"]["right_eyebrow"]["median_face"] < h["initial"]["right_eyebrow"][
         "median_face"]
     assert (tmp_path / "map.dense-map.config.json").exists()
-    # the committed map is what dense_map_for returns for this model, not the new file
+    # the shipped map is what dense_map_for returns for this model, not the -o file
     assert dense_map_for(model, cache_dir=cache).source.startswith("refined on 80")
     assert np.isfinite(dm.covariance).all()
     # --error-modes: the detector's correlated error, measured on the same renders

@@ -172,8 +172,10 @@ def test_regressor_round_trip_and_checks(synth, regressor, tmp_path):
 def test_cached_regressor_is_reused(synth, tmp_path):
     cfg = RegressorConfig(n_heads=500, seed=3)
     a = cached_regressor(synth.head_model, cfg, tmp_path)
-    files = list((tmp_path / "regressors").glob("*.npz"))
+    files = list((tmp_path / "artifacts" / "regressor").glob("*.npz"))
     assert len(files) == 1
+    assert a.artifacts[0]["path"] == str(files[0]) and a.artifacts[0]["kind"] == "regressor"
+    assert a.artifacts[0]["source_id"] == synth.head_model.info.source_id
     mtime = files[0].stat().st_mtime_ns
     b = cached_regressor(synth.head_model, cfg, tmp_path)
     assert files[0].stat().st_mtime_ns == mtime

@@ -69,7 +69,8 @@ def _canonical_model(n_modes: int = 0, region_mask=None, seed: int = 0) -> Model
         basis, var = np.zeros((3 * len(mean), 0)), np.zeros(0)
     regions = {} if region_mask is None else {"face": np.flatnonzero(region_mask)}
     return Model(PCAModel(mean, basis, var, can.faces), landmarks=lms, regions=regions,
-                 info=ModelInfo(name="canonical-test"))
+                 info=ModelInfo(name="canonical-test",
+                                source_id=f"test@1:canonical-{n_modes}-{seed}"))
 
 
 def test_dense_name_and_face_size():
@@ -326,148 +327,99 @@ def test_bad_inputs_give_clear_errors(rng):
     obs = DenseObservations(v[:, :400], K, R, t, np.zeros((2, 468, 2)))
     with pytest.raises(ShapeMismatchError, match="468 vertices per render"):
         refine_dense_map(model, dm, obs)
-    other = _canonical_model(n_modes=2)
-    with pytest.raises(InvalidInputError, match="digest"):
+    other = model.replace(shape=PCAModel(model.shape.mean + 0.05, model.shape.basis,
+                                         model.shape.variances, model.faces))
+    with pytest.raises(InvalidInputError, match="shape probe"):
         refine_dense_map(other, dm, DenseObservations(v, K, R, t, np.zeros((2, 468, 2))))
 
 
-def test_dense_map_for_builds_caches_and_reuses(tmp_path, caplog):
+def test_dense_map_for_builds_once_into_the_store_and_reuses(tmp_path, caplog):
+    from headrecon.artifacts import ArtifactStore
+
     model = _canonical_model()
     with caplog.at_level("WARNING", logger="headrecon.fitting.dense"):
         a = dense_map_for(model, cache_dir=tmp_path)
-    assert "unrefined" in caplog.text
-    path = tmp_path / "dense_maps" / f"{model.digest()}.npz"
-    assert path.exists() and a.source == "nicp"
-    caplog.clear()
-    with caplog.at_level("WARNING", logger="headrecon.fitting.dense"):
-        b = dense_map_for(model, cache_dir=tmp_path)
-    assert caplog.text == ""
+    assert "unrefined" in caplog.text and a.source == "nicp"
+    assert a.artifact["kind"] == "dense-map-initial"
+    assert a.artifact["source_id"] == model.info.source_id
+    (rec,) = list(ArtifactStore(tmp_path / "artifacts", read_only=()).records())
+    mtime = (tmp_path / "artifacts" / "dense-map-initial" / rec["payload"]).stat().st_mtime_ns
+    b = dense_map_for(model, cache_dir=tmp_path)
+    assert (tmp_path / "artifacts" / "dense-map-initial" / rec["payload"]).stat(
+        ).st_mtime_ns == mtime
     np.testing.assert_array_equal(a.weights, b.weights)
-
-
-def test_dense_map_for_reuses_a_refined_map_of_a_model_with_the_same_mean(tmp_path, caplog):
-    """A model truncated to fewer modes has another digest but the same mean: the refined
-    map of the full model serves it, re-labelled with its digest; an unrefined map of
-    the full model does not (it is rebuilt for the truncated one)."""
-    from dataclasses import replace
-
-    from headrecon.fitting.dense import mean_digest
-
-    full = _canonical_model(n_modes=4)
-    part = full.replace(shape=full.shape.truncate(2))
-    assert part.digest() != full.digest() and mean_digest(part) == mean_digest(full)
-    base = initial_dense_map(full, canonical_face_mesh())
-    base.save(tmp_path / "dense_maps" / f"{full.digest()}.npz")
-    with caplog.at_level("WARNING", logger="headrecon.fitting.dense"):
-        unrefined = dense_map_for(part, cache_dir=tmp_path)
-    assert "unrefined" in caplog.text and unrefined.model_digest == part.digest()
-    (tmp_path / "dense_maps" / f"{part.digest()}.npz").unlink()
-    refined = replace(base, source="refined on 3 renders",
-                      covariance=base.covariance * 2.0, detector=_DEFAULT_DETECTOR)
-    refined.save(tmp_path / "dense_maps" / f"{full.digest()}.npz")
-    got = dense_map_for(part, cache_dir=tmp_path)
-    assert got.refined and got.model_digest == part.digest()
-    np.testing.assert_array_equal(got.covariance, refined.covariance)
-    got.check_model(part)
 
 
 _DEFAULT_DETECTOR = "mesh+second-pass+mirror"  # LandmarkerConfig().points_key
 
 
-def _rebuilt_elsewhere(model: Model, rng, scale: float = 1e-9) -> Model:
-    """``model`` as another CPU builds it: every float off in the last bits."""
-    s = model.shape
-    shape = PCAModel(s.mean + scale * rng.standard_normal(s.mean.shape),
-                     s.basis * (1 + scale * rng.standard_normal(s.basis.shape)),
-                     s.variances * (1 + scale), model.faces)
-    return model.replace(shape=shape)
-
-
-def test_dense_map_for_finds_the_refined_map_of_the_same_model_built_elsewhere(tmp_path, rng):
-    """Last-bit differences in the mean change both digests; the refined map is found by
-    its shape probe. A mean moved by 0.05 mm is another model: its map is built anew."""
+def _refined(model, detector=_DEFAULT_DETECTOR, factor=2.0):
     from dataclasses import replace
 
-    from headrecon.fitting.dense import mean_digest, mean_probe
+    base = initial_dense_map(model, canonical_face_mesh())
+    return replace(base, source="refined on 3 renders", covariance=base.covariance * factor,
+                   detector=detector)
+
+
+def test_a_refined_map_is_found_by_the_declared_source_id(tmp_path):
+    """The refined map is keyed by the model's source id and its detector — not by a
+    digest: the same model built elsewhere (every float off in the last bits) declares the
+    same id and finds it; a model with another id does not."""
+    from headrecon.fitting.dense import find_refined_map, store_refined_map
 
     model = _canonical_model(n_modes=4)
-    base = initial_dense_map(model, canonical_face_mesh())
-    refined = replace(base, source="refined on 3 renders", covariance=base.covariance * 2.0,
-                      detector=_DEFAULT_DETECTOR)
-    assert refined.probe is not None and refined.probe.matches(mean_probe(model))
-    refined.save(tmp_path / "dense_maps" / f"{model.digest()}.npz")
-    other = _rebuilt_elsewhere(model, rng)
-    assert other.digest() != model.digest() and mean_digest(other) != mean_digest(model)
-    got = dense_map_for(other, cache_dir=tmp_path)
-    assert got.refined and got.model_digest == other.digest()
+    refined = _refined(model)
+    art = store_refined_map(refined, model, cache_dir=tmp_path)
+    rng = np.random.default_rng(0)
+    s = model.shape
+    elsewhere = model.replace(shape=PCAModel(
+        s.mean + 1e-9 * rng.standard_normal(s.mean.shape),
+        s.basis * (1 + 1e-9 * rng.standard_normal(s.basis.shape)), s.variances, s.faces))
+    assert elsewhere.digest() != model.digest()
+    got = dense_map_for(elsewhere, cache_dir=tmp_path)
+    assert got.refined and got.artifact["key"] == art.key
     np.testing.assert_array_equal(got.covariance, refined.covariance)
+    assert find_refined_map(_canonical_model(n_modes=4, seed=1), cache_dir=tmp_path) is None
+
+
+def test_a_stored_map_of_another_shape_is_an_error_naming_it(tmp_path):
+    """The shape probe is a check on loading, not a fallback: a model that declares the
+    source id of another mean (moved by 0.05 mm) gets an error naming the file and the
+    model, never a silent map."""
+    from headrecon.artifacts import ArtifactError
+    from headrecon.fitting.dense import store_refined_map
+
+    model = _canonical_model(n_modes=4)
+    art = store_refined_map(_refined(model), model, cache_dir=tmp_path)
     moved = model.replace(shape=PCAModel(model.shape.mean + 0.05, model.shape.basis,
                                          model.shape.variances, model.faces))
-    assert not mean_probe(moved).matches(refined.probe)
-    assert not dense_map_for(moved, cache_dir=tmp_path).refined
-
-
-def test_dense_map_for_passes_over_a_map_refined_on_another_detector(tmp_path, caplog):
-    """A refined map holds one detector's places and covariances: one refined on other
-    detections (here: a map written before maps recorded their detector, which reads as
-    MediaPipe's single pass) is passed over with a warning, and kept on disk — the
-    unrefined map built instead does not replace it."""
-    import json
-    import zipfile
-    from dataclasses import replace
-
-    from headrecon.fitting.dense import LEGACY_DETECTOR
-
-    model = _canonical_model(n_modes=4)
-    base = initial_dense_map(model, canonical_face_mesh())
-    path = tmp_path / "dense_maps" / f"{model.digest()}.npz"
-    old = replace(base, source="refined on 3 renders", detector=LEGACY_DETECTOR)
-    old.save(path)
-    # strip the key, as an older headrecon wrote the file
-    with np.load(path) as z:
-        arrays = {k: z[k] for k in z.files}
-    meta = json.loads(bytes(arrays["meta"]).decode())
-    del meta["detector"]
-    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    np.savez(path, **arrays)
-    assert DenseMap.load(path).detector == LEGACY_DETECTOR
-    before = path.read_bytes()
-    with caplog.at_level("WARNING", logger="headrecon.fitting.dense"):
-        got = dense_map_for(model, cache_dir=tmp_path)
-    assert not got.refined and "refined on 'mesh' detections" in caplog.text
-    assert "not cached" in caplog.text and path.read_bytes() == before
-    assert zipfile.is_zipfile(path)
-    # asked for that detector, the same file serves
-    assert dense_map_for(model, cache_dir=tmp_path, detector=LEGACY_DETECTOR).refined
-    fresh = replace(base, source="refined on 3 renders", detector=_DEFAULT_DETECTOR)
-    fresh.save(path)
-    assert dense_map_for(model, cache_dir=tmp_path).detector == _DEFAULT_DETECTOR
+    with pytest.raises(ArtifactError, match=f"{art.path}.*canonical-test.*shape probe"):
+        dense_map_for(moved, cache_dir=tmp_path)
 
 
 def test_dense_map_for_landmarker_takes_the_map_of_its_detections(tmp_path, caplog):
-    """A map refined on the attention mesh's detections (written beside the default
-    one, as `headrecon models dense-map --landmarker attention` does) serves that
-    landmarker, the default map the default landmarker; with no map of its own the
-    attention landmarker gets the default map and a warning, and nothing is written."""
-    from dataclasses import replace
-
-    from headrecon.fitting.dense import dense_map_for_landmarker, find_refined_map
+    """A map refined on the attention mesh's detections (its own key, as `headrecon
+    models dense-map --landmarker attention` writes it) serves that landmarker, the
+    default map the default landmarker; with no map of its own the attention landmarker
+    gets the default map and a warning, and nothing is written."""
+    from headrecon.artifacts import ArtifactStore
+    from headrecon.fitting.dense import (
+        dense_map_for_landmarker,
+        find_refined_map,
+        store_refined_map,
+    )
     from headrecon.landmarks2d import LandmarkerConfig
 
     model = _canonical_model(n_modes=4)
     att = LandmarkerConfig(model="attention")
-    base = initial_dense_map(model, canonical_face_mesh())
-    folder = tmp_path / "dense_maps"
-    default = replace(base, source="refined on 3 renders", detector=_DEFAULT_DETECTOR)
-    default.save(folder / f"{model.digest()}.npz")
+    store_refined_map(_refined(model), model, cache_dir=tmp_path)
     assert find_refined_map(model, cache_dir=tmp_path, detector=att.points_key) is None
     with caplog.at_level("WARNING", logger="headrecon.fitting.dense"):
         got = dense_map_for_landmarker(model, att, cache_dir=tmp_path)
     assert got.detector == _DEFAULT_DETECTOR and "no dense map" in caplog.text
-    assert sorted(p.name for p in folder.iterdir()) == [f"{model.digest()}.npz"]
-    mine = replace(base, source="refined on 3 renders", covariance=base.covariance * 3.0,
-                   detector=att.points_key)
-    mine.save(folder / f"{model.digest()}.attention.npz")
+    assert len(list(ArtifactStore(tmp_path / "artifacts", read_only=()).records())) == 1
+    mine = _refined(model, att.points_key, 3.0)
+    store_refined_map(mine, model, cache_dir=tmp_path)
     got = dense_map_for_landmarker(model, att, cache_dir=tmp_path)
     assert got.detector == att.points_key
     np.testing.assert_array_equal(got.covariance, mine.covariance)
@@ -475,19 +427,20 @@ def test_dense_map_for_landmarker_takes_the_map_of_its_detections(tmp_path, capl
 
 
 def test_committed_synthetic_map_serves_the_synthetic_default(tmp_path):
-    """The committed map of the synthetic default's face model is found for the default
-    as built here. The PCA basis (and so Model.digest()) changes in the last bits with the
-    BLAS thread count, and the mean too on a CPU with other SIMD kernels (AVX-512 against
-    AVX2: seen 2026-12-23, when the map was not found); the map is then found by its mean
-    digest or its shape probe."""
-    from headrecon.fitting.dense import mean_digest, mean_probe
+    """The shipped map of the synthetic default's face model is found for the default as
+    built here by its declared source id. The PCA basis (and so Model.digest()) changes in
+    the last bits with the BLAS thread count, and the mean too on a CPU with other SIMD
+    kernels (AVX-512 against AVX2: seen 2026-12-23, when the map was not found by the
+    digest); the shape probe still matches."""
+    from headrecon.fitting.dense import mean_probe
     from headrecon.synthetic import default_models
 
     face = default_models(tmp_path).face_model
     dm = dense_map_for(face, cache_dir=tmp_path / "cache")
     assert dm.refined, dm.source
-    assert dm.mean_digest == mean_digest(face) or mean_probe(face).matches(dm.probe)
-    assert dm.model_digest == face.digest()
+    assert mean_probe(face).matches(dm.probe)
+    assert dm.artifact["source_id"] == face.info.source_id and "data/artifacts" in \
+        dm.artifact["path"]
     assert len(dm) + dm.n_dropped == DENSE_POINTS and len(dm) >= 460
     assert (dm.covariance[:, 0, 0] > 0).all()
     # the map refined on the attention mesh's detections (headrecon fit's default) too
@@ -496,9 +449,20 @@ def test_committed_synthetic_map_serves_the_synthetic_default(tmp_path):
 
     att = LandmarkerConfig(model="attention")
     da = dense_map_for_landmarker(face, att, cache_dir=tmp_path / "cache")
-    assert da.refined and da.detector == att.points_key and da.model_digest == face.digest()
+    assert da.refined and da.detector == att.points_key
     assert not np.array_equal(da.weights, dm.weights)
-    assert not (tmp_path / "cache" / "dense_maps").exists()  # nothing had to be built
+    assert not (tmp_path / "cache" / "artifacts").exists()  # nothing had to be built
+
+
+def test_ict_facekit_map_ships_for_the_import_with_and_without_ear_landmarks(ict_model,
+                                                                             tmp_path):
+    """A map depends on the mean, regions and iBUG-68 landmarks; `headrecon models import`
+    adds ear landmarks (another source id), and both ids find the shipped refined map."""
+    from headrecon.ears import with_ear_landmarks
+
+    for m in (ict_model, with_ear_landmarks(ict_model)):
+        dm = dense_map_for(m, cache_dir=tmp_path)
+        assert dm.refined and dm.artifact["source_id"] == m.info.source_id
 
 
 def test_mean_digest_ignores_modes_and_landmarks_other_than_ibug(tmp_path):

@@ -2,7 +2,6 @@
 on held-out renders."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -125,15 +124,15 @@ def test_shipped_calibration_covers_held_out_renders(landmark_cache):
 def test_ict_facekit_calibration_ships_for_the_imported_model(ict_model, tmp_path):
     """`headrecon models import ict-facekit` adds the ear landmarks; the calibration shipped
     for that model (benchmarks/regression_noise.py --model ICT --write package) is found by
-    its digest without any cache, fits its template, and its calibration views' own 1σ / 2σ
-    coverage is within 5 points of 68.3 / 95.4 % in every region."""
+    its declared source id without any cache, fits its template, and its calibration
+    views' own 1σ / 2σ coverage is within 5 points of 68.3 / 95.4 % in every region."""
     from headrecon.ears import with_ear_landmarks
     from headrecon.reconstruct import RegressorConfig
     from headrecon.reconstruct.noise import find_noise
 
     model = with_ear_landmarks(ict_model)
-    noise = find_noise(model.digest(), RegressorConfig().key(), cache=tmp_path)
-    assert noise is not None and noise.model_digest == model.digest()
+    noise, art = find_noise(model, RegressorConfig(), cache=tmp_path)
+    assert art.shipped and art.source_id == model.info.source_id
     assert len(noise.residual_var) == model.n_vertices
     for name, per_region in noise.loo_coverage.items():
         assert {"face", "cranium", "ears", "neck"} <= set(per_region)
@@ -142,76 +141,56 @@ def test_ict_facekit_calibration_ships_for_the_imported_model(ict_model, tmp_pat
                 name, region, c1, c2)
 
 
-def _shipped_default_calibration() -> Path:
-    """A shipped calibration of the default landmarker's fits (the files of another face
-    mesh carry a suffix, ``<digest>-<config>.<detector>.npz``)."""
-    folder = Path(__file__).resolve().parents[2] / "headrecon" / "data" / "regression_noise"
-    return sorted(p for p in folder.glob("*.npz") if "." not in p.stem)[0]
-
-
-def test_find_noise_uses_a_calibration_only_for_its_detector(tmp_path, caplog):
-    """A calibration is measured on one landmarker's detections; one of another (here a
-    file that predates the key, which reads as MediaPipe's single pass) is passed over
-    with a warning, and found when that detector is asked for."""
+def _shipped_default_calibration():
+    """The shipped calibration of the synthetic head model, default landmarker's fits."""
     from dataclasses import replace
 
-    from headrecon.reconstruct.noise import find_noise, load_noise, noise_path, save_noise
+    from headrecon.artifacts import SHIPPED_ROOT, ArtifactStore
+    from headrecon.reconstruct.noise import load_noise, noise_settings
+    from headrecon.synthetic.default import DefaultConfig, default_source_id
 
-    shipped = _shipped_default_calibration()
-    noise = load_noise(shipped)
-    assert noise.detector == "mesh+second-pass+mirror"  # LandmarkerConfig().points_key
-    old = replace(noise, model_digest="0123456789abcdef", detector="mesh")
-    path = save_noise(old, noise_path(old.model_digest, old.regressor_key,
-                                      tmp_path / "regression_noise"))
-    with caplog.at_level("WARNING", logger="headrecon.reconstruct.noise"):
-        assert find_noise(old.model_digest, old.regressor_key, cache=tmp_path) is None
-    assert "fits 'mesh'" in caplog.text
-    got = find_noise(old.model_digest, old.regressor_key, cache=tmp_path, detector="mesh")
-    assert got is not None and got.detector == "mesh" and path.exists()
+    art = ArtifactStore(SHIPPED_ROOT, read_only=()).get(
+        "noise", default_source_id(DefaultConfig(), "head"), noise_settings())
+    assert art is not None, "the synthetic default's calibration should ship"
+    return replace(load_noise(art.path), probe=None)  # stamped with its new model's
 
 
-def test_a_calibration_of_the_attention_mesh_is_kept_beside_the_default_one(tmp_path):
-    """`benchmarks/regression_noise.py --landmarker attention` writes its calibration under
-    a name of its own: both files live side by side and each detector finds its own, also
-    through the shape probe for the same model built elsewhere."""
+def test_a_calibration_is_found_only_for_its_detector(tmp_path):
+    """A calibration is measured on one landmarker's detections and keyed by them: one of
+    the attention mesh is kept beside the default one, and each detector finds its own."""
     from dataclasses import replace
 
     from headrecon.landmarks2d import LandmarkerConfig
-    from headrecon.reconstruct.noise import find_noise, load_noise, noise_path, save_noise
+    from headrecon.reconstruct import RegressorConfig
+    from headrecon.reconstruct.noise import find_noise, store_noise
+    from headrecon.synthetic import toy_model
 
-    shipped = _shipped_default_calibration()
-    noise = load_noise(shipped)
+    model, cfg = toy_model(), RegressorConfig()
+    noise = _shipped_default_calibration()
+    assert noise.detector == LandmarkerConfig().points_key
     att = LandmarkerConfig(model="attention").points_key
-    d = tmp_path / "regression_noise"
-    mine = replace(noise, model_digest="0123456789abcdef", source="default")
-    theirs = replace(mine, detector=att, source="attention")
-    p1 = save_noise(mine, noise_path(mine.model_digest, mine.regressor_key, d))
-    p2 = save_noise(theirs, noise_path(mine.model_digest, mine.regressor_key, d, att))
-    assert p1 != p2 and p1.exists() and p2.exists()
-    assert noise_path("a", "b", d, LandmarkerConfig().points_key) == noise_path("a", "b", d)
-    key = mine.regressor_key
-    assert find_noise(mine.model_digest, key, cache=tmp_path).source == "default"
-    assert find_noise(mine.model_digest, key, cache=tmp_path, detector=att).source == "attention"
-    got = find_noise("fedcba9876543210", key, cache=tmp_path, detector=att, probe=noise.probe)
-    assert got is not None and got.source == "attention"
+    assert find_noise(model, cfg, tmp_path) is None
+    a = store_noise(replace(noise, source="default"), model, cfg, tmp_path)
+    assert find_noise(model, cfg, tmp_path, detector=att) is None
+    b = store_noise(replace(noise, detector=att, source="attention"), model, cfg, tmp_path)
+    assert a.path != b.path and a.path.exists() and b.path.exists()
+    assert find_noise(model, cfg, tmp_path)[0].source == "default"
+    assert find_noise(model, cfg, tmp_path, detector=att)[0].source == "attention"
+    # another regressor config has calibrations of its own
+    assert find_noise(model, RegressorConfig(seed=1), tmp_path) is None
 
 
 def test_fits_with_other_settings_have_a_calibration_of_their_own(tmp_path):
     """`--photometric` / `--set` fits are calibrated apart from the default fit: the key
     adds a digest of the settings that differ from FitConfig() (none: the plain points
-    key, the name of every calibration measured before), and the default fit's file is
-    not used for them."""
+    key), and the default fit's calibration is not used for them."""
     from dataclasses import replace
 
     from headrecon.fitting.config import RENDER_OVERRIDES, FitConfig
     from headrecon.landmarks2d import LandmarkerConfig
-    from headrecon.reconstruct.noise import (
-        find_noise,
-        load_noise,
-        noise_path,
-        observation_key,
-        save_noise,
-    )
+    from headrecon.reconstruct import RegressorConfig
+    from headrecon.reconstruct.noise import find_noise, observation_key, store_noise
+    from headrecon.synthetic import toy_model
 
     att = LandmarkerConfig(model="attention")
     assert observation_key() == LandmarkerConfig().points_key
@@ -222,25 +201,22 @@ def test_fits_with_other_settings_have_a_calibration_of_their_own(tmp_path):
     assert photo != observation_key(att, FitConfig(**{**RENDER_OVERRIDES, "iterations": 100}))
     assert photo != observation_key(None, FitConfig(**RENDER_OVERRIDES))
 
-    noise = replace(load_noise(_shipped_default_calibration()), model_digest="0123456789abcdef")
-    d = tmp_path / "regression_noise"
-    save_noise(replace(noise, detector=att.points_key, source="landmark fit"),
-               noise_path(noise.model_digest, noise.regressor_key, d, att.points_key))
-    key = noise.regressor_key
-    assert find_noise(noise.model_digest, key, cache=tmp_path, detector=photo) is None
-    p = save_noise(replace(noise, detector=photo, source="photometric"),
-                   noise_path(noise.model_digest, key, d, photo))
-    assert "_fit-" in p.name
-    assert find_noise(noise.model_digest, key, cache=tmp_path, detector=photo).source == \
-        "photometric"
-    assert find_noise(noise.model_digest, key, cache=tmp_path,
-                      detector=att.points_key).source == "landmark fit"
+    model, cfg = toy_model(), RegressorConfig()
+    noise = _shipped_default_calibration()
+    store_noise(replace(noise, detector=att.points_key, source="landmark fit"), model, cfg,
+                tmp_path)
+    assert find_noise(model, cfg, tmp_path, detector=photo) is None
+    store_noise(replace(noise, detector=photo, source="photometric"), model, cfg, tmp_path)
+    assert find_noise(model, cfg, tmp_path, detector=photo)[0].source == "photometric"
+    assert find_noise(model, cfg, tmp_path, detector=att.points_key)[0].source == \
+        "landmark fit"
 
 
 def test_shipped_calibration_serves_the_synthetic_default_as_built_here(landmark_cache):
     """The synthetic default is built from code, and its float64 bytes (so its digest)
-    depend on the CPU's SIMD kernels; the shipped calibration is found by its shape probe
-    when the digest differs, and its face+ear coordinates are this regressor's."""
+    depend on the CPU's SIMD kernels; the shipped calibration is found by the default's
+    declared source id, its shape probe matches, its face+ear coordinates are this
+    regressor's, and the regressor lists the artifacts it used."""
     from headrecon.io import resolve_model
     from headrecon.model import ShapeProbe
     from headrecon.reconstruct import RegressorConfig, cached_regressor
@@ -249,7 +225,8 @@ def test_shipped_calibration_serves_the_synthetic_default_as_built_here(landmark
     model = resolve_model("synthetic-head", landmark_cache)
     reg = cached_regressor(model, RegressorConfig(), landmark_cache)
     assert reg.noise is not None, "the synthetic default's calibration should ship"
-    assert reg.noise.model_digest == model.digest()
+    assert [a["kind"] for a in reg.artifacts] == ["regressor", "noise"]
+    assert reg.artifacts[1]["source_id"] == model.info.source_id
     assert ShapeProbe.of(model, modes=True).matches(reg.noise.probe)
     np.testing.assert_allclose(features_probe(reg), reg.noise.features_probe, atol=1e-5)
     # the calibration of the attention mesh's fits ships too, and serves that landmarker
@@ -283,28 +260,22 @@ def test_a_calibration_is_refused_for_a_regressor_with_other_components(landmark
     reg.with_noise(None).with_noise(noise)  # the regressor's own basis: accepted
 
 
-def test_find_noise_by_shape_probe_only_for_a_matching_model(tmp_path, landmark_cache):
-    """No file with the digest: a calibration for the same regressor config whose probe
-    matches is returned under the asking model's digest; a probe of another model (a mode
-    rescaled by 1 %) finds nothing."""
-    from dataclasses import replace
-
-    from headrecon.io import resolve_model
-    from headrecon.model import ShapeProbe
+def test_a_calibration_of_another_shape_is_an_error_not_a_fallback(tmp_path):
+    """The store is keyed by the declared source id; the calibration's recorded shape
+    probe is checked on loading: a model that declares the id of another shape (a mode
+    rescaled by 2 %) gets an error naming the file and the model, never a silent
+    calibration."""
+    from headrecon.artifacts import ArtifactError
     from headrecon.reconstruct import RegressorConfig
-    from headrecon.reconstruct.noise import find_noise, noise_path, save_noise
+    from headrecon.reconstruct.noise import find_noise, store_noise
+    from headrecon.synthetic import toy_model
 
-    model = resolve_model("synthetic-head", landmark_cache)
-    key = RegressorConfig().key()
-    shipped = find_noise(model.digest(), key, landmark_cache,
-                         probe=ShapeProbe.of(model, modes=True))
-    mine = replace(shipped, model_digest="0123456789abcdef")
-    save_noise(mine, noise_path(mine.model_digest, key, tmp_path / "regression_noise"))
-    probe = ShapeProbe.of(model, modes=True)
-    got = find_noise("fedcba9876543210", key, tmp_path, probe=probe)
-    assert got is not None and got.model_digest == "fedcba9876543210"
+    model, cfg = toy_model(), RegressorConfig()
+    art = store_noise(_shipped_default_calibration(), model, cfg, tmp_path)
+    assert find_noise(model, cfg, tmp_path)[1].key == art.key
     s = model.shape
     other = model.replace(shape=type(s)(s.mean, s.basis, s.variances * np.r_[1.02, np.ones(
         s.n_components - 1)], s.faces))
-    assert find_noise("fedcba9876543210", key, tmp_path,
-                      probe=ShapeProbe.of(other, modes=True)) is None
+    assert other.info.source_id == model.info.source_id
+    with pytest.raises(ArtifactError, match=f"{art.path}.*synthetic-toy"):
+        find_noise(other, cfg, tmp_path)

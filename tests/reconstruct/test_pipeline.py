@@ -65,6 +65,10 @@ def test_reconstruct_example_outputs(example):
     # The shipped calibration: the noisy regression, both ear sources; its ball radii.
     assert rec.method == "noisy" and rec.observation == "lifted+fitted"
     assert params["regression"] == {"method": "noisy", "observation": "lifted+fitted"}
+    # the artifacts it used: the regressor and the shipped calibration, by source id
+    assert [a["kind"] for a in params["artifacts"]] == ["regressor", "noise"]
+    assert {a["source_id"] for a in params["artifacts"]} == {model.info.source_id}
+    assert params["uncertainty"] == "calibrated"
     assert fe.method == "noisy" and fe.observation == "fitted"
     assert rec.radius_mm.shape == (model.n_vertices, 2)
     assert (rec.radius_mm[:, 0] < rec.radius_mm[:, 1]).all()
@@ -131,6 +135,7 @@ def test_cli_regression_choice_reaches_the_parameters(landmark_cache, tmp_path):
                  "--cache-dir", str(landmark_cache)]) == 0
     params = json.loads((out / "parameters.json").read_text())
     assert params["regression"]["method"] == "gaussian"
+    assert params["uncertainty"] == "uncalibrated"  # the σ of the noise-free conditional
     assert (out / "std_mm.npy").exists()
     # the resolved second-fit noise is recorded, and 0 turns the second fit off
     from headrecon.reconstruct.observe import EAR_REFIT_SIGMA
