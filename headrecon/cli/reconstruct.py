@@ -41,15 +41,33 @@ def _load(args: argparse.Namespace) -> dict:
     find_ear_model(args.ear_model, args.cache_dir)
     model = resolve_model(args.model, args.cache_dir)
     check_reconstruct_model(model)  # before the regressor is built
-    from ..landmarks2d import LandmarkerConfig
-    from ..reconstruct.noise import observation_key
+    import logging
+    import time
 
+    from ..artifacts import default_store
+    from ..landmarks2d import LandmarkerConfig
+    from ..provenance import source_id_of
+    from ..reconstruct.noise import observation_key
+    from ..reconstruct.regressor import REGRESSOR_KIND, regressor_settings
+
+    cfg = RegressorConfig(seed=args.seed)
+    log = logging.getLogger("headrecon.cli")
+    # a missing regressor is built here, said before and timed (never a silent wait)
+    missing = default_store(args.cache_dir).get(REGRESSOR_KIND, source_id_of(model),
+                                                regressor_settings(cfg)) is None
+    if missing:
+        log.warning("no regressor of %r in the artifact store: fitting it now (once, then "
+                    "reused)", model.info.name)
+    t0 = time.perf_counter()
     # the noise calibration measured on fits like these: --landmarker's detections and the
     # fit settings of --photometric / --set
-    regressor = cached_regressor(model, RegressorConfig(seed=args.seed), args.cache_dir,
+    regressor = cached_regressor(model, cfg, args.cache_dir,
                                  detector=observation_key(
                                      LandmarkerConfig(model=args.landmarker),
                                      pipeline_fit_config(args)))
+    if missing:
+        log.warning("regressor of %r fitted in %.1f s: %s", model.info.name,
+                    time.perf_counter() - t0, regressor.artifacts[0]["path"])
     return {"model": model, "regressor": regressor}
 
 

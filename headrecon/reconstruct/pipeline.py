@@ -64,7 +64,8 @@ class Reconstruction:
             calibrated 3x3 covariance, mm (the distance reading of the uncertainty:
             ``std_mm`` read as an isotropic std under-covers at 2σ); else ``None``.
         artifacts: the stored artifacts the reconstruction used (``Artifact.to_dict()``:
-            the regressor, its noise calibration), listed in ``parameters.json``.
+            the fit's dense map, the regressor, its noise calibration), listed in
+            ``parameters.json``.
     """
 
     head: Mesh
@@ -249,7 +250,7 @@ def reconstruct(
         method=pred.method,
         observation=pred.observation,
         radius_mm=pred.radius_mm,
-        artifacts=tuple(regressor.artifacts),
+        artifacts=tuple(fitted.artifacts) + tuple(regressor.artifacts),
     )
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -86,7 +87,7 @@ def test_fit_cli_photos_preset_and_set_overrides(tmp_path, frl_dir, landmark_cac
     assert main(["fit", *base, "-o", str(out), "--preset", "photos", "--set",
                  "robust_scale=2.5"]) == 0
     params = json.loads((out / "fit.json").read_text())
-    assert params["landmark_scheme"] == "ibug68"
+    assert params["landmark_scheme"] == "ibug68" and params["artifacts"] == []
     assert params["detector"]["landmarker"] == "attention"
     fc = json.loads((out / "fit.config.json").read_text())["config"]["fit_config"]
     assert fc["robust_scale"] == 2.5  # the user's --set after the preset's
@@ -95,7 +96,11 @@ def test_fit_cli_photos_preset_and_set_overrides(tmp_path, frl_dir, landmark_cac
     out2 = tmp_path / "dense"
     assert main(["fit", *base, "-o", str(out2), "--preset", "photos", "--landmarks",
                  "dense"]) == 0
-    assert json.loads((out2 / "fit.json").read_text())["landmark_scheme"] == "dense"
+    dense = json.loads((out2 / "fit.json").read_text())
+    assert dense["landmark_scheme"] == "dense"
+    # the dense map it used is listed (this test model has no refined one: the NICP map)
+    (art,) = dense["artifacts"]
+    assert art["kind"] == "dense-map-initial" and Path(art["path"]).is_file()
     # the default preset's photometric stage, and a named flag wins over it
     from headrecon.fitting.config import RENDER_OVERRIDES
 

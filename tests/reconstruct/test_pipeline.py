@@ -65,8 +65,9 @@ def test_reconstruct_example_outputs(example):
     # The shipped calibration: the noisy regression, both ear sources; its ball radii.
     assert rec.method == "noisy" and rec.observation == "lifted+fitted"
     assert params["regression"] == {"method": "noisy", "observation": "lifted+fitted"}
-    # the artifacts it used: the regressor and the shipped calibration, by source id
-    assert [a["kind"] for a in params["artifacts"]] == ["regressor", "noise"]
+    # the artifacts it used: the fit's dense map (the attention mesh's, shipped), the
+    # regressor and the shipped calibration, all by the model's source id
+    assert [a["kind"] for a in params["artifacts"]] == ["dense-map", "regressor", "noise"]
     assert {a["source_id"] for a in params["artifacts"]} == {model.info.source_id}
     assert params["uncertainty"] == "calibrated"
     assert fe.method == "noisy" and fe.observation == "fitted"
