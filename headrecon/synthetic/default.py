@@ -382,12 +382,34 @@ def default_models(cache_dir: str | os.PathLike[str] | None = None, *, rebuild: 
             # A cache entry from another build of the code (missing or mis-shaped arrays)
             # is rebuilt rather than trusted.
             log.warning("rebuilding the synthetic default (%s: %s)", type(exc).__name__, exc)
-    log.info("building the synthetic default (%s)", config)
-    with single_threaded():
-        arrays = _build(config)
-    build_s = time.perf_counter() - t0
-    _save(path, arrays, config)
+    with _build_lock(path):
+        # another process may have built it while this one waited for the lock
+        if path.is_file() and not rebuild:
+            with contextlib.suppress(FileFormatError, KeyError, ValueError):
+                arrays = _load(path, config)
+                return _assemble(config, arrays, 0.0, time.perf_counter() - t0)
+        log.info("building the synthetic default (%s)", config)
+        with single_threaded():
+            arrays = _build(config)
+        build_s = time.perf_counter() - t0
+        _save(path, arrays, config)
+    log.info("built the synthetic default in %.1f s: %s", build_s, path)
     return _assemble(config, arrays, build_s, time.perf_counter() - t0)
+
+
+@contextlib.contextmanager
+def _build_lock(path: Path):
+    """An exclusive ``flock`` on ``<path>.lock``: two processes that build the default at
+    once build it once (the second waits, then reads the first one's file)."""
+    import fcntl
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path.with_name(path.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 def toy_model(n_individuals: int = 40, n_components: int = 12, seed: int = 0) -> Model:

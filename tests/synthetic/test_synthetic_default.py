@@ -142,3 +142,40 @@ def test_the_synthetic_package_is_core_layer_only():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "[]"
+
+
+def _build_default(cache: str) -> None:
+    from headrecon.synthetic.default import DefaultConfig, default_models
+
+    default_models(cache, config=DefaultConfig(n_head=8, n_face=8, n_test=2,
+                                               head_components=5, face_components=5))
+
+
+def test_two_processes_building_the_default_build_it_once(tmp_path, monkeypatch):
+    """The build takes a lock; the process that waited reads the other's file."""
+    import multiprocessing as mp
+    import os
+    import time
+
+    from headrecon.synthetic import default as mod
+
+    log_path = tmp_path / "builds.log"
+    real = mod._build
+
+    def counted(config):
+        with open(log_path, "a") as f:
+            f.write(f"{os.getpid()}\n")
+        time.sleep(0.5)
+        return real(config)
+
+    monkeypatch.setattr(mod, "_build", counted)  # inherited by the forked processes
+    ctx = mp.get_context("fork")
+    procs = [ctx.Process(target=_build_default, args=(str(tmp_path / "c"),)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(300)
+    assert [p.exitcode for p in procs] == [0, 0]
+    assert len(log_path.read_text().split()) == 1
+    files = sorted(p.name for p in (tmp_path / "c" / "synthetic" / "v1").iterdir())
+    assert len(files) == 2 and files[1].endswith(".npz.lock"), files
