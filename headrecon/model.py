@@ -37,6 +37,10 @@ class ModelInfo:
         licence: the licence of the data the model was built from.
         provenance: where it came from and how it was made.
         extra: any further JSON-serialisable facts (build parameters, ...).
+        source_id: the declared provenance that keys everything built for the model
+            (:mod:`headrecon.provenance`): ``"<importer>@<version>:<hex>"`` over the source
+            files' SHA-256, or ``"<recipe>@<version>:<hex>"`` for a built model; empty
+            when undeclared.
     """
 
     name: str = "unnamed"
@@ -45,9 +49,11 @@ class ModelInfo:
     licence: str = "unknown"
     provenance: str = ""
     extra: Mapping[str, object] = field(default_factory=dict)
+    source_id: str = ""
 
     def to_dict(self) -> dict:
         return {
+            "source_id": self.source_id,
             "name": self.name,
             "source_format": self.source_format,
             "units": self.units,
@@ -146,9 +152,10 @@ class Model:
         return x
 
     def digest(self) -> str:
-        """A short stable digest of the shape this model describes (see
-        :func:`model_digest`); caches of derived data (regressors, dense maps) are keyed
-        by it."""
+        """A short digest of the float64 arrays of this model (see :func:`model_digest`).
+        It changes with the BLAS thread count and the CPU that computed them, so nothing
+        is keyed by it: artifacts are keyed by the declared ``info.source_id``
+        (:mod:`headrecon.artifacts`); files record it for information only."""
         return model_digest(self)
 
     # ------------------------------------------------------------------ new models
@@ -169,6 +176,15 @@ class Model:
             if sub.size:
                 regions[k] = sub
         info = replace(self.info, name=name or f"{self.info.name}-marginal")
+        if self.info.source_id:
+            import hashlib
+
+            from .provenance import recipe_source_id
+
+            h = hashlib.sha256(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
+            info = replace(info, source_id=recipe_source_id(
+                "marginal", "1", {"vertex_ids_sha256": h.hexdigest()},
+                [self.info.source_id]))
         return Model(
             shape=self.shape.marginal(ids),
             expressions=None if self.expressions is None else self.expressions.marginal(ids),
@@ -205,6 +221,7 @@ class Model:
             "bbox_mm": [float(x) for x in (s.mean.max(0) - s.mean.min(0))],
             "has_uv": self.uv is not None,
             "provenance": self.info.provenance,
+            "source_id": self.info.source_id,
         }
 
 
@@ -259,9 +276,10 @@ class ShapeProbe:
     synthetic default is built from code on first use, and numpy's and torch's SIMD
     kernels round differently on AVX2 and AVX-512 — gets another digest although it is the
     same model to 1e-7 (measured: the head model's residual variance on 240 population
-    heads agreed with the shipped calibration's to 6e-8, relative). Files keyed by the
-    digest (dense maps, noise calibrations) also carry a probe, and a lookup that finds no
-    file with the digest accepts one whose probe matches.
+    heads agreed with the shipped calibration's to 6e-8, relative). Artifacts are found by
+    the model's declared source id (:mod:`headrecon.artifacts`); those built from the
+    model's geometry (dense maps, noise calibrations, regressors) carry a probe, checked
+    when they are loaded: a mismatch is an error, never a fallback.
 
     Attributes:
         structure: 16 hex digits of SHA-1 over the integers: vertex count, triangles,

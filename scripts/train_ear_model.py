@@ -25,7 +25,7 @@ import torch
 
 
 def main() -> None:
-    from headrecon.cli.ears import _ensure_ears
+    from headrecon.ears import ensure_ear_landmarks
     from headrecon.ears.train import (
         EarCropSet,
         RenderConfig,
@@ -62,7 +62,7 @@ def main() -> None:
             model = load_ict_facekit(args.model.split(":", 1)[1])
         else:
             model = resolve_model(args.model)
-        model = _ensure_ears(model)
+        model = ensure_ear_landmarks(model)
         t = time.perf_counter()
         ds = render_ear_crops(model, args.heads, make_generator(args.seed + 11 + i),
                               RenderConfig())
