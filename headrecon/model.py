@@ -198,7 +198,7 @@ class Model:
             "landmarks": len(self.landmarks),
             "landmark_groups": lm_groups,
             "regions": {k: int(len(v)) for k, v in self.regions.items()},
-            "std_first_mm": [float(x) for x in s.std[:5]],
+            **_vertex_sd(s),
             "explained_variance_ratio": {
                 str(k): float(evr[k - 1]) for k in (1, 5, 10, 20, 40, 60, 100) if k <= len(evr)
             },
@@ -206,6 +206,27 @@ class Model:
             "has_uv": self.uv is not None,
             "provenance": self.info.provenance,
         }
+
+
+def _vertex_sd(s: PCAModel, first: int = 5) -> dict:
+    """Standard deviations a person can read, mm: how far a vertex moves at one sd.
+
+    ``mode_vertex_sd_mm``: for each of the first modes, the RMS over vertices and the
+    largest per-vertex displacement at +1 sd (``sqrt(lambda_k) * ||u_k[v]||``);
+    ``vertex_sd_mm``: each vertex's total standard deviation (the square root of the
+    trace of its 3x3 covariance, all modes), RMS over vertices and max. (A mode's
+    ``sqrt(lambda_k)`` alone is the norm over all vertices together: it grows with the
+    vertex count and is no distance on the head.)"""
+    k = min(first, s.n_components)
+    per = np.linalg.norm(s.basis.reshape(s.n_vertices, 3, -1), axis=1)  # (V, K)
+    disp = per * s.std  # (V, K) mm at +1 sd
+    total = np.sqrt((disp ** 2).sum(1))
+    return {
+        "mode_vertex_sd_mm": [{"rms": float(np.sqrt((disp[:, j] ** 2).mean())),
+                               "max": float(disp[:, j].max())} for j in range(k)],
+        "vertex_sd_mm": {"rms": float(np.sqrt((total ** 2).mean())),
+                         "max": float(total.max(initial=0.0))},
+    }
 
 
 def model_digest(model: Model) -> str:

@@ -59,7 +59,7 @@ def _fit_one(args: argparse.Namespace, model, layer, out: Path) -> tuple[dict, s
     from ..landmarks2d import LandmarkerConfig, load_image
 
     image = load_image(args.image)
-    cfg = fit_config(args)
+    cfg = fit_config(args, model)
     out.mkdir(parents=True, exist_ok=True)
     fitted = fit_image(image, layer if layer is not None else model, config=cfg,
                        landmarks=args.landmarks,
@@ -142,15 +142,20 @@ def apply_preset(args: argparse.Namespace) -> None:
     args.preset_set = p.override_items()
 
 
-def fit_config(args: argparse.Namespace):
-    """The FitConfig of the flags: the preset's overrides, then the named flags the user
-    gave (``--iterations``, ``--photometric-weight``, ``--focal``, ``--no-contour``), then
-    ``--set``."""
+def fit_config(args: argparse.Namespace, model=None):
+    """The FitConfig of the flags: the expression bounds ``model`` declares
+    (``info.extra["expression_bounds"]``, set by ``headrecon models prepare``), the
+    preset's overrides, then the named flags the user gave (``--iterations``,
+    ``--photometric-weight``, ``--focal``, ``--no-contour``), then ``--set``."""
     from ..fitting import FitConfig
 
     named = {"iterations": args.iterations, "photometric_weight": args.photometric_weight,
              "focal_px": args.focal, "use_contour": False if args.no_contour else None}
-    cfg = FitConfig().with_overrides(getattr(args, "preset_set", []))
+    cfg = FitConfig()
+    bounds = None if model is None else model.info.extra.get("expression_bounds")
+    if bounds is not None:
+        cfg = dataclasses.replace(cfg, expression_bounds=tuple(float(b) for b in bounds))
+    cfg = cfg.with_overrides(getattr(args, "preset_set", []))
     cfg = dataclasses.replace(cfg, **{k: v for k, v in named.items() if v is not None})
     return cfg.with_overrides(args.set or [])
 

@@ -27,9 +27,13 @@ def _summary_text(s: dict) -> str:
         f"  landmarks    {s['landmarks']}  "
         + ", ".join(f"{k}: {v}" for k, v in s["landmark_groups"].items()),
         "  regions      " + (", ".join(f"{k} ({v})" for k, v in s["regions"].items()) or "none"),
-        "  explained variance  "
+        "  explained variance by the first k modes  "
         + ", ".join(f"{k}: {100 * v:.1f}%" for k, v in s["explained_variance_ratio"].items()),
-        "  first std (mm)      " + ", ".join(f"{x:.2f}" for x in s["std_first_mm"]),
+        "  per-vertex sd at 1 sd of modes 1..{} (mm, RMS over vertices / max): ".format(
+            len(s["mode_vertex_sd_mm"]))
+        + ", ".join(f"{m['rms']:.1f}/{m['max']:.1f}" for m in s["mode_vertex_sd_mm"]),
+        f"  per-vertex sd, all modes (mm)  RMS {s['vertex_sd_mm']['rms']:.1f}, max "
+        f"{s['vertex_sd_mm']['max']:.1f}",
         "  extent (mm)         " + " x ".join(f"{x:.0f}" for x in s["bbox_mm"]),
     ]
     if s["provenance"]:
@@ -70,12 +74,143 @@ def _import(args: argparse.Namespace) -> int:
     model = _ready_for_reconstruction(import_model(args.format, args.path, **kwargs))
     if args.name:
         model = model.replace(info=dataclasses.replace(model.info, name=args.name))
+    report_text = ""
+    if args.prepare:
+        prepared = _run_prepare(model, args, out)
+        model, report_text = prepared.model, "\n" + _prepare_text(prepared.report)
     save_model(model, out)
     write_config(out.parent, f"{out.stem}.import", args, output=str(out))
     s = model.summary()
     s["output"] = str(out)
-    emit(s, args.json, _summary_text(s) + _import_notes(model) + f"\n  written to   {out}")
+    emit(s, args.json, _summary_text(s) + _import_notes(model) + report_text
+         + f"\n  written to   {out}")
     return 0
+
+
+def _resolve_reference(spec: str, cache):
+    """``auto``: the imported ICT-FaceKit (``<cache>/models/ict-facekit.npz``) when there
+    is one, else the synthetic default head."""
+    from ..cache import cache_dir
+    from ..io import resolve_model
+
+    if spec == "auto":
+        spec = ("ict-facekit" if (cache_dir(cache) / "models" / "ict-facekit.npz").exists()
+                else "synthetic-head")
+    return resolve_model(spec, cache)
+
+
+def _run_prepare(model, args: argparse.Namespace, out: Path):
+    """:func:`headrecon.prepare.prepare_model` with the flags; writes the picture sheet
+    (``OUT.prepare.png`` unless ``--no-sheet``) and the report (``OUT.prepare.json``)."""
+    import json
+
+    from ..io.atomic import atomic_write_text
+    from ..io.landmark_files import read_landmark_definitions, read_region_definitions
+    from ..prepare import PrepareConfig, prepare_model
+    from ..registration.transfer import TransferConfig
+
+    lm = (read_landmark_definitions(args.landmarks, model.template)
+          if args.landmarks else None)
+    regions = (read_region_definitions(args.regions, model.n_vertices)
+               if args.regions else None)
+    cfg = PrepareConfig(up=args.up, forward=args.forward,
+                        scale=1.0 if args.frame_scale is None else args.frame_scale,
+                        transfer=TransferConfig(kind=args.kind))
+    reference = _resolve_reference(args.reference, args.cache_dir)
+    prepared = prepare_model(model, reference, landmarks=lm, regions=regions, config=cfg)
+    stem = out.with_suffix("")
+    atomic_write_text(f"{stem}.prepare.json", json.dumps(prepared.report, indent=2) + "\n")
+    if not args.no_sheet:
+        from ..render import annotation_sheet, save_png
+
+        save_png(f"{stem}.prepare.png", annotation_sheet(prepared.model))
+        prepared.report["sheet"] = f"{stem}.prepare.png"
+    return prepared
+
+
+def _prepare_text(r: dict) -> str:
+    t = r["transfer"]
+    lines = [f"prepared {r['model']} as a {r['kind']} model from reference {r['reference']} "
+             f"in {r['seconds']:.1f} s",
+             f"  frame        up {r['frame']['up']}, forward {r['frame']['forward']}, scale "
+             f"{r['frame']['scale']:g}; extent (mm) "
+             + " x ".join(f"{x:.0f}" for x in r["frame"]["extent_mm"]),
+             f"  alignment    coarse trimmed RMS {t['coarse_rms_mm']:.1f} mm, NICP residual "
+             f"{t['nicp_residual_mm']:.2f} mm, reference scaled by "
+             f"{t['scale_target_per_reference']:.3f}",
+             "  landmarks    " + "; ".join(
+                 f"{g}: " + ", ".join(f"{n} {src}" for src, n in by.items())
+                 for g, by in r["landmarks"].items())]
+    if t["dropped_landmarks"]:
+        lines.append(f"  not carried  {', '.join(t['dropped_landmarks'])} (not on this "
+                     "surface)")
+    lines.append("  regions      " + ", ".join(f"{k} {v['vertices']} ({v['source']})"
+                                               for k, v in r["regions"].items()))
+    lines.append(f"  expressions  {r['expression_space']}"
+                 + (f": bounds {r['expression_bounds']}" if r["expression_bounds"] else ""))
+    if "sheet" in r:
+        lines.append(f"  check        {r['sheet']}")
+    return "\n".join(lines)
+
+
+def _prepare(args: argparse.Namespace) -> int:
+    """``models prepare``: landmarks, ear points, regions and expression bounds for any
+    imported model (:func:`headrecon.prepare.prepare_model`)."""
+    from ..io import resolve_model, save_model
+
+    out = check_output_file(args.output, suffixes=(".npz",))
+    model = resolve_model(args.model, args.cache_dir)
+    prepared = _run_prepare(model, args, out)
+    save_model(prepared.model, out)
+    write_config(out.parent, f"{out.stem}.prepare", args, output=str(out))
+    emit({**prepared.report, "output": str(out)}, args.json,
+         _prepare_text(prepared.report) + f"\n  written to   {out}")
+    return 0
+
+
+def _add_prepare_flags(p: argparse.ArgumentParser, *, in_import: bool) -> None:
+    g = p.add_argument_group("prepare" + (" (with --prepare)" if in_import else ""))
+    g.add_argument("--reference", default="auto",
+                   help="annotated head the landmarks and regions come from: a model spec, "
+                   "or auto (default): the imported ict-facekit when cached, else "
+                   "synthetic-head")
+    g.add_argument("--landmarks", default=None, metavar="FILE",
+                   help="your own landmarks, they win by name: .pts (3D), .ljson, .json / "
+                   ".csv (vertex ids, positions or barycentric points), FLAME's landmark "
+                   "embedding (.npz/.pkl)")
+    g.add_argument("--regions", default=None, metavar="FILE",
+                   help="your own regions, they win by name: JSON {name: [vertex ids]} or "
+                   ".npz")
+    g.add_argument("--up", default="+y", help="the file's axis that points up (default +y)")
+    g.add_argument("--forward", default="+z",
+                   help="the file's axis the face looks along (default +z)")
+    if not in_import:
+        g.add_argument("--scale", dest="frame_scale", type=float, default=None,
+                       help="multiply positions to get mm (10 for cm, 1000 for m)")
+    g.add_argument("--kind", choices=("auto", "head", "face"), default="auto",
+                   help="head (ear points, cranium, neck) or face (iBUG-68, face regions); "
+                   "auto: a surface with a back of the head is a head")
+    g.add_argument("--no-sheet", action="store_true",
+                   help="skip the picture sheet OUT.prepare.png")
+
+
+def _register_prepare(msub: argparse._SubParsersAction) -> None:
+    p = msub.add_parser(
+        "prepare", help="give an imported model landmarks, ear points, regions and "
+        "expression bounds",
+        description="Transfer iBUG-68, 20 ear points per ear (head models) and the regions "
+        "face, face_inner, cranium, ears, neck from an annotated reference head onto the "
+        "model's mean (similarity alignment, a fit of the reference model, NICP), after "
+        "checking units and axes (mm, +y up, +z forward). Your own --landmarks/--regions "
+        "win by name. Writes OUT (.npz), OUT.prepare.json (what was done) and "
+        "OUT.prepare.png (the points and regions from several views: check them). "
+        "Dense maps, regressors and noise calibrations are built later, per model.")
+    p.add_argument("model", help="model: native .npz or cached name (models import)")
+    p.add_argument("-o", "--output", required=True, help="output model (.npz)")
+    _add_prepare_flags(p, in_import=False)
+    add_cache_flag(p)
+    add_json_flag(p)
+    p.set_defaults(func=_prepare)
 
 
 def _ready_for_reconstruction(model):
@@ -525,6 +660,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _register_show(msub)
     _register_build(msub)
     _register_dense_map(msub)
+    _register_prepare(msub)
 
     from ..io import FORMATS
 
@@ -541,6 +677,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     imp.add_argument("--name", default=None, help="model name (and default file name)")
     imp.add_argument("--scale", type=float, default=None,
                      help="multiply positions (lsfm/lyhm/statismo/flame) to get mm")
+    imp.add_argument("--prepare", action="store_true",
+                     help="also run `models prepare` on the imported model (its flags below)")
+    _add_prepare_flags(imp, in_import=True)
+    imp.set_defaults(frame_scale=None)
     add_cache_flag(imp)
     add_json_flag(imp)
     imp.set_defaults(func=_import)

@@ -24,7 +24,14 @@ from .renderer import (
     render,
     visible_points,
 )
-from .sheet import contact_sheet, frame_mesh, model_variation_sheet, save_png, turntable
+from .sheet import (
+    annotation_sheet,
+    contact_sheet,
+    frame_mesh,
+    model_variation_sheet,
+    save_png,
+    turntable,
+)
 from .skin import SKIN_TONES, sample_skin_tone, skin_colors
 
 __all__ = [
@@ -37,6 +44,7 @@ __all__ = [
     "mesh_samples",
     "model_samples",
     "model_variation_sheet",
+    "annotation_sheet",
     "parse_expressions",
     "render_frames_iter",
     "render_test_views",

@@ -14,7 +14,13 @@ from ..camera import Camera, distance_to_fit
 from ..errors import InvalidInputError
 from ..mesh import Mesh
 
-__all__ = ["contact_sheet", "save_png", "turntable", "frame_mesh", "model_variation_sheet"]
+__all__ = ["contact_sheet", "save_png", "turntable", "frame_mesh", "model_variation_sheet",
+           "annotation_sheet", "REGION_COLORS"]
+
+#: sRGB colours of the standard regions on :func:`annotation_sheet` (later wins).
+REGION_COLORS = {"cranium": (0.62, 0.70, 0.86), "neck": (0.70, 0.86, 0.66),
+                 "face": (0.93, 0.80, 0.62), "face_inner": (0.96, 0.66, 0.52),
+                 "ears": (0.86, 0.62, 0.86)}
 
 
 def contact_sheet(
@@ -196,3 +202,65 @@ def model_variation_sheet(
         if own:
             r.close()
     return contact_sheet(images, labels, columns=3 * len(yaws))
+
+
+def annotation_sheet(
+    model,
+    *,
+    yaws: Sequence[float] = (0.0, 45.0, 90.0, -90.0),
+    pitches: Sequence[float] = (0.0,),
+    size: int = 384,
+    renderer=None,
+) -> np.ndarray:
+    """The model's mean from several views with its regions as colours
+    (:data:`REGION_COLORS`; grey: no region) and its landmarks as dots (iBUG red, ears
+    blue; only those the view shows), for a person to check a ``models prepare``.
+
+    Args:
+        model: a :class:`headrecon.Model`.
+        yaws, pitches: views, degrees (:meth:`Camera.orbit`), every yaw at every pitch.
+        size: tile size, pixels.
+
+    Returns:
+        (H, W, 3) uint8 contact sheet, one labelled tile per view.
+    """
+    from PIL import Image, ImageDraw
+
+    from .renderer import Renderer, visible_points
+
+    mesh = model.template
+    colors = np.full((mesh.n_vertices, 3), 0.75)
+    for name, c in REGION_COLORS.items():
+        if name in model.regions:
+            colors[model.regions[name]] = c
+    mesh = Mesh(mesh.vertices, mesh.faces, colors=colors)
+    pts = model.landmarks.positions(mesh.vertices)
+    names = model.landmarks.names
+    own = renderer is None
+    r = Renderer(size, size) if own else renderer
+    tiles, labels = [], []
+    try:
+        cam0 = frame_mesh(mesh.vertices, 0.0, 0.0, width=size, height=size)
+        centre = (mesh.vertices.max(0) + mesh.vertices.min(0)) / 2
+        dist = float(np.linalg.norm(cam0.center - centre))
+        for pitch in pitches:
+            for yaw in yaws:
+                cam = frame_mesh(mesh.vertices, yaw, pitch, width=size, height=size,
+                                 distance_mm=dist)
+                res = r.render(mesh, cam, cull_back_faces=False)
+                im = Image.fromarray(res.color)
+                draw = ImageDraw.Draw(im)
+                if len(pts):
+                    vis = visible_points(pts, None, cam, res.depth_mm, tol_mm=3.0)
+                    pix, _ = cam.project(pts)
+                    rad = max(2, size // 160)
+                    for (x, y), n, v in zip(np.asarray(pix), names, vis, strict=True):
+                        if v:
+                            fill = (40, 70, 220) if n.startswith("ear_") else (220, 30, 30)
+                            draw.ellipse([x - rad, y - rad, x + rad, y + rad], fill=fill)
+                tiles.append(np.asarray(im))
+                labels.append(f"yaw {yaw:+g} pitch {pitch:+g}")
+    finally:
+        if own:
+            r.close()
+    return contact_sheet(tiles, labels, columns=len(yaws))
