@@ -104,12 +104,12 @@ def main() -> int:
     p.add_argument("--out", default=str(REPO / ".cache" / "benchmarks" / "prepare"))
     args = p.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import _data  # benchmarks/_data.py
-
     from headrecon.ears import with_ear_landmarks
     from headrecon.io import load_model, save_model
     from headrecon.landmarks import LandmarkSet
     from headrecon.registration.testing import stand_in_model
+
+    import _data  # benchmarks/_data.py
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -63,22 +63,33 @@ class PrepareConfig:
         up, forward: the model file's axes that point up and forward (``"+y"``,
             ``"-z"``...; headrecon's frame is +y up, +z forward).
         scale: multiplies positions to get mm (10 for cm, 1000 for m).
+        ear_points: a head's 20 points per ear: ``"transfer"`` (from the reference),
+            ``"rule"`` (the project's geometric rule on the model's own ears,
+            :func:`headrecon.ears.ear_landmarks_from_geometry`, from the carried iBUG-68)
+            or ``"auto"``: the rule when the reference is the synthetic head (its ears are
+            not a real ear's shape: on the ICT-FaceKit stand-in of
+            ``benchmarks/prepare.py`` 11.6 mm by transfer, 4.4 mm by the rule), the
+            transfer from a real head (0.8 mm against 3.5 mm).
         transfer: the annotation transfer's settings (``kind``: head / face / auto).
     """
 
     up: str = "+y"
     forward: str = "+z"
     scale: float = 1.0
+    ear_points: str = "auto"
     transfer: TransferConfig = field(default_factory=TransferConfig)
 
     def __post_init__(self) -> None:
         axes_rotation(self.up, self.forward)  # validates
+        if self.ear_points not in ("auto", "transfer", "rule"):
+            raise InvalidInputError(f"ear_points: expected 'auto', 'transfer' or 'rule', got "
+                                    f"{self.ear_points!r}")
         if not (np.isfinite(self.scale) and self.scale > 0):
             raise InvalidInputError(f"scale: expected > 0, got {self.scale}")
 
     def to_dict(self) -> dict:
         return {"up": self.up, "forward": self.forward, "scale": self.scale,
-                "transfer": self.transfer.to_dict()}
+                "ear_points": self.ear_points, "transfer": self.transfer.to_dict()}
 
 
 @dataclass(frozen=True, eq=False)
@@ -164,6 +175,7 @@ def _group(name: str) -> str:
 def prepare_model(model: Model, reference: Model | None = None, *,
                   landmarks: LandmarkSet | None = None,
                   regions: Mapping[str, object] | None = None,
+                  guide_landmarks: Mapping[str, object] | None = None,
                   config: PrepareConfig | None = None) -> PreparedModel:
     """``model`` with everything ``fit``, ``combine`` and ``reconstruct`` need (steps in
     the module docstring).
@@ -175,6 +187,11 @@ def prepare_model(model: Model, reference: Model | None = None, *,
             ICT-FaceKit import is closer to real heads, docs/guide/own-model.md).
         landmarks: the user's landmarks on ``model``'s vertices; they win by name.
         regions: the user's regions (name -> vertex ids); they win by name.
+        guide_landmarks: optional name -> (3,) mm points found on the mean *after* the
+            orientation of ``config`` (``headrecon models prepare`` renders the mean and
+            detects the face, :func:`headrecon.render.scan_landmarks.scan_landmarks`):
+            the coarse alignment (see
+            :func:`~headrecon.registration.transfer.transfer_annotations`).
         config: :class:`PrepareConfig`.
 
     Returns:
@@ -194,16 +211,30 @@ def prepare_model(model: Model, reference: Model | None = None, *,
     user_regions = {str(k): np.asarray(v, dtype=np.int64) for k, v in (regions or {}).items()}
     oriented = orient_model(model, up=cfg.up, forward=cfg.forward, scale=cfg.scale)
     ref = _with_ear_points(_default_reference() if reference is None else reference)
-    tr = transfer_annotations(ref, oriented.template, config=cfg.transfer)
+    tr = transfer_annotations(ref, oriented.template, guide_landmarks=guide_landmarks,
+                              config=cfg.transfer)
+    tr_landmarks, ear_source = tr.landmarks, "transferred"
+    rule = cfg.ear_points == "rule" or (cfg.ear_points == "auto"
+                                        and ref.info.source_format == "synthetic")
+    if tr.kind == "head" and rule and all(n in tr.registered_landmarks for n in IBUG68):
+        from .ears import ear_landmarks_from_geometry
+
+        # the rule's head frame from the iBUG-68 on the registered reference (also
+        # those not carried: a point at an eye's rim)
+        ibug = np.stack([tr.registered_landmarks[n] for n in IBUG68])
+        ears = ear_landmarks_from_geometry(oriented.shape.mean, oriented.faces, ibug)
+        keep = [n for n in tr.landmarks.names if not n.startswith("ear_")]
+        tr_landmarks, ear_source = tr.landmarks.subset(keep).merge(ears), "rule"
 
     # landmarks: the user's, then the model's own, then the transferred ones, by name
     sources: dict[str, str] = {}
     picked: list[tuple[str, LandmarkSet]] = []
     for source, lm in (("user", user_lm), ("model", oriented.landmarks),
-                       ("transferred", tr.landmarks)):
+                       ("transferred", tr_landmarks)):
         new = [n for n in lm.names if n not in sources]
         for n in new:
-            sources[n] = source
+            sources[n] = ("ear rule" if source == "transferred" and ear_source == "rule"
+                          and n.startswith("ear_") else source)
         if new:
             picked.append((source, lm.subset(new)))
     merged = LandmarkSet.empty()

@@ -115,9 +115,14 @@ def _run_prepare(model, args: argparse.Namespace, out: Path):
                if args.regions else None)
     cfg = PrepareConfig(up=args.up, forward=args.forward,
                         scale=1.0 if args.frame_scale is None else args.frame_scale,
-                        transfer=TransferConfig(kind=args.kind))
+                        ear_points=args.ear_points, transfer=TransferConfig(kind=args.kind))
     reference = _resolve_reference(args.reference, args.cache_dir)
-    prepared = prepare_model(model, reference, landmarks=lm, regions=regions, config=cfg)
+    guide = None if args.no_detect else _detect_guide(model, cfg, args.cache_dir)
+    prepared = prepare_model(model, reference, landmarks=lm, regions=regions,
+                             guide_landmarks=guide, config=cfg)
+    prepared.report["face_detection"] = ("off (--no-detect)" if args.no_detect else
+                                         "none found" if guide is None else
+                                         f"{len(guide)} points on renders of the mean")
     stem = out.with_suffix("")
     atomic_write_text(f"{stem}.prepare.json", json.dumps(prepared.report, indent=2) + "\n")
     if not args.no_sheet:
@@ -126,6 +131,51 @@ def _run_prepare(model, args: argparse.Namespace, out: Path):
         save_png(f"{stem}.prepare.png", annotation_sheet(prepared.model))
         prepared.report["sheet"] = f"{stem}.prepare.png"
     return prepared
+
+
+def _detect_guide(model, cfg, cache):
+    """iBUG-68 points on the model's mean found by rendering it and detecting the face
+    (:func:`headrecon.render.scan_landmarks.scan_landmarks`), in the frame ``cfg``
+    orients to; the face's up and forward directions must be +y and +z there, else a
+    :class:`~headrecon.registration.transfer.FrameError` names the axes to pass. ``None``
+    (logged) when nothing renders or no face is found."""
+    import logging
+
+    import numpy as np
+
+    from ..prepare import orient_model
+    from ..registration.transfer import FrameError, axes_rotation
+
+    log = logging.getLogger("headrecon.cli")
+    oriented = orient_model(model, up=cfg.up, forward=cfg.forward, scale=cfg.scale)
+    try:
+        from ..render.scan_landmarks import ScanLandmarkConfig, scan_landmarks
+
+        found = scan_landmarks(oriented.shape.mean, oriented.faces,
+                               config=ScanLandmarkConfig(ears=False), cache=cache)
+    except Exception as exc:  # no OpenGL, no networks: the surfaces alone then
+        log.warning("face detection on the mean failed (%s: %s); aligning by the surfaces "
+                    "only", type(exc).__name__, exc)
+        return None
+    if not found.detected:
+        log.warning("no face found on renders of the mean (%s); aligning by the surfaces "
+                    "only", found.reason)
+        return None
+    up, fwd = np.asarray(found.up), np.asarray(found.frontal)
+    if up[1] < 0.7 or fwd[2] < 0.7:
+        r = axes_rotation(cfg.up, cfg.forward)
+        name = "+x -x +y -y +z -z".split()
+
+        def axis(v):
+            w = r.T @ v
+            i = int(np.abs(w).argmax())
+            return name[2 * i + (0 if w[i] > 0 else 1)]
+
+        raise FrameError(f"mean shape: expected +y up and +z forward (headrecon's frame), "
+                         f"got a face looking along {axis(fwd)} with {axis(up)} up (found "
+                         f"on renders of the mean): pass --up {axis(up)} --forward "
+                         f"{axis(fwd)}")
+    return found.points
 
 
 def _prepare_text(r: dict) -> str:
@@ -137,7 +187,8 @@ def _prepare_text(r: dict) -> str:
              + " x ".join(f"{x:.0f}" for x in r["frame"]["extent_mm"]),
              f"  alignment    coarse trimmed RMS {t['coarse_rms_mm']:.1f} mm, NICP residual "
              f"{t['nicp_residual_mm']:.2f} mm, reference scaled by "
-             f"{t['scale_target_per_reference']:.3f}",
+             f"{t['scale_target_per_reference']:.3f}; coarse alignment by "
+             f"{t['coarse_alignment']} (face detection: {r.get('face_detection', 'n/a')})",
              "  landmarks    " + "; ".join(
                  f"{g}: " + ", ".join(f"{n} {src}" for src, n in by.items())
                  for g, by in r["landmarks"].items())]
@@ -192,6 +243,13 @@ def _add_prepare_flags(p: argparse.ArgumentParser, *, in_import: bool) -> None:
                    "auto: a surface with a back of the head is a head")
     g.add_argument("--no-sheet", action="store_true",
                    help="skip the picture sheet OUT.prepare.png")
+    g.add_argument("--no-detect", action="store_true",
+                   help="align by the surfaces only (no renders of the mean, no face "
+                   "detection)")
+    g.add_argument("--ear-points", choices=("auto", "transfer", "rule"), default="auto",
+                   help="a head's ear points from the reference (transfer) or by the "
+                   "project's rule on the model's ears (rule); auto: the rule with the "
+                   "synthetic reference")
 
 
 def _register_prepare(msub: argparse._SubParsersAction) -> None:

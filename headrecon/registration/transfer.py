@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -123,6 +124,8 @@ class TransferConfig:
             frame's.
         coarse_points: target vertices used by the coarse alignment.
         coarse_iterations: its ICP iterations.
+        face_refine: after the whole-surface alignment, fit the similarity again from
+            the reference's ``face`` region onto the target.
         model_fit_iterations: iterations of the reference model's fit to the target
             before NICP (:func:`~headrecon.registration.quality.fit_model_to_scan`;
             0: NICP from the coarsely aligned mean).
@@ -142,6 +145,7 @@ class TransferConfig:
         stiffness=(50.0, 20.0, 5.0, 2.0, 0.8, 0.5), landmark_weights=(0.0,) * 6,
         max_iterations=8, normal_threshold_deg=60.0, drop_boundary=True,
         initial_alignment="none"))
+    face_refine: bool = True
     model_fit_iterations: int = 10
     max_landmark_mm: float = 6.0
     max_region_mm: float = 15.0
@@ -162,6 +166,7 @@ class TransferConfig:
         return {"kind": self.kind, "check_axes": self.check_axes,
                 "axes_margin": self.axes_margin, "coarse_points": self.coarse_points,
                 "coarse_iterations": self.coarse_iterations,
+                "face_refine": self.face_refine,
                 "model_fit_iterations": self.model_fit_iterations, "nicp": self.nicp.to_dict(),
                 "max_landmark_mm": self.max_landmark_mm, "max_region_mm": self.max_region_mm}
 
@@ -218,6 +223,9 @@ class AnnotationTransfer:
             to the target surface (what the snap moved it).
         dropped_landmarks: names not carried (too far from the target, or on its boundary).
         seconds: wall time.
+        guided: whether guide landmarks gave the coarse alignment.
+        registered_landmarks: name -> (3,) mm, every reference landmark on the
+            registered reference (carried or not), target frame.
     """
 
     landmarks: LandmarkSet
@@ -231,6 +239,8 @@ class AnnotationTransfer:
     landmark_offsets_mm: np.ndarray
     dropped_landmarks: tuple[str, ...]
     seconds: float
+    guided: bool = False
+    registered_landmarks: Mapping[str, np.ndarray] = field(default_factory=dict)
 
     def summary(self) -> dict:
         """JSON-friendly facts for reports."""
@@ -243,6 +253,7 @@ class AnnotationTransfer:
                                      "max": float(off.max()) if off.size else 0.0},
                 "dropped_landmarks": list(self.dropped_landmarks),
                 "scale_target_per_reference": self.target_from_reference.scale,
+                "coarse_alignment": "guide landmarks" if self.guided else "surfaces",
                 "seconds": self.seconds}
 
 
@@ -301,6 +312,27 @@ def coarse_alignment(target_points: object, reference_points: object, *,
         if best is None or rms < best.rms_mm:
             best = CoarseAlignment(t, rms)
     return best
+
+
+def _refine(source: np.ndarray, target: np.ndarray, start: SimilarityTransform,
+            iterations: int, keep: float = 0.9) -> CoarseAlignment:
+    """Trimmed similarity ICP of ``source`` onto ``target`` points from ``start``
+    (``target_from_source``, returned as ``CoarseAlignment.reference_from_target``)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(target)
+    t = start
+    n_keep = max(3, int(keep * len(source)))
+    for _ in range(iterations):
+        d, j = tree.query(t.apply(source))
+        order = np.argsort(d)[:n_keep]
+        t_new = procrustes(source[order], target[j[order]], scale=True)
+        change = float(np.abs(t_new.apply(source[:50]) - t.apply(source[:50])).max())
+        t = t_new
+        if change < 1e-3:
+            break
+    d, _ = tree.query(t.apply(source))
+    return CoarseAlignment(t, float(np.sqrt(np.mean(np.sort(d)[:n_keep] ** 2))))
 
 
 def check_frame(target: Mesh, reference_points: object, *,
@@ -378,7 +410,18 @@ def _reference_surface(reference: Model) -> Model:
     return reference.marginal(reference.regions["skin"], name=reference.info.name)
 
 
+def _guided_similarity(reference_points: np.ndarray, guide: np.ndarray,
+                       keep: float = 0.8) -> SimilarityTransform:
+    """``target_from_reference`` of paired landmarks, the worst ``1 - keep`` dropped once
+    (a detector's outliers)."""
+    t = procrustes(reference_points, guide, scale=True)
+    d = np.linalg.norm(t.apply(reference_points) - guide, axis=1)
+    good = d <= np.quantile(d, keep)
+    return procrustes(reference_points[good], guide[good], scale=True) if good.sum() >= 4 else t
+
+
 def transfer_annotations(reference: Model, target: Mesh, *,
+                         guide_landmarks: Mapping[str, object] | None = None,
                          config: TransferConfig | None = None) -> AnnotationTransfer:
     """The reference's landmarks and regions carried onto ``target`` (steps in the module
     docstring).
@@ -387,6 +430,13 @@ def transfer_annotations(reference: Model, target: Mesh, *,
         reference: an annotated head model (iBUG-68, ear points, regions face, face_inner,
             cranium, ears, neck), mm, +y up, +z forward; its mean is used.
         target: the mean surface to annotate, mm, +y up, +z forward (checked).
+        guide_landmarks: optional name -> (3,) mm points found on the target (e.g. by
+            rendering it and detecting the face,
+            :func:`headrecon.render.scan_landmarks.scan_landmarks`); the inner iBUG
+            points (18-68) among them replace the surface-only coarse alignment by a
+            similarity of the reference's landmarks onto them (the surfaces of two
+            different heads leave that alignment ambiguous by a centimetre: measured
+            in docs/guide/own-model.md). They do not pull the shape.
         config: :class:`TransferConfig`.
 
     Returns:
@@ -412,8 +462,22 @@ def transfer_annotations(reference: Model, target: Mesh, *,
     frame = check_frame(target, rv, config=cfg)
     kind = model_kind(target) if cfg.kind == "auto" else cfg.kind
     target_from_ref = frame.alignment.reference_from_target.inverse()
+    guided = [n for n in ibug if int(n[4:]) >= 18 and guide_landmarks and n in guide_landmarks]
+    if len(guided) >= 6:
+        g = np.array([np.asarray(guide_landmarks[n], dtype=np.float64) for n in guided])
+        target_from_ref = _guided_similarity(rlm.subset(guided).positions(rv), g)
+    elif guide_landmarks:
+        log.warning("transfer: %d inner iBUG guide landmarks (need 6): aligning by the "
+                    "surfaces only", len(guided))
     log.info("transfer: %s, coarse RMS %.2f mm, scale %.3f", kind, frame.alignment.rms_mm,
              target_from_ref.scale)
+    if cfg.face_refine and "face" in rregions:
+        # the face decides where the landmarks go: the similarity again, from the
+        # reference's face onto the target (every face vertex has a match on a head or
+        # a face cut; the necks and shoulders that the whole-surface fit weighed do not)
+        face_ids = rregions["face"]
+        target_from_ref = _refine(rv[face_ids], target.vertices, target_from_ref,
+                                  cfg.coarse_iterations).reference_from_target
     src = target_from_ref.apply(rv)
     if cfg.model_fit_iterations:
         # the reference model's closest instance first (its modes explain most of the
@@ -462,6 +526,8 @@ def transfer_annotations(reference: Model, target: Mesh, *,
     if kind == "face":
         regions["face"] = np.arange(target.n_vertices)
     return AnnotationTransfer(
+        guided=len(guided) >= 6,
+        registered_landmarks=dict(zip(rlm.names, rlm.positions(reg), strict=True)),
         landmarks=landmarks, regions=regions, kind=kind, registered=reg, reference_faces=rf,
         target_from_reference=target_from_ref, coarse_rms_mm=frame.alignment.rms_mm,
         nicp_residual_mm=float(res.residual), landmark_offsets_mm=cp.distances[keep],
