@@ -226,3 +226,23 @@ def test_models_commands_refuse_unusable_outputs_before_any_work(tmp_path, nativ
     assert main(["models", "export", str(src), "-o", str(ro / "m.obj")]) == 2
     assert "not writable" in capsys.readouterr().err
     assert not list(ro.iterdir())
+
+
+def test_info_reports_per_vertex_sd_in_mm(capsys):
+    from headrecon.model import Model
+    from headrecon.pca import PCAModel
+
+    # three vertices, one mode moving only vertex 0 by 3 mm at 1 sd: the per-vertex sd is
+    # 3 mm there and 0 elsewhere (RMS 3/sqrt(3)), where sqrt(lambda) says only 3
+    basis = np.zeros((6, 1))
+    basis[0, 0] = 1.0
+    shape = PCAModel(np.zeros((3, 3)) + np.eye(3), np.vstack([basis, np.zeros((3, 1))]),
+                     np.array([9.0]), np.array([[0, 1, 2]]))
+    s = Model(shape=shape).summary()
+    assert s["mode_vertex_sd_mm"][0]["max"] == pytest.approx(3.0)
+    assert s["mode_vertex_sd_mm"][0]["rms"] == pytest.approx(3.0 / np.sqrt(3))
+    assert s["vertex_sd_mm"]["max"] == pytest.approx(3.0)
+    assert main(["models", "info", "synthetic-head"]) == 0
+    text = capsys.readouterr().out
+    assert "per-vertex sd at 1 sd of modes 1..5 (mm, RMS over vertices / max)" in text
+    assert "explained variance by the first k modes" in text
