@@ -117,12 +117,11 @@ def _run_prepare(model, args: argparse.Namespace, out: Path):
                         scale=1.0 if args.frame_scale is None else args.frame_scale,
                         ear_points=args.ear_points, transfer=TransferConfig(kind=args.kind))
     reference = _resolve_reference(args.reference, args.cache_dir)
-    guide = None if args.no_detect else _detect_guide(model, cfg, args.cache_dir)
+    guide, detection = ((None, "off (--no-detect)") if args.no_detect
+                        else _detect_guide(model, cfg, args.cache_dir))
     prepared = prepare_model(model, reference, landmarks=lm, regions=regions,
                              guide_landmarks=guide, config=cfg)
-    prepared.report["face_detection"] = ("off (--no-detect)" if args.no_detect else
-                                         "none found" if guide is None else
-                                         f"{len(guide)} points on renders of the mean")
+    prepared.report["face_detection"] = detection
     stem = out.with_suffix("")
     atomic_write_text(f"{stem}.prepare.json", json.dumps(prepared.report, indent=2) + "\n")
     if not args.no_sheet:
@@ -137,8 +136,9 @@ def _detect_guide(model, cfg, cache):
     """iBUG-68 points on the model's mean found by rendering it and detecting the face
     (:func:`headrecon.render.scan_landmarks.scan_landmarks`), in the frame ``cfg``
     orients to; the face's up and forward directions must be +y and +z there, else a
-    :class:`~headrecon.registration.transfer.FrameError` names the axes to pass. ``None``
-    (logged) when nothing renders or no face is found."""
+    :class:`~headrecon.registration.transfer.FrameError` names the axes to pass.
+    ``(points or None, what happened)``; ``None`` (logged) when nothing renders or no face
+    is found."""
     import logging
 
     import numpy as np
@@ -156,11 +156,11 @@ def _detect_guide(model, cfg, cache):
     except Exception as exc:  # no OpenGL, no networks: the surfaces alone then
         log.warning("face detection on the mean failed (%s: %s); aligning by the surfaces "
                     "only", type(exc).__name__, exc)
-        return None
+        return None, f"failed ({type(exc).__name__})"
     if not found.detected:
         log.warning("no face found on renders of the mean (%s); aligning by the surfaces "
                     "only", found.reason)
-        return None
+        return None, "no face found"
     up, fwd = np.asarray(found.up), np.asarray(found.frontal)
     if up[1] < 0.7 or fwd[2] < 0.7:
         r = axes_rotation(cfg.up, cfg.forward)
@@ -175,7 +175,7 @@ def _detect_guide(model, cfg, cache):
                          f"got a face looking along {axis(fwd)} with {axis(up)} up (found "
                          f"on renders of the mean): pass --up {axis(up)} --forward "
                          f"{axis(fwd)}")
-    return found.points
+    return found.points, f"{len(found.points)} points found on renders of the mean"
 
 
 def _prepare_text(r: dict) -> str:
