@@ -141,3 +141,17 @@ def test_expression_bounds_follow_the_kind_of_space(stand_in):
                                                    np.stack([base, base + 0.1])))
     assert expression_bounds(rig)[0] == RIG_EXPRESSION_BOUNDS
     assert expression_bounds(stand_in)[0] is None
+
+
+def test_fit_takes_the_bounds_the_prepared_model_declares(stand_in):
+    import argparse
+
+    from headrecon.cli.fit import fit_config
+
+    args = argparse.Namespace(iterations=None, photometric_weight=None, focal=None,
+                              no_contour=False, set=[])
+    assert fit_config(args).expression_bounds == (0.0, 1.0)        # FitConfig's default
+    m = stand_in.replace(info=stand_in.info.__class__(extra={"expression_bounds": [-3, 3]}))
+    assert fit_config(args, m).expression_bounds == (-3.0, 3.0)
+    args.set = ["expression_bounds=-1:1"]                           # --set still wins
+    assert fit_config(args, m).expression_bounds == (-1.0, 1.0)
