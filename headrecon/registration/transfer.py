@@ -15,9 +15,15 @@ ICT-FaceKit):
    et al. 2002, the closest 70 % kept), each step a weighted Umeyama fit (1991), scale
    kept within ±35 % of the start (the target is in mm). Started from the centroids and
    from the most forward points (a face cut's centroid is not the head's).
-3. **NICP** of the reference mean onto the target mean (Amberg et al. 2007,
-   :func:`~headrecon.registration.nricp`), correspondences on the target's open boundary
-   dropped, so a face cut leaves the reference's cranium to its neighbours.
+   With ``guide_landmarks`` (iBUG points found on renders of the target) the similarity of
+   the reference's landmarks onto them replaces it: two different heads' surfaces leave
+   the alignment ambiguous by about a centimetre. Then refined from the reference's
+   ``face`` region onto the target (trimmed ICP).
+3. **Model fit and NICP**: the reference *model*'s closest instance to the target
+   (:func:`~headrecon.registration.quality.fit_model_to_scan`), then optimal-step NICP
+   of it onto the target mean (Amberg et al. 2007, :func:`~headrecon.registration.nricp`),
+   correspondences on the target's open boundary dropped, so a face cut leaves the
+   reference's cranium to its neighbours.
 4. **Landmarks**: each reference landmark on the registered reference is carried to its
    closest point on the target surface (a barycentric landmark); one that lands farther
    than ``max_landmark_mm``, or on the target's boundary more than 1.5 mm off, is not
