@@ -173,7 +173,7 @@ def _detect_guide(model, cfg, cache):
 
         raise FrameError(f"mean shape: expected +y up and +z forward (headrecon's frame), "
                          f"got a face looking along {axis(fwd)} with {axis(up)} up (found "
-                         f"on renders of the mean): pass --up {axis(up)} --forward "
+                         f"on renders of the mean): pass --up={axis(up)} --forward="
                          f"{axis(fwd)}")
     return found.points, f"{len(found.points)} points found on renders of the mean"
 
@@ -232,9 +232,12 @@ def _add_prepare_flags(p: argparse.ArgumentParser, *, in_import: bool) -> None:
     g.add_argument("--regions", default=None, metavar="FILE",
                    help="your own regions, they win by name: JSON {name: [vertex ids]} or "
                    ".npz")
-    g.add_argument("--up", default="+y", help="the file's axis that points up (default +y)")
+    g.add_argument("--up", default="+y",
+                   help="the file's axis that points up (default +y; a negative one as "
+                   "--up=-z)")
     g.add_argument("--forward", default="+z",
-                   help="the file's axis the face looks along (default +z)")
+                   help="the file's axis the face looks along (default +z; a negative one "
+                   "as --forward=-y)")
     if not in_import:
         g.add_argument("--scale", dest="frame_scale", type=float, default=None,
                        help="multiply positions to get mm (10 for cm, 1000 for m)")

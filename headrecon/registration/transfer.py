@@ -144,7 +144,7 @@ class TransferConfig:
 
     kind: Literal["auto", "head", "face"] = "auto"
     check_axes: bool = True
-    axes_margin: float = 0.6
+    axes_margin: float = 0.75
     coarse_points: int = 1500
     coarse_iterations: int = 40
     nicp: NICPConfig = field(default_factory=lambda: NICPConfig(
@@ -382,7 +382,7 @@ def check_frame(target: Mesh, reference_points: object, *,
                 f"mean shape: expected +y up and +z forward (headrecon's frame), got a "
                 f"surface that fits the reference head best with up = {best[0]} and forward "
                 f"= {best[1]} (trimmed RMS {best[2]:.1f} mm against {own.rms_mm:.1f} mm as "
-                f"it is): pass --up {best[0]} --forward {best[1]}")
+                f"it is): pass --up={best[0]} --forward={best[1]}")
     return FrameCheck(diag, own, best[0], best[1], best[2])
 
 

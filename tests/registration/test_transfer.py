@@ -120,7 +120,7 @@ def test_frame_check_names_the_fix(reference, stand_in):
     # a file with +z up and -y forward (a common scanner frame)
     r = axes_rotation("+z", "-y")   # file -> headrecon
     turned = stand_in.template.with_vertices(stand_in.shape.mean @ r)  # headrecon -> file
-    with pytest.raises(FrameError, match="--up \\+z --forward -y"):
+    with pytest.raises(FrameError, match="--up=\\+z --forward=-y"):
         check_frame(turned, ref_pts)
     # and the options put it right
     fixed = orient_model(stand_in.replace(shape=stand_in.shape.transform(rotation=r.T)),
