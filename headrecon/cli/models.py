@@ -193,8 +193,11 @@ def _prepare_text(r: dict) -> str:
                  f"{g}: " + ", ".join(f"{n} {src}" for src, n in by.items())
                  for g, by in r["landmarks"].items())]
     if t["dropped_landmarks"]:
-        lines.append(f"  not carried  {', '.join(t['dropped_landmarks'])} (not on this "
-                     "surface)")
+        lines.append(f"  not carried  {', '.join(t['dropped_landmarks'])} (past the edge of "
+                     "this surface)")
+    if t["far_landmarks"]:
+        lines.append(f"  check these  {', '.join(t['far_landmarks'])} (the registered "
+                     "reference was far from this surface there)")
     lines.append("  regions      " + ", ".join(f"{k} {v['vertices']} ({v['source']})"
                                                for k, v in r["regions"].items()))
     lines.append(f"  expressions  {r['expression_space']}"

@@ -25,10 +25,11 @@ ICT-FaceKit):
    correspondences on the target's open boundary dropped, so a face cut leaves the
    reference's cranium to its neighbours.
 4. **Landmarks**: each reference landmark on the registered reference is carried to its
-   closest point on the target surface (a barycentric landmark); one that lands farther
-   than ``max_landmark_mm``, or on the target's boundary more than 1.5 mm off, is not
-   carried (a face cut gets no ear points). **Regions**: each target vertex takes the
-   regions of the nearest registered reference vertex (within ``max_region_mm``).
+   closest point on the target surface (a barycentric landmark); one that lands on the
+   target's boundary more than 1.5 mm off is not carried (a face cut gets no ear points),
+   one farther than ``max_landmark_mm`` is carried and named. **Regions**: each target
+   vertex takes the regions of the nearest registered reference vertex (within
+   ``max_region_mm``).
 
 Units mm, frames: the target's (+y up, +z forward after the check), the reference's
 the same convention.
@@ -137,7 +138,7 @@ class TransferConfig:
             0: NICP from the coarsely aligned mean).
         nicp: the NICP settings (no landmarks: ``initial_alignment`` is unused).
         max_landmark_mm: a landmark whose registered position is farther than this from
-            the target surface is not carried.
+            the target surface is named in the report (still carried).
         max_region_mm: a target vertex farther than this from the registered reference
             takes no region.
     """
@@ -227,9 +228,11 @@ class AnnotationTransfer:
             valid correspondences.
         landmark_offsets_mm: (L,) distance of each carried landmark's registered position
             to the target surface (what the snap moved it).
-        dropped_landmarks: names not carried (too far from the target, or on its boundary).
+        dropped_landmarks: names not carried (past the target's boundary: off a face cut).
         seconds: wall time.
         guided: whether guide landmarks gave the coarse alignment.
+        far_landmarks: names carried from farther than ``max_landmark_mm`` (worth a look
+            on the picture).
         registered_landmarks: name -> (3,) mm, every reference landmark on the
             registered reference (carried or not), target frame.
     """
@@ -246,6 +249,7 @@ class AnnotationTransfer:
     dropped_landmarks: tuple[str, ...]
     seconds: float
     guided: bool = False
+    far_landmarks: tuple[str, ...] = ()
     registered_landmarks: Mapping[str, np.ndarray] = field(default_factory=dict)
 
     def summary(self) -> dict:
@@ -258,6 +262,7 @@ class AnnotationTransfer:
                 "landmark_snap_mm": {"mean": float(off.mean()) if off.size else 0.0,
                                      "max": float(off.max()) if off.size else 0.0},
                 "dropped_landmarks": list(self.dropped_landmarks),
+                "far_landmarks": list(self.far_landmarks),
                 "scale_target_per_reference": self.target_from_reference.scale,
                 "coarse_alignment": "guide landmarks" if self.guided else "surfaces",
                 "seconds": self.seconds}
@@ -510,9 +515,16 @@ def transfer_annotations(reference: Model, target: Mesh, *,
     # on the boundary *and* off the surface: past the edge of a face cut (an ear point);
     # a landmark at a hole's rim (an eye corner of a head with open eyes) stays
     off_edge = touches & (cp.distances > 1.5)
-    keep = (cp.distances <= cfg.max_landmark_mm) & ~off_edge & np.array(wanted, bool)
+    # a point farther than max_landmark_mm that is not past an edge (a nose ridge, an
+    # inner lip of a reference that fits less well) is still carried, and named
+    far_mask = (cp.distances > cfg.max_landmark_mm) & ~off_edge & np.array(wanted, bool)
+    keep = ~off_edge & np.array(wanted, bool)
     names = tuple(n for n, k in zip(rlm.names, keep, strict=True) if k)
     dropped = tuple(n for n, k, w in zip(rlm.names, keep, wanted, strict=True) if w and not k)
+    far = tuple(n for n, f in zip(rlm.names, far_mask, strict=True) if f)
+    if far:
+        log.warning("transfer: %d landmarks snapped from farther than %.0f mm: %s", len(far),
+                    cfg.max_landmark_mm, ", ".join(far))
     landmarks = LandmarkSet(names, tri[keep], cp.barycentric[keep])
 
     # regions: nearest registered reference vertex
@@ -537,4 +549,4 @@ def transfer_annotations(reference: Model, target: Mesh, *,
         landmarks=landmarks, regions=regions, kind=kind, registered=reg, reference_faces=rf,
         target_from_reference=target_from_ref, coarse_rms_mm=frame.alignment.rms_mm,
         nicp_residual_mm=float(res.residual), landmark_offsets_mm=cp.distances[keep],
-        dropped_landmarks=dropped, seconds=time.perf_counter() - t0)
+        dropped_landmarks=dropped, far_landmarks=far, seconds=time.perf_counter() - t0)
