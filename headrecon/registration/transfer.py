@@ -25,8 +25,8 @@ ICT-FaceKit):
    correspondences on the target's open boundary dropped, so a face cut leaves the
    reference's cranium to its neighbours.
 4. **Landmarks**: each reference landmark on the registered reference is carried to its
-   closest point on the target surface (a barycentric landmark); one that lands on the
-   target's boundary more than 1.5 mm off is not carried (a face cut gets no ear points),
+   closest point on the target surface (a barycentric landmark); on a face cut, one that
+   lands on its boundary more than 1.5 mm off is not carried (no jaw beyond the cut);
    one farther than ``max_landmark_mm`` is carried and named. **Regions**: each target
    vertex takes the regions of the nearest registered reference vertex (within
    ``max_region_mm``).
@@ -514,7 +514,8 @@ def transfer_annotations(reference: Model, target: Mesh, *,
               for n in rlm.names]
     # on the boundary *and* off the surface: past the edge of a face cut (an ear point);
     # a landmark at a hole's rim (an eye corner of a head with open eyes) stays
-    off_edge = touches & (cp.distances > 1.5)
+    # (a head has no edge to be past: its holes are eyes, mouth and the neck's cut)
+    off_edge = touches & (cp.distances > 1.5) & (kind == "face")
     # a point farther than max_landmark_mm that is not past an edge (a nose ridge, an
     # inner lip of a reference that fits less well) is still carried, and named
     far_mask = (cp.distances > cfg.max_landmark_mm) & ~off_edge & np.array(wanted, bool)
