@@ -26,6 +26,7 @@ provenance (``info.extra["prepared"]`` records the reference and the settings).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 import time
 from collections.abc import Mapping
@@ -37,6 +38,7 @@ from .blendshapes import Blendshapes
 from .errors import InvalidInputError
 from .landmarks import IBUG68, LandmarkSet
 from .model import Model
+from .provenance import recipe_source_id, source_id_of
 from .registration.transfer import (
     AnnotationTransfer,
     TransferConfig,
@@ -48,6 +50,10 @@ __all__ = ["PrepareConfig", "PreparedModel", "expression_bounds", "orient_model"
            "prepare_model", "PCA_EXPRESSION_BOUNDS", "RIG_EXPRESSION_BOUNDS"]
 
 log = logging.getLogger(__name__)
+
+#: Version of the prepare recipe in a prepared model's source id: bump it when the transfer
+#: changes what it writes, so that artifacts built for older prepared models are not reused.
+PREPARE_VERSION = "1"
 
 #: Bounds of PCA expression coefficients (standard-normal units: ±3 sd).
 PCA_EXPRESSION_BOUNDS = (-3.0, 3.0)
@@ -120,9 +126,25 @@ def orient_model(model: Model, *, up: str = "+y", forward: str = "+z",
     expr = model.expressions
     if expr is not None:
         expr = Blendshapes(expr.names, scale * np.einsum("ij,evj->evi", r, expr.offsets))
-    info = dataclasses.replace(model.info, extra={**model.info.extra, "oriented": {
-        "up": up, "forward": forward, "scale": scale}})
+    frame = {"up": up, "forward": forward, "scale": scale}
+    info = dataclasses.replace(model.info, extra={**model.info.extra, "oriented": frame},
+                               source_id=recipe_source_id("orient", PREPARE_VERSION, frame,
+                                                          [source_id_of(model)]))
     return model.replace(shape=shape, expressions=expr, info=info)
+
+
+def _annotation_digest(landmarks: LandmarkSet, regions: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 of the user's landmarks and regions as read from their files (exact values:
+    a file reads the same on every machine)."""
+    h = hashlib.sha256()
+    for n in landmarks.names:
+        h.update(n.encode() + b"\0")
+    h.update(np.ascontiguousarray(landmarks.triangles, dtype="<i8").tobytes())
+    h.update(np.ascontiguousarray(landmarks.weights, dtype="<f8").tobytes())
+    for k in sorted(regions):
+        h.update(k.encode() + b"\0")
+        h.update(np.ascontiguousarray(regions[k], dtype="<i8").tobytes())
+    return h.hexdigest()[:16]
 
 
 def expression_bounds(model: Model) -> tuple[tuple[float, float] | None, str]:
@@ -272,7 +294,13 @@ def prepare_model(model: Model, reference: Model | None = None, *,
                          "landmark_sources": groups}
     if bounds is not None:
         extra["expression_bounds"] = list(bounds)
-    info = dataclasses.replace(oriented.info, extra=extra)
+    # a prepared model is a recipe of its input, the reference, the settings and the
+    # user's own annotations (never of computed floats: docs/guide/own-model.md)
+    source_id = recipe_source_id(
+        "prepare", PREPARE_VERSION,
+        {"config": cfg.to_dict(), "user_annotations": _annotation_digest(user_lm, user_regions)},
+        [source_id_of(model), source_id_of(ref)])
+    info = dataclasses.replace(oriented.info, extra=extra, source_id=source_id)
     out = oriented.replace(landmarks=merged, regions=out_regions, info=info)
     report["seconds"] = time.perf_counter() - t0
     log.info("prepared %r from %r: %s, %d landmarks, regions %s", model.info.name,
