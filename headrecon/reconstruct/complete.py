@@ -86,14 +86,20 @@ class CompleteConfig:
     Attributes:
         region: the model region that an input face is matched to (its vertices are the
             candidate observations).
-        noise_mm: sigma of the isotropic observation noise. Measured on the synthetic
-            default (``benchmarks/complete.py``): head error flat within 3 % between 1
-            and 3 mm; 2 mm covers the coarse model's facial detail it cannot represent.
+        noise_mm: sigma of the observation noise along the input's normal. Measured on
+            held-out heads 0-5 of the synthetic default (head error, mm, face-model
+            topology / MediaPipe topology): 1 mm 1.31 / 1.70, 2 mm 1.19 / 1.58, 3 mm
+            1.28 / 1.62 (tangential factor 3); the mean head 1.97. The landmarks only
+            align: adding them as observations (1-8 mm) made both worse (1.20-1.74 /
+            1.61-6.1), the two models' landmark conventions differ by millimetres.
         iterations: correspondence / posterior / pose rounds.
         max_distance_mm: correspondence distance threshold of the first round...
         final_distance_mm: ...tightened linearly to this in the last (also the
             distance within which a vertex counts as observed and is kept).
         normal_deg: drop pairs whose normals differ by more than this.
+        tangential_factor: the noise along the input's surface, as a multiple of
+            ``noise_mm`` (closest points slide along the surface; 1: isotropic, measured
+            1.29 / 1.65 mm at 2 mm against 1.19 / 1.58 with 3).
         rim_mm: graph distance over which the observed face's offset fades into the
             posterior head.
         units: ``"auto"`` (from the eye-corner distance), one of :data:`UNITS`, or
@@ -107,12 +113,14 @@ class CompleteConfig:
     max_distance_mm: float = 10.0
     final_distance_mm: float = 4.0
     normal_deg: float = 60.0
+    tangential_factor: float = 3.0
     rim_mm: float = 15.0
     units: str = "auto"
     min_landmarks: int = 6
 
     def __post_init__(self) -> None:
-        for name in ("noise_mm", "max_distance_mm", "final_distance_mm", "rim_mm"):
+        for name in ("noise_mm", "max_distance_mm", "final_distance_mm", "rim_mm",
+                     "tangential_factor"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InvalidInputError(f"{name}: expected a number > 0, got {v!r}")
@@ -331,6 +339,31 @@ def _graph_offsets(vertices: np.ndarray, faces: np.ndarray, observed: np.ndarray
     return out, w
 
 
+def _posterior(shape, ids: np.ndarray, y: np.ndarray, normals: np.ndarray, sigma: float,
+               sigma_t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior mean (K,) and a square root ``S`` (K, K) of the covariance ``S S^T`` of
+    standard-normal coefficients given vertices ``ids`` observed at ``y`` (L, 3), each
+    with the noise covariance ``sigma² n nᵀ + sigma_t² (I - n nᵀ)`` about its surface
+    normal ``n`` (L, 3). With ``sigma_t == sigma`` this is :meth:`PCAModel.posterior`'s
+    isotropic conditional; a larger ``sigma_t`` says that a closest point fixes the
+    surface's position along the normal better than the point's place along the surface
+    (point-to-plane, Chen & Medioni 1992), as closest points slide tangentially::
+
+        P = I + sum_l A_lᵀ W_l A_l,   mu = P⁻¹ sum_l A_lᵀ W_l (y_l - m_l),
+        W_l = n nᵀ / sigma² + (I - n nᵀ) / sigma_t²
+    """
+    a = shape.scaled_basis.reshape(shape.n_vertices, 3, -1)[ids]  # (L, 3, K)
+    r = y - shape.mean[ids]
+    an = np.einsum("ld,ldk->lk", normals, a)  # (L, K) nᵀ A_l
+    ws = 1.0 / sigma**2 - 1.0 / sigma_t**2
+    flat = a.reshape(-1, a.shape[2])
+    prec = np.eye(a.shape[2]) + flat.T @ flat / sigma_t**2 + ws * an.T @ an
+    rhs = flat.T @ r.reshape(-1) / sigma_t**2 + ws * an.T @ np.einsum("ld,ld->l", normals, r)
+    low = np.linalg.cholesky(prec)
+    mu = np.linalg.solve(low.T, np.linalg.solve(low, rhs))
+    return mu, np.linalg.solve(low.T, np.eye(len(prec)))
+
+
 def _pose(src: np.ndarray, dst: np.ndarray, similarity: bool) -> SimilarityTransform:
     return procrustes(src, dst, scale=similarity)
 
@@ -405,7 +438,6 @@ def complete_head_iter(
     n_in = vertex_normals(vm, f_in)
     index = SurfaceIndex(vm, f_in)  # the input in mm, its own frame
     cos_thr = math.cos(math.radians(cfg.normal_deg))
-    sigma2 = cfg.noise_mm**2
     c = np.zeros(shape.n_components)
     head = shape.mean
     observed = np.zeros(model.n_vertices, bool)
@@ -430,8 +462,10 @@ def complete_head_iter(
                 f"right?)")
         ids = region[keep]
         target_in = cp.points[keep]
+        normals_in = ni[keep]
         med = float(np.median(cp.distances[keep]) / inv.scale)
-        c = shape.posterior_coefficients(ids, pose.apply(target_in), sigma2)
+        c, _ = _posterior(shape, ids, pose.apply(target_in), normals_in @ pose.rotation.T,
+                          cfg.noise_mm, cfg.noise_mm * cfg.tangential_factor)
         head = shape.instance(c)
         # the pose by Procrustes of the pairs onto the new estimate (ICP with the model)
         pose = _pose(target_in, head[ids], similarity=units == "unknown")
@@ -443,7 +477,8 @@ def complete_head_iter(
     t2 = time.perf_counter()
     # final covariance and pairs with the final pose
     ids = np.nonzero(observed)[0]
-    _, chol = shape._posterior_coefficients(ids, pose.apply(target_in), sigma2)
+    _, chol = _posterior(shape, ids, pose.apply(target_in), normals_in @ pose.rotation.T,
+                         cfg.noise_mm, cfg.noise_mm * cfg.tangential_factor)
     cov = chol @ chol.T
     half = (shape.scaled_basis @ chol).reshape(model.n_vertices, 3, -1)
     std = np.sqrt((half**2).sum(axis=(1, 2)))
