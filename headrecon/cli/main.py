@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "demo",
     "ears",
     "reconstruct",
+    "complete",
     "evaluate",
     "synthetic",
 ]

@@ -178,7 +178,8 @@ class Completion:
         mm_per_unit: the scale applied to the input to get mm (for ``"unknown"``: the
             landmark similarity's scale, which makes the face the model's size).
         eye_distance_input: the input's outer-eye-corner distance in its own units
-            (``nan`` without iBUG 37/46).
+            (without iBUG 37/46 on the input: the model mean's over the landmark
+            similarity's scale; ``nan`` when neither has them).
         model_from_input: the final pose, input mm -> model frame.
         landmark_names: landmarks used for the first alignment.
         landmark_rms_mm: their RMS residual after it, mm.
@@ -397,7 +398,8 @@ def _setup(model: Model, vertices, faces, landmarks, surface_points, cfg):
             e_model = float(np.linalg.norm(np.subtract(*own.subset(
                 IBUG_OUTER_EYE_CORNERS).positions(model.shape.mean)))) \
                 if all(n in own for n in IBUG_OUTER_EYE_CORNERS) else float("nan")
-            units = infer_units(e_model / sim.scale) if math.isfinite(e_model) else None
+            eye = e_model / sim.scale  # the input's, estimated through the similarity
+            units = infer_units(eye) if math.isfinite(eye) else None
         else:
             units = infer_units(eye)
         units = units or "unknown"

@@ -1,0 +1,75 @@
+"""``headrecon complete``: a face mesh in, the outputs of ``reconstruct`` out, for each way
+the input's landmarks are found."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from headrecon.cli.main import main
+from headrecon.io import read_mesh, write_mesh
+from headrecon.mesh import Mesh
+from headrecon.registration import SurfaceIndex
+from headrecon.synthetic import default_models
+
+OUTPUTS = ("head.obj", "head.ply", "std_mm.npy", "observed.npy", "uncertainty.ply",
+           "parameters.json", "turntable.png", "viewer.html", "complete.config.json")
+
+
+@pytest.fixture(scope="module")
+def face(tmp_path_factory):
+    d = default_models()
+    f = d.test_head_mesh(0, "face")
+    root = tmp_path_factory.mktemp("complete-cli")
+    path = write_mesh(f, root / "face.obj")
+    return d, f, path
+
+
+def test_complete_a_face_in_the_face_models_topology(face, tmp_path, capsys):
+    d, f, path = face
+    rc = main(["complete", str(path), "-o", str(tmp_path / "out"), "--json"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["landmark_source"] == "topology of synthetic-face"
+    for name in OUTPUTS:
+        assert (tmp_path / "out" / name).is_file(), name
+    head = read_mesh(tmp_path / "out" / "head.obj")
+    assert head.n_vertices == d.head_model.n_vertices
+    observed = np.load(tmp_path / "out" / "observed.npy")
+    # the kept face lies on the input (OBJ text keeps ~1e-6 mm)
+    dist = SurfaceIndex(f.vertices, f.faces).query(head.vertices[observed]).distances
+    assert dist.max() < 1e-3
+    params = json.loads((tmp_path / "out" / "parameters.json").read_text())
+    assert params["units"] == "mm" and params["observed_vertices"] == int(observed.sum())
+
+
+def test_complete_with_a_landmark_file_in_metres(face, tmp_path, capsys):
+    d, f, _ = face
+    mesh = write_mesh(Mesh(f.vertices / 1000, f.faces[::-1].copy()), tmp_path / "m.ply")
+    lm = d.face_model.landmarks.positions(f.vertices) / 1000
+    rows = "\n".join(",".join(f"{x:.9f}" for x in p) for p in lm)
+    (tmp_path / "lm.csv").write_text("x,y,z\n" + rows + "\n")
+    rc = main(["complete", str(mesh), "-o", str(tmp_path / "out"),
+               "--landmarks", str(tmp_path / "lm.csv")])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "units: m (x1000 to mm" in text
+    head = read_mesh(tmp_path / "out" / "head.ply")
+    observed = np.load(tmp_path / "out" / "observed.npy")
+    # mm, in the input's frame: the kept face is on the input face scaled to mm (float32
+    # PLY of a mesh in metres: ~1e-5 mm)
+    dist = SurfaceIndex(f.vertices, f.faces).query(head.vertices[observed]).distances
+    assert observed.sum() > 900 and dist.max() < 0.01
+
+
+def test_bad_inputs_are_refused_with_a_message(face, tmp_path, capsys):
+    _, _, path = face
+    rc = main(["complete", str(path), "-o", str(tmp_path / "o"), "--noise-mm", "0"])
+    assert rc == 2 and "noise_mm" in capsys.readouterr().err
+    (tmp_path / "bad.pts").write_text("version: 1\nn_points: 3\n{\n1 2 3\n4 5 6\n7 8 9\n}\n")
+    rc = main(["complete", str(path), "-o", str(tmp_path / "o"),
+               "--landmarks", str(tmp_path / "bad.pts")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "expected 68 unnamed points" in err and "Traceback" not in err
