@@ -5,7 +5,8 @@ The input's landmarks, the first that applies:
 1. ``--landmarks FILE``: 3D landmarks (``.pts``, menpo ``.ljson``, ``.json``, ``.csv``;
    :func:`headrecon.io.landmarks_io.read_landmarks`), iBUG-68 names or order;
 2. a MediaPipe face mesh (468 or 478 points, MediaPipe's canonical triangles): its points
-   through the head model's dense map;
+   through the head model's dense map (units: the similarity's scale unless ``--units``
+   says; per-frame meshes come in pixels or normalised image units);
 3. a mesh in a known model's topology (``--topology MODEL``, else the head model's own or
    the synthetic face model's when the triangles match): that model's landmarks;
 4. otherwise the scan landmarking (renders of the mesh, face detection, back-projection:
@@ -48,6 +49,10 @@ def _landmarks(args, mesh, model):
 
         lm, sp = mediapipe_landmarks(mesh.vertices,
                                      dense_map_for(model, cache_dir=args.cache_dir))
+        if args.units == "auto":
+            # a face mesh as apps get it per frame is in pixels or normalised image
+            # units, whose eye distance can pass for mm or m: never guessed
+            args.units = "similarity"
         return lm, sp, "mediapipe face mesh (the model's dense map)"
     candidates = [args.topology] if args.topology else [None, *KNOWN_TOPOLOGIES]
     for name in candidates:
@@ -89,11 +94,12 @@ def _run(args: argparse.Namespace) -> int:
     from ..render.viewer import write_viewer
 
     kw = {} if args.noise_mm is None else {"noise_mm": args.noise_mm}
-    cfg = CompleteConfig(units=args.units, **kw)  # bad values stop before any work
+    CompleteConfig(units=args.units, **kw)  # bad values stop before any work
     out = check_output_dir(args.output)
     mesh = read_mesh(args.mesh)
     model = resolve_model(args.model, cache_dir=args.cache_dir)
     lm, surface, source = _landmarks(args, mesh, model)
+    cfg = CompleteConfig(units=args.units, **kw)
     res = complete_head(model, mesh.vertices, mesh.faces, lm, surface_points=surface,
                         config=cfg)
     out.mkdir(parents=True, exist_ok=True)
