@@ -17,7 +17,8 @@ each completed with the head model (``complete_head``), and ``reconstruct`` of t
 render. Scored as the project's evaluation scores heads
 (:func:`headrecon.evaluation.reconstruction.head_errors`: similarity alignment, distance
 of each ground-truth vertex of the 26,001-vertex test template to the nearest point of the
-result, mm), against the mean head's. Also: the error of the posterior mean alone (no kept
+result, mm; also over the test template's face and cranium), against the mean head's.
+Also: the error of the posterior mean alone (no kept
 face, ``post.``), the kept face's largest distance to the input (mm), the mean distance of
 the input's points to the completed head where it was kept (``in->out``: detail the
 model's resolution cannot carry) and the time of the completion alone.
@@ -99,15 +100,22 @@ def main() -> None:
 
         sfm = load_sfm(args.sfm)
 
-    def score(mesh, i, truth=None):
+    regions = {r: tests.regions[r] for r in ("face", "cranium") if r in tests.regions}
+    by_region: dict[tuple, dict] = {}
+
+    def score(mesh, i, truth=None, key=None):
         truth = tests.meshes[i] if truth is None else truth
-        return float(head_errors(mesh, model.landmarks, truth, tests.landmarks).mm.mean())
+        mm = head_errors(mesh, model.landmarks, truth, tests.landmarks).mm
+        if key is not None:
+            by_region[key] = {r: float(mm[ids].mean()) for r, ids in regions.items()}
+        return float(mm.mean())
 
     rows: dict[str, list] = {}
 
     def add(kind, i, err, res=None, seconds=None, post=None):
         rows.setdefault(kind, []).append({
             "head": i, "error_mm": err, "posterior_only_mm": post,
+            "region_error_mm": by_region.get((kind, i), {}),
             "kept_max_mm": None if res is None else res.face_deviation_mm["kept_max"],
             "input_to_output_mm": None if res is None
             else res.face_deviation_mm["input_to_output_mean"],
@@ -118,13 +126,13 @@ def main() -> None:
         t = time.perf_counter()
         res = complete_head(model, v, f, lm, surface_points=sp, config=cfg)
         dt = time.perf_counter() - t
-        add(kind, i, score(res.head, i, truth), res, dt,
+        add(kind, i, score(res.head, i, truth, (kind, i)), res, dt,
             score(model.mesh(res.model_from_input.inverse().apply(
                 res.posterior_head.vertices)), i, truth))
 
     for view in views:
         i = view.head
-        add("mean head", i, score(model.template, i))
+        add("mean head", i, score(model.template, i, key=("mean head", i)))
         faces = detect(view.image, cache=args.cache_dir)
         if faces:
             lm, sp = mediapipe_landmarks(faces[0].points, dmap)
@@ -157,21 +165,25 @@ def main() -> None:
 
             t = time.perf_counter()
             rec = reconstruct(view.image, model, cache=args.cache_dir)
-            add("reconstruct", i, score(rec.head, i), None, time.perf_counter() - t)
+            add("reconstruct", i, score(rec.head, i, key=("reconstruct", i)), None,
+                time.perf_counter() - t)
         print(f"head {i}: " + ", ".join(f"{k} {v[-1]['error_mm']:.2f}" for k, v in rows.items()
                                         if v and v[-1]["head"] == i), flush=True)
 
     print(f"\n{len(views)} held-out heads of the synthetic default, frontal renders; "
           f"mean per-vertex error (test template, similarity-aligned), mm")
-    print(f"{'input':<24}{'n':>3}{'error':>8}{'post.':>7}{'kept max':>10}{'in->out':>9}"
-          f"{'s':>7}")
+    print(f"{'input':<24}{'n':>3}{'error':>8}{'face':>7}{'cranium':>9}{'post.':>7}"
+          f"{'kept max':>10}{'in->out':>9}{'s':>7}")
     for kind, rs in rows.items():
         e = np.mean([r["error_mm"] for r in rs])
         po = [r["posterior_only_mm"] for r in rs if r["posterior_only_mm"] is not None]
         km = [r["kept_max_mm"] for r in rs if r["kept_max_mm"] is not None]
         io = [r["input_to_output_mm"] for r in rs if r["input_to_output_mm"] is not None]
         s = [r["seconds"] for r in rs if r["seconds"] is not None]
-        print(f"{kind:<24}{len(rs):>3}{e:>8.2f}{(f'{np.mean(po):.2f}' if po else '-'):>7}"
+        fe = np.mean([r["region_error_mm"].get("face", np.nan) for r in rs])
+        ce = np.mean([r["region_error_mm"].get("cranium", np.nan) for r in rs])
+        print(f"{kind:<24}{len(rs):>3}{e:>8.2f}{fe:>7.2f}{ce:>9.2f}"
+              f"{(f'{np.mean(po):.2f}' if po else '-'):>7}"
               f"{(f'{max(km):.1e}' if km else '-'):>10}"
               f"{(f'{np.mean(io):.2f}' if io else '-'):>9}"
               f"{(f'{np.mean(s):.2f}' if s else '-'):>7}")
