@@ -73,3 +73,44 @@ def test_bad_inputs_are_refused_with_a_message(face, tmp_path, capsys):
                "--landmarks", str(tmp_path / "bad.pts")])
     err = capsys.readouterr().err
     assert rc == 2 and "expected 68 unnamed points" in err and "Traceback" not in err
+
+
+def test_a_raw_scan_without_landmarks_is_landmarked_on_renders(tmp_path, capsys,
+                                                               landmark_cache):
+    """No landmark file, no known topology: the scan landmarking finds the face on renders
+    of a textured raw face scan; the completed head beats the mean head (tolerance: the
+    benchmark's 1.53 against 1.82 mm over five heads; here one head, a 10 % margin)."""
+    import torch
+
+    from headrecon.errors import DependencyError
+    from headrecon.evaluation.reconstruction import head_errors
+    from headrecon.render import Renderer
+    from headrecon.render.skin import face_feature_colors, sample_skin_tone, skin_colors
+    from headrecon.rng import make_generator
+    from headrecon.synthetic import get_template
+    from headrecon.synthetic.scans import ScanConfig, make_scan
+
+    try:
+        Renderer(8, 8).close()
+    except DependencyError as exc:
+        pytest.skip(f"no offscreen OpenGL: {exc}")
+    d = default_models()
+    t = get_template("head")
+    truth = d.test_head_mesh(3, "head")
+    colors = face_feature_colors(truth.vertices, t.landmarks,
+                                 skin_colors(truth.n_vertices, sample_skin_tone(make_generator(3))))
+    cfg = ScanConfig(views=((-50.0, 0.0), (0.0, 10.0), (50.0, 0.0)), hair_probability=0.0,
+                     shoulders_probability=0.0, cap_probability=0.0)
+    s = make_scan(truth.vertices, truth.faces, colors=colors, landmarks=t.landmarks, config=cfg,
+                  generator=torch.Generator().manual_seed(3))
+    path = write_mesh(Mesh(s.vertices, s.faces, colors=s.colors), tmp_path / "scan.ply")
+    rc = main(["complete", str(path), "-o", str(tmp_path / "out"), "--json",
+               "--cache-dir", str(landmark_cache)])
+    assert rc == 0
+    assert json.loads(capsys.readouterr().out)["landmark_source"].startswith("scan landmarking")
+    head = read_mesh(tmp_path / "out" / "head.ply")
+    model = d.head_model
+    gt = Mesh(s.truth.vertices, truth.faces)
+    err = head_errors(head, model.landmarks, gt, model.landmarks).mm.mean()
+    base = head_errors(model.template, model.landmarks, gt, model.landmarks).mm.mean()
+    assert err < 0.9 * base
