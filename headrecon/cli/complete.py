@@ -3,7 +3,7 @@
 The input's landmarks, the first that applies:
 
 1. ``--landmarks FILE``: 3D landmarks (``.pts``, menpo ``.ljson``, ``.json``, ``.csv``;
-   :func:`headrecon.io.landmarks_io.read_landmarks`), iBUG-68 names or order;
+   :func:`headrecon.io.landmark_files.read_landmark_points`), iBUG-68 names or order;
 2. a MediaPipe face mesh (468 or 478 points, MediaPipe's canonical triangles): its points
    through the head model's dense map (units: the similarity's scale unless ``--units``
    says; per-frame meshes come in pixels or normalised image units);
@@ -39,9 +39,9 @@ def _landmarks(args, mesh, model):
     from ..reconstruct.complete import mediapipe_landmarks, topology_landmarks
 
     if args.landmarks:
-        from ..io.landmarks_io import read_landmarks
+        from ..io.landmark_files import read_landmark_points
 
-        return read_landmarks(args.landmarks), None, f"file {args.landmarks}"
+        return read_landmark_points(args.landmarks), None, f"file {args.landmarks}"
     canon = canonical_face_mesh().faces
     if mesh.n_vertices in (468, 478) and len(mesh.faces) >= len(canon) \
             and np.array_equal(mesh.faces[:len(canon)], canon):

@@ -1,7 +1,10 @@
-"""Landmark definitions a user brings for a model (``headrecon models prepare --landmarks``).
+"""Landmark files a user brings: definitions on a model (``headrecon models prepare
+--landmarks``) and 3D points on a mesh made elsewhere (``headrecon complete --landmarks``).
 
-Read onto a model's mean as barycentric points (:class:`headrecon.LandmarkSet`); positions
-are snapped to the closest point of the mean surface. Formats, by suffix:
+:func:`read_landmark_definitions` reads them onto a model's mean as barycentric points
+(:class:`headrecon.LandmarkSet`), positions snapped to the closest point of the mean
+surface; :func:`read_landmark_points` reads the 3D positions alone (``{name: (3,)}``, the
+file's units), for a mesh with no topology of ours. Formats, by suffix:
 
 * ``.pts``   menpo / iBUG 3D points: ``version: 1``, ``n_points: N``, ``{``, ``x y z`` per
   line, ``}``.
@@ -9,7 +12,8 @@ are snapped to the closest point of the mean surface. Formats, by suffix:
 * ``.json``  an object ``{"name": vertex id | [x, y, z] | {"triangle": [a, b, c],
   "weights": [u, v, w]}}``, or a list of vertex ids / positions.
 * ``.csv``   one landmark a row: ``name,vertex``, ``name,x,y,z`` or
-  ``name,a,b,c,u,v,w`` (triangle and barycentric weights); a header row is skipped.
+  ``name,a,b,c,u,v,w`` (triangle and barycentric weights), or unnamed ``x,y,z`` rows; a
+  header row is skipped.
 * ``.npz`` / ``.pkl`` FLAME's landmark embedding (``lmk_face_idx`` + ``lmk_b_coords``, or
   ``static_lmk_faces_idx`` + ``static_lmk_bary_coords``): faces of the model and
   barycentric weights; the ``.pkl`` through the restricted unpickler of
@@ -35,9 +39,11 @@ from ..landmarks import IBUG68, LandmarkSet
 from ..mesh import Mesh
 
 __all__ = ["LANDMARK_SUFFIXES", "names_for_count", "read_landmark_definitions",
-           "read_region_definitions"]
+           "read_landmark_points", "read_region_definitions"]
 
 LANDMARK_SUFFIXES = (".pts", ".ljson", ".json", ".csv", ".npz", ".pkl")
+#: The formats that hold 3D positions (FLAME's embedding holds faces of its own mesh).
+POINT_SUFFIXES = LANDMARK_SUFFIXES[:4]
 
 
 def _ear_names() -> list[str]:
@@ -60,9 +66,10 @@ def _named(path: Path, n: int) -> tuple[str, ...]:
 
 
 class _Builder:
-    """Collects landmarks of the three kinds and snaps positions to the mesh."""
+    """Collects landmarks of the three kinds and snaps positions to the mesh (``mesh``
+    ``None``: positions only, :meth:`points`)."""
 
-    def __init__(self, path: Path, mesh: Mesh) -> None:
+    def __init__(self, path: Path, mesh: Mesh | None) -> None:
         self.path, self.mesh = path, mesh
         self.names: list[str] = []
         self.tri: list[list[int]] = []
@@ -89,7 +96,21 @@ class _Builder:
         self.positions.append((len(self.names), p))
         self._add(name, [0, 0, 0], [1.0, 0.0, 0.0])
 
+    def points(self) -> dict[str, np.ndarray]:
+        if not self.names:
+            raise FileFormatError(self.path, "expected at least one landmark, got none")
+        if len(set(self.names)) != len(self.names):
+            raise FileFormatError(self.path, "expected unique landmark names")
+        return {self.names[i]: p for i, p in self.positions}
+
     def _add(self, name: str, tri, w) -> None:
+        if self.mesh is None:
+            if len(self.positions) == len(self.names):  # not a position
+                raise FileFormatError(self.path, f"landmark {name!r}: expected a 3D position "
+                                                 f"[x, y, z] (vertex ids and barycentric "
+                                                 f"points need the model's mesh)")
+            self.names.append(str(name))
+            return
         n = self.mesh.n_vertices
         if any(not 0 <= int(t) < n for t in tri):
             raise FileFormatError(self.path, f"landmark {name!r}: expected vertex ids in "
@@ -118,6 +139,14 @@ class _Builder:
 
 def _number(x: str) -> float:
     return float(x.strip())
+
+
+def _numbers(cells: list[str]) -> bool:
+    try:
+        [_number(c) for c in cells]
+    except ValueError:
+        return False
+    return True
 
 
 def _read_pts(path: Path, b: _Builder) -> None:
@@ -171,13 +200,17 @@ def _read_json(path: Path, b: _Builder) -> None:
 def _read_csv(path: Path, b: _Builder) -> None:
     with open(path, newline="") as fh:
         rows = [r for r in csv.reader(fh) if r and any(c.strip() for c in r)]
+    if rows and not _numbers(rows[0][1:]):
+        rows = rows[1:]  # a header
+    if rows and all(len(r) == 3 and _numbers(r) for r in rows):  # unnamed x,y,z rows
+        for name, r in zip(_named(path, len(rows)), rows, strict=True):
+            b.position(name, [_number(c) for c in r])
+        return
     for i, row in enumerate(rows):
         name, vals = row[0].strip(), [c.strip() for c in row[1:]]
         try:
             nums = [_number(v) for v in vals]
         except ValueError:
-            if i == 0:
-                continue  # header
             raise FileFormatError(path, f"row {i + 1}: expected numbers after the name, "
                                         f"got {vals}") from None
         if len(nums) == 1 and float(nums[0]).is_integer():
@@ -232,6 +265,17 @@ def read_landmark_definitions(path: str | os.PathLike[str], mesh: Mesh) -> Landm
     Returns:
         :class:`~headrecon.LandmarkSet` on ``mesh``'s vertices.
     """
+    b = _read(path, mesh, LANDMARK_SUFFIXES)
+    return b.build()
+
+
+def read_landmark_points(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """3D landmarks ``{name: (3,) float64}`` of a ``.pts``, ``.ljson``, ``.json`` or
+    ``.csv`` file (module docstring; positions only), in the file's units, file order."""
+    return _read(path, None, POINT_SUFFIXES).points()
+
+
+def _read(path, mesh: Mesh | None, suffixes: tuple[str, ...]) -> _Builder:
     path = Path(path).expanduser()
     if not path.is_file():
         raise FileFormatError(path, "expected a landmark file, got no such file")
@@ -239,11 +283,14 @@ def read_landmark_definitions(path: str | os.PathLike[str], mesh: Mesh) -> Landm
     suffix = path.suffix.lower()
     readers = {".pts": _read_pts, ".ljson": _read_json, ".json": _read_json,
                ".csv": _read_csv, ".npz": _read_flame_embedding, ".pkl": _read_flame_embedding}
-    if suffix not in readers:
-        raise FileFormatError(path, f"expected one of {', '.join(LANDMARK_SUFFIXES)}, got "
+    if suffix not in suffixes:
+        raise FileFormatError(path, f"expected a landmark file ({', '.join(suffixes)}), got "
                                     f"{suffix or 'no suffix'!r}")
-    readers[suffix](path, b)
-    return b.build()
+    try:
+        readers[suffix](path, b)
+    except UnicodeDecodeError:
+        raise FileFormatError(path, "expected a UTF-8 text file") from None
+    return b
 
 
 def read_region_definitions(path: str | os.PathLike[str], n_vertices: int) -> dict:

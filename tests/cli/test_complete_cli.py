@@ -72,7 +72,7 @@ def test_bad_inputs_are_refused_with_a_message(face, tmp_path, capsys):
     rc = main(["complete", str(path), "-o", str(tmp_path / "o"),
                "--landmarks", str(tmp_path / "bad.pts")])
     err = capsys.readouterr().err
-    assert rc == 2 and "expected 68 unnamed points" in err and "Traceback" not in err
+    assert rc == 2 and "expected 68, 51, 40 or 108 unnamed points" in err and "Traceback" not in err
 
 
 def test_a_raw_scan_without_landmarks_is_landmarked_on_renders(tmp_path, capsys,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from headrecon.errors import FileFormatError
-from headrecon.io.landmarks_io import read_landmarks
+from headrecon.io.landmark_files import read_landmark_points as read_landmarks
 from headrecon.landmarks import IBUG68
 
 PTS = np.random.default_rng(0).normal(size=(68, 3)) * 40
@@ -42,7 +42,7 @@ def test_bad_files_say_what_was_expected(tmp_path):
     with pytest.raises(FileFormatError, match="3D points"):
         read_landmarks(tmp_path / "a.pts")
     (tmp_path / "b.json").write_text("[[1, 2, 3]]")
-    with pytest.raises(FileFormatError, match="expected 68 unnamed"):
+    with pytest.raises(FileFormatError, match="expected 68, 51, 40 or 108 unnamed"):
         read_landmarks(tmp_path / "b.json")
     (tmp_path / "c.txt").write_text("")
     with pytest.raises(FileFormatError, match="expected a landmark file"):
