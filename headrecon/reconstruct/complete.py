@@ -56,7 +56,7 @@ from ..errors import InvalidInputError
 from ..landmarks import IBUG_OUTER_EYE_CORNERS, LandmarkSet
 from ..mesh import Mesh, edges, vertex_normals
 from ..model import Model
-from ..registration import SimilarityTransform, SurfaceIndex, procrustes
+from ..registration import OpenBoundary, SimilarityTransform, SurfaceIndex, procrustes
 
 __all__ = [
     "UNITS",
@@ -289,32 +289,6 @@ def infer_units(eye_distance: float) -> str | None:
 
 
 # --------------------------------------------------------------------------- helpers
-def _on_boundary(cp, faces: np.ndarray, bkeys: np.ndarray, bverts: np.ndarray,
-                 n: int) -> np.ndarray:
-    """Whether each closest point lies on an open-boundary edge or vertex of the input."""
-    tri = faces[cp.face_ids]
-    nz = cp.barycentric > 1e-9
-    count = nz.sum(1)
-    out = np.zeros(len(tri), bool)
-    one = count == 1
-    if one.any():
-        out[one] = bverts[tri[one][nz[one]]]
-    two = count == 2
-    if two.any() and len(bkeys):
-        pair = np.sort(tri[two][nz[two]].reshape(-1, 2), axis=1)
-        out[two] = np.isin(pair[:, 0] * n + pair[:, 1], bkeys)
-    return out
-
-
-def _boundary(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    keys, counts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
-    bkeys = keys[counts == 1]
-    bverts = np.zeros(n, bool)
-    bverts[np.unique(np.concatenate([bkeys // n, bkeys % n]))] = True
-    return bkeys, bverts
-
-
 def _graph_offsets(vertices: np.ndarray, faces: np.ndarray, observed: np.ndarray,
                    offsets: np.ndarray, rim_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """Carry ``offsets`` (V, 3; set on ``observed``) outward: each unobserved vertex gets
@@ -436,7 +410,7 @@ def complete_head_iter(
     timings["align"] = time.perf_counter() - t0
     shape = model.shape
     region = model.region(cfg.region)
-    bkeys, bverts = _boundary(f_in, len(vm))
+    boundary = OpenBoundary.of(f_in, len(vm))
     n_in = vertex_normals(vm, f_in)
     index = SurfaceIndex(vm, f_in)  # the input in mm, its own frame
     cos_thr = math.cos(math.radians(cfg.normal_deg))
@@ -451,7 +425,7 @@ def complete_head_iter(
         inv = pose.inverse()  # model frame -> input mm
         q = inv.apply(head[region])
         cp = index.query(q)
-        keep = ~_on_boundary(cp, f_in, bkeys, bverts, len(vm))
+        keep = ~boundary.contains(cp, tol=1e-9)
         keep &= cp.distances <= thr * inv.scale
         nm = vertex_normals(head, model.faces)[region] @ inv.rotation.T
         ni = np.einsum("pk,pkd->pd", cp.barycentric, n_in[f_in[cp.face_ids]])

@@ -7,6 +7,7 @@ A core layer above the models (numpy, scipy, torch); trimesh is never needed her
 from .build import build_model
 from .correspondence import (
     ClosestPoints,
+    OpenBoundary,
     SurfaceIndex,
     barycentric_interpolate,
     closest_point_on_surface,
@@ -34,6 +35,7 @@ from .procrustes import SimilarityTransform, procrustes, rigid_procrustes
 
 __all__ = [
     "ClosestPoints",
+    "OpenBoundary",
     "GPAResult",
     "NICPConfig",
     "NICPFactorCache",

@@ -23,6 +23,7 @@ from ..mesh import Mesh
 
 __all__ = [
     "ClosestPoints",
+    "OpenBoundary",
     "SurfaceIndex",
     "closest_point_on_surface",
     "closest_points_on_triangles",
@@ -338,3 +339,48 @@ def transfer_vertex_data(
             raise InvalidInputError(f"max_distance: expected >= 0, got {max_distance}")
         valid = cp.distances <= max_distance
     return out, valid
+
+
+@dataclass(frozen=True, eq=False)
+class OpenBoundary:
+    """The open boundary of a triangle mesh: its edges that belong to one triangle only.
+
+    Closest points that land on it are where a target surface ends, not where it matches
+    (NICP drops them, Amberg et al. 2007 Sec. 3.2; so does the completion of a partial face).
+
+    Attributes:
+        faces: (F, 3) int64 triangles.
+        edge_keys: (E,) sorted keys ``a * V + b`` (a < b) of the boundary edges.
+        vertices: (V,) bool, on a boundary edge.
+    """
+
+    faces: np.ndarray
+    edge_keys: np.ndarray
+    vertices: np.ndarray
+
+    @classmethod
+    def of(cls, faces: np.ndarray, n_vertices: int) -> OpenBoundary:
+        f = np.asarray(faces, dtype=np.int64)
+        e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        keys, counts = np.unique(e[:, 0] * n_vertices + e[:, 1], return_counts=True)
+        bkeys = keys[counts == 1]
+        verts = np.zeros(n_vertices, bool)
+        verts[np.unique(np.concatenate([bkeys // n_vertices, bkeys % n_vertices]))] = True
+        return cls(f, bkeys, verts)
+
+    def contains(self, cp: ClosestPoints, tol: float = 1e-12) -> np.ndarray:
+        """(N,) bool: each closest point lies on a boundary edge or vertex (a barycentric
+        weight at or below ``tol`` counts as zero: the point is on the opposite edge)."""
+        n = len(self.vertices)
+        tri = self.faces[cp.face_ids]
+        nz = cp.barycentric > tol
+        count = nz.sum(1)
+        out = np.zeros(len(tri), bool)
+        one = count == 1
+        if one.any():
+            out[one] = self.vertices[tri[one][nz[one]]]
+        two = count == 2
+        if two.any() and len(self.edge_keys):
+            pair = np.sort(tri[two][nz[two]].reshape(-1, 2), axis=1)
+            out[two] = np.isin(pair[:, 0] * n + pair[:, 1], self.edge_keys)
+        return out

@@ -53,7 +53,7 @@ from ..landmarks import LandmarkSet
 from ..mesh import edges as mesh_edges
 from ..mesh import vertex_normals
 from ._arrays import from_numpy_like, to_numpy
-from .correspondence import ClosestPoints, SurfaceIndex
+from .correspondence import ClosestPoints, OpenBoundary, SurfaceIndex
 from .procrustes import SimilarityTransform, procrustes
 
 __all__ = [
@@ -601,32 +601,6 @@ def _landmark_rows(source_landmarks, n_vertices: int):
     return np.repeat(ids[:, None], 3, 1), w, tuple(str(i) for i in ids)
 
 
-def _boundary_edge_keys(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    keys, counts = np.unique(e[:, 0] * n_vertices + e[:, 1], return_counts=True)
-    bkeys = keys[counts == 1]
-    bverts = np.zeros(n_vertices, bool)
-    bverts[np.unique(np.concatenate([bkeys // n_vertices, bkeys % n_vertices]))] = True
-    return bkeys, bverts
-
-
-def _on_boundary(cp: ClosestPoints, faces, bkeys, bverts, n_vertices) -> np.ndarray:
-    """Whether each closest point lies on an open-boundary edge or vertex of the target."""
-    tri = faces[cp.face_ids]
-    nz = cp.barycentric > 1e-12
-    count = nz.sum(1)
-    out = np.zeros(len(tri), bool)
-    one = count == 1
-    if one.any():
-        out[one] = bverts[tri[one][nz[one]]]
-    two = count == 2
-    if two.any() and len(bkeys):
-        pair = tri[two][nz[two]].reshape(-1, 2)
-        pair = np.sort(pair, axis=1)
-        out[two] = np.isin(pair[:, 0] * n_vertices + pair[:, 1], bkeys)
-    return out
-
-
 def _faces(x, n_vertices: int, name: str) -> np.ndarray:
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()
@@ -768,7 +742,7 @@ def nricp_iter(
         solver = step_solvers.setdefault(0, _SPDSolver(cfg.solver))
     index = SurfaceIndex(tn, tf)
     t_vnormals = vertex_normals(tn, tf)
-    bkeys, bverts = _boundary_edge_keys(tf, len(tn))
+    boundary = OpenBoundary.of(tf, len(tn))
     free4 = np.repeat(~fixed, 4)
 
     x = np.tile(np.vstack([np.eye(3), np.zeros((1, 3))]), (nv, 1))  # (4V, 3) identity
@@ -797,7 +771,7 @@ def nricp_iter(
             cp = ClosestPoints(pts, fid, bary, dist)
         valid = active.copy()
         if cfg.drop_boundary:
-            valid &= ~_on_boundary(cp, tf, bkeys, bverts, len(tn))
+            valid &= ~boundary.contains(cp)
         if dist_thr is not None:
             valid &= cp.distances <= dist_thr
         if cos_thr is not None:

@@ -4,6 +4,7 @@ import pytest
 from headrecon import Mesh
 from headrecon.errors import ShapeMismatchError
 from headrecon.registration import (
+    OpenBoundary,
     SurfaceIndex,
     barycentric_interpolate,
     closest_point_on_surface,
@@ -11,6 +12,8 @@ from headrecon.registration import (
     transfer_vertex_data,
 )
 from headrecon.registration.testing import face_patch, head_surface
+
+from ..helpers import grid_faces
 
 
 @pytest.fixture(scope="module")
@@ -86,3 +89,18 @@ def test_transfer_vertex_data_reproduces_linear_fields(head_patch):
     assert valid.mean() > 0.95
     with pytest.raises(ShapeMismatchError, match="values"):
         transfer_vertex_data(values[:-1], head_patch, fine_v)
+
+
+def test_open_boundary_is_the_grid_rim_and_flags_closest_points_on_it():
+    # a flat 5x5 grid in the z = 0 plane, 1 mm spacing: its rim is the 16 outer vertices
+    ys, xs = np.mgrid[0:5, 0:5]
+    mesh = Mesh(np.stack([xs.ravel(), ys.ravel(), np.zeros(25)], 1).astype(float),
+                grid_faces(5, 5))
+    boundary = OpenBoundary.of(mesh.faces, mesh.n_vertices)
+    rim = (xs.ravel() % 4 == 0) | (ys.ravel() % 4 == 0)
+    np.testing.assert_array_equal(boundary.vertices, rim)
+    assert len(boundary.edge_keys) == 16
+    # above the middle (interior), beyond an edge (lands on it), beyond a corner
+    cp = closest_point_on_surface(np.array([[2.3, 2.6, 1.0], [2.5, -3.0, 0.0],
+                                            [-1.0, -1.0, 0.0]]), mesh)
+    np.testing.assert_array_equal(boundary.contains(cp), [False, True, True])
