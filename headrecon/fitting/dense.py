@@ -456,10 +456,9 @@ def _check_model(model: Model) -> None:
 
 
 def _on_border(cp, faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    from ..registration.nricp import _boundary_edge_keys, _on_boundary
+    from ..registration import OpenBoundary
 
-    bkeys, bverts = _boundary_edge_keys(faces, n_vertices)
-    return _on_boundary(cp, faces, bkeys, bverts, n_vertices)
+    return OpenBoundary.of(faces, n_vertices).contains(cp)
 
 
 def initial_dense_map(model: Model, canonical: Mesh, *,

@@ -444,7 +444,7 @@ def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
     geometrically over the iterations).
     """
     from ..mesh import vertex_normals
-    from .nricp import _boundary_edge_keys, _on_boundary
+    from .correspondence import OpenBoundary
 
     lw0, lw1 = ((float(landmark_weight),) * 2 if np.isscalar(landmark_weight)
                 else tuple(float(x) for x in landmark_weight))
@@ -456,7 +456,7 @@ def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
     lm_pos = landmarks.positions
     t = procrustes(lm_pos(mean), target_landmarks, scale=True)
     index = SurfaceIndex(scan_vertices, scan_faces)
-    bkeys, bverts = _boundary_edge_keys(scan_faces, len(scan_vertices))
+    boundary = OpenBoundary.of(scan_faces, len(scan_vertices))
     tn = vertex_normals(scan_vertices, scan_faces)
     cos_thr = math.cos(math.radians(normal_deg))
     # landmark rows of the basis: a landmark is a barycentric mix of three vertices
@@ -469,7 +469,7 @@ def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
     for it in range(iterations):
         x = t.apply(inst)
         cp = index.query(x)
-        valid = ~_on_boundary(cp, scan_faces, bkeys, bverts, len(scan_vertices))
+        valid = ~boundary.contains(cp)
         # tightened towards ``robust_mm`` (scan units) as the fit improves: clutter a few
         # mm off the head (a cap) stops pulling once the head is found
         frac = it / max(iterations - 1, 1)
