@@ -23,6 +23,8 @@ GUIDE = REPO / "docs" / "guide"
 PAGES = sorted(GUIDE.glob("*.md"))
 BLOCK = re.compile(r"^```bash\n(.*?)^```", re.S | re.M)
 MAX_LINES = 150
+#: A page whose commands take minutes says so in a comment; its test is marked slow.
+SLOW = "<!-- guide-test: slow"
 
 
 README_WALKTHROUGH = "## Your own photo"
@@ -51,8 +53,13 @@ def test_every_page_is_short_and_linked_from_the_index():
             assert f"({page.name})" in index, f"{page.name} is not linked from docs/guide/README.md"
 
 
-@pytest.mark.parametrize("page", [p for p in [*PAGES, REPO / "README.md"] if bash_blocks(p)],
-                         ids=lambda p: p.parent.name + "/" + p.stem)
+def _param(page: Path):
+    marks = [pytest.mark.slow] if SLOW in page.read_text(encoding="utf-8") else []
+    return pytest.param(page, marks=marks, id=f"{page.parent.name}/{page.stem}")
+
+
+@pytest.mark.parametrize("page", [_param(p) for p in [*PAGES, REPO / "README.md"]
+                                  if bash_blocks(p)])
 def test_guide_commands_run_as_written(page, tmp_path, request, landmark_cache):
     blocks = bash_blocks(page)
     script = "\n".join(blocks)
