@@ -99,14 +99,23 @@ def _resolve_reference(spec: str, cache):
     return resolve_model(spec, cache)
 
 
+def _file_sha256(path: str | None) -> str | None:
+    import hashlib
+
+    return None if path is None else hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def _run_prepare(model, args: argparse.Namespace, out: Path):
     """:func:`headrecon.prepare.prepare_model` with the flags; writes the picture sheet
     (``OUT.prepare.png`` unless ``--no-sheet``) and the report (``OUT.prepare.json``)."""
     import json
 
+    from ..artifacts import default_store
+    from ..io import load_model, save_model
     from ..io.atomic import atomic_write_text
     from ..io.landmark_files import read_landmark_definitions, read_region_definitions
-    from ..prepare import PrepareConfig, prepare_model
+    from ..prepare import PrepareConfig, PreparedModel, prepare_model
+    from ..provenance import source_id_of
     from ..registration.transfer import TransferConfig
 
     lm = (read_landmark_definitions(args.landmarks, model.template)
@@ -117,11 +126,36 @@ def _run_prepare(model, args: argparse.Namespace, out: Path):
                         scale=1.0 if args.frame_scale is None else args.frame_scale,
                         ear_points=args.ear_points, transfer=TransferConfig(kind=args.kind))
     reference = _resolve_reference(args.reference, args.cache_dir)
-    guide, detection = ((None, "off (--no-detect)") if args.no_detect
-                        else _detect_guide(model, cfg, args.cache_dir))
-    prepared = prepare_model(model, reference, landmarks=lm, regions=regions,
-                             guide_landmarks=guide, config=cfg)
-    prepared.report["face_detection"] = detection
+    # the prepared model is an artifact of the store (kind prepared-model, keyed by the
+    # input's source id and everything that shapes the result), built once: two
+    # processes preparing the same model at once wait for one another and share it
+    settings = {"config": cfg.to_dict(), "reference": source_id_of(reference),
+                "detect": not args.no_detect, "landmarks_file": _file_sha256(args.landmarks),
+                "regions_file": _file_sha256(args.regions)}
+    built: dict = {}
+
+    def build(tmp: Path) -> None:
+        guide, detection = ((None, "off (--no-detect)") if args.no_detect
+                            else _detect_guide(model, cfg, args.cache_dir))
+        prepared = prepare_model(model, reference, landmarks=lm, regions=regions,
+                                 guide_landmarks=guide, config=cfg)
+        prepared.report["face_detection"] = detection
+        built["prepared"] = prepared
+        save_model(prepared.model.replace(info=dataclasses.replace(  # the report goes along
+            prepared.model.info, extra={**prepared.model.info.extra,
+                                        "prepare_report": prepared.report})), tmp)
+
+    art = default_store(args.cache_dir).build_once("prepared-model", source_id_of(model),
+                                                   settings, build)
+    if "prepared" in built:
+        prepared = built["prepared"]
+    else:  # another process (or an earlier run) prepared this model with these settings
+        done = load_model(art.path)
+        extra = dict(done.info.extra)
+        report = {**dict(extra.pop("prepare_report", {})), "reused": str(art.path)}
+        prepared = PreparedModel(done.replace(info=dataclasses.replace(done.info, extra=extra)),
+                                 None, report)
+    prepared.report["artifact"] = art.to_dict()
     stem = out.with_suffix("")
     atomic_write_text(f"{stem}.prepare.json", json.dumps(prepared.report, indent=2) + "\n")
     if not args.no_sheet:
@@ -204,6 +238,8 @@ def _prepare_text(r: dict) -> str:
                  + (f": bounds {r['expression_bounds']}" if r["expression_bounds"] else ""))
     if "sheet" in r:
         lines.append(f"  check        {r['sheet']}")
+    if "reused" in r:
+        lines.append(f"  reused       {r['reused']} (prepared earlier with these settings)")
     return "\n".join(lines)
 
 
