@@ -71,6 +71,13 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               measures="time and peak memory of CFHM-GP and one CFHM-reg stage on the "
                        "full ICT template",
               docs="docs/evaluation.md, Benchmarks"),
+    Benchmark(name="complete",
+              measures="`headrecon complete` on face meshes of held-out synthetic heads "
+                       "(MediaPipe mesh, a Surrey fit, an exact face, a raw scan): head error "
+                       "against the mean head's and `reconstruct`'s, the kept face",
+              command="--heads 5 --sfm ../shared/data/sfm",
+              docs="docs/reconstruction.md, Completing a head from another tool's face mesh",
+              threads=2),
     Benchmark(name="combine_real",
               measures="CFHM-reg/GP/ref on ICT-FaceKit skin + SFM: build time, memory, "
                        "generalization; `--save-models` for the evaluations",
@@ -143,6 +150,12 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               command="--size medium",
               docs="docs/nricp.md, Measured",
               runtime="trimesh 8.33 s + headrecon 3.74 s (load 3.4)"),
+    Benchmark(name="prepare",
+              measures="`models prepare` on stand-ins built from ICT-FaceKit (LYHM head, LSFM "
+                       "face, new topologies, no annotations): landmark error against the "
+                       "truth, region overlap, wall time, per reference",
+              docs="benchmarks/results/prepare.md, docs/guide/own-model.md",
+              runtime="19–80 s per prepare (shared 2 cores)"),
     Benchmark(name="raw_scans",
               measures="raw scans end to end: registration error, failure detection, "
                        "throughput, models from registrations",

@@ -23,7 +23,7 @@ face, ``post.``), the kept face's largest distance to the input (mm), the mean d
 the input's points to the completed head where it was kept (``in->out``: detail the
 model's resolution cannot carry) and the time of the completion alone.
 
-Run: ``PYOPENGL_PLATFORM=egl OMP_NUM_THREADS=2 .venv/bin/python benchmarks/complete.py
+Run: ``.venv/bin/python -m benchmarks complete
 [--heads 5] [--sfm /path/to/sfm] [--noise-sweep]``. Prints a table; ``--json FILE``
 writes the figures.
 """
