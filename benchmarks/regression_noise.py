@@ -1,17 +1,19 @@
 """Build the regressor's observation-noise calibration on renders and check its per-vertex
 uncertainty on held-out renders (DESIGN.md, "Regression with observation noise").
 
-Heads: for the synthetic default, new individuals of its population (exact geometry with
-their idiosyncratic residual, in no model's training set and not the evaluation's test
-heads), drawn from ``--calibration-seed`` and ``--heldout-seed``; for another model, its
-own random samples from those seeds. Each head is rendered once (yaw cycling through
-``--yaws``, :func:`headrecon.render.render_test_views`), fitted (dense landmarks) and its
-ears lifted as ``headrecon reconstruct`` does (:func:`headrecon.reconstruct.noise.observe_views`).
-The calibration views give the noise (:func:`headrecon.reconstruct.noise.fit_noise`),
-written to the artifact store (kind ``noise``, keyed by the model's source id, the
-regressor config and the fits' key): ``<cache>/artifacts/noise/`` or, with ``--write
-package``, ``headrecon/data/artifacts/noise/`` (the synthetic default's and ICT-FaceKit's
-ship there). The held-out views give the coverage table (3D, in correspondence on the model's
+The calibration is the package's (:func:`headrecon.reconstruct.calibrate.calibrate_noise`,
+what ``headrecon models calibrate`` runs: ``--calibration-views`` heads from
+``--calibration-seed``, each view checkpointed so a killed run resumes), written to the
+artifact store (kind ``noise``, keyed by the model's source id, the regressor config and
+the fits' key): ``<cache>/artifacts/noise/`` or, with ``--write package``,
+``headrecon/data/artifacts/noise/`` (the synthetic default's and ICT-FaceKit's ship
+there). A calibration the store already has is reused as it is (delete its file to measure
+it again). This program adds the check: held-out heads (for the synthetic default, new
+individuals of its population; for another model, its own random samples), drawn from
+``--heldout-seed``, each rendered once (yaw cycling through ``--yaws``,
+:func:`headrecon.render.render_test_views`), fitted (dense landmarks) and its ears lifted
+as ``headrecon reconstruct`` does (:func:`headrecon.reconstruct.noise.observe_views`).
+The held-out views give the coverage table (3D, in correspondence on the model's
 template, model frame; χ²₃ quantiles), per region, for every observation and for the noise-free
 conditional, and a reliability plot. Two measures: ``mah`` — the squared 3D Mahalanobis
 distance of the true vertex under the predicted 3x3 covariance against the χ²₃ quantiles
@@ -21,27 +23,29 @@ distance against the written radii ``radius_mm`` of the 1σ / 2σ balls of the s
 covariance (:func:`headrecon.reconstruct.noise.ball_radii`, the distance reading).
 
 Run: ``.venv/bin/python -m benchmarks regression_noise
-[--model synthetic-head] [--calibration-heads 60] [--heldout-heads 30] [-o OUT]
+[--model synthetic-head] [--calibration-views 240] [--heldout-heads 30] [-o OUT]
 [--write cache|package] [--reuse] [--heads-from MODEL] [--landmarker mesh|attention]
 [--ear-refit-sigma S] [--observe-only]``
-(``--reuse``: the observations saved in OUT by an earlier run, refused if their record —
-``*_obs*.npz.json``: model, heads, seed, views, fits — differs from this run's;
+(``--reuse``: the held-out observations saved in OUT by an earlier run, refused if their
+record — ``*_obs*.npz.json``: model, heads, seed, views, fits — differs from this run's;
 ``--heads-from``: both sets are random samples of MODEL, a model on the same template —
 for a combined model, the head model it was built from, so that the noise includes what
 the combined model's span cannot express). Writes
-``OUT/coverage.json``, ``OUT/reliability.png``, ``OUT/*_obs.npz``.
+``OUT/coverage.json``, ``OUT/reliability.png``, ``OUT/heldout_obs*.npz``.
 
-Heads per set: ``--calibration-heads`` from each of the comma-separated
-``--calibration-seed`` (default four seeds: 240 views), ``--heldout-heads`` from each
-``--heldout-seed`` (default eight: 240 views). A view's error is shared by the vertices of a
-region, so a region's coverage is nearly the share of views whose region lies inside (each
-view mostly 0 or 100 %): the sampling spread is that of a binomial over views, not
-vertices — about 7 points at 1σ and 3 at 2σ for 30 views (docs/reconstruction.md) —
-which the 5-point target cannot be read against with 30 views, and which left the 60-view
-calibration's 2σ level resting on its 3 tail views. Measured over eight 30-view sets, a
-region's 1σ share spreads by 4–9 points (one standard deviation), 1.5–3 points on 240
-views: on the earlier default of 120 held-out views, regions of well-calibrated models fell
-outside the 5-point band (ICT skin cranium 63.6 % on 120 views, 67.7 % on 240).
+Heads per set: ``--calibration-views`` from ``--calibration-seed`` (default 240 views,
+:data:`headrecon.reconstruct.calibrate.DEFAULT_VIEWS`; until 2026-12-25 four seeds of 60
+heads, rendered with one generator per seed, so those views differ from the package's),
+``--heldout-heads`` from each ``--heldout-seed`` (default eight: 240 views). A view's error
+is shared by the vertices of a region, so a region's coverage is nearly the share of views
+whose region lies inside (each view mostly 0 or 100 %): the sampling spread is that of a
+binomial over views, not vertices — about 7 points at 1σ and 3 at 2σ for 30 views
+(docs/reconstruction.md) — which the 5-point target cannot be read against with 30 views,
+and which left the 60-view calibration's 2σ level resting on its 3 tail views. Measured over
+eight 30-view sets, a region's 1σ share spreads by 4–9 points (one standard deviation),
+1.5–3 points on 240 views: on the earlier default of 120 held-out views, regions of well-
+calibrated models fell outside the 5-point band (ICT skin cranium 63.6 % on 120 views, 67.7
+% on 240).
 """
 
 from __future__ import annotations
@@ -157,11 +161,13 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", default="synthetic-head")
-    ap.add_argument("--calibration-heads", type=int, default=60)
+    from headrecon.reconstruct.calibrate import DEFAULT_VIEWS
+
+    ap.add_argument("--calibration-views", type=int, default=DEFAULT_VIEWS,
+                    help="views of the package's calibration (calibrate_noise; checkpointed "
+                    "per view in the artifact store, so a killed run resumes)")
     ap.add_argument("--heldout-heads", type=int, default=30)
-    ap.add_argument("--calibration-seed", default="15001,15011,15021,15031",
-                    help="comma-separated: --calibration-heads heads from each seed, "
-                    "observed and saved per seed (so --reuse keeps the earlier seeds' fits)")
+    ap.add_argument("--calibration-seed", type=int, default=15001)
     ap.add_argument("--heldout-seed",
                     default="15002,15012,15022,15032,15042,15052,15062,15072",
                     help="comma-separated, as --calibration-seed")
@@ -171,8 +177,8 @@ def main() -> None:
     ap.add_argument("--write", choices=("cache", "package"), default="cache")
     ap.add_argument("--reuse", action="store_true")
     ap.add_argument("--observe-only", action="store_true",
-                    help="render, fit and save the views of the given seeds in OUT, then "
-                    "stop (no calibration written): to split a long calibration across "
+                    help="render, fit and save the held-out views of the given seeds in OUT, "
+                    "then stop (no calibration made): to split a long check across "
                     "processes, each with its own seeds and -o, whose *_obs*.npz files (with "
                     "their .json records) a final --reuse run reads once gathered in one OUT "
                     "(each file named by its seed: the first seed's has no suffix)")
@@ -208,7 +214,6 @@ def main() -> None:
     from headrecon.fitting import pipeline_fit_config
     from headrecon.io import resolve_model
     from headrecon.landmarks2d import LandmarkerConfig
-    from headrecon.model import ShapeProbe
     from headrecon.reconstruct import RegressorConfig, cached_regressor
     from headrecon.reconstruct.noise import (
         OBSERVATIONS,
@@ -216,9 +221,6 @@ def main() -> None:
         ObservationNoise,
         chi2_3_quantile,
         coverage,
-        fit_noise,
-        observation_key,
-        store_noise,
     )
     from headrecon.reconstruct.observe import EAR_REFIT_SIGMA
 
@@ -246,25 +248,39 @@ def main() -> None:
                                  lcfg, refit, fcfg)
                         for i, sd in enumerate(sds)], sds)
 
-    cal = observe("calibration", args.calibration_heads, args.calibration_seed)
     held = observe("heldout", args.heldout_heads, args.heldout_seed)
     fit_seconds = time.perf_counter() - t0
     if args.observe_only:
-        print(f"observed {len(cal)} calibration and {len(held)} held-out views in {out} "
-              f"({fit_seconds:.0f} s); no calibration written (--observe-only)")
+        print(f"observed {len(held)} held-out views in {out} ({fit_seconds:.0f} s); no "
+              "calibration made (--observe-only)")
         return
-    regions = {r: model.region(r) for r in EVAL_REGIONS if r in model.regions}
-    noise = fit_noise(reg, cal, model_digest=model.digest(), regressor_key=cfg.key(),
-                      regions=regions, probe=ShapeProbe.of(model, modes=True),
-                      detector=observation_key(lcfg, fcfg),
-                      source=f"{len(cal)} renders{heads} (seeds {args.calibration_seed}, "
-                      f"{args.calibration_heads} each, yaws {yaws}, {args.size} px)")
+    from tqdm import tqdm
+
     from headrecon.artifacts import SHIPPED_ROOT, ArtifactStore, default_store
+    from headrecon.reconstruct.calibrate import NoiseCalibrationConfig, calibrate_noise
+    from headrecon.render import render_head_images
 
     store = (ArtifactStore(SHIPPED_ROOT, read_only=()) if args.write == "package"
              else default_store(args.cache_dir))
-    art = store_noise(noise, model, cfg, store=store)
-    print(f"wrote {art.path} (artifact noise {art.key} of {art.source_id})")
+    ccfg = NoiseCalibrationConfig(n_views=args.calibration_views, seed=args.calibration_seed,
+                                  yaws=tuple(yaws), size=args.size, regressor=cfg,
+                                  landmarker_config=lcfg, fit_config=fcfg,
+                                  ear_refit_sigma=refit)
+    t1 = time.perf_counter()
+    with tqdm(total=ccfg.n_views, desc="calibration views") as bar:
+        def tick(_stage, done, _total):
+            bar.n = done
+            bar.refresh()
+
+        got = calibrate_noise(model, reg, config=ccfg, render_views=render_head_images,
+                              store=store, cache=args.cache_dir, heads_from=source,
+                              progress=tick)
+    noise, art = got.noise, got.artifact
+    regions = {r: model.region(r) for r in EVAL_REGIONS if r in model.regions}
+    calibration_seconds = time.perf_counter() - t1
+    print(f"{'reused' if got.existing else 'wrote'} {art.path} (artifact noise {art.key} "
+          f"of {art.source_id}; {got.computed} views computed, {got.reused} resumed, "
+          f"{calibration_seconds:.0f} s)")
     noisy = reg.with_noise(noise)
     table = {"model": model.info.name, "calibration": noise.source,
              "heldout": f"{len(held)} renders{heads} (seeds {args.heldout_seed})",
@@ -274,6 +290,8 @@ def main() -> None:
              "tail_scale": {n: {r: float(v[ids].mean()) for r, ids in regions.items()}
                             for n, v in noise.tail_scale.items()},
              "loo_mean_mm": noise.loo_mean_mm, "fit_seconds": fit_seconds,
+             "calibration_seconds": calibration_seconds,
+             "calibration_views_computed": got.computed,
              "calibration_loo_coverage": noise.loo_coverage, "coverage": {}}
     for name in OBSERVATIONS:
         table["coverage"][name] = coverage(noisy, held, name, regions)

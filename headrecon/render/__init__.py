@@ -13,7 +13,7 @@ from .dataset import (
     parse_expressions,
     render_frames_iter,
 )
-from .head_views import render_test_views
+from .head_views import render_head_images, render_test_views
 from .renderer import (
     DEFAULT_LIGHTING,
     VISIBILITY_TOL_MM,
@@ -39,6 +39,7 @@ __all__ = [
     "model_variation_sheet",
     "parse_expressions",
     "render_frames_iter",
+    "render_head_images",
     "render_test_views",
     "Lighting",
     "Renderer",

@@ -16,7 +16,7 @@ from .renderer import Lighting, Renderer
 from .sheet import frame_mesh
 from .skin import face_feature_colors, sample_skin_tone, skin_colors
 
-__all__ = ["render_test_views"]
+__all__ = ["render_head_images", "render_test_views"]
 
 
 def render_test_views(
@@ -54,3 +54,14 @@ def render_test_views(
             if progress is not None:
                 progress(k + 1, len(pairs))
     return views
+
+
+def render_head_images(meshes: Sequence, landmarks, yaws: Sequence[float], *, size: int = 640,
+                       seed: int = 0) -> list:
+    """(size, size, 3) uint8 images of ``meshes`` (one template, mm, model frame; its
+    ``landmarks`` place the painted features), one view each at yaw ``yaws[i % len(yaws)]``,
+    rendered as :func:`render_test_views` renders them: the renderer the noise calibration
+    (:func:`headrecon.reconstruct.calibrate.calibrate_noise`) is given."""
+    tests = HeadTestSet(meshes=tuple(meshes), landmarks=landmarks, regions={},
+                        names=tuple(f"head{i}" for i in range(len(meshes))), source="")
+    return [v.image for v in render_test_views(tests, yaws, size=size, seed=seed)]
