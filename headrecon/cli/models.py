@@ -10,6 +10,7 @@ from ._common import (
     LANDMARKER_MODELS,
     add_batch_flags,
     add_cache_flag,
+    add_fit_settings_flags,
     add_json_flag,
     check_output_file,
     emit,
@@ -524,6 +525,81 @@ def _register_dense_map(msub: argparse._SubParsersAction) -> None:
     d.set_defaults(func=_dense_map)
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    """``models calibrate``: the regressor's observation-noise calibration on renders."""
+    import time
+
+    from ..ears import ensure_ear_landmarks
+    from ..errors import InvalidInputError
+    from ..io import resolve_model
+    from ..landmarks2d import LandmarkerConfig
+    from ..reconstruct import RegressorConfig
+    from ..reconstruct.calibrate import NoiseCalibrationConfig, calibrate_noise
+    from ..render import render_head_images
+    from ._common import pipeline_fit_config, progress_callback
+
+    if args.views < 5:
+        raise InvalidInputError(f"--views: expected >= 5, got {args.views}")
+    t0 = time.perf_counter()
+    model = ensure_ear_landmarks(resolve_model(args.model, args.cache_dir))
+    cfg = NoiseCalibrationConfig(n_views=args.views, regressor=RegressorConfig(seed=args.seed),
+                                 landmarker_config=LandmarkerConfig(model=args.landmarker),
+                                 fit_config=pipeline_fit_config(args))
+    bars = progress_callback()
+    try:
+        got = calibrate_noise(model, config=cfg, render_views=render_head_images,
+                              cache=args.cache_dir, progress=bars)
+    finally:   # an error is printed after its bar is gone
+        bars.close()
+    seconds = time.perf_counter() - t0
+    art = got.artifact
+    if not got.existing:   # never beside a shipped artifact
+        write_config(art.path.parent, f"{art.key}.calibrate", args, views=cfg.n_views,
+                     detector=cfg.detector, output=str(art.path))
+    summary = {"model": model.info.name, "source_id": art.source_id, "output": str(art.path),
+               "key": art.key, "views": got.noise.n_views, "computed": got.computed,
+               "reused": got.reused, "existing": got.existing, "detector": cfg.detector,
+               "default_observation": got.noise.default, "seconds": seconds}
+    if got.existing:
+        text = (f"{model.info.name}: already calibrated for these fits ({cfg.detector}, "
+                f"{got.noise.n_views} views): {art.path}")
+    else:
+        text = (f"{model.info.name}: noise calibration on {got.noise.n_views} views "
+                f"({got.computed} rendered and fitted now, {got.reused} from an interrupted "
+                f"run) in {seconds:.0f} s\n  written to {art.path} (artifact noise "
+                f"{art.key} of {art.source_id})")
+    emit(summary, args.json, text)
+    return 0
+
+
+def _register_calibrate(msub: argparse._SubParsersAction) -> None:
+    from ..reconstruct.calibrate import DEFAULT_VIEWS
+
+    c = msub.add_parser(
+        "calibrate", help="measure the regressor's observation noise on renders",
+        description="Render new heads, fit and lift their ears as `headrecon reconstruct` "
+        "does, and measure the noise of the regressor's input, which calibrates the "
+        "per-vertex uncertainty of every reconstruction (headrecon.reconstruct.calibrate). "
+        "Written to the artifact store (<cache>/artifacts/noise/, keyed by the model's "
+        "source id, the regressor and the fits: where `headrecon reconstruct` looks). "
+        "Each view is checkpointed as it is done: a killed run started again computes "
+        "only the missing views.")
+    c.add_argument("model", help="head model with ear landmarks: native .npz, cached name "
+                   "or synthetic-head")
+    c.add_argument("--views", type=int, default=DEFAULT_VIEWS,
+                   help=f"calibration views, one head each (default {DEFAULT_VIEWS}; about "
+                   "2 s each on two cores for the synthetic default)")
+    c.add_argument("--landmarker", choices=LANDMARKER_MODELS, default="mesh",
+                   help="face mesh of the fits (a calibration holds for the detections it "
+                   "was measured on; `reconstruct --landmarker` finds its own)")
+    add_fit_settings_flags(c)
+    c.add_argument("--seed", type=int, default=0,
+                   help="seed of the regressor's synthesised heads, as `reconstruct --seed`")
+    add_cache_flag(c)
+    add_json_flag(c)
+    c.set_defaults(func=_calibrate)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("models", help="inspect, import and preview models")
     msub = p.add_subparsers(dest="models_command", metavar="ACTION")
@@ -538,6 +614,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _register_show(msub)
     _register_build(msub)
     _register_dense_map(msub)
+    _register_calibrate(msub)
 
     from ..io import FORMATS
 
