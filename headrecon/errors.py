@@ -18,6 +18,7 @@ __all__ = [
     "NonFiniteError",
     "ModelNotFoundError",
     "DependencyError",
+    "MissingArtifactError",
 ]
 
 
@@ -61,3 +62,19 @@ class ModelNotFoundError(HeadreconError, FileNotFoundError):
 
 class DependencyError(HeadreconError, ImportError):
     """An optional dependency (OpenGL, onnxruntime, ...) is missing or unusable."""
+
+
+class MissingArtifactError(HeadreconError):
+    """Something built once per model (a refined dense map, a noise calibration) is not
+    there, and the caller did not opt in to working without it. Raised before any work;
+    the message names the command that builds it and the opt-in.
+
+    Attributes:
+        kind: the artifact kind (``"dense-map"``, ``"noise"``).
+        command: the command that builds it (``headrecon models calibrate MODEL``).
+    """
+
+    def __init__(self, message: str, *, kind: str, command: str) -> None:
+        self.kind = kind
+        self.command = command
+        super().__init__(message)

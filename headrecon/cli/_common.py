@@ -310,8 +310,8 @@ def add_fit_settings_flags(p: argparse.ArgumentParser) -> None:
                         "renders preset (200 steps of weight 1000 on 6000 samples; about 7 s "
                         "more per photo) with the image scale (focal length, distance) held "
                         "at the landmark fit's; the regression then uses the noise "
-                        "calibration measured on such fits (benchmarks/regression_noise.py "
-                        "--photometric). Better heads on renders at the same ears on the "
+                        "calibration measured on such fits (`headrecon models calibrate MODEL "
+                        "--photometric`). Better heads on renders at the same ears on the "
                         "FRL London photos, a wider outline (docs/reconstruction.md): off "
                         "by default")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -337,3 +337,26 @@ def add_ear_refit_flag(p: argparse.ArgumentParser) -> None:
                    "default 0.01, the setting the shipped calibrations were measured with; "
                    "0: the face-only fit)")
 
+
+
+def add_dense_map_flag(p: argparse.ArgumentParser) -> None:
+    """``--dense-map refined|initial`` of the commands that fit dense landmarks."""
+    p.add_argument("--dense-map", choices=("refined", "initial"), default="refined",
+                   help="the model's map of the detector's 468 points: refined (default; "
+                        "without one the command stops and names `headrecon models "
+                        "dense-map MODEL`, which builds it) or initial (the unrefined NICP "
+                        "map, isotropic covariance; recorded as \"dense_map\": \"initial\" "
+                        "in fit.json / parameters.json)")
+
+
+def as_typed(error, model, spec: str):
+    """A :class:`~headrecon.errors.MissingArtifactError` whose command names the model as
+    the user typed it (``--model out/cfhm.npz``), not by its stored name."""
+    from ..errors import MissingArtifactError
+
+    name = model.info.name
+    if spec == name or name not in error.command:
+        return error
+    command = error.command.replace(f" {name}", f" {spec}", 1)
+    return MissingArtifactError(str(error).replace(error.command, command),
+                                kind=error.kind, command=command)

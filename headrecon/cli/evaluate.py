@@ -29,6 +29,7 @@ from ._common import (
     LANDMARKER_MODELS,
     add_batch_flags,
     add_cache_flag,
+    add_dense_map_flag,
     add_device_flag,
     add_ear_refit_flag,
     add_fit_settings_flags,
@@ -289,6 +290,13 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     models = [ensure_ear_landmarks(resolve_model(s, args.cache_dir))
               for s in progress(args.models, "loading models")]
     names = _names(args.models, models)
+    if "fitted" in modes:  # a model without its refined dense map stops before rendering
+        from ..fitting.dense import dense_map_for_landmarker
+
+        for m in models:
+            dense_map_for_landmarker(m, LandmarkerConfig(model=args.landmarker),
+                                     cache_dir=args.cache_dir,
+                                     allow_initial_map=args.dense_map == "initial")
     spec = args.test_heads
     if spec == "synthetic":
         tests = R.synthetic_head_test_set(args.n_heads, args.cache_dir)
@@ -315,7 +323,8 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
                                        fit_config=fit_config,
                                        cache=args.cache_dir,
                                        progress=update, runner=runner_config(args),
-                                       device=None if args.device == "cpu" else args.device)
+                                       device=None if args.device == "cpu" else args.device,
+                                       allow_initial_map=args.dense_map == "initial")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     result = {
@@ -444,6 +453,7 @@ def _register_reconstruction(sub: argparse._SubParsersAction) -> None:
                    help="face mesh network of the fit (default mesh, reconstruct's; "
                    "attention uses its own dense maps and noise calibrations where they "
                    "exist)")
+    add_dense_map_flag(p)
     add_ear_refit_flag(p)
     add_fit_settings_flags(p)
     p.add_argument("--score-region", default="",

@@ -12,6 +12,7 @@ from ._common import (
     LANDMARKER_MODELS,
     add_batch_flags,
     add_cache_flag,
+    add_dense_map_flag,
     add_device_flag,
     add_json_flag,
     batch_config,
@@ -64,13 +65,15 @@ def _fit_one(args: argparse.Namespace, model, layer, out: Path) -> tuple[dict, s
     fitted = fit_image(image, layer if layer is not None else model, config=cfg,
                        landmarks=args.landmarks,
                        landmarker_config=LandmarkerConfig(model=args.landmarker),
-                       cache=args.cache_dir, name=str(args.image))
+                       cache=args.cache_dir, name=str(args.image),
+                       allow_initial_map=args.dense_map == "initial")
     res = fitted.result
     mesh_path = write_mesh(res.mesh(0), out / f"fit.{args.mesh_format}")
     params_path = write_fit_json(out / "fit.json", res, extra={
         "image": str(args.image),
         "model": str(args.model),
         "landmark_scheme": fitted.scheme,
+        "dense_map": _dense_map_used(fitted.artifacts),
         "artifacts": [dict(a) for a in fitted.artifacts],
         "landmarks": {"names": list(res.landmark_names),
                       "target_px": res.landmarks_2d[0].tolist(),
@@ -102,11 +105,39 @@ def _fit_one(args: argparse.Namespace, model, layer, out: Path) -> tuple[dict, s
     return summary, text
 
 
+def _dense_map_used(artifacts) -> str:
+    """``"refined"``, ``"initial"`` (asked for with ``--dense-map initial``) or ``""``
+    (no dense map: iBUG-68), from the fit's artifacts."""
+    kinds = {a.get("kind") for a in artifacts}
+    return ("refined" if "dense-map" in kinds else
+            "initial" if "dense-map-initial" in kinds else "")
+
+
+def check_dense_map(args: argparse.Namespace, model) -> None:
+    """Dense landmarks need the model's refined dense map: without one, stop before any
+    work with the command that builds it, unless ``--dense-map initial`` asks for the
+    unrefined map (:func:`headrecon.fitting.dense.dense_map_for_landmarker`)."""
+    if args.landmarks != "dense":
+        return
+    from ..errors import MissingArtifactError
+    from ..fitting.dense import dense_map_for_landmarker
+    from ..landmarks2d import LandmarkerConfig
+    from ._common import as_typed
+
+    try:
+        dense_map_for_landmarker(model, LandmarkerConfig(model=args.landmarker),
+                                 cache_dir=args.cache_dir,
+                                 allow_initial_map=args.dense_map == "initial")
+    except MissingArtifactError as e:
+        raise as_typed(e, model, str(args.model)) from None
+
+
 def _load(args: argparse.Namespace) -> dict:
     """The model, and its torch layer on ``args.device`` when that is not the CPU."""
     from ..io import resolve_model
 
     model = resolve_model(args.model, cache_dir=args.cache_dir)
+    check_dense_map(args, model)
     layer = None
     if args.device != "cpu":
         from ..morphable import MorphableModel
@@ -165,6 +196,9 @@ def _fit(args: argparse.Namespace) -> int:
     check_scheme(args.landmarks)
     fit_config(args)  # a bad --set fails before any work
     if is_batch(args.images):
+        from ..io import resolve_model
+
+        check_dense_map(args, resolve_model(args.model, cache_dir=args.cache_dir))
         job = Job(name="fit", run=_batch_one, config=batch_config(args), shared=_shared,
                   setup=worker_setup)
         return run_batch_command(job, args.images, args)
@@ -207,6 +241,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(refined eyes and lips); dense points use the map refined on its "
                         "detections (`headrecon models dense-map --landmarker`); default: "
                         "the preset's")
+    add_dense_map_flag(p)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="FitConfig override, repeatable (e.g. noise_passes=2; numbers as "
                         "numbers, booleans 0/1)")

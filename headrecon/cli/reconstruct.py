@@ -14,6 +14,7 @@ from ._common import (
     LANDMARKER_MODELS,
     add_batch_flags,
     add_cache_flag,
+    add_dense_map_flag,
     add_device_flag,
     add_ear_refit_flag,
     add_fit_settings_flags,
@@ -30,6 +31,34 @@ from ._common import (
     worker_setup,
     write_config,
 )
+
+
+def check_artifacts(args: argparse.Namespace, model) -> None:
+    """What the pipeline needs, checked before any work: the refined dense map (or
+    ``--dense-map initial``) and the noise calibration of these fits (or
+    ``--uncalibrated``, or ``--regression gaussian``: the noise-free conditional asked for
+    by name). A missing one stops with the command that builds it."""
+    import logging
+
+    from ..landmarks2d import LandmarkerConfig
+    from ..reconstruct import RegressorConfig
+    from ..reconstruct.noise import find_noise, missing_noise_error, observation_key
+    from .fit import check_dense_map
+
+    args.landmarks = args.landmarks or "dense"
+    check_dense_map(args, model)
+    cfg = RegressorConfig(seed=args.seed)
+    key = observation_key(LandmarkerConfig(model=args.landmarker), pipeline_fit_config(args))
+    noise_free = args.uncalibrated or getattr(args, "regression", None) == "gaussian"
+    if find_noise(model, cfg, args.cache_dir, detector=key) is None:
+        if not noise_free:
+            from ._common import as_typed
+
+            raise as_typed(missing_noise_error(model, cfg, key), model, str(args.model))
+        logging.getLogger("headrecon.cli").warning(
+            "%r has no noise calibration for fits %r: regressing with the noise-free "
+            "conditional, as asked; its σ is written as std_mm_uncalibrated.npy",
+            model.info.name, key)
 
 
 def _load(args: argparse.Namespace) -> dict:
@@ -52,6 +81,7 @@ def _load(args: argparse.Namespace) -> dict:
 
     cfg = RegressorConfig(seed=args.seed)
     log = logging.getLogger("headrecon.cli")
+    check_artifacts(args, model)
     # a missing regressor is built here, said before and timed (never a silent wait)
     missing = default_store(args.cache_dir).get(REGRESSOR_KIND, source_id_of(model),
                                                 regressor_settings(cfg)) is None
@@ -83,6 +113,8 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
 
     out.mkdir(parents=True, exist_ok=True)
     rec = reconstruct(image, model, regressor=regressor, cache=args.cache_dir,
+                      uncalibrated=args.uncalibrated,
+                      allow_initial_map=args.dense_map == "initial",
                       fit_config=pipeline_fit_config(args), ears=args.ears,
                       landmarks=args.landmarks,
                       landmarker_config=LandmarkerConfig(model=args.landmarker),
@@ -95,17 +127,20 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
         for ext in ("obj", "ply"):
             files[f"{key}.{ext}"] = str(write_mesh(mesh, out / f"{key}.{ext}"))
     # The per-vertex uncertainty (std, mm) goes with every reconstruction: an array and
-    # the head coloured blue (0 mm) to red (the largest std).
-    with atomic_path(out / "std_mm.npy", suffix=".npy") as tmp:
+    # the head coloured blue (0 mm) to red (the largest std). An uncalibrated one (no
+    # measured observation noise: it under-states the error) is never written under the
+    # name of a measured one: std_mm_uncalibrated.npy, uncertainty_uncalibrated.ply.
+    tag = "" if rec.uncertainty == "calibrated" else "_uncalibrated"
+    std_name, ply_name = f"std_mm{tag}.npy", f"uncertainty{tag}.ply"
+    with atomic_path(out / std_name, suffix=".npy") as tmp:
         np.save(tmp, rec.std_mm.astype(np.float32))
-    files["std_mm.npy"] = str(out / "std_mm.npy")
+    files[std_name] = str(out / std_name)
     s = rec.std_mm / max(float(rec.std_mm.max()), 1e-9)
     colors = np.stack([s, 0.3 * np.ones_like(s), 1 - s], 1)
-    files["uncertainty.ply"] = str(write_mesh(rec.head.with_colors(colors),
-                                              out / "uncertainty.ply"))
+    files[ply_name] = str(write_mesh(rec.head.with_colors(colors), out / ply_name))
     params = rec.parameters()
-    params["std_mm"] = {"file": "std_mm.npy", "median": float(np.median(rec.std_mm)),
-                        "max": float(rec.std_mm.max())}
+    params["std_mm"] = {"file": std_name, "median": float(np.median(rec.std_mm)),
+                        "max": float(rec.std_mm.max()), "uncertainty": rec.uncertainty}
     if rec.radius_mm is not None:
         # The distance reading: per vertex the radii of the 1σ / 2σ (68.3 / 95.4 %) balls
         # of the calibrated 3x3 covariance, each level with its own variance factor
@@ -131,7 +166,8 @@ def _run_one(args: argparse.Namespace, image, out: Path, model, regressor) -> tu
 
     files["viewer.html"] = str(write_viewer(
         out, rec.head, rec.head_expression, rec.std_mm, photo, overlay=overlay,
-        title=Path(image).name, facts={"model": str(args.model), "ears": rec.ear_source}))
+        title=Path(image).name, facts={"model": str(args.model), "ears": rec.ear_source,
+                                       "uncertainty": rec.uncertainty}))
     write_config(out, "reconstruct", args, ear_refit_sigma=refit_sigma(args))
     summary = {"files": files, "ear_source": rec.ear_source, "timings_s": rec.timings}
     return summary, "\n".join([f"wrote {v}" for v in files.values()]
@@ -159,6 +195,9 @@ def _run(args: argparse.Namespace) -> int:
     refit_sigma(args)          # bad values stop before any work
     pipeline_fit_config(args)
     if is_batch(args.images):
+        from ..io import resolve_model
+
+        check_artifacts(args, resolve_model(args.model, args.cache_dir))  # before any photo
         job = Job(name="reconstruct", run=_batch_one, config=batch_config(args),
                   shared=_shared, setup=worker_setup)
         rc = run_batch_command(job, args.images, args)
@@ -210,6 +249,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "uncertainty; the default where a calibration ships) or gaussian "
                         "(noise-free: the lifted ears taken as exact; measured closer to "
                         "the hand-placed ears on FRL photos, see docs/reconstruction.md)")
+    p.add_argument("--uncalibrated", action="store_true",
+                   help="reconstruct even without a noise calibration of the model (the "
+                        "command otherwise stops and names `headrecon models calibrate "
+                        "MODEL`): the noise-free conditional, a WARNING, \"uncertainty\": "
+                        "\"uncalibrated\" in parameters.json and the σ written as "
+                        "std_mm_uncalibrated.npy")
+    add_dense_map_flag(p)
     p.add_argument("--uncertainty", action="store_true",
                    help="(kept for old scripts: the per-vertex uncertainty, std_mm.npy and "
                    "uncertainty.ply, is now always written)")

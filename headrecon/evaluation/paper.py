@@ -367,7 +367,10 @@ def _reconstruction(models: dict[str, Model], tests, cfg: PaperConfig, render_vi
         scores += evaluate_reconstruction(list(models.items()), sub, views,
                                           modes=("fitted",), regressors=regs,
                                           method="gaussian", runner=runner,
-                                          ear_config=ear_config)
+                                          ear_config=ear_config,
+                                          # built models have no refined dense map: the
+                                          # paper's fits go through the NICP map
+                                          allow_initial_map=True)
         say(f"fitted ({len(views)} views x {len(models)} models): "
             f"{time.perf_counter() - t:.0f} s")
     if "gt_face" in cfg.modes:

@@ -385,8 +385,13 @@ def _fitted_view(item: tuple, ctx: dict) -> tuple[HeadErrors, dict]:
                           ears=ctx["ears"], ear_config=ctx["ear_config"],
                           device=ctx["device"], method=ctx.get("method"),
                           landmarker_config=ctx.get("landmarker_config"),
-                          ear_refit_sigma=ctx.get("ear_refit_sigma", EAR_REFIT_SIGMA))
+                          ear_refit_sigma=ctx.get("ear_refit_sigma", EAR_REFIT_SIGMA),
+                          # the heads are scored, not their σ: noise-free where no
+                          # calibration is (the row's method says so)
+                          uncalibrated=True,
+                          allow_initial_map=ctx.get("allow_initial_map", False))
         row["ear_source"] = rec.ear_source
+        row["dense_map"] = rec.dense_map
         row["method"], row["observation"] = rec.method, rec.observation
         e = head_errors(rec.head, model.landmarks, truth, tests.landmarks,
                         vertices=tests.error_vertices)
@@ -441,6 +446,7 @@ def evaluate_reconstruction(
     progress: Callable[[str, int, int], None] | None = None,
     runner=None,
     device: str | None = None,
+    allow_initial_map: bool = False,
 ) -> list[ReconstructionScores]:
     """Score every model on every view in every mode (see the module docstring).
 
@@ -464,6 +470,12 @@ def evaluate_reconstruction(
         fit_config, landmarker_config: the fit's :class:`headrecon.fitting.FitConfig` and
             face mesh network (:class:`headrecon.landmarks2d.LandmarkerConfig`); defaults
             as :func:`headrecon.reconstruct.reconstruct`.
+        allow_initial_map: mode ``"fitted"`` of a model without a refined dense map fits
+            through its unrefined NICP map (each view's row says ``dense_map``); without
+            it such a model stops the evaluation before any view, naming ``headrecon
+            models dense-map``. The evaluation scores the heads, not their σ: a model
+            without a noise calibration is regressed noise-free, and each view's row says
+            so (``method``).
         ear_refit_sigma: noise of the pipeline's second fit with the detected ear points
             (:func:`headrecon.reconstruct.reconstruct`'s; None or 0: off). The regressors'
             noise calibrations were measured at the default.
@@ -503,8 +515,14 @@ def evaluate_reconstruction(
         if bare:
             raise InvalidInputError(
                 f"method 'noisy': expected an observation-noise calibration for every model "
-                f"(benchmarks/regression_noise.py), got none for {bare}")
+                f"(headrecon models calibrate MODEL), got none for {bare}")
     shared = None
+    if "fitted" in modes:
+        from ..fitting.dense import dense_map_for_landmarker
+
+        for _name, model in models:  # a missing refined map stops before any view
+            dense_map_for_landmarker(model, landmarker_config, cache_dir=cache,
+                                     allow_initial_map=allow_initial_map)
     if "fitted" in modes:
         # on_model may close over big objects and is not needed by the fitted views
         shared = {"models": {n: (m, regs[n]) for n, m in models},
@@ -512,7 +530,8 @@ def evaluate_reconstruction(
                   "fit_config": fit_config, "cache": cache, "ears": ears,
                   "ear_config": ear_config, "device": device, "method": method,
                   "landmarker_config": landmarker_config,
-                  "ear_refit_sigma": ear_refit_sigma}
+                  "ear_refit_sigma": ear_refit_sigma,
+                  "allow_initial_map": allow_initial_map}
     fitted = _fitted_views(models, tests, views, shared, runner, progress) \
         if "fitted" in modes else {}
     out = []

@@ -75,6 +75,7 @@ __all__ = [
     "DEFAULT_SIGMA",
     "DenseMap",
     "DenseMapConfig",
+    "dense_map_command",
     "DenseObservations",
     "DenseResiduals",
     "LEGACY_DETECTOR",
@@ -1088,17 +1089,46 @@ def store_refined_map(dense_map: DenseMap, model: Model, *,
                      lambda tmp: dense_map.save(tmp))
 
 
+def dense_map_command(model: Model, detector: str | None = None) -> str:
+    """The command that refines ``model``'s dense map on ``detector``'s detections."""
+    from ..landmarks2d.landmarker import LANDMARKER_MODELS
+
+    cmd = f"headrecon models dense-map {model.info.name}"
+    # a points key starts with its face mesh's name ("attention+second-pass+mirror")
+    mesh = (detector or default_points_key()).split("+")[0]
+    if mesh in LANDMARKER_MODELS and detector not in (None, default_points_key()):
+        cmd += f" --landmarker {mesh}"
+    return cmd
+
+
+def _no_refined_map(model: Model, detector: str | None) -> Exception:
+    from ..errors import MissingArtifactError
+
+    cmd = dense_map_command(model, detector)
+    return MissingArtifactError(
+        f"model {model.info.name!r} ({model.info.source_id}): expected a dense map refined "
+        f"on {detector or default_points_key()!r} detections, found none in the artifact "
+        f"store; build it with `{cmd}` (once per model and face mesh: 43 s on two cores "
+        f"for the synthetic default's 60 renders), or "
+        f"fit with the unrefined NICP map explicitly (`--dense-map initial`; Python: "
+        f"allow_initial_map=True), whose isotropic covariance fits less well "
+        f"(docs/fitting.md)", kind=REFINED_KIND, command=cmd)
+
+
 def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = None,
                   config: DenseMapConfig | None = None,
-                  detector: str | None = None, store=None) -> DenseMap:
-    """The dense map of ``model``: the refined one, else the initial one (built once).
+                  detector: str | None = None, store=None,
+                  allow_initial_map: bool = False) -> DenseMap:
+    """The dense map of ``model``: the refined one; the initial one only when asked for.
 
     A refined map for the detections of ``detector`` (:func:`find_refined_map`: its
     covariances and places are those of that detector; default: the default
-    landmarker's); else :func:`initial_dense_map` from :func:`canonical_face_mesh`
-    (artifact :data:`INITIAL_KIND`, keyed by the source id and ``config``; built once
-    when processes ask together), with a warning that it is unrefined (refine it with
-    ``headrecon models dense-map MODEL``)."""
+    landmarker's). Without one, :class:`~headrecon.errors.MissingArtifactError` naming
+    ``headrecon models dense-map MODEL``, unless ``allow_initial_map``: then
+    :func:`initial_dense_map` from :func:`canonical_face_mesh` (artifact
+    :data:`INITIAL_KIND`, keyed by the source id and ``config``; built once when
+    processes ask together), with a WARNING that it is unrefined; the map's
+    ``artifact`` kind says which it is (``fit.json`` and ``parameters.json`` list it)."""
     from dataclasses import asdict
 
     from ..artifacts import default_store
@@ -1108,26 +1138,31 @@ def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = No
     m = find_refined_map(model, detector=detector, store=store)
     if m is not None:
         return m
+    if not allow_initial_map:
+        raise _no_refined_map(model, detector)
     cfg = config or DenseMapConfig()
 
     def build(tmp):
         initial_dense_map(model, canonical_face_mesh(), config=cfg).save(tmp)
 
     art = store.build_once(INITIAL_KIND, source_id_of(model), {"config": asdict(cfg)}, build)
-    log.warning("dense map for %r is the unrefined NICP map (isotropic covariance %.3g "
-                "face sizes; %s) — refine it with `headrecon models dense-map %s`",
-                model.info.name, cfg.default_sigma, art.path, model.info.name)
+    log.warning("dense map for %r is the unrefined NICP map, as asked (isotropic covariance "
+                "%.3g face sizes; %s) — refine it with `%s`", model.info.name,
+                cfg.default_sigma, art.path, dense_map_command(model, detector))
     return _load_artifact(art, model)
 
 
 def dense_map_for_landmarker(model: Model, landmarker_config=None, *,
-                             cache_dir: str | os.PathLike[str] | None = None) -> DenseMap:
+                             cache_dir: str | os.PathLike[str] | None = None,
+                             allow_initial_map: bool = False) -> DenseMap:
     """The dense map to fit the detections of ``landmarker_config`` with
     (:class:`headrecon.landmarks2d.LandmarkerConfig`; default the default landmarker):
     a map refined on that landmarker's detections (``headrecon models dense-map MODEL
-    --landmarker attention``) where there is one, else :func:`dense_map_for` (the
-    default landmarker's), with a warning that its places and covariances were measured
-    on another face mesh."""
+    --landmarker attention``) where there is one, else the default landmarker's refined
+    map, with a warning that its places and covariances were measured on another face
+    mesh; else, as :func:`dense_map_for`, an error naming the command that refines it,
+    or the initial map with ``allow_initial_map``. Cheap when a map exists: callers run
+    it before any work."""
     from ..landmarks2d.landmarker import points_key_of
 
     key = points_key_of(landmarker_config)
@@ -1135,7 +1170,12 @@ def dense_map_for_landmarker(model: Model, landmarker_config=None, *,
         m = find_refined_map(model, cache_dir=cache_dir, detector=key)
         if m is not None:
             return m
-        log.warning("no dense map of %r refined on %r detections; using the default face "
-                    "mesh's (refine one with `headrecon models dense-map MODEL "
-                    "--landmarker %s`)", model.info.name, key, landmarker_config.model)
-    return dense_map_for(model, cache_dir=cache_dir)
+        m = find_refined_map(model, cache_dir=cache_dir)
+        if m is None and not allow_initial_map:
+            raise _no_refined_map(model, key)
+        if m is not None:
+            log.warning("no dense map of %r refined on %r detections; using the default "
+                        "face mesh's (refine one with `%s`)", model.info.name, key,
+                        dense_map_command(model, key))
+            return m
+    return dense_map_for(model, cache_dir=cache_dir, allow_initial_map=allow_initial_map)

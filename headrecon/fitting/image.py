@@ -140,7 +140,7 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
               dense_map=None,
               landmarker_config=None,
               cache: str | os.PathLike[str] | None = None,
-              name: str = "image") -> ImageFit:
+              name: str = "image", allow_initial_map: bool = False) -> ImageFit:
     """Detect the largest face in ``image`` ((H, W, 3) uint8 RGB), take its landmarks
     (:mod:`headrecon.landmarks2d`) and fit ``model`` to them.
 
@@ -155,8 +155,14 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
             "attention"`` — ``headrecon fit``'s default, through its own dense maps —
             measured better on the benchmark renders and, with ``ibug68``, on the FRL
             photos, docs/fitting.md).
+        allow_initial_map: without a refined dense map (and no ``dense_map`` given), fit
+            through the unrefined NICP map (WARNING; the result's ``artifacts`` list it as
+            ``dense-map-initial``) instead of raising.
 
     Raises:
+        MissingArtifactError: dense landmarks, no refined map of the model and not
+            ``allow_initial_map`` (the message names ``headrecon models dense-map``);
+            raised before the detector runs.
         NoFaceError: no face was found (the message names ``name``).
     """
     from ..landmarks2d import as_rgb
@@ -164,6 +170,13 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
 
     check_scheme(landmarks)
     t0 = time.perf_counter()
+    dmap = dense_map
+    if landmarks == "dense" and dmap is None:  # before any work: a missing map stops here
+        from .dense import dense_map_for_landmarker
+
+        m = model.model if isinstance(model, MorphableModel) else model
+        dmap = dense_map_for_landmarker(m, landmarker_config, cache_dir=cache,
+                                        allow_initial_map=allow_initial_map)
     img = as_rgb(image)
     faces = detect(img, landmarker_config=landmarker_config, cache=cache)
     if not faces:
@@ -173,11 +186,6 @@ def fit_image(image: np.ndarray, model: Model | MorphableModel, *,
     extra = None
     used: tuple = ()
     if landmarks == "dense":
-        from .dense import dense_map_for_landmarker
-
-        m = model.model if isinstance(model, MorphableModel) else model
-        dmap = (dense_map if dense_map is not None
-                else dense_map_for_landmarker(m, landmarker_config, cache_dir=cache))
         target = dense_target(face, dmap, img)
         extra, ids = dmap.landmarks(), np.asarray(dmap.point_ids)
         used = () if dmap.artifact is None else (dict(dmap.artifact),)

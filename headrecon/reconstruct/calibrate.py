@@ -274,6 +274,10 @@ def calibrate_noise(
 
     cfg = NoiseCalibrationConfig() if config is None else config
     check_reconstruct_model(model, regressor, cfg.regressor)
+    from ..fitting.dense import dense_map_for_landmarker
+
+    # the fits are reconstruct's, through the refined dense map: without one, stop here
+    dense_map_for_landmarker(model, cfg.landmarker_config, cache_dir=cache)
     store = default_store(cache) if store is None else store
     sid = source_id_of(model)
     settings = noise_settings(cfg.regressor, cfg.detector)

@@ -43,9 +43,10 @@ isotropic reading of the std under-covers at 2σ because the errors are anisotro
 Which observation is the default with lifted ears is chosen by the same leave-one-out
 head error.
 
-Rendering is a leaf the core never imports: the views come from
-:func:`headrecon.render.render_test_views` in the caller (``benchmarks/regression_noise.py``
-builds, stores and checks the calibration).
+Rendering is a leaf the core never imports: the views come from the caller's renderer
+(:mod:`.calibrate` takes :func:`headrecon.render.render_head_images` from ``headrecon
+models calibrate``, which builds and stores the calibration; ``benchmarks/
+regression_noise.py`` also checks it on held-out views).
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..errors import HeadreconError, InvalidInputError
+from ..errors import HeadreconError, InvalidInputError, MissingArtifactError
 from ..landmarks2d.landmarker import SINGLE_PASS_KEY, default_points_key, points_key_of
 from ..model import Model, ShapeProbe, probe_rows
 from .observe import EAR_REFIT_SIGMA, fit_face_and_ears
@@ -80,6 +81,8 @@ __all__ = [
     "NOISE_KIND",
     "noise_settings",
     "find_noise",
+    "calibrate_command",
+    "missing_noise_error",
     "store_noise",
     "features_probe",
     "save_noise",
@@ -322,6 +325,8 @@ def observe_views(
                            zip(lifted.names[side], lifted.points[side], strict=True)}
                 y_l[i] = regressor.features(
                     face, np.stack([by_name[nm] for nm in regressor.ears.names]))
+        except MissingArtifactError:
+            raise  # not this view's failure: every view would fail the same way
         except HeadreconError as e:
             log.warning("%s: %s", name, e)
         if progress is not None:
@@ -669,6 +674,42 @@ def find_noise(model, regressor_config=None, cache=None, *, detector: str | None
                             f"source id {source_id_of(model)} was measured on a model with "
                             "another shape (shape probe differs)")
     return noise, art
+
+
+def calibrate_command(model, regressor_config=None, detector: str | None = None) -> str:
+    """The ``headrecon models calibrate`` command that makes the calibration of ``model``
+    for ``regressor_config`` on the fits of ``detector`` (:func:`observation_key`)."""
+    from ..landmarks2d.landmarker import LANDMARKER_MODELS
+
+    cmd = f"headrecon models calibrate {model.info.name}"
+    key = default_points_key() if detector is None else detector
+    mesh = key.split("+")[0]
+    if mesh in LANDMARKER_MODELS and mesh != default_points_key().split("+")[0]:
+        cmd += f" --landmarker {mesh}"
+    seed = 0 if regressor_config is None else regressor_config.seed
+    if seed:
+        cmd += f" --seed {seed}"
+    if "+fit-" in key:
+        cmd += " --photometric/--set as here"
+    return cmd
+
+
+def missing_noise_error(model, regressor_config=None, detector: str | None = None):
+    """The :class:`~headrecon.errors.MissingArtifactError` of a reconstruction whose
+    regressor has no calibration: it names the command that makes one and the opt-in."""
+    from ..errors import MissingArtifactError
+
+    cmd = calibrate_command(model, regressor_config, detector)
+    return MissingArtifactError(
+        f"model {model.info.name!r}: expected an observation-noise calibration of its "
+        f"regressor measured on fits {detector or default_points_key()!r}, found none in "
+        f"the artifact store; without one the per-vertex uncertainty is the noise-free "
+        f"conditional's, which under-states the error (on ICT-FaceKit 0.12 mm against a "
+        f"5 mm error). Build it with `{cmd}` (docs/reconstruction.md, \"Calibrating your "
+        f"model\"), or reconstruct without it explicitly (`--uncalibrated`; Python: "
+        f"uncalibrated=True): the uncertainty is then written as std_mm_uncalibrated.npy "
+        f"and parameters.json says \"uncertainty\": \"uncalibrated\"",
+        kind=NOISE_KIND, command=cmd)
 
 
 def store_noise(noise: ObservationNoise, model, regressor_config=None, cache=None, *,

@@ -81,6 +81,7 @@ def fit_face_and_ears(
     name: str = "image",
     ear_config=None,
     refit_sigma: float | None = EAR_REFIT_SIGMA,
+    allow_initial_map: bool = False,
 ) -> FaceAndEars:
     """Fit ``model`` to the face in ``image``, find and lift its ears and, with
     ``refit_sigma`` (face sizes; ``None`` or 0: off), fit again with the detected ear
@@ -89,6 +90,9 @@ def fit_face_and_ears(
     Args:
         fit_model: what is fitted (e.g. a :class:`~headrecon.morphable.MorphableModel` on
             a device; default ``model``).
+        allow_initial_map: dense landmarks without a refined dense map fit through the
+            unrefined one (:func:`headrecon.fitting.dense.dense_map_for`) instead of
+            raising :class:`~headrecon.errors.MissingArtifactError`.
 
     Raises:
         headrecon.fitting.image.NoFaceError: no face in the photo.
@@ -107,7 +111,8 @@ def fit_face_and_ears(
                     else fit_config)
     first = fit_image(image, fit_model, config=first_config,
                       landmarks=landmarks or DEFAULT_LANDMARKS,
-                      landmarker_config=landmarker_config, cache=cache, name=name)
+                      landmarker_config=landmarker_config, cache=cache, name=name,
+                      allow_initial_map=allow_initial_map)
     kw = {} if ear_config is None else {"config": ear_config}
 
     def full(f):

@@ -91,6 +91,14 @@ class Reconstruction:
         under-states the error)."""
         return "calibrated" if self.method == "noisy" else "uncalibrated"
 
+    @property
+    def dense_map(self) -> str:
+        """``"refined"``, ``"initial"`` (the unrefined NICP map, asked for with
+        ``allow_initial_map``) or ``""`` (the fit used no dense map: iBUG-68)."""
+        kinds = {a.get("kind") for a in self.artifacts}
+        return ("refined" if "dense-map" in kinds else
+                "initial" if "dense-map-initial" in kinds else "")
+
     def parameters(self) -> dict:
         """JSON-friendly parameters (the only place the arrays become lists)."""
         return {
@@ -102,6 +110,7 @@ class Reconstruction:
             "ear_source": self.ear_source,
             "regression": {"method": self.method, "observation": self.observation},
             "uncertainty": self.uncertainty,
+            "dense_map": self.dense_map,
             "artifacts": [dict(a) for a in self.artifacts],
             "timings_s": self.timings,
         }
@@ -123,6 +132,8 @@ def reconstruct(
     device: str | None = None,
     method: str | None = None,
     ear_refit_sigma: float | None = EAR_REFIT_SIGMA,
+    uncalibrated: bool = False,
+    allow_initial_map: bool = False,
 ) -> Reconstruction:
     """Reconstruct the full head in ``image`` (a path or an (H, W, 3) uint8 RGB array).
 
@@ -153,6 +164,18 @@ def reconstruct(
             noise (face sizes; :func:`headrecon.reconstruct.observe.fit_face_and_ears`);
             ``None`` or 0: the face-only fit. The shipped noise calibrations were measured
             with the default.
+        uncalibrated: regress without a noise calibration when the regressor has none
+            (the noise-free conditional; WARNING, and the result's ``uncertainty`` says
+            ``"uncalibrated"``). Without it, a regressor with no calibration and no
+            explicit noise-free ``method`` stops before the fit.
+        allow_initial_map: fit dense landmarks through the unrefined NICP map when the
+            model has no refined one (:func:`headrecon.fitting.image.fit_image`).
+
+    Raises:
+        MissingArtifactError: no noise calibration (``headrecon models calibrate``) and
+            neither ``uncalibrated`` nor a noise-free ``method``; or dense landmarks, no
+            refined dense map (``headrecon models dense-map``) and not
+            ``allow_initial_map``. Both before the fit.
     """
     from ..errors import InvalidInputError
     from ..fitting.image import DEFAULT_LANDMARKS, check_scheme
@@ -172,6 +195,11 @@ def reconstruct(
         image = load_image(image)
     name = name or "image"
     check_reconstruct_model(model, regressor)
+    if (landmarks or DEFAULT_LANDMARKS) == "dense":  # a missing map stops before any work
+        from ..fitting.dense import dense_map_for_landmarker
+
+        dense_map_for_landmarker(model, landmarker_config, cache_dir=cache,
+                                 allow_initial_map=allow_initial_map)
     timings["load"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -182,11 +210,11 @@ def reconstruct(
                      if generator is None
                      else fit_regressor(model, RegressorConfig(), generator))
     timings["regressor"] = time.perf_counter() - t
-    if method == "noisy" and regressor.noise is None:
-        raise InvalidInputError(
-            f"method 'noisy': expected a regressor with an observation-noise calibration for "
-            f"model {model.info.name!r} (build one with benchmarks/regression_noise.py), "
-            f"got none")
+    if regressor.noise is None and (method == "noisy" or (method is None and not uncalibrated)):
+        from .noise import missing_noise_error
+
+        raise missing_noise_error(model, RegressorConfig() if generator is None else None,
+                                  observation_key(landmarker_config, fit_config))
 
     fit_model = model
     if device is not None:
@@ -197,7 +225,8 @@ def reconstruct(
     obs = fit_face_and_ears(image, model, fit_model=fit_model, fit_config=fit_config,
                             landmarks=landmarks or DEFAULT_LANDMARKS,
                             landmarker_config=landmarker_config, cache=cache, name=name,
-                            ear_config=ear_config, refit_sigma=ear_refit_sigma)
+                            ear_config=ear_config, refit_sigma=ear_refit_sigma,
+                            allow_initial_map=allow_initial_map)
     fitted = obs.fit
     lifted = obs.lifted if ears == "lifted" else None
     timings.update(fitted.seconds)
@@ -232,9 +261,9 @@ def reconstruct(
     timings["regress"] = time.perf_counter() - t
     if pred.method != "noisy":
         log.warning("%s: the per-vertex σ of %r is uncalibrated (method %r, no measured "
-                    "observation noise): it under-states the error; parameters.json says "
-                    "\"uncertainty\": \"uncalibrated\"", name or "reconstruction",
-                    model.info.name, pred.method)
+                    "observation noise), as asked: it under-states the error; "
+                    "parameters.json says \"uncertainty\": \"uncalibrated\"",
+                    name or "reconstruction", model.info.name, pred.method)
     return Reconstruction(
         head=head,
         head_expression=model.mesh(with_expr),

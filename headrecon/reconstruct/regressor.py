@@ -291,7 +291,7 @@ class HeadRegressor:
         if noise is None:
             raise InvalidInputError(
                 "method 'noisy': expected a regressor with an observation-noise calibration "
-                "(build one with benchmarks/regression_noise.py), got none")
+                "(build one with `headrecon models calibrate MODEL`), got none")
         if ears not in ("lifted", "fitted"):
             raise InvalidInputError(f"ears: expected 'lifted' or 'fitted', got {ears!r}")
         model_e = None
@@ -578,7 +578,7 @@ def cached_regressor(model: Model, config: RegressorConfig | None = None, cache=
         (log.info if detector in (None, default_points_key()) else log.warning)(
             "no observation-noise calibration for %r (%s) measured on fits %r: "
             "regressing with the noise-free conditional Gaussian, uncalibrated "
-            "(benchmarks/regression_noise.py builds one)", model.info.name, sid,
+            "(`headrecon models calibrate` builds one)", model.info.name, sid,
             detector or default_points_key())
     else:
         noise, noise_art = found

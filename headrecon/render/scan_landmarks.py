@@ -484,7 +484,9 @@ def _dense_map(model):
     ear landmarks)."""
     from ..fitting.dense import dense_map_for
 
-    return dense_map_for(model)
+    # explicit, as before: a model without a refined map locates the scan's points through
+    # the unrefined NICP map (a WARNING names `headrecon models dense-map`)
+    return dense_map_for(model, allow_initial_map=True)
 
 
 def _model_prior(model):

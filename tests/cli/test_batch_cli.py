@@ -46,8 +46,9 @@ def test_fit_folder_records_each_failure_and_resumes(tmp_path, face_npz, landmar
                                                      capsys):
     photos = _photos(tmp_path / "in")
     out = tmp_path / "out"
+    # the test face model has no refined dense map: its unrefined one, asked for
     argv = ["fit", str(photos), "--model", str(face_npz), "-o", str(out), "--iterations", "3",
-            "--no-overlay", "--cache-dir", str(landmark_cache)]
+            "--no-overlay", "--dense-map", "initial", "--cache-dir", str(landmark_cache)]
     assert main(argv + ["--json"]) == 1  # some inputs failed
     summary = json.loads(capsys.readouterr().out)
     assert summary["counts"] == {"ok": 1, "failed": 2, "skipped": 0}
@@ -88,7 +89,8 @@ def test_landmarks_pattern_writes_json_and_overlay(tmp_path, landmark_cache, cap
 def test_fit_single_photo_keeps_its_layout(tmp_path, face_npz, landmark_cache):
     out = tmp_path / "one"
     assert main(["fit", str(EXAMPLE), "--model", str(face_npz), "-o", str(out),
-                 "--iterations", "2", "--no-overlay", "--cache-dir", str(landmark_cache)]) == 0
+                 "--iterations", "2", "--no-overlay", "--dense-map", "initial",
+                 "--cache-dir", str(landmark_cache)]) == 0
     assert (out / "fit.json").exists() and not (out / MANIFEST).exists()
 
 
@@ -100,8 +102,8 @@ def test_fit_rejects_an_unknown_device(tmp_path, face_npz, landmark_cache, capsy
 
 def test_fit_on_two_ray_workers_equals_serial(needs_ray, tmp_path, face_npz, landmark_cache):
     photos = _photos(tmp_path / "in", copies=3)
-    base = ["--model", str(face_npz), "--iterations", "3", "--no-overlay", "--cache-dir",
-            str(landmark_cache)]
+    base = ["--model", str(face_npz), "--iterations", "3", "--no-overlay", "--dense-map",
+            "initial", "--cache-dir", str(landmark_cache)]
     assert main(["fit", str(photos), "-o", str(tmp_path / "serial"), *base]) == 1
     assert main(["fit", str(photos), "-o", str(tmp_path / "par"), "--workers", "2", *base]) == 1
     assert _status(tmp_path / "par") == _status(tmp_path / "serial")

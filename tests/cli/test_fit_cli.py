@@ -22,7 +22,8 @@ def test_fit_cli_writes_mesh_parameters_overlay_and_config(tmp_path, frl_dir, ca
     save_model(face_model(rows=30, cols=34, n_identity=6), model_path)
     out = tmp_path / "out"
     rc = main(["fit", str(frl_dir / "neutral_front" / "001_03.jpg"), "--model", str(model_path),
-               "-o", str(out), "--iterations", "5", "--cache-dir", str(cache), "--json"])
+               "-o", str(out), "--iterations", "5", "--dense-map", "initial",
+               "--cache-dir", str(cache), "--json"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
     params = json.loads((out / "fit.json").read_text())
@@ -94,11 +95,19 @@ def test_fit_cli_photos_preset_and_set_overrides(tmp_path, frl_dir, landmark_cac
     for k in ("noise_passes", "contour_sigma", "sliding_factor"):
         assert fc[k] == PHOTO_OVERRIDES[k]
     out2 = tmp_path / "dense"
+    capsys.readouterr()
+    # this test model has no refined dense map: stopped before any work, naming the
+    # command that builds it, unless the unrefined NICP map is asked for
     assert main(["fit", *base, "-o", str(out2), "--preset", "photos", "--landmarks",
-                 "dense"]) == 0
+                 "dense"]) == 2
+    err = capsys.readouterr().err
+    assert "headrecon models dense-map" in err and "--dense-map initial" in err
+    assert not out2.exists()
+    assert main(["fit", *base, "-o", str(out2), "--preset", "photos", "--landmarks",
+                 "dense", "--dense-map", "initial"]) == 0
     dense = json.loads((out2 / "fit.json").read_text())
-    assert dense["landmark_scheme"] == "dense"
-    # the dense map it used is listed (this test model has no refined one: the NICP map)
+    assert dense["landmark_scheme"] == "dense" and dense["dense_map"] == "initial"
+    # the dense map it used is listed
     (art,) = dense["artifacts"]
     assert art["kind"] == "dense-map-initial" and Path(art["path"]).is_file()
     # the default preset's photometric stage, and a named flag wins over it
@@ -106,7 +115,8 @@ def test_fit_cli_photos_preset_and_set_overrides(tmp_path, frl_dir, landmark_cac
 
     for extra, steps in (([], RENDER_OVERRIDES["iterations"]), (["--iterations", "0"], 0)):
         out3 = tmp_path / f"renders{len(extra)}"
-        assert main(["fit", *base, "-o", str(out3), "--photometric-weight", "7", *extra]) == 0
+        assert main(["fit", *base, "-o", str(out3), "--photometric-weight", "7",
+                     "--dense-map", "initial", *extra]) == 0
         fc = json.loads((out3 / "fit.config.json").read_text())["config"]["fit_config"]
         assert (fc["iterations"], fc["photometric_weight"]) == (steps, 7.0), fc
     capsys.readouterr()

@@ -133,8 +133,10 @@ def test_a_photo_without_a_face_counts_as_failed(synth, tests_set, regressor, la
     model = synth.head_model
     blank = np.full((240, 240, 3), 200, np.uint8)
     views = [TestView(0, 0.0, blank, None)]
+    # this small synthetic build has no refined dense map: its NICP map, asked for
     (sc,) = evaluate_reconstruction([("head", model)], tests_set, views, modes=("fitted",),
-                                    regressors={"head": regressor}, cache=landmark_cache)
+                                    regressors={"head": regressor}, cache=landmark_cache,
+                                    allow_initial_map=True)
     assert sc.n_failed == 1
     assert sc.curve.failure_rate == 1.0 and sc.curve.auc_simpson == 0.0
     assert "expected a face" in sc.per_view[0]["error"]

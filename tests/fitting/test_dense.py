@@ -333,18 +333,33 @@ def test_bad_inputs_give_clear_errors(rng):
         refine_dense_map(other, dm, DenseObservations(v, K, R, t, np.zeros((2, 468, 2))))
 
 
+def test_without_a_refined_map_dense_map_for_stops_naming_the_command(tmp_path):
+    """No silent fallback: a model with no refined map gets an error that names the
+    command building it and the opt-in, and nothing is built or written."""
+    from headrecon.errors import MissingArtifactError
+
+    model = _canonical_model()
+    with pytest.raises(MissingArtifactError,
+                       match="headrecon models dense-map canonical-test.*allow_initial_map"
+                       ) as e:
+        dense_map_for(model, cache_dir=tmp_path)
+    assert e.value.command == "headrecon models dense-map canonical-test"
+    assert not (tmp_path / "artifacts").exists()
+
+
 def test_dense_map_for_builds_once_into_the_store_and_reuses(tmp_path, caplog):
+    """Asked for (``allow_initial_map``), the initial map is built once and reused."""
     from headrecon.artifacts import ArtifactStore
 
     model = _canonical_model()
     with caplog.at_level("WARNING", logger="headrecon.fitting.dense"):
-        a = dense_map_for(model, cache_dir=tmp_path)
+        a = dense_map_for(model, cache_dir=tmp_path, allow_initial_map=True)
     assert "unrefined" in caplog.text and a.source == "nicp"
     assert a.artifact["kind"] == "dense-map-initial"
     assert a.artifact["source_id"] == model.info.source_id
     (rec,) = list(ArtifactStore(tmp_path / "artifacts", read_only=()).records())
     mtime = (tmp_path / "artifacts" / "dense-map-initial" / rec["payload"]).stat().st_mtime_ns
-    b = dense_map_for(model, cache_dir=tmp_path)
+    b = dense_map_for(model, cache_dir=tmp_path, allow_initial_map=True)
     assert (tmp_path / "artifacts" / "dense-map-initial" / rec["payload"]).stat(
         ).st_mtime_ns == mtime
     np.testing.assert_array_equal(a.weights, b.weights)

@@ -496,7 +496,8 @@ def test_no_face_gives_a_typed_error(model, landmark_cache):
     find_landmark_models(cache)
     blank = np.full((240, 320, 3), 90, np.uint8)
     with pytest.raises(NoFaceError, match="blank.png: expected a face"):
-        fit_image(blank, model, cache=cache, name="blank.png")
+        # the test model has no refined dense map: its NICP map, asked for
+        fit_image(blank, model, cache=cache, name="blank.png", allow_initial_map=True)
 
 
 def test_select_contour_picks_the_outermost_candidate_of_each_line():

@@ -137,7 +137,11 @@ def test_cli_regression_choice_reaches_the_parameters(landmark_cache, tmp_path):
     params = json.loads((out / "parameters.json").read_text())
     assert params["regression"]["method"] == "gaussian"
     assert params["uncertainty"] == "uncalibrated"  # the σ of the noise-free conditional
-    assert (out / "std_mm.npy").exists()
+    # never written under the name of a measured σ
+    assert (out / "std_mm_uncalibrated.npy").exists() and not (out / "std_mm.npy").exists()
+    assert params["std_mm"]["file"] == "std_mm_uncalibrated.npy"
+    assert (out / "uncertainty_uncalibrated.ply").exists()
+    assert params["dense_map"] == "refined"
     # the 3D viewer beside the files, carrying the same head and std
     from headrecon.io import read_mesh
     from headrecon.render.viewer import read_viewer_data
@@ -145,7 +149,7 @@ def test_cli_regression_choice_reaches_the_parameters(landmark_cache, tmp_path):
     view = read_viewer_data((out / "viewer.html").read_text(encoding="utf-8"))
     np.testing.assert_allclose(view["vertices"], read_mesh(out / "head.ply").vertices,
                                atol=1e-3)  # float32 in the page, mm
-    np.testing.assert_allclose(view["std_mm"], np.load(out / "std_mm.npy"))
+    np.testing.assert_allclose(view["std_mm"], np.load(out / "std_mm_uncalibrated.npy"))
     assert set(view["images"]) == {"photo", "overlay"} and "vertices_expression" in view
     # the resolved second-fit noise is recorded, and 0 turns the second fit off
     from headrecon.reconstruct.observe import EAR_REFIT_SIGMA
@@ -155,7 +159,10 @@ def test_cli_regression_choice_reaches_the_parameters(landmark_cache, tmp_path):
     off = tmp_path / "off"
     assert main(["reconstruct", str(EXAMPLE), "-o", str(off), "--ear-refit-sigma", "0",
                  "--cache-dir", str(landmark_cache)]) == 0
-    assert "refit" not in json.loads((off / "parameters.json").read_text())["timings_s"]
+    off_params = json.loads((off / "parameters.json").read_text())
+    assert "refit" not in off_params["timings_s"]
+    # the shipped calibration: a measured σ, under its own name
+    assert off_params["uncertainty"] == "calibrated" and (off / "std_mm.npy").exists()
 
 
 def test_a_photometric_face_fit_runs_its_stage_once_in_the_fit_kept(landmark_cache, tmp_path,
@@ -163,7 +170,8 @@ def test_a_photometric_face_fit_runs_its_stage_once_in_the_fit_kept(landmark_cac
     """`reconstruct --photometric` / `--set`: the first fit (which places the ear crops) is
     the landmark fit, the second fit with the ear points has the photometric stage; the
     regression looks for the calibration of these settings and, finding none for the
-    synthetic default, regresses noise-free with a warning naming the fits' key."""
+    synthetic default, stops before any work naming `headrecon models calibrate`; with
+    ``--uncalibrated`` it regresses noise-free with a warning naming the fits' key."""
     import logging
 
     from headrecon.cli.main import main
@@ -179,10 +187,38 @@ def test_a_photometric_face_fit_runs_its_stage_once_in_the_fit_kept(landmark_cac
     assert float(got.fit.result.losses["photometric"][0]) > 0.0
 
     out = tmp_path / "p"
+    argv = ["reconstruct", str(EXAMPLE), "-o", str(out), "--set", "iterations=3",
+            "--set", "photometric_weight=1000", "--cache-dir", str(landmark_cache)]
+    assert main(argv) == 2  # no calibration for these fits: stopped before any work
+    assert not out.exists() or not any(out.iterdir())
     with caplog.at_level(logging.WARNING):
-        assert main(["reconstruct", str(EXAMPLE), "-o", str(out), "--set", "iterations=3",
-                     "--set", "photometric_weight=1000", "--cache-dir",
-                     str(landmark_cache)]) == 0
+        assert main([*argv, "--uncalibrated"]) == 0
     params = json.loads((out / "parameters.json").read_text())
     assert params["regression"]["method"] == "gaussian"
     assert "+fit-" in caplog.text and "noise-free" in caplog.text
+
+
+def test_a_regressor_without_calibration_stops_before_the_fit(tmp_path, monkeypatch):
+    """No silent degradation: a regressor with no noise calibration (and no noise-free
+    method asked for by name) raises before the face is detected or fitted, naming the
+    command that makes the calibration and the opt-in; ``uncalibrated=True`` is that
+    opt-in."""
+    from headrecon.errors import MissingArtifactError
+    from headrecon.fitting import image as fitting_image
+
+    model = default_models(tmp_path).head_model
+    reg = cached_regressor(model, RegressorConfig(), tmp_path).with_noise(None)
+
+    def no_detection(*_a, **_k):
+        raise AssertionError("the detector ran: the check came too late")
+
+    monkeypatch.setattr(fitting_image, "detect", no_detection, raising=False)
+    monkeypatch.setattr("headrecon.landmarks2d.landmarks", no_detection)
+    with pytest.raises(MissingArtifactError, match="headrecon models calibrate synthetic-head"
+                       ".*uncalibrated=True") as e:
+        reconstruct(np.zeros((64, 64, 3), np.uint8), model, regressor=reg, cache=tmp_path)
+    assert e.value.kind == "noise"
+    # opted in, it goes on to the detector (here: the stub)
+    with pytest.raises(AssertionError, match="the detector ran"):
+        reconstruct(np.zeros((64, 64, 3), np.uint8), model, regressor=reg, cache=tmp_path,
+                    uncalibrated=True)
