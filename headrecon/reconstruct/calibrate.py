@@ -27,7 +27,7 @@ Rendering is a leaf the core never imports: the caller passes ``render_views``
 pass :func:`headrecon.render.render_head_images`).
 
 Measured on the shared 2-core machine (docs/reconstruction.md, "Calibrating your
-model"): see :data:`DEFAULT_VIEWS`.
+model"): :data:`DEFAULT_VIEWS`.
 """
 
 from __future__ import annotations
@@ -65,12 +65,12 @@ __all__ = ["DEFAULT_VIEWS", "NoiseCalibration", "NoiseCalibrationConfig", "Rende
 
 log = logging.getLogger(__name__)
 
-#: Calibration views of ``headrecon models calibrate`` by default. Measured on the
-#: synthetic default on the shared 2-core machine: about 3.3 s a view (render, detect,
-#: two dense fits, ear detection and lifting), so 150 views take about 8 minutes, which
-#: leaves room in the 15-minute budget of a model's preparation for its dense map and
-#: regressor. The shipped calibrations used 240 views (a region's 2σ scale rests on its
-#: tail views: docs/reconstruction.md); ``--views 240`` gives that.
+#: Calibration views of ``headrecon models calibrate`` by default: the shipped calibrations'
+#: 240 (with fewer, a region's 2σ scale rests on a handful of tail views:
+#: docs/reconstruction.md). Measured on the synthetic default on the shared 2-core machine
+#: (load 4-6): 0.5-3.7 s a view (render, detection, two dense fits, ear detection and
+#: lifting), 302 s for the 240 views with the regressor's fit and the noise's, within the
+#: 15-minute budget of a model's preparation beside its dense map (43 s).
 DEFAULT_VIEWS = 240
 #: The regions each with its own variance scale (the evaluation's regions).
 CALIBRATION_REGIONS = ("face", "cranium", "ears", "neck")
