@@ -32,8 +32,9 @@ def test_fitted_views_on_two_workers_score_as_in_process(tmp_path, landmark_cach
                         torch.Generator().manual_seed(0))
     views = render_test_views(tests, (-10.0, 10.0), size=320)
     views.append(TestView(0, 0.0, np.full((200, 200, 3), 200, np.uint8), None))  # no face
+    # a small population built here has no refined dense map: the initial one, asked for
     kw = dict(modes=("fitted",), regressors={"head": reg}, cache=landmark_cache,
-              fit_config=FitConfig(iterations=10))
+              fit_config=FitConfig(iterations=10), allow_initial_map=True)
     (serial,) = evaluate_reconstruction([("head", synth.head_model)], tests, views, **kw)
     (par,) = evaluate_reconstruction([("head", synth.head_model)], tests, views,
                                      runner=RunnerConfig(workers=2), **kw)
