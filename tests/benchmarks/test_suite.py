@@ -70,6 +70,7 @@ def test_no_name_lists_the_benchmarks_and_a_bad_name_fails():
     assert "expected a benchmark name, got 'no_such_benchmark'" in bad.stderr
 
 
+@pytest.mark.slow  # 24 interpreters that import torch: about 50 s (the default run's budget)
 @pytest.mark.parametrize("name", [b.name for b in _suite.BENCHMARKS])
 def test_help_builds_the_parser(name):
     """``python -m benchmarks NAME --help`` exits 0 with a usage line: the script imports

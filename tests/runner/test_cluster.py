@@ -308,6 +308,7 @@ def offscreen_gl() -> None:
         unavailable(f"no offscreen OpenGL: {exc}")
 
 
+@pytest.mark.slow  # 66-130 s: over the default run's 10-minute budget (`-m slow` runs it)
 def test_reconstruct_on_a_two_node_cluster_matches_serial_and_resumes_after_a_kill(
         offscreen_gl, tmp_path, landmark_cache, ray_cluster):
     photos = _photos(tmp_path / "photos")
