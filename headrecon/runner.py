@@ -58,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import DependencyError, InvalidInputError
+from .provenance import file_sha256
 
 __all__ = [
     "BatchRecord",
@@ -69,7 +70,6 @@ __all__ = [
     "TaskOutcome",
     "TASK_FILE",
     "expand_inputs",
-    "file_digest",
     "final_folder",
     "is_batch",
     "map_tasks",
@@ -257,15 +257,6 @@ def is_batch(specs: Sequence[str]) -> bool:
     """Whether command-line inputs ask for a batch: several, a folder or a pattern."""
     return len(specs) != 1 or Path(specs[0]).is_dir() or (
         not Path(specs[0]).exists() and glob.has_magic(specs[0]))
-
-
-def file_digest(path: str | os.PathLike[str]) -> str:
-    """SHA-256 of a file's bytes (hex)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def task_key(command: str, input_digest: str, config: Mapping) -> str:
@@ -639,7 +630,7 @@ def run_batch(
     for i, (path, name) in enumerate(zip(files, names, strict=True)):
         folder = out / name
         try:
-            digest = file_digest(path)
+            digest = file_sha256(path)
         except OSError as exc:
             record(i, "failed", None, None, f"{path}: expected a readable file, got "
                    f"{type(exc).__name__}: {exc.strerror or exc}")

@@ -218,7 +218,7 @@ def batch_config(args: argparse.Namespace) -> dict:
     """The resolved settings of a batch command (what keys its tasks): every argument
     except the inputs, the output folder and how the batch runs, and the SHA-256 of every
     file an argument names."""
-    from ..runner import file_digest
+    from ..provenance import file_sha256
 
     cfg = {k: to_jsonable(v) for k, v in sorted(vars(args).items()) if k not in _NOT_CONFIG}
     # a file named by a setting (a model, a template, landmarks) keys by its content too
@@ -226,7 +226,7 @@ def batch_config(args: argparse.Namespace) -> dict:
         for i, item in enumerate(v if isinstance(v, list) else [v]):
             if isinstance(item, str) and item not in ("", "-") and Path(item).is_file():
                 cfg[f"{k}_sha256" + (f"_{i}" if isinstance(v, list) else "")] = \
-                    file_digest(item)
+                    file_sha256(item)
     return cfg
 
 

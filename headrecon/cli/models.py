@@ -100,12 +100,6 @@ def _resolve_reference(spec: str, cache):
     return resolve_model(spec, cache)
 
 
-def _file_sha256(path: str | None) -> str | None:
-    import hashlib
-
-    return None if path is None else hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def _run_prepare(model, args: argparse.Namespace, out: Path):
     """:func:`headrecon.prepare.prepare_model` with the flags; writes the picture sheet
     (``OUT.prepare.png`` unless ``--no-sheet``) and the report (``OUT.prepare.json``)."""
@@ -116,7 +110,7 @@ def _run_prepare(model, args: argparse.Namespace, out: Path):
     from ..io.atomic import atomic_write_text
     from ..io.landmark_files import read_landmark_definitions, read_region_definitions
     from ..prepare import PrepareConfig, PreparedModel, prepare_model
-    from ..provenance import source_id_of
+    from ..provenance import file_sha256, source_id_of
     from ..registration.transfer import TransferConfig
 
     lm = (read_landmark_definitions(args.landmarks, model.template)
@@ -131,8 +125,9 @@ def _run_prepare(model, args: argparse.Namespace, out: Path):
     # input's source id and everything that shapes the result), built once: two
     # processes preparing the same model at once wait for one another and share it
     settings = {"config": cfg.to_dict(), "reference": source_id_of(reference),
-                "detect": not args.no_detect, "landmarks_file": _file_sha256(args.landmarks),
-                "regions_file": _file_sha256(args.regions)}
+                "detect": not args.no_detect,
+                "landmarks_file": args.landmarks and file_sha256(args.landmarks),
+                "regions_file": args.regions and file_sha256(args.regions)}
     built: dict = {}
 
     def build(tmp: Path) -> None:

@@ -29,6 +29,7 @@ from pathlib import Path
 
 from ..cache import cache_dir
 from ..errors import DependencyError, FileFormatError, ModelNotFoundError
+from ..provenance import file_sha256
 
 __all__ = [
     "MEDIAPIPE_VERSION",
@@ -128,14 +129,6 @@ def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _paths(folder: Path) -> dict[str, Path]:
     return {name: folder / f"{name}.onnx" for name in MODELS}
 
@@ -152,7 +145,7 @@ def _up_to_date(folder: Path) -> bool:
         return False
     for name, path in _paths(folder).items():
         entry = m.get("models", {}).get(name)
-        if not entry or not path.exists() or _file_sha256(path) != entry.get("onnx_sha256"):
+        if not entry or not path.exists() or file_sha256(path) != entry.get("onnx_sha256"):
             return False
     return (folder / "LICENSE-mediapipe.txt").exists() and (folder / "NOTICE").exists()
 
