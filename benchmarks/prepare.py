@@ -12,14 +12,23 @@ through the same remeshing, is kept aside.
 
 Each stand-in is imported (``headrecon models import``) and prepared (``headrecon models
 prepare``, timed, without the picture sheet unless ``--sheet``) once per reference, in a
-subprocess as a user runs it. Printed: mean / max landmark error for the inner iBUG points
-(18–68), the jaw (1–17) and the ear points, in mm on the stand-in's mean; the regions'
-agreement with the truth (intersection over union); the prepare wall time.
+subprocess as a user runs it, each in a fresh cache (the face detector's networks and the
+imported models linked from the user's), so that its artifacts — the refined dense map and,
+for the head, the regressor — are built, not reused. With ``--calibrate`` the head is
+prepared once more, in another fresh cache, with ``--calibrate`` (the noise calibration
+too). Printed: mean / max landmark error for the inner iBUG points (18–68), the jaw (1–17)
+and the ear points, in mm on the stand-in's mean; the regions' agreement with the truth
+(intersection over union); the prepare wall time and its steps.
+
+The prepared models and their caches stay under ``--out`` (``NAME.REF.prepared.npz``,
+``cache-NAME-REF[-calibrated]/``): ``benchmarks/reconstruct_frl.py --models
+OUT/head.ict.prepared.npz --cache-dir OUT/cache-head-ict-calibrated`` reconstructs the FRL
+photos with the prepared head.
 
 Usage (from the repository root, the repo's venv)::
 
-    .venv/bin/python benchmarks/prepare.py [--references synthetic-head,ict]
-        [--seed 3] [--warp-mm 6] [--sheet] [--out .cache/benchmarks/prepare]
+    .venv/bin/python -m benchmarks prepare [--references synthetic-head,ict]
+        [--seed 3] [--warp-mm 6] [--sheet] [--calibrate] [--out .cache/benchmarks/prepare]
 """
 
 from __future__ import annotations
@@ -64,6 +73,29 @@ def _run(args: list[str]) -> tuple[float, str]:
     return time.perf_counter() - t0, r.stdout
 
 
+def _fresh_cache(path: Path) -> Path:
+    """An empty headrecon cache at ``path`` with the user's face-detector networks and
+    imported models linked in (nothing else: every artifact is built anew)."""
+    import shutil
+
+    from headrecon.cache import cache_dir
+
+    if path.exists():
+        shutil.rmtree(path)
+    path.mkdir(parents=True)
+    for sub in ("landmarks", "models"):
+        if (cache_dir() / sub).exists():
+            (path / sub).symlink_to(cache_dir() / sub)
+    return path
+
+
+def _steps(report: dict) -> str:
+    parts = [f"transfer {report['seconds']:.0f} s"]
+    names = {"dense_map": "dense map", "regressor": "regressor", "noise": "calibration"}
+    parts += [f"{names[k]} {v['seconds']:.0f} s" for k, v in report.get("artifacts", {}).items()]
+    return ", ".join(parts)
+
+
 def _errors(prepared, truth) -> dict:
     """Landmark errors (mm) and region IoU of a prepared model against the truth model
     (same vertices)."""
@@ -101,6 +133,9 @@ def main() -> int:
     p.add_argument("--warp-mm", type=float, default=6.0, help="size of the smooth warp")
     p.add_argument("--components", type=int, default=60)
     p.add_argument("--sheet", action="store_true", help="also draw the picture sheets")
+    p.add_argument("--calibrate", action="store_true",
+                   help="also time the head's prepare with --calibrate (its noise "
+                   "calibration: minutes)")
     p.add_argument("--out", default=str(REPO / ".cache" / "benchmarks" / "prepare"))
     args = p.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -136,22 +171,36 @@ def main() -> int:
         _run(["models", "import", fmt, str(out / f"{name}_{fmt}.mat"), "-o", str(imported)])
         for ref in args.references.split(","):
             target = out / f"{name}.{ref}.prepared.npz"
-            sec, _ = _run(["models", "prepare", str(imported), "-o", str(target),
-                           "--reference", refs[ref], *([] if args.sheet else ["--no-sheet"])])
-            prepared = load_model(target)
-            err = _errors(prepared, truth)
-            results["runs"].append({"stand_in": name, "format": fmt, "reference": ref,
-                                    "prepare_wall_s": sec, **err})
-            lm = "; ".join(f"{g} {v['mean_mm']:.2f} / {v['max_mm']:.2f} mm "
-                           f"({v['carried']}/{v['of']})" for g, v in err.items()
-                           if g != "region_iou" and v["mean_mm"] is not None)
-            iou = ", ".join(f"{k} {v:.2f}" for k, v in err["region_iou"].items())
-            print(f"{name} ({fmt}) <- {ref}: {lm}\n    region IoU {iou}; prepare {sec:.1f} s "
-                  "wall (subprocess, includes start-up)")
+            runs = [False, True] if (args.calibrate and name == "head") else [False]
+            for calibrate in runs:
+                cache = _fresh_cache(out / f"cache-{name}-{ref}"
+                                     f"{'-calibrated' if calibrate else ''}")
+                sec, text = _run(["models", "prepare", str(imported), "-o", str(target),
+                                  "--reference", refs[ref], "--cache-dir", str(cache),
+                                  "--json", *([] if args.sheet else ["--no-sheet"]),
+                                  *(["--calibrate"] if calibrate else [])])
+                report = json.loads(text)
+                prepared = load_model(target)
+                err = _errors(prepared, truth)
+                results["runs"].append({"stand_in": name, "format": fmt, "reference": ref,
+                                        "calibrate": calibrate, "prepare_wall_s": sec,
+                                        "steps_s": {"transfer": report["seconds"], **{
+                                            k: v["seconds"] for k, v in
+                                            report.get("artifacts", {}).items()}},
+                                        **err})
+                lm = "; ".join(f"{g} {v['mean_mm']:.2f} / {v['max_mm']:.2f} mm "
+                               f"({v['carried']}/{v['of']})" for g, v in err.items()
+                               if g != "region_iou" and v["mean_mm"] is not None)
+                iou = ", ".join(f"{k} {v:.2f}" for k, v in err["region_iou"].items())
+                print(f"{name} ({fmt}) <- {ref}{' --calibrate' if calibrate else ''}: {lm}\n"
+                      f"    region IoU {iou}; prepare {sec:.1f} s wall (subprocess, "
+                      f"includes start-up; {_steps(report)})")
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     print(f"results: {out / 'results.json'}")
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    import _results
+
+    sys.exit(_results.run("prepare", main))

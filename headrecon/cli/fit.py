@@ -175,21 +175,19 @@ def apply_preset(args: argparse.Namespace) -> None:
 
 
 def fit_config(args: argparse.Namespace, model=None):
-    """The FitConfig of the flags: the expression bounds ``model`` declares
-    (``info.extra["expression_bounds"]``, set by ``headrecon models prepare``), the
-    preset's overrides, then the named flags the user gave (``--iterations``,
-    ``--photometric-weight``, ``--focal``, ``--no-contour``), then ``--set``."""
+    """The FitConfig of the flags: the preset's overrides, then the named flags the user
+    gave (``--iterations``, ``--photometric-weight``, ``--focal``, ``--no-contour``), then
+    ``--set``; ``model`` (the fitted model) resolves ``expression_bounds="model"``
+    (:meth:`~headrecon.fitting.FitConfig.for_model`: the bounds ``headrecon models
+    prepare`` declared)."""
     from ..fitting import FitConfig
 
     named = {"iterations": args.iterations, "photometric_weight": args.photometric_weight,
              "focal_px": args.focal, "use_contour": False if args.no_contour else None}
-    cfg = FitConfig()
-    bounds = None if model is None else model.info.extra.get("expression_bounds")
-    if bounds is not None:
-        cfg = dataclasses.replace(cfg, expression_bounds=tuple(float(b) for b in bounds))
-    cfg = cfg.with_overrides(getattr(args, "preset_set", []))
+    cfg = FitConfig().with_overrides(getattr(args, "preset_set", []))
     cfg = dataclasses.replace(cfg, **{k: v for k, v in named.items() if v is not None})
-    return cfg.with_overrides(args.set or [])
+    cfg = cfg.with_overrides(args.set or [])
+    return cfg if model is None else cfg.for_model(model)
 
 
 def _fit(args: argparse.Namespace) -> int:

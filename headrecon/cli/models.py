@@ -65,9 +65,17 @@ def _import(args: argparse.Namespace) -> int:
 
             raise InvalidInputError(f"--scale: not used by format {args.format!r}")
         kwargs["scale"] = args.scale
+    if args.n_shape is not None:
+        if args.format != "flame":
+            from ..errors import InvalidInputError
+
+            raise InvalidInputError(f"--n-shape: only for format flame, not {args.format!r}")
+        kwargs["n_shape"] = args.n_shape
     name = args.name or _DEFAULT_NAMES.get(args.format) or Path(args.path).stem
     out = Path(args.output) if args.output else cache_dir(args.cache_dir) / "models" / f"{name}.npz"
     check_output_file(out)
+    if args.prepare:
+        _check_artifact_tools(args)
     if args.format == "ict-facekit":
         # neutral + 100 identities + 53 expressions in the distributed folder
         bar = progress(iter(range(154)), desc="reading ICT-FaceKit OBJs", total=154)
@@ -75,14 +83,19 @@ def _import(args: argparse.Namespace) -> int:
     model = _ready_for_reconstruction(import_model(args.format, args.path, **kwargs))
     if args.name:
         model = model.replace(info=dataclasses.replace(model.info, name=args.name))
-    report_text = ""
+    report_text, done = "", {}
     if args.prepare:
         prepared = _run_prepare(model, args, out)
         model, report_text = prepared.model, "\n" + _prepare_text(prepared.report)
     save_model(model, out)
+    if args.prepare and not args.no_artifacts:
+        done = _prepare_artifacts(model, prepared.report["kind"], args)
+        report_text += "\n" + _artifacts_text(done)
     write_config(out.parent, f"{out.stem}.import", args, output=str(out))
     s = model.summary()
     s["output"] = str(out)
+    if done:
+        s["artifacts"] = done
     emit(s, args.json, _summary_text(s) + _import_notes(model) + report_text
          + f"\n  written to   {out}")
     return 0
@@ -176,6 +189,8 @@ def _detect_guide(model, cfg, cache):
     from ..prepare import orient_model
     from ..registration.transfer import FrameError, axes_rotation
 
+    from ..errors import ModelNotFoundError
+
     log = logging.getLogger("headrecon.cli")
     oriented = orient_model(model, up=cfg.up, forward=cfg.forward, scale=cfg.scale)
     try:
@@ -183,7 +198,10 @@ def _detect_guide(model, cfg, cache):
 
         found = scan_landmarks(oriented.shape.mean, oriented.faces,
                                config=ScanLandmarkConfig(ears=False), cache=cache)
-    except Exception as exc:  # no OpenGL, no networks: the surfaces alone then
+    except ModelNotFoundError as exc:  # the user's to fix, or to decline
+        raise ModelNotFoundError(f"{exc} (or pass --no-detect to align by the surfaces "
+                                 "alone)") from None
+    except Exception as exc:  # no OpenGL: the surfaces alone then, said and recorded
         log.warning("face detection on the mean failed (%s: %s); aligning by the surfaces "
                     "only", type(exc).__name__, exc)
         return None, f"failed ({type(exc).__name__})"
@@ -239,22 +257,88 @@ def _prepare_text(r: dict) -> str:
     return "\n".join(lines)
 
 
+def _check_artifact_tools(args: argparse.Namespace) -> None:
+    """Before any work: the face detector the dense map is refined with (unless
+    ``--no-artifacts``), so that a prepare does not stop after its transfer."""
+    if not args.no_artifacts:
+        from ..landmarks2d.convert import find_landmark_models
+
+        find_landmark_models(args.cache_dir)
+
+
+def _prepare_artifacts(model, kind: str, args: argparse.Namespace) -> dict:
+    """What ``fit`` and ``reconstruct`` need beyond the annotations, for the prepared
+    ``model`` (keyed by its source id in the artifact store; one already there is reused):
+    the refined dense map (``--dense-renders`` renders, as ``models dense-map``), for a
+    head the regressor and, with ``--calibrate``, the noise calibration (as ``models
+    calibrate``). Returns what was done, each with its artifact and seconds."""
+    import time
+
+    from ..fitting.dense import find_refined_map, store_refined_map
+    from ..landmarks2d.landmarker import LandmarkerConfig
+    from ..reconstruct.regressor import cached_regressor
+
+    out: dict = {}
+    t0 = time.perf_counter()
+    dm = find_refined_map(model, cache_dir=args.cache_dir)
+    if dm is None:
+        _, dm, found, _, _ = refined_dense_map(model, args.dense_renders, 1217,
+                                               LandmarkerConfig(), args.cache_dir)
+        art = store_refined_map(dm, model, cache_dir=args.cache_dir).to_dict()
+        out["dense_map"] = {"artifact": art, "renders": args.dense_renders,
+                            "faces_found": found, "kept": len(dm), "reused": False}
+    else:
+        out["dense_map"] = {"artifact": dm.artifact, "kept": len(dm), "reused": True}
+    out["dense_map"]["seconds"] = time.perf_counter() - t0
+    if kind != "head":
+        return out
+    t0 = time.perf_counter()
+    reg = cached_regressor(model, cache=args.cache_dir)
+    out["regressor"] = {"artifact": reg.artifacts[0], "seconds": time.perf_counter() - t0}
+    if args.calibrate:
+        got, _, seconds = run_calibration(model, views=args.calibrate_views,
+                                          cache=args.cache_dir)
+        out["noise"] = {"artifact": got.artifact.to_dict(), "views": got.noise.n_views,
+                        "reused": bool(got.existing), "seconds": seconds}
+    return out
+
+
+def _artifacts_text(done: dict) -> str:
+    names = {"dense_map": "dense map", "regressor": "regressor", "noise": "calibration"}
+    lines = []
+    for k, v in done.items():
+        how = ("reused" if v.get("reused") else
+               f"{v['faces_found']} of {v['renders']} renders" if "renders" in v else
+               f"{v['views']} views" if "views" in v else "fitted")
+        lines.append(f"  {names[k]:<12} {how}, {v['seconds']:.0f} s: {v['artifact']['path']}")
+    if "regressor" in done and "noise" not in done:
+        lines.append("  not built    the noise calibration (a few minutes): "
+                     "`headrecon models calibrate MODEL` or prepare --calibrate")
+    return "\n".join(lines)
+
+
 def _prepare(args: argparse.Namespace) -> int:
     """``models prepare``: landmarks, ear points, regions and expression bounds for any
     imported model (:func:`headrecon.prepare.prepare_model`)."""
     from ..io import resolve_model, save_model
 
     out = check_output_file(args.output, suffixes=(".npz",))
+    _check_artifact_tools(args)
     model = resolve_model(args.model, args.cache_dir)
     prepared = _run_prepare(model, args, out)
     save_model(prepared.model, out)
+    done = {} if args.no_artifacts else _prepare_artifacts(prepared.model,
+                                                           prepared.report["kind"], args)
     write_config(out.parent, f"{out.stem}.prepare", args, output=str(out))
-    emit({**prepared.report, "output": str(out)}, args.json,
-         _prepare_text(prepared.report) + f"\n  written to   {out}")
+    emit({**prepared.report, "artifacts": done, "output": str(out)}, args.json,
+         _prepare_text(prepared.report) + f"\n  written to   {out}"
+         + ("\n" + _artifacts_text(done) if done else ""))
     return 0
 
 
 def _add_prepare_flags(p: argparse.ArgumentParser, *, in_import: bool) -> None:
+    from ..reconstruct.calibrate import DEFAULT_VIEWS
+
     g = p.add_argument_group("prepare" + (" (with --prepare)" if in_import else ""))
     g.add_argument("--reference", default="auto",
                    help="annotated head the landmarks and regions come from: a model spec, "
@@ -288,6 +372,19 @@ def _add_prepare_flags(p: argparse.ArgumentParser, *, in_import: bool) -> None:
                    help="a head's ear points from the reference (transfer) or by the "
                    "project's rule on the model's ears (rule); auto: the rule with the "
                    "synthetic reference")
+    g.add_argument("--no-artifacts", action="store_true",
+                   help="annotations only: do not build the refined dense map and (a head) "
+                   "the regressor, which fit and reconstruct need (built by default; "
+                   "`headrecon models dense-map` builds the map later)")
+    g.add_argument("--dense-renders", type=int, default=60, metavar="N",
+                   help="renders the dense map is refined on (default 60, as `models "
+                   "dense-map`)")
+    g.add_argument("--calibrate", action="store_true",
+                   help="also measure a head's noise calibration (`headrecon models "
+                   "calibrate`: a few minutes; resumable)")
+    g.add_argument("--calibrate-views", type=int, default=DEFAULT_VIEWS, metavar="N",
+                   help=f"views of --calibrate (default {DEFAULT_VIEWS}, as `models "
+                   "calibrate`)")
 
 
 def _register_prepare(msub: argparse._SubParsersAction) -> None:
@@ -300,7 +397,9 @@ def _register_prepare(msub: argparse._SubParsersAction) -> None:
         "checking units and axes (mm, +y up, +z forward). Your own --landmarks/--regions "
         "win by name. Writes OUT (.npz), OUT.prepare.json (what was done) and "
         "OUT.prepare.png (the points and regions from several views: check them). "
-        "Dense maps, regressors and noise calibrations are built later, per model.")
+        "Then builds the refined dense map and, for a head, the regressor (--no-artifacts: "
+        "not), with --calibrate also the noise calibration, keyed by the prepared model's "
+        "source id in the artifact store.")
     p.add_argument("model", help="model: native .npz or cached name (models import)")
     p.add_argument("-o", "--output", required=True, help="output model (.npz)")
     _add_prepare_flags(p, in_import=False)
@@ -617,20 +716,18 @@ def _dense_stats(dm, obs) -> dict:
     return out
 
 
-def _dense_map(args: argparse.Namespace) -> int:
-    """``models dense-map``: NICP map of the face-mesh points, refined on renders."""
+def refined_dense_map(model, renders: int, seed: int, landmarker_config, cache=None):
+    """The NICP map of the detector's face-mesh points onto ``model`` refined on
+    ``renders`` renders of its samples (``headrecon models dense-map``, ``models prepare``):
+    (initial map, refined map, faces found, the renders' observations,
+    ``observe(config, desc)``, which renders and detects more views for held-out checks).
+
+    Raises:
+        HeadreconError: the detector found a face in fewer than 5 renders.
+    """
     import logging
 
-    import numpy as np
-
-    from ..fitting.dense import (
-        DENSE_GROUPS,
-        canonical_face_mesh,
-        error_modes,
-        initial_dense_map,
-        refine_dense_map,
-    )
-    from ..io.resolve import resolve_model
+    from ..fitting.dense import canonical_face_mesh, initial_dense_map, refine_dense_map
     from ..render.calibration import (
         CalibrationConfig,
         calibration_iter,
@@ -639,6 +736,33 @@ def _dense_map(args: argparse.Namespace) -> int:
     from ._common import progress
 
     log = logging.getLogger("headrecon.cli")
+    start = initial_dense_map(model, canonical_face_mesh())
+    cfg = CalibrationConfig(n_renders=renders, seed=seed, landmarker=landmarker_config)
+
+    def observe(config, desc):
+        it = calibration_iter(model, config, dense_map=start, cache=cache)
+        views = list(progress(it, desc=desc, total=config.n_renders))
+        found = sum(r.found for r in views)
+        log.info("%s: face found in %d of %d renders", desc, found, len(views))
+        return calibration_observations(views), found
+
+    obs, found = observe(cfg, "calibration renders")
+    if found < 5:
+        from ..errors import HeadreconError
+
+        raise HeadreconError(f"the detector found a face in only {found} of "
+                             f"{renders} renders of {model.info.name!r}")
+    return start, refine_dense_map(model, start, obs), found, obs, observe
+
+
+def _dense_map(args: argparse.Namespace) -> int:
+    """``models dense-map``: NICP map of the face-mesh points, refined on renders."""
+    import numpy as np
+
+    from ..fitting.dense import DENSE_GROUPS, error_modes
+    from ..io.resolve import resolve_model
+    from ..render.calibration import CalibrationConfig
+
     if args.output:
         check_output_file(args.output)
     model = resolve_model(args.model, args.cache_dir)
@@ -650,24 +774,9 @@ def _dense_map(args: argparse.Namespace) -> int:
         model = model.replace(expressions=default_models(args.cache_dir).face_expressions())
     from ..landmarks2d.landmarker import LandmarkerConfig
 
-    start = initial_dense_map(model, canonical_face_mesh())
     lcfg = LandmarkerConfig(model=args.landmarker)
-    cfg = CalibrationConfig(n_renders=args.renders, seed=args.seed, landmarker=lcfg)
-
-    def observe(config, desc):
-        it = calibration_iter(model, config, dense_map=start, cache=args.cache_dir)
-        renders = list(progress(it, desc=desc, total=config.n_renders))
-        found = sum(r.found for r in renders)
-        log.info("%s: face found in %d of %d renders", desc, found, len(renders))
-        return calibration_observations(renders), found
-
-    obs, found = observe(cfg, "calibration renders")
-    if found < 5:
-        from ..errors import HeadreconError
-
-        raise HeadreconError(f"the detector found a face in only {found} of "
-                             f"{args.renders} renders of {model.info.name!r}")
-    dm = refine_dense_map(model, start, obs)
+    start, dm, found, obs, observe = refined_dense_map(model, args.renders, args.seed,
+                                                       lcfg, args.cache_dir)
     if args.error_modes:
         dm = error_modes(dm, obs, args.error_modes)
     # without -o: into the artifact store, keyed by the model's source id and the
@@ -755,33 +864,45 @@ def _register_dense_map(msub: argparse._SubParsersAction) -> None:
     d.set_defaults(func=_dense_map)
 
 
-def _calibrate(args: argparse.Namespace) -> int:
-    """``models calibrate``: the regressor's observation-noise calibration on renders."""
+def run_calibration(model, *, views: int, landmarker: str = "mesh", fit_config=None,
+                    seed: int = 0, cache=None):
+    """The noise calibration of ``model``'s regressor on ``views`` renders
+    (:func:`headrecon.reconstruct.calibrate.calibrate_noise`, with progress bars):
+    (:class:`~headrecon.reconstruct.calibrate.NoiseCalibration`, its config, seconds)."""
     import time
 
-    from ..ears import ensure_ear_landmarks
     from ..errors import InvalidInputError
-    from ..io import resolve_model
     from ..landmarks2d import LandmarkerConfig
     from ..reconstruct import RegressorConfig
     from ..reconstruct.calibrate import NoiseCalibrationConfig, calibrate_noise
     from ..render import render_head_images
-    from ._common import pipeline_fit_config, progress_callback
+    from ._common import progress_callback
 
-    if args.views < 5:
-        raise InvalidInputError(f"--views: expected >= 5, got {args.views}")
+    if views < 5:
+        raise InvalidInputError(f"--views: expected >= 5, got {views}")
     t0 = time.perf_counter()
-    model = ensure_ear_landmarks(resolve_model(args.model, args.cache_dir))
-    cfg = NoiseCalibrationConfig(n_views=args.views, regressor=RegressorConfig(seed=args.seed),
-                                 landmarker_config=LandmarkerConfig(model=args.landmarker),
-                                 fit_config=pipeline_fit_config(args))
+    cfg = NoiseCalibrationConfig(n_views=views, regressor=RegressorConfig(seed=seed),
+                                 landmarker_config=LandmarkerConfig(model=landmarker),
+                                 fit_config=fit_config)
     bars = progress_callback()
     try:
         got = calibrate_noise(model, config=cfg, render_views=render_head_images,
-                              cache=args.cache_dir, progress=bars)
+                              cache=cache, progress=bars)
     finally:   # an error is printed after its bar is gone
         bars.close()
-    seconds = time.perf_counter() - t0
+    return got, cfg, time.perf_counter() - t0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    """``models calibrate``: the regressor's observation-noise calibration on renders."""
+    from ..ears import ensure_ear_landmarks
+    from ..io import resolve_model
+    from ._common import pipeline_fit_config
+
+    model = ensure_ear_landmarks(resolve_model(args.model, args.cache_dir))
+    got, cfg, seconds = run_calibration(model, views=args.views, landmarker=args.landmarker,
+                                        fit_config=pipeline_fit_config(args), seed=args.seed,
+                                        cache=args.cache_dir)
     art = got.artifact
     if not got.existing:   # never beside a shipped artifact
         write_config(art.path.parent, f"{art.key}.calibrate", args, views=cfg.n_views,
@@ -862,6 +983,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     imp.add_argument("--name", default=None, help="model name (and default file name)")
     imp.add_argument("--scale", type=float, default=None,
                      help="multiply positions (lsfm/lyhm/statismo/flame) to get mm")
+    imp.add_argument("--n-shape", type=int, default=None, metavar="K",
+                     help="flame: the first K columns of shapedirs are identity, the rest "
+                     "expressions (default 300, as the FLAME releases)")
     imp.add_argument("--prepare", action="store_true",
                      help="also run `models prepare` on the imported model (its flags below)")
     _add_prepare_flags(imp, in_import=True)

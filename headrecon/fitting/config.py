@@ -9,12 +9,16 @@ from ..errors import InvalidInputError
 
 __all__ = ["FitConfig", "FitPreset", "OVERRIDE_HELP", "PHOTO_OVERRIDES",
            "PIPELINE_PHOTOMETRIC_OVERRIDES", "PRESETS", "RENDER_OVERRIDES",
-           "pipeline_fit_config"]
+           "RIG_BOUNDS", "pipeline_fit_config"]
 
 OVERRIDE_HELP = ("override a FitConfig field (repeatable): numbers as numbers, use_contour / "
                  "optimize_focal true/false (or 1/0), sliding_landmarks as groups split by "
                  "';' of names split by ':' (empty: none), photometric_hold as names split by "
-                 "':', expression_bounds lo:hi or none")
+                 "':', expression_bounds lo:hi, none or model (the model's own)")
+
+#: Expression bounds of a model that declares none: blendshape-rig weights (0 neutral,
+#: 1 full), as ICT-FaceKit's and the synthetic default's expressions are.
+RIG_BOUNDS = (0.0, 1.0)
 
 #: FitConfig fields of the ``photos`` preset (``headrecon fit --preset photos``: iBUG-68 of
 #: the attention face mesh): chosen on the first half of the FRL London photos (Surrey Face
@@ -153,8 +157,11 @@ class FitConfig:
             fit's geometry and lighting, and held, so the colour term keeps each vertex on
             the colour it first saw.
         expression_sigma: σ_w of the Gaussian prior on blendshape weights.
-        expression_bounds: box for the blendshape weights (projected after every step),
-            or None (e.g. for PCA expressions in standard-normal units).
+        expression_bounds: box for the expression weights (projected after every step),
+            None (unbounded), or ``"model"`` (the default): the bounds the model declares
+            (``info.extra["expression_bounds"]``, written by ``headrecon models prepare``:
+            [-3, 3] for a PCA expression space, [0, 1] for a blendshape rig), else
+            :data:`RIG_BOUNDS` — resolved by :meth:`for_model` when a fit starts.
         visibility_every: recompute visibility (z-buffer) every this many steps.
         visibility_tol_mm: depth tolerance of the z-buffer test (plus one cell's depth
             extent).
@@ -197,7 +204,7 @@ class FitConfig:
     albedo_smoothness: float = 2.0
     albedo_update: str = "every"
     expression_sigma: float = 0.5
-    expression_bounds: tuple[float, float] | None = (0.0, 1.0)
+    expression_bounds: tuple[float, float] | str | None = "model"
     visibility_every: int = 5
     visibility_tol_mm: float = 3.0
     photometric_hold: tuple[str, ...] = ()
@@ -240,7 +247,11 @@ class FitConfig:
                 f", got {self.photometric_hold!r}")
         if self.focal_px is not None and not self.focal_px > 0:
             raise InvalidInputError(f"FitConfig.focal_px: expected > 0, got {self.focal_px}")
-        if self.expression_bounds is not None:
+        if isinstance(self.expression_bounds, str):
+            if self.expression_bounds != "model":
+                raise InvalidInputError("FitConfig.expression_bounds: expected lo:hi, None "
+                                        f"or 'model', got {self.expression_bounds!r}")
+        elif self.expression_bounds is not None:
             lo, hi = self.expression_bounds
             if not lo < hi:
                 raise InvalidInputError("FitConfig.expression_bounds: expected lo < hi, "
@@ -257,6 +268,17 @@ class FitConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def for_model(self, model) -> FitConfig:
+        """This config with ``expression_bounds="model"`` resolved for ``model`` (a
+        :class:`~headrecon.model.Model`, or a layer with a ``.model``): the bounds its
+        ``info.extra["expression_bounds"]`` declares, else :data:`RIG_BOUNDS`."""
+        if self.expression_bounds != "model":
+            return self
+        info = getattr(getattr(model, "model", model), "info", None)
+        declared = None if info is None else info.extra.get("expression_bounds")
+        bounds = RIG_BOUNDS if declared is None else tuple(float(b) for b in declared)
+        return replace(self, expression_bounds=bounds)
 
     def overrides(self) -> dict:
         """The fields that differ from ``FitConfig()``, name -> value."""
@@ -302,6 +324,7 @@ class FitConfig:
                     out[k] = _BOOLEANS[v.lower()]
                 elif k in ("expression_bounds", "noise_scale_bounds"):
                     out[k] = (None if v in ("", "none") and k == "expression_bounds"
+                              else "model" if v == "model" and k == "expression_bounds"
                               else tuple(float(x) for x in v.split(":")))
                 elif k in ("focal_px", "photometric_region", "depth_sigma"):
                     out[k] = None if v in ("", "none") else (v if k == "photometric_region"

@@ -329,7 +329,7 @@ class FitResult:
                       torch.as_tensor(state.expression) if names else None).numpy()
         cfg = dict(d["config"])
         cfg["sliding_landmarks"] = tuple(tuple(g) for g in cfg.get("sliding_landmarks", ()))
-        if cfg.get("expression_bounds") is not None:
+        if isinstance(cfg.get("expression_bounds"), list):
             cfg["expression_bounds"] = tuple(cfg["expression_bounds"])
         for k in ("noise_scale_bounds", "photometric_hold"):
             if k in cfg:
@@ -411,8 +411,8 @@ def landmark_data(problem: FitProblem, targets: tuple[FitTarget, ...], config: F
     P = n_identity + n_expressions
     prec = torch.ones(P, dtype=dt, device=dev)
     prec[n_identity:] = 1.0 / cfg.expression_sigma ** 2
-    lo_b, hi_b = (-math.inf, math.inf) if cfg.expression_bounds is None \
-        else cfg.expression_bounds
+    box = cfg.for_model(problem.layer).expression_bounds
+    lo_b, hi_b = (-math.inf, math.inf) if box is None else box
     lo = torch.full((P,), -math.inf, dtype=dt, device=dev)
     hi = torch.full((P,), math.inf, dtype=dt, device=dev)
     lo[n_identity:], hi[n_identity:] = float(lo_b), float(hi_b)
@@ -504,6 +504,7 @@ def fit_iter(
         raise InvalidInputError(f"config: expected a FitConfig, got {type(cfg).__name__}")
     targets = _check_targets(targets)
     layer = _as_layer(model, device, dtype)
+    cfg = cfg.for_model(layer)  # the model's expression bounds (prepare declares them)
     dev, dt = layer.mean.device, layer.mean.dtype
     photo = cfg.iterations > 0 and cfg.photometric_weight > 0
     images = images_tensor([t.image if photo else None for t in targets],

@@ -253,7 +253,8 @@ def refine_iter(ph: Photometric, start: FitParams
                           device=dev)
     opt = torch.optim.Adam(groups, betas=(0.9, 0.99))
     base_lr = [g["lr"] for g in groups]
-    lo, hi = (None, None) if cfg.expression_bounds is None else cfg.expression_bounds
+    box = cfg.for_model(ph.problem.layer).expression_bounds
+    lo, hi = (None, None) if box is None else box
 
     def current() -> FitParams:
         return FitParams(identity=opt_vars["identity"], expression=opt_vars["expression"],

@@ -44,7 +44,7 @@ def _run(src: str, out: str, cache: str, log: str) -> None:
 
     headrecon.prepare.prepare_model = _slow_prepare(Path(log))
     rc = main(["models", "prepare", src, "-o", out, "--reference", src, "--no-detect",
-               "--no-sheet", "--cache-dir", cache])
+               "--no-sheet", "--no-artifacts", "--cache-dir", cache])
     assert rc == 0
 
 

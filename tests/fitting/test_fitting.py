@@ -702,11 +702,40 @@ def test_error_modes_absorb_correlated_detector_errors(model):
     assert e_m[0] < 0.5 * e_i[0] and e_m[1] < 0.5 * e_i[1], (e_m, e_i)
 
 
+def test_fit_takes_the_expression_bounds_the_model_declares(model):
+    # a prepared PCA expression space declares [-3, 3]: a fit of a face made with negative
+    # expression weights recovers them, where the rig default [0, 1] clips them at 0
+    from dataclasses import replace as dc_replace
+
+    pca = model.replace(info=dc_replace(model.info, extra={
+        **model.info.extra, "expression_bounds": [-3.0, 3.0]}))
+    expr = np.array([-0.8, 0.0, 0.6])
+    c, verts, cam = _truth(model, 5, 10.0, expr=expr)
+    names = model.landmarks.subset(IBUG68)
+    y = cam.project(names.positions(verts))[0]
+    cfg = FitConfig(iterations=0, use_contour=False, focal_px=F, optimize_focal=False,
+                    photometric_weight=0.0, expression_sigma=2.0)
+    got = {}
+    for name, m in (("rig", model), ("pca", pca)):
+        res = fit(m, FitTarget(y, size=(W, H)), config=cfg, dtype=torch.float64)
+        got[name] = res
+    assert got["rig"].config.expression_bounds == (0.0, 1.0)
+    assert got["pca"].config.expression_bounds == (-3.0, 3.0)
+    assert got["rig"].expression[0].min() >= -1e-9
+    assert got["pca"].expression[0][0] < -0.4
+    assert (got["pca"].landmark_rmse_px()[0] < 0.5 * got["rig"].landmark_rmse_px()[0])
+    explicit = fit(pca, FitTarget(y, size=(W, H)), dtype=torch.float64,
+                   config=dc_replace(cfg, expression_bounds=(0.0, 1.0)))  # the user's win
+    assert explicit.config.expression_bounds == (0.0, 1.0)
+
+
 def test_fit_config_overrides_are_typed_and_validated():
     cfg = FitConfig().with_overrides(["noise_passes=2", "robust_scale=2", "use_contour=0",
                                       "sliding_landmarks=ibug28:ibug29;",
                                       "expression_bounds=none", "focal_px=900",
                                       "albedo_update=first"])
+    assert FitConfig().expression_bounds == "model"
+    assert FitConfig().with_overrides(["expression_bounds=model"]) == FitConfig()
     assert (cfg.noise_passes, cfg.robust_scale, cfg.use_contour) == (2, 2.0, False)
     assert isinstance(cfg.noise_passes, int) and isinstance(cfg.robust_scale, float)
     assert cfg.sliding_landmarks == (("ibug28", "ibug29"),)
@@ -719,7 +748,8 @@ def test_fit_config_overrides_are_typed_and_validated():
                      (["robust_scale=abc"], "valid"), (["robust_scale=-1"], "> 0"),
                      (["use_contour=maybe"], "expected true or false"),
                      (["noise_passes"], "FIELD=VALUE"),
-                     (["albedo_update=sometimes"], "albedo_update")):
+                     (["albedo_update=sometimes"], "albedo_update"),
+                     (["expression_bounds=wide"], "valid")):
         with pytest.raises(InvalidInputError, match=msg):
             FitConfig().with_overrides(bad)
 

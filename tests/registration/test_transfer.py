@@ -150,7 +150,8 @@ def test_fit_takes_the_bounds_the_prepared_model_declares(stand_in):
 
     args = argparse.Namespace(iterations=None, photometric_weight=None, focal=None,
                               no_contour=False, set=[])
-    assert fit_config(args).expression_bounds == (0.0, 1.0)        # FitConfig's default
+    assert fit_config(args).expression_bounds == "model"           # FitConfig's default
+    assert fit_config(args, stand_in).expression_bounds == (0.0, 1.0)   # none declared
     m = stand_in.replace(info=stand_in.info.__class__(extra={"expression_bounds": [-3, 3]}))
     assert fit_config(args, m).expression_bounds == (-3.0, 3.0)
     args.set = ["expression_bounds=-1:1"]                           # --set still wins
