@@ -3,8 +3,10 @@
 ``python -m benchmarks`` lists it, ``python -m benchmarks NAME [ARGS...]`` runs one with
 :func:`environment` (``benchmarks/__main__.py``), and ``benchmarks/README.md``'s index is
 :func:`readme_table` (``tests/benchmarks/test_suite.py`` keeps the two, and the files in
-this folder, the same). Run times are the ones the docs report for the documented
-command on the shared 2-core machine; "not measured" where the docs give none.
+this folder, the same). ``docs``: the page section that quotes the benchmark's figures;
+its runs (command, date, commit, machine) are in ``benchmarks/results/NAME.md``. Run times
+are the ones those report for the documented command on the shared 2-core machine; "not
+measured" where they give none.
 
 Not part of the package; only the standard library is imported.
 """
@@ -59,12 +61,12 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               measures="batch reconstruction on Ray: throughput, memory per worker, a "
               "two-node cluster, faults, parallel `evaluate reconstruction`",
               command="--views 10 --frl 100 --eval-heads 8 --fault-photos 10",
-              docs="docs/scale-out.md, Measured (2026-12-20)",
+              docs="docs/scale-out.md, Results",
               runtime="not measured (Ray start 7.3 s; per-section figures only)"),
     Benchmark(name="build_scale",
               measures="peak memory and time of `headrecon models build` over 2,000 "
               "ICT-size meshes, streaming against in-memory",
-              docs="docs/build.md, Measured: 2,000 ICT-size meshes",
+              docs="docs/build.md, Results: 2,000 ICT-size meshes",
               runtime="972 s for the 2,000-mesh streaming build (the meshes written in "
                       "115 s; the 125/250-mesh builds on top)"),
     Benchmark(name="combine",
@@ -82,13 +84,13 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               measures="CFHM-reg/GP/ref on ICT-FaceKit skin + SFM: build time, memory, "
                        "generalization; `--save-models` for the evaluations",
               command="--n-scans 16 --save-models DIR",
-              docs="docs/reconstruction.md, Real models; docs/evaluation.md",
+              docs="docs/reconstruction.md, Results (real models); docs/evaluation.md",
               runtime="276 s (2026-12-13); 414 s (later run, same command)"),
     Benchmark(name="combine_synthetic",
               measures="the paper's intrinsic evaluation (Sec. 4, Fig. 5) of the "
                        "combinations on the synthetic default",
               command="--n-scans 100 --samples 5000",
-              docs="docs/evaluation.md, Measured",
+              docs="docs/evaluation.md, Results",
               runtime="1,276 s; 1,075 s on a quiet machine"),
     Benchmark(name="detection_yaw",
               measures="face detection rate and iBUG-68 error by head yaw, per detector",
@@ -103,20 +105,20 @@ BENCHMARKS: tuple[Benchmark, ...] = (
     Benchmark(name="fit",
               measures="seconds per image of the fitter on ICT-FaceKit, FRL photos",
               command="--photos 10 --threads 1",
-              docs="docs/fitting.md, Speed"),
+              docs="docs/fitting.md, Results (Speed)"),
     Benchmark(name="fit_frl",
               measures="held-out FRL London points from fitted SFM meshes: headrecon's "
                        "fitter against eos 1.5.0",
               command="--landmarks ibug68",
-              docs="docs/fitting.md, FRL London vs eos 1.5.0"),
+              docs="docs/fitting.md, Results (FRL London vs eos 1.5.0)"),
     Benchmark(name="fit_renders",
               measures="fitting accuracy (pose, face shape) on renders with known "
                        "parameters",
               command="--heads 2",
-              docs="docs/fitting.md, Renders with known parameters"),
+              docs="docs/fitting.md, Results (Renders with known parameters)"),
     Benchmark(name="formats_peers",
               measures="eos .bin files through eos-py 1.5.0 itself, both directions",
-              docs="docs/formats.md, Measured"),
+              docs="docs/formats.md, Results"),
     Benchmark(name="gpu_check",
               measures="ready check of a GPU machine: layer, batched fit and reconstruct "
                        "on CPU and GPU, PASS/FAIL",
@@ -127,12 +129,12 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               measures="writes test heads in no model's span (ICT cranium + SFM face) "
                        "for `evaluate reconstruction`",
               command="--head-model DIR/ict-skin.npz --out HYB",
-              docs="docs/reconstruction.md, Real models",
+              docs="docs/reconstruction.md, Results (real models)",
               runtime="62 s; 68 s (later run)"),
     Benchmark(name="landmarks",
               measures="milliseconds per photo on the CPU: face detection + 468-point mesh",
               command="--photos 5",
-              docs="docs/landmarks.md, Accuracy and speed on the FRL London photos"),
+              docs="docs/landmarks.md, Second and mirrored pass (Cost)"),
     Benchmark(name="landmarks_frl_accuracy",
               measures="landmark accuracy on the FRL London photos against their "
                        "hand-placed points",
@@ -148,7 +150,7 @@ BENCHMARKS: tuple[Benchmark, ...] = (
     Benchmark(name="nricp",
               measures="headrecon's optimal-step NICP against trimesh's `nricp_amberg`",
               command="--size medium",
-              docs="docs/nricp.md, Measured",
+              docs="docs/nricp.md, Results",
               runtime="trimesh 8.33 s + headrecon 3.74 s (load 3.4)"),
     Benchmark(name="prepare",
               measures="`models prepare` on stand-ins built from ICT-FaceKit (LYHM head, LSFM "
@@ -160,23 +162,23 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               measures="raw scans end to end: registration error, failure detection, "
                        "throughput, models from registrations",
               command="--n 10 --broken 8 --calib-n 16 --skip timing,ict --out /tmp/s4bench",
-              docs="docs/scans.md, Measured (2026-12-22)",
+              docs="docs/scans.md, Results",
               runtime="8.8 min (synthetic); 18.3 min (ICT-FaceKit run)"),
     Benchmark(name="reconstruct",
               measures="seconds per image of the whole pipeline: detect, fit, ears, "
                        "regress",
               command="--threads 1 --views 10",
-              docs="docs/reconstruction.md, Benchmarks (Speed)"),
+              docs="docs/reconstruction.md, Results (Speed)"),
     Benchmark(name="reconstruct_frl",
               measures="full heads from the FRL London photos: how many reconstruct, "
                        "outline and ear errors",
               command="--models synthetic-head",
-              docs="docs/reconstruction.md (the FRL London columns)"),
+              docs="docs/reconstruction.md, Results (FRL London photos)"),
     Benchmark(name="regression_noise",
               measures="builds the regressor's observation-noise calibration and checks "
                        "its coverage on held-out renders",
               command="-o OUT --write package",
-              docs="docs/reconstruction.md, Regression with observation noise",
+              docs="docs/reconstruction.md, Results (the shipped noise calibrations)",
               runtime="149-350 s per model (attention mesh 213 s); about 40 min with "
                       "`--photometric`"),
     Benchmark(name="render",
