@@ -162,7 +162,8 @@ class FitConfig:
             values, any of ``"focal"``, ``"distance"`` (the translation's z, camera frame),
             ``"identity"`` and ``"expression"``: shading carries little evidence of the
             head's size against its distance, so ``("focal", "distance")`` leaves the image
-            scale to the landmarks (docs/reconstruction.md, photometric fits on photos).
+            scale to the landmarks (benchmarks/results/history/reconstruction.md,
+            "The photometric stage with the image scale held").
         seed: seeds the choice of photometric samples.
     """
 

@@ -1,7 +1,8 @@
 """A fit's output corrected by what renders with known geometry show about its errors.
 
 An experiment, measured and not adopted: ``fit``, ``reconstruct`` and the presets do not
-use it (docs/fitting.md, "A learned correction of the fit's output": learned on renders
+use it (benchmarks/results/fit_renders.md, "A learned correction of the fit's output":
+learned on renders
 unlike the test renders it shifts their pitch; a conditional mean carries the prior of the
 renders it was learned on). ``benchmarks/fit_renders.py --correction-renders N`` scores it.
 

@@ -9,7 +9,8 @@ where that fit says it is. Fitting once more with the visible ear's detected poi
 (:func:`headrecon.fitting.image.refit_with_points`, isotropic noise
 :data:`EAR_REFIT_SIGMA` face sizes, the face points unchanged) puts the fitted model's
 ears, pose and scale where the photo shows them; the ears are then lifted again with the
-new fit. Measured (docs/reconstruction.md, "Fitting again with the ears", each model with
+new fit. Measured (benchmarks/results/regression_noise.md, "Fitting again with the ears",
+each model with
 its calibration re-fitted on this pipeline): on the FRL London photos the predicted head's
 ears land 0.081 → 0.069 outer-eye-corner distances from the hand-placed points with the
 synthetic default and 0.068 → 0.055 with ICT-FaceKit, while on the synthetic renders the

@@ -656,7 +656,7 @@ class QualityRules:
     thresholds of one model rejected both good ICT-FaceKit scans; docs/scans.md, "Your
     own model"). Measured with the neck-end cut; the same calibration rerun with the chin
     cut (``chin_margin_mm``, 2026-12-22) gave the same thresholds to three significant
-    figures (docs/scans.md, "The chin cut").
+    figures (benchmarks/results/raw_scans.md, "Measured after the change").
     """
 
     residual_mm: float | None = 1.2
