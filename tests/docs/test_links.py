@@ -78,3 +78,15 @@ def test_a_broken_link_is_caught(tmp_path):
     assert targets == ["there.md#a", "missing.md", "img/none.png", "also-missing.md"]
     assert [b.split(": ", 1)[1] for b in broken_links(page)] == [
         "missing.md", "img/none.png", "also-missing.md"]
+
+
+def test_result_files_are_named_after_a_benchmark_or_a_docs_page():
+    """benchmarks/results/NAME.md: NAME a registered benchmark; results/history/PAGE.md:
+    PAGE a docs page (the measurements no benchmark produces, moved from that page)."""
+    from benchmarks import _suite
+
+    results = REPO / "benchmarks" / "results"
+    names = {b.name for b in _suite.BENCHMARKS}
+    assert {p.stem for p in results.glob("*.md")} <= names
+    pages = {p.stem for p in (REPO / "docs").glob("*.md")}
+    assert {p.stem for p in (results / "history").glob("*.md")} <= pages
