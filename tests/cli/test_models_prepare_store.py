@@ -72,3 +72,20 @@ def test_two_processes_preparing_one_model_build_it_once(tmp_path):
     # a third run finds it in the store and says so
     _run(str(src), str(tmp_path / "out2.npz"), str(cache), str(log))
     assert log.read_text().count("built") == 1
+
+
+def test_prepare_without_the_detector_stops_before_any_work(tmp_path, capsys):
+    # the dense map prepare builds is refined on face detections: without the converted
+    # networks it stops at once, naming the set-up command and the opt-outs, writing nothing
+    from headrecon.cli.main import main
+
+    model = random_model(np.random.default_rng(4))
+    src = tmp_path / "mine.npz"
+    save_model(model, src)
+    cache = tmp_path / "empty-cache"
+    out = tmp_path / "out.npz"
+    assert main(["models", "prepare", str(src), "-o", str(out), "--cache-dir",
+                 str(cache)]) == 2
+    err = capsys.readouterr().err
+    assert "headrecon setup-landmarks" in err
+    assert not out.exists() and not (cache / "artifacts").exists()

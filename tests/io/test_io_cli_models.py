@@ -81,6 +81,9 @@ def test_import_errors_exit_2_with_message(tmp_path, capsys):
     assert "FaceXModel" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["models", "import", "obj", str(tmp_path)])
+    assert main(["models", "import", "sfm", str(bad), "--n-shape", "3", "-o",
+                 str(tmp_path / "x.npz")]) == 2
+    assert "--n-shape: only for format flame" in capsys.readouterr().err
 
 
 def test_import_headrecon_needs_only_torch_and_numpy():
