@@ -67,7 +67,7 @@ from ..landmarks2d.landmarker import SINGLE_PASS_KEY, default_points_key
 from ..landmarks2d.maps import canonical_face_mesh
 from ..mesh import Mesh
 from ..model import Model, ShapeProbe, hash_regions_and_landmarks
-from ..registration import NICPConfig, SurfaceIndex, nricp, procrustes
+from ..registration import NICPConfig, SurfaceIndex, geometric_median, nricp, procrustes
 
 __all__ = [
     "DENSE_GROUPS",
@@ -655,19 +655,6 @@ def _visible(vertices: np.ndarray, faces: np.ndarray, K, R, t, points: np.ndarra
     return ok & (z > 0) & (z <= front + tolerance)
 
 
-def _geometric_median(x: np.ndarray, iterations: int = 50, eps: float = 1e-9) -> np.ndarray:
-    """Weiszfeld's algorithm for (M, 3) points."""
-    m = np.median(x, 0)
-    for _ in range(iterations):
-        d = np.maximum(np.linalg.norm(x - m, axis=1), eps)
-        w = 1.0 / d
-        new = (w[:, None] * x).sum(0) / w.sum()
-        if np.linalg.norm(new - m) < 1e-7:
-            return new
-        m = new
-    return m
-
-
 def _chi2_consistency(c: float) -> float:
     """E[d² ; d² <= c] / (2 P(d² <= c)) for d² ~ χ²₂: the factor by which a 2D Gaussian's
     covariance shrinks when trimmed at Mahalanobis² c (= F_χ²₄(c) / F_χ²₂(c))."""
@@ -879,9 +866,9 @@ def refine_dense_map(model: Model, dense_map: DenseMap, observations: DenseObser
         target = cur.positions(mean)
         for j in np.flatnonzero(refine):
             x = hits[seen[:, j], j]
-            m = _geometric_median(x)
+            m = geometric_median(x)
             inl = x[np.linalg.norm(x - m, axis=1) <= cfg.inlier_distance * eye]
-            target[j] = _geometric_median(inl) if len(inl) >= 3 else m
+            target[j] = geometric_median(inl) if len(inl) >= 3 else m
         cp = index.query(target[refine])
         tri[refine] = faces[cp.face_ids]
         bary[refine] = cp.barycentric

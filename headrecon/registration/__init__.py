@@ -1,5 +1,5 @@
-"""Registration: Procrustes, generalized Procrustes, optimal-step NICP, correspondence,
-and PCA model building from registered meshes.
+"""Registration: Procrustes (plain and trimmed), generalized Procrustes, optimal-step NICP,
+correspondence, the geometric median, and PCA model building from registered meshes.
 
 A core layer above the models (numpy, scipy, torch); trimesh is never needed here.
 """
@@ -31,7 +31,14 @@ from .nricp import (
     stiffness_from_distance,
     surface_centroid,
 )
-from .procrustes import SimilarityTransform, procrustes, rigid_procrustes
+from .procrustes import (
+    SimilarityTransform,
+    TrimmedProcrustes,
+    procrustes,
+    rigid_procrustes,
+    trimmed_procrustes,
+)
+from .robust import geometric_median
 
 __all__ = [
     "ClosestPoints",
@@ -44,6 +51,7 @@ __all__ = [
     "SimilarityTransform",
     "StreamingGPAResult",
     "SurfaceIndex",
+    "TrimmedProcrustes",
     "barycentric_interpolate",
     "build_model",
     "cholmod_available",
@@ -51,6 +59,7 @@ __all__ = [
     "closest_points_on_triangles",
     "generalized_procrustes",
     "generalized_procrustes_stream",
+    "geometric_median",
     "nricp",
     "nricp_iter",
     "procrustes",
@@ -58,4 +67,5 @@ __all__ = [
     "stiffness_from_distance",
     "surface_centroid",
     "transfer_vertex_data",
+    "trimmed_procrustes",
 ]

@@ -1,4 +1,4 @@
-"""Rigid and similarity Procrustes alignment of corresponding point sets.
+"""Rigid and similarity Procrustes alignment of corresponding point sets, plain and trimmed.
 
 The closed-form least-squares similarity of Umeyama (1991), "Least-squares estimation of
 transformation parameters between two point patterns", IEEE TPAMI 13(4), Eqs. (34)–(43),
@@ -9,6 +9,7 @@ with per-point weights: minimise ``sum_i w_i || y_i - (s R x_i + t) ||^2`` over 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -16,7 +17,13 @@ from .._validate import as_array
 from ..errors import InvalidInputError, ShapeMismatchError
 from ._arrays import from_numpy_like, to_numpy
 
-__all__ = ["SimilarityTransform", "procrustes", "rigid_procrustes"]
+__all__ = [
+    "SimilarityTransform",
+    "TrimmedProcrustes",
+    "procrustes",
+    "rigid_procrustes",
+    "trimmed_procrustes",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -174,3 +181,66 @@ def rigid_procrustes(
 ) -> SimilarityTransform:
     """:func:`procrustes` with ``scale=False`` (rotation and translation only)."""
     return procrustes(source, target, weights=weights, scale=False)
+
+
+class TrimmedProcrustes(NamedTuple):
+    """Result of :func:`trimmed_procrustes`.
+
+    Attributes:
+        transform: ``target_from_source``, fitted on ``inliers``.
+        inliers: (N,) bool, the pairs the transform was fitted on.
+    """
+
+    transform: SimilarityTransform
+    inliers: np.ndarray
+
+
+def trimmed_procrustes(
+    source: np.ndarray,
+    target: np.ndarray,
+    *,
+    keep: float = 0.8,
+    rounds: int = 3,
+    scale: bool = True,
+    min_points: int = 3,
+) -> TrimmedProcrustes:
+    """:func:`procrustes` refitted on the ``keep`` share of pairs with the smallest residuals.
+
+    A least-trimmed-squares start that one far point cannot move (Rousseeuw 1984's LTS,
+    by concentration steps as in Rousseeuw & Van Driessen 2006): fit on all pairs whose
+    points are finite, then ``rounds`` times keep the finite pairs whose residual
+    ``|T(x) - y|`` is at most the ``keep`` quantile and refit on them. A round that would
+    keep fewer than ``min_points`` pairs stops the loop and the previous fit stands.
+
+    Args:
+        source: (N, 3) points, mm; rows with a NaN or inf are left out.
+        target: (N, 3) corresponding points, mm; the same.
+        keep: share of the finite pairs kept in each round, in (0, 1].
+        rounds: trimming rounds (0: the plain fit on the finite pairs).
+        scale: estimate the scale (similarity); ``False`` gives the rigid transform.
+        min_points: the fewest pairs a round may keep (at least 3).
+
+    Returns:
+        ``(transform, inliers)``: see :class:`TrimmedProcrustes`.
+    """
+    x = np.asarray(source, dtype=np.float64)
+    y = np.asarray(target, dtype=np.float64)
+    if x.shape != y.shape or x.ndim != 2 or x.shape[1:] != (3,):
+        raise ShapeMismatchError(f"source/target: expected two (N, 3) arrays, got {x.shape} "
+                                 f"and {y.shape}")
+    if not 0 < keep <= 1:
+        raise InvalidInputError(f"keep: expected a share in (0, 1], got {keep}")
+    if min_points < 3:
+        raise InvalidInputError(f"min_points: expected at least 3, got {min_points}")
+    ok = np.isfinite(x).all(1) & np.isfinite(y).all(1)
+    mask = ok
+    t = procrustes(x[mask], y[mask], scale=scale)
+    for _ in range(rounds):
+        r = np.full(len(x), np.inf)
+        r[ok] = np.linalg.norm(t.apply(x[ok]) - y[ok], axis=1)
+        trimmed = ok & (r <= np.quantile(r[ok], keep))
+        if trimmed.sum() < min_points:
+            break
+        mask = trimmed
+        t = procrustes(x[mask], y[mask], scale=scale)
+    return TrimmedProcrustes(t, mask)

@@ -28,12 +28,13 @@ from typing import Literal
 import numpy as np
 
 from .._validate import as_array, check_faces
+from ..camera import axis_angle_to_matrix
 from ..errors import InvalidInputError
 from ..landmarks import IBUG68, LandmarkSet
 from ..mesh import edges as mesh_edges
 from .correspondence import SurfaceIndex
 from .nricp import NICPConfig, NICPResult, nricp, stiffness_from_distance
-from .procrustes import SimilarityTransform, procrustes
+from .procrustes import SimilarityTransform, procrustes, trimmed_procrustes
 
 __all__ = [
     "QualityDecision",
@@ -400,25 +401,9 @@ def _landmark_inliers(source: np.ndarray, target: np.ndarray, max_mm: float,
     The similarity (Umeyama) is refitted ``rounds`` times on the ``keep`` share of the
     pairs with the smallest residuals (a least-trimmed-squares start that one far point
     cannot move)."""
-    mask = np.ones(len(source), bool)
-    t = procrustes(source, target, scale=True)
-    for _ in range(rounds):
-        r = np.linalg.norm(t.apply(source) - target, axis=1)
-        mask = r <= np.quantile(r, keep)
-        if mask.sum() < 3:
-            break
-        t = procrustes(source[mask], target[mask], scale=True)
+    t = trimmed_procrustes(source, target, keep=keep, rounds=rounds).transform
     r = np.linalg.norm(t.apply(source) - target, axis=1) / t.scale
     return r <= max_mm
-
-
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix of an axis-angle vector (3,)."""
-    angle = float(np.linalg.norm(w))
-    if angle < 1e-12:
-        return np.eye(3)
-    kx = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]) / angle
-    return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * (kx @ kx)
 
 
 def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
@@ -525,7 +510,7 @@ def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
         w_rot = w_rot * min(1.0, 0.2 / max(float(np.linalg.norm(w_rot)), 1e-12))
         delta = float(np.clip(delta, -0.2, 0.2))
         inst = mean + (a @ c).reshape(-1, 3)
-        g_rot = _rodrigues(w_rot)
+        g_rot = axis_angle_to_matrix(w_rot)
         g = SimilarityTransform(g_rot, o + tau - (1 + delta) * g_rot @ o, 1.0 + delta)
         t = t.compose(g)
     return t.apply(inst)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..camera import axis_angle_to_matrix
 from ..landmarks import LandmarkSet
 from ..mesh import Mesh
 from ..model import Model, ModelInfo
@@ -98,9 +99,8 @@ def known_similarity() -> SimilarityTransform:
     ang = np.deg2rad(18.0)
     axis = np.array([0.3, 1.0, 0.2])
     axis /= np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    r = np.eye(3) + np.sin(ang) * k + (1 - np.cos(ang)) * k @ k
-    return SimilarityTransform(r, np.array([12.0, -30.0, 45.0]), 1.08)
+    rotation = axis_angle_to_matrix(axis * ang)
+    return SimilarityTransform(rotation, np.array([12.0, -30.0, 45.0]), 1.08)
 
 
 def farthest_points(x: np.ndarray, k: int, start: int = 0) -> np.ndarray:

@@ -52,7 +52,7 @@ from ..mesh import Mesh, boundary_vertices
 from ..model import Model
 from .correspondence import SurfaceIndex
 from .nricp import NICPConfig, nricp
-from .procrustes import SimilarityTransform, procrustes
+from .procrustes import SimilarityTransform, procrustes, trimmed_procrustes
 
 __all__ = [
     "AnnotationTransfer",
@@ -425,10 +425,8 @@ def _guided_similarity(reference_points: np.ndarray, guide: np.ndarray,
                        keep: float = 0.8) -> SimilarityTransform:
     """``target_from_reference`` of paired landmarks, the worst ``1 - keep`` dropped once
     (a detector's outliers)."""
-    t = procrustes(reference_points, guide, scale=True)
-    d = np.linalg.norm(t.apply(reference_points) - guide, axis=1)
-    good = d <= np.quantile(d, keep)
-    return procrustes(reference_points[good], guide[good], scale=True) if good.sum() >= 4 else t
+    return trimmed_procrustes(reference_points, guide, keep=keep, rounds=1,
+                              min_points=4).transform
 
 
 def transfer_annotations(reference: Model, target: Mesh, *,

@@ -67,6 +67,7 @@ from ..camera import Camera, distance_to_fit
 from ..errors import InvalidInputError, NonFiniteError, ShapeMismatchError
 from ..landmarks import IBUG68
 from ..mesh import Mesh
+from ..registration import SurfaceIndex, geometric_median, trimmed_procrustes
 
 __all__ = [
     "ScanLandmarkConfig",
@@ -313,19 +314,6 @@ def backproject_depth(camera: Camera, depth_mm: np.ndarray, pixels: np.ndarray,
     return out
 
 
-def _geometric_median(x: np.ndarray, iterations: int = 30) -> np.ndarray:
-    """Weiszfeld's algorithm on (N, 3) points."""
-    m = np.median(x, axis=0)
-    for _ in range(iterations):
-        r = np.linalg.norm(x - m, axis=1)
-        w = 1.0 / np.maximum(r, 1e-6)
-        new = (w[:, None] * x).sum(0) / w.sum()
-        if np.linalg.norm(new - m) < 1e-6:
-            return new
-        m = new
-    return m
-
-
 def fuse_observations(obs: np.ndarray, visible: np.ndarray | None = None, *,
                       inlier_mm: float = 5.0) -> tuple[np.ndarray, float, int]:
     """Robust fusion of one point's views (step 3 of the module docstring).
@@ -347,7 +335,7 @@ def fuse_observations(obs: np.ndarray, visible: np.ndarray | None = None, *,
     if not ok.any():
         return np.full(3, np.nan), float("nan"), 0
     x = x[ok]
-    m = _geometric_median(x)
+    m = geometric_median(x, iterations=30, eps=1e-6, tol=1e-6)
     r = np.linalg.norm(x - m, axis=1)
     keep = r <= inlier_mm
     if keep.sum() == 0:
@@ -371,19 +359,10 @@ def _trimmed_similarity(src: np.ndarray, dst: np.ndarray, keep: float = 0.8,
                         rounds: int = 3):
     """Umeyama similarity ``dst ≈ T(src)`` refitted on the ``keep`` share of the points
     with the smallest residuals; returns (T, rms of the kept residuals, mask)."""
-    from ..registration import procrustes
-
-    ok = np.isfinite(src).all(1) & np.isfinite(dst).all(1)
-    mask = ok.copy()
-    if mask.sum() < 4:
-        raise InvalidInputError(f"points: expected >= 4 finite pairs, got {int(mask.sum())}")
-    for _ in range(rounds):
-        T = procrustes(src[mask], dst[mask])
-        r = np.full(len(src), np.inf)
-        r[ok] = np.linalg.norm(T.apply(src[ok]) - dst[ok], axis=1)
-        thr = np.quantile(r[ok], keep)
-        mask = ok & (r <= thr)
-    T = procrustes(src[mask], dst[mask])
+    n_ok = int((np.isfinite(src).all(1) & np.isfinite(dst).all(1)).sum())
+    if n_ok < 4:
+        raise InvalidInputError(f"points: expected >= 4 finite pairs, got {n_ok}")
+    T, mask = trimmed_procrustes(src, dst, keep=keep, rounds=rounds)
     r = np.linalg.norm(T.apply(src[mask]) - dst[mask], axis=1)
     return T, float(np.sqrt((r ** 2).mean())), mask
 
@@ -424,8 +403,6 @@ class _Scan:
 
     def index(self):
         if self._index is None:
-            from ..registration import SurfaceIndex
-
             self._index = SurfaceIndex(self.mesh.vertices, self.mesh.faces)
         return self._index
 

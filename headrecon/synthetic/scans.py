@@ -46,6 +46,7 @@ import numpy as np
 import torch
 
 from .._validate import as_array, check_faces
+from ..camera import axis_angle_to_matrix
 from ..errors import InvalidInputError
 from ..landmarks import LandmarkSet
 from ..mesh import face_normals, vertex_normals
@@ -227,8 +228,7 @@ def random_rotation(max_deg: float, generator: torch.Generator | None) -> np.nda
     axis = standard_normal((3,), generator)
     axis /= max(float(np.linalg.norm(axis)), 1e-12)
     angle = math.radians(float(uniform((1,), generator, 0.0, max_deg)[0]))
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
+    return axis_angle_to_matrix(axis * angle)
 
 
 def _chance(p: float, g) -> bool:

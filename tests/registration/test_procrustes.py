@@ -6,8 +6,10 @@ from headrecon.errors import InvalidInputError, ShapeMismatchError
 from headrecon.registration import (
     SimilarityTransform,
     generalized_procrustes,
+    geometric_median,
     procrustes,
     rigid_procrustes,
+    trimmed_procrustes,
 )
 from headrecon.registration.testing import known_similarity
 
@@ -107,3 +109,45 @@ def test_gpa_removes_known_poses_and_recovers_the_shapes(rng):
 def test_gpa_rejects_bad_shapes():
     with pytest.raises(ShapeMismatchError):
         generalized_procrustes(np.zeros((3, 4)))
+
+
+def test_trimmed_procrustes_recovers_a_similarity_past_outliers_and_nan_rows(rng):
+    x = rng.normal(size=(40, 3)) * 20
+    t = known_similarity()
+    y = t.apply(x)
+    y[:4] += rng.normal(size=(4, 3)) * 300.0  # 10 % gross outliers, within the 20 % trimmed
+    y[4] = np.nan  # a pair without a target point is left out, not an error
+    est, inliers = trimmed_procrustes(x, y, keep=0.8, rounds=3)
+    # Noise-free inliers: once the outliers are trimmed the fit is exact up to round-off.
+    np.testing.assert_allclose(est.matrix, t.matrix, atol=1e-8)
+    assert not inliers[:5].any()
+    assert inliers.sum() >= 28  # the 0.8 quantile of 35 residuals keeps at least 28
+    plain, every = trimmed_procrustes(x[5:], y[5:], rounds=0)
+    np.testing.assert_allclose(plain.matrix, procrustes(x[5:], y[5:]).matrix, atol=1e-12)
+    assert every.all()
+
+
+def test_trimmed_procrustes_stops_before_keeping_too_few_pairs(rng):
+    x = rng.normal(size=(4, 3))
+    y = known_similarity().apply(x)
+    # keep 0.5 of 4 pairs would leave 2 (< min_points 3): the plain fit stands.
+    est, inliers = trimmed_procrustes(x, y, keep=0.5, rounds=2)
+    assert inliers.all()
+    np.testing.assert_allclose(est.matrix, known_similarity().matrix, atol=1e-8)
+    with pytest.raises(ShapeMismatchError):
+        trimmed_procrustes(x, y[:3])
+    with pytest.raises(InvalidInputError):
+        trimmed_procrustes(x, y, keep=0.0)
+
+
+def test_geometric_median_of_a_symmetric_set_and_its_robustness(rng):
+    # The vertices of a regular octahedron around c: by symmetry the median is c.
+    c = np.array([3.0, -2.0, 5.0])
+    pts = c + np.vstack([np.eye(3), -np.eye(3)]) * 7.0
+    np.testing.assert_allclose(geometric_median(pts), c, atol=1e-6)
+    # Breakdown point 1/2: two far points among nine move it a little, the mean a lot.
+    cloud = np.vstack([rng.normal(size=(7, 3)), [[1e4, 0, 0], [1e4, 0, 0]]])
+    assert np.linalg.norm(geometric_median(cloud)) < 2.0
+    assert np.linalg.norm(cloud.mean(0)) > 1e3
+    with pytest.raises(ShapeMismatchError):
+        geometric_median(np.zeros((3, 2)))
