@@ -23,7 +23,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ._common import add_cache_flag, add_json_flag, check_output_dir, dump_json, emit, write_config
+from ._common import (
+    add_cache_flag,
+    add_json_flag,
+    check_output_dir,
+    dump_json,
+    emit,
+    progress_callback,
+    write_config,
+)
 
 # models whose topology is recognised without --topology (resolved only when the vertex
 # count matches)
@@ -67,7 +75,6 @@ def _landmarks(args, mesh, model):
         if args.topology:  # asked for: say why it does not fit
             topology_landmarks(mesh.vertices, mesh.faces, topo)
     from ..render.scan_landmarks import ScanLandmarkConfig, scan_landmarks
-    from ._common import progress_callback
 
     colors = None
     if mesh.colors is not None:

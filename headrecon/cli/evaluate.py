@@ -34,7 +34,14 @@ from ._common import (
     add_ear_refit_flag,
     add_fit_settings_flags,
     add_json_flag,
+    check_device,
+    dump_json,
     emit,
+    pipeline_fit_config,
+    progress,
+    progress_callback,
+    refit_sigma,
+    runner_config,
     write_config,
 )
 
@@ -117,7 +124,6 @@ def _run_intrinsic(args: argparse.Namespace) -> int:
     from ..io import resolve_model
     from ..io.atomic import atomic_write_text
     from ..rng import make_generator
-    from ._common import dump_json, progress, progress_callback
 
     ks_asked = parse_components(args.components)
     regions = [r for r in (args.regions or "").split(",") if r]
@@ -267,15 +273,6 @@ def _run_reconstruction(args: argparse.Namespace) -> int:
     from ..io.atomic import atomic_write_text
     from ..landmarks2d import LandmarkerConfig
     from ..render import render_test_views
-    from ._common import (
-        check_device,
-        dump_json,
-        pipeline_fit_config,
-        progress,
-        progress_callback,
-        refit_sigma,
-        runner_config,
-    )
 
     check_device(args.device)
     refit_sigma(args)  # a bad --ear-refit-sigma or --set stops before any work

@@ -22,7 +22,15 @@ import threading
 import time
 from pathlib import Path
 
-from ._common import add_batch_flags, add_cache_flag, add_json_flag, emit, write_config
+from ._common import (
+    add_batch_flags,
+    add_cache_flag,
+    add_json_flag,
+    dump_json,
+    emit,
+    runner_config,
+    write_config,
+)
 
 log = logging.getLogger(__name__)
 
@@ -128,7 +136,6 @@ def _run_paper(args: argparse.Namespace) -> int:
     from ..errors import InvalidInputError
     from ..evaluation.paper import PaperConfig, run_real, run_synthetic, write_report
     from ..io.atomic import atomic_write_text
-    from ._common import dump_json, runner_config
 
     t0 = time.perf_counter()
     cfg = PaperConfig.quick() if args.quick else PaperConfig()

@@ -25,9 +25,11 @@ from ._common import (
     add_json_flag,
     batch_config,
     check_device,
+    check_output_file,
     dump_json,
     emit,
     namespace,
+    progress_callback,
     run_batch_command,
     write_config,
 )
@@ -169,7 +171,6 @@ def _scan_landmarks(args: argparse.Namespace) -> int:
     from ..io import read_mesh, resolve_model
     from ..io.atomic import atomic_path
     from ..render.scan_landmarks import ScanLandmarkConfig, scan_landmarks
-    from ._common import check_output_file, progress_callback
 
     out = check_output_file(args.output)
     overlay = check_output_file(args.overlay, "--overlay") if args.overlay else None

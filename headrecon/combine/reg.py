@@ -56,7 +56,7 @@ from ..registration import (
     stiffness_from_distance,
     surface_centroid,
 )
-from ..regression import LinearMap, fit_floored_gaussian, fit_least_squares, fit_ridge_cv
+from ..regression import LinearMap, fit_floored_gaussian, fit_least_squares, fit_ridge, fit_ridge_cv
 from .scans import FaceScan
 from .setup import NOSE_TIP, CombinationSetup, shared_landmarks
 
@@ -319,8 +319,6 @@ def fit_head_from_face(
         maps[name] = m
     # Refit on all pairs for use; keep the CV-chosen ridge strength.
     lstsq = fit_least_squares(p_f, p_h, intercept=config.intercept)
-    from ..regression import fit_ridge
-
     ridge_full = fit_ridge(p_f, p_h, maps["ridge"].ridge, intercept=config.intercept)
     ridge = LinearMap(ridge_full.weight, ridge_full.bias, maps["ridge"].ridge,
                       maps["ridge"].cv_errors, maps["ridge"].alphas)

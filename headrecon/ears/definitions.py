@@ -45,12 +45,12 @@ side and three-quarter views; ``docs/ears.md``).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..landmarks import LandmarkSet
+from ..landmarks import IBUG68, LandmarkSet
 
 __all__ = [
     "EarPoint",
@@ -372,8 +372,6 @@ def ict_ear_landmarks(model) -> LandmarkSet:
     Uses the model's ``ibug01..ibug68`` landmarks and its ``skin`` region (the outer
     surface, vertices 0–11,247 in ICT's layout) when present.
     """
-    from ..landmarks import IBUG68
-
     missing = [n for n in IBUG68 if n not in model.landmarks]
     if missing:
         raise InvalidInputError(f"model: expected landmarks ibug01..ibug68, missing {missing[:5]}")
@@ -386,8 +384,6 @@ def ict_ear_landmarks(model) -> LandmarkSet:
 def with_ear_landmarks(model):
     """``model`` with its ear landmarks replaced by :func:`ict_ear_landmarks` (a new Model;
     for ICT-FaceKit models from :func:`headrecon.io.load_ict_facekit`)."""
-    from dataclasses import replace
-
     from ..provenance import recipe_source_id
 
     ears = ict_ear_landmarks(model)

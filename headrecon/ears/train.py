@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..errors import InvalidInputError
+from ..errors import FileFormatError, InvalidInputError
 from ..rng import uniform
 from .crop import CROP_SIZE, crop_from_points
 from .network import EarNet
@@ -236,8 +236,6 @@ FRL_TEST_PEOPLE = 20
 
 def read_tem(path) -> np.ndarray:
     """The points ``(N, 2)`` (pixels) of an FRL / Psychomorph ``.tem`` file."""
-    from ..errors import FileFormatError
-
     try:
         lines = open(path, encoding="utf-8").read().split("\n")
         n = int(lines[0])

@@ -35,13 +35,13 @@ import math
 import time
 import tomllib
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import InvalidInputError
+from ..errors import HeadreconError, InvalidInputError
 from ..model import Model
 from ..pca import PCAModel, orthonormal_factor
 
@@ -228,7 +228,6 @@ def _combine_all(head: Model, face: Model, setup, scans, cfg: PaperConfig, reg_c
     """CFHM-GP here, then CFHM-reg and CFHM-ref as two runner tasks (in parallel with
     ``--workers 2``: their per-scan NICP/ICP loops are the slowest part of the build)."""
     from ..combine import cfhm_gp
-    from ..errors import HeadreconError
     from ..runner import map_tasks
 
     results, seconds = {}, {}
@@ -309,7 +308,6 @@ def _face_only(models: dict[str, Model], tests, regs: dict, cfg: PaperConfig) ->
     """The head from the inner face alone (Fig. 9): GP regression of each model on the
     ground-truth inner-face vertices (``PCAModel.posterior_coefficients``, Eq. 17–18, noise
     ``face_only_noise_mm2``), scored like Table 2."""
-    from ..errors import HeadreconError
     from .metrics import ced_curve
     from .reconstruction import failed_errors, head_errors
 
@@ -343,8 +341,6 @@ def _reconstruction(models: dict[str, Model], tests, cfg: PaperConfig, render_vi
                     runner, say, ear_config=None) -> tuple[list, dict, dict]:
     """Tables 1–2 and the face-only experiment: ``gt_face`` on every test head (head i
     at ``yaws[i mod n]``), ``fitted`` on the first ``n_fitted_heads`` of them."""
-    import dataclasses
-
     from ..reconstruct import RegressorConfig, fit_regressor
     from .reconstruction import TestView, evaluate_reconstruction
 
@@ -360,7 +356,7 @@ def _reconstruction(models: dict[str, Model], tests, cfg: PaperConfig, render_vi
             raise InvalidInputError("mode fitted: needs render_views (rendering is done by "
                                     "the caller: headrecon.render.render_test_views)")
         n_fit = min(cfg.n_fitted_heads, len(tests))
-        sub = dataclasses.replace(tests, meshes=tests.meshes[:n_fit],
+        sub = replace(tests, meshes=tests.meshes[:n_fit],
                                   names=tests.names[:n_fit])
         views = render_views(sub, cfg.yaws, cfg.image_size)
         t = time.perf_counter()

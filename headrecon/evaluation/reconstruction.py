@@ -32,7 +32,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -486,8 +486,6 @@ def evaluate_reconstruction(
             that fails for any reason (a worker lost, say) counts as a failed view.
         device: torch device of the fits (default: the CPU).
     """
-    import dataclasses
-
     from ..reconstruct import cached_regressor
     from ..reconstruct.regressor import METHODS
 
@@ -526,7 +524,7 @@ def evaluate_reconstruction(
     if "fitted" in modes:
         # on_model may close over big objects and is not needed by the fitted views
         shared = {"models": {n: (m, regs[n]) for n, m in models},
-                  "tests": dataclasses.replace(tests, on_model=None),
+                  "tests": replace(tests, on_model=None),
                   "fit_config": fit_config, "cache": cache, "ears": ears,
                   "ear_config": ear_config, "device": device, "method": method,
                   "landmarker_config": landmarker_config,
@@ -568,7 +566,7 @@ def evaluate_reconstruction(
                 row["mean_mm"] = float(fin.mean()) if fin.size else float("inf")
             seconds = (sum(row.get("seconds") or 0.0 for row in per_view)
                        if mode == "fitted" else time.perf_counter() - t0)
-            out.append(dataclasses.replace(
+            out.append(replace(
                 _score(name, mode, errors, tests, per_view, seconds, max_error),
                 artifacts=tuple(reg.artifacts)))
     return out

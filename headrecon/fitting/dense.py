@@ -54,20 +54,32 @@ import logging
 import math
 import os
 import zipfile
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
 from .._validate import as_array
-from ..errors import FileFormatError, InvalidInputError, ShapeMismatchError
+from ..errors import FileFormatError, InvalidInputError, MissingArtifactError, ShapeMismatchError
 from ..landmarks import IBUG68, LandmarkSet
-from ..landmarks2d.landmarker import SINGLE_PASS_KEY, default_points_key
-from ..landmarks2d.maps import canonical_face_mesh
+from ..landmarks2d.landmarker import (
+    LANDMARKER_MODELS,
+    SINGLE_PASS_KEY,
+    default_points_key,
+    points_key_of,
+)
+from ..landmarks2d.maps import canonical_face_mesh, mesh_to_ibug68_indices
 from ..mesh import Mesh
 from ..model import Model, ShapeProbe, hash_regions_and_landmarks
-from ..registration import NICPConfig, SurfaceIndex, geometric_median, nricp, procrustes
+from ..registration import (
+    NICPConfig,
+    OpenBoundary,
+    SurfaceIndex,
+    geometric_median,
+    nricp,
+    procrustes,
+)
 
 __all__ = [
     "DENSE_GROUPS",
@@ -364,8 +376,6 @@ def coverage_faces(model: Model, region: str | None) -> np.ndarray:
 
 def _mesh_ibug_landmarks(names: tuple[str, ...]) -> LandmarkSet:
     """The canonical mesh's iBUG points (means of 1-2 mesh vertices) as a LandmarkSet."""
-    from ..landmarks2d.maps import mesh_to_ibug68_indices
-
     table = dict(zip(IBUG68, mesh_to_ibug68_indices(), strict=True))
     tri = np.zeros((len(names), 3), np.int64)
     w = np.zeros((len(names), 3))
@@ -457,8 +467,6 @@ def _check_model(model: Model) -> None:
 
 
 def _on_border(cp, faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    from ..registration import OpenBoundary
-
     return OpenBoundary.of(faces, n_vertices).contains(cp)
 
 
@@ -1077,8 +1085,6 @@ def store_refined_map(dense_map: DenseMap, model: Model, *,
 
 def dense_map_command(model: Model, detector: str | None = None) -> str:
     """The command that refines ``model``'s dense map on ``detector``'s detections."""
-    from ..landmarks2d.landmarker import LANDMARKER_MODELS
-
     cmd = f"headrecon models dense-map {model.info.name}"
     # a points key starts with its face mesh's name ("attention+second-pass+mirror")
     mesh = (detector or default_points_key()).split("+")[0]
@@ -1088,8 +1094,6 @@ def dense_map_command(model: Model, detector: str | None = None) -> str:
 
 
 def _no_refined_map(model: Model, detector: str | None) -> Exception:
-    from ..errors import MissingArtifactError
-
     cmd = dense_map_command(model, detector)
     return MissingArtifactError(
         f"model {model.info.name!r} ({model.info.source_id}): expected a dense map refined "
@@ -1115,8 +1119,6 @@ def dense_map_for(model: Model, *, cache_dir: str | os.PathLike[str] | None = No
     :data:`INITIAL_KIND`, keyed by the source id and ``config``; built once when
     processes ask together), with a WARNING that it is unrefined; the map's
     ``artifact`` kind says which it is (``fit.json`` and ``parameters.json`` list it)."""
-    from dataclasses import asdict
-
     from ..artifacts import default_store
     from ..provenance import source_id_of
 
@@ -1149,8 +1151,6 @@ def dense_map_for_landmarker(model: Model, landmarker_config=None, *,
     mesh; else, as :func:`dense_map_for`, an error naming the command that refines it,
     or the initial map with ``allow_initial_map``. Cheap when a map exists: callers run
     it before any work."""
-    from ..landmarks2d.landmarker import points_key_of
-
     key = points_key_of(landmarker_config)
     if key != default_points_key():
         m = find_refined_map(model, cache_dir=cache_dir, detector=key)

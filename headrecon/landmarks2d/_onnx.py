@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
-from ..errors import DependencyError, FileFormatError
+from ..errors import DependencyError, FileFormatError, InvalidInputError
 
 _SESSIONS: dict[tuple[str, int, str], object] = {}
 _LOCK = threading.Lock()
@@ -22,8 +22,6 @@ def configure(*, threads: int | None = None, device: str | None = None) -> None:
         _DEFAULTS["threads"] = int(threads)
     if device is not None:
         if str(device).split(":")[0] not in ("cpu", "cuda"):
-            from ..errors import InvalidInputError
-
             raise InvalidInputError(f"device: expected 'cpu' or 'cuda', got {device!r}")
         _DEFAULTS["device"] = str(device).split(":")[0]
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InvalidInputError
+from ..errors import FileFormatError, InvalidInputError
 from .crop import RotatedRect, crop_to_tensor
 from .image import as_rgb
 
@@ -331,8 +331,6 @@ class FaceDetector:
         boxes = next(o for o in outs if o.shape[-1] == 16)[0]
         logits = next(o for o in outs if o.shape[-1] == 1)[0, :, 0]
         if len(boxes) != spec.num_anchors or len(logits) != spec.num_anchors:
-            from ..errors import FileFormatError
-
             raise FileFormatError(self.model_paths[spec.name],
                                   f"expected {spec.num_anchors} anchors ({spec.name} range), "
                                   f"got {len(boxes)}")

@@ -58,7 +58,7 @@ from .noise import (
     save_observations,
 )
 from .observe import EAR_REFIT_SIGMA
-from .regressor import RegressorConfig
+from .regressor import RegressorConfig, cached_regressor
 
 __all__ = ["DEFAULT_VIEWS", "NoiseCalibration", "NoiseCalibrationConfig", "RenderViews",
            "calibrate_noise", "calibration_heads", "work_folder"]
@@ -270,7 +270,6 @@ def calibrate_noise(
     from ..artifacts import default_store
     from ..provenance import source_id_of
     from .pipeline import check_reconstruct_model
-    from .regressor import cached_regressor
 
     cfg = NoiseCalibrationConfig() if config is None else config
     check_reconstruct_model(model, regressor, cfg.regressor)

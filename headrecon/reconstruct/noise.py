@@ -55,14 +55,19 @@ import logging
 import math
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
 from ..errors import HeadreconError, InvalidInputError, MissingArtifactError
-from ..landmarks2d.landmarker import SINGLE_PASS_KEY, default_points_key, points_key_of
+from ..landmarks2d.landmarker import (
+    LANDMARKER_MODELS,
+    SINGLE_PASS_KEY,
+    default_points_key,
+    points_key_of,
+)
 from ..model import Model, ShapeProbe, probe_rows
 from .observe import EAR_REFIT_SIGMA, fit_face_and_ears
 
@@ -633,8 +638,6 @@ def noise_settings(regressor_config=None, detector: str | None = None) -> dict:
     """The settings that key a calibration: the regressor config it was measured for
     (:class:`~headrecon.reconstruct.RegressorConfig`, default ``RegressorConfig()``) and
     the fits' :func:`observation_key` (default: the default landmarker's)."""
-    from dataclasses import asdict
-
     from .regressor import RegressorConfig
 
     cfg = RegressorConfig() if regressor_config is None else regressor_config
@@ -679,8 +682,6 @@ def find_noise(model, regressor_config=None, cache=None, *, detector: str | None
 def calibrate_command(model, regressor_config=None, detector: str | None = None) -> str:
     """The ``headrecon models calibrate`` command that makes the calibration of ``model``
     for ``regressor_config`` on the fits of ``detector`` (:func:`observation_key`)."""
-    from ..landmarks2d.landmarker import LANDMARKER_MODELS
-
     cmd = f"headrecon models calibrate {model.info.name}"
     key = default_points_key() if detector is None else detector
     mesh = key.split("+")[0]
@@ -697,8 +698,6 @@ def calibrate_command(model, regressor_config=None, detector: str | None = None)
 def missing_noise_error(model, regressor_config=None, detector: str | None = None):
     """The :class:`~headrecon.errors.MissingArtifactError` of a reconstruction whose
     regressor has no calibration: it names the command that makes one and the opt-in."""
-    from ..errors import MissingArtifactError
-
     cmd = calibrate_command(model, regressor_config, detector)
     return MissingArtifactError(
         f"model {model.info.name!r}: expected an observation-noise calibration of its "

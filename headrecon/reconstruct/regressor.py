@@ -38,9 +38,10 @@ from ..regression import (
     LinearMap,
     condition_gaussian,
     fit_least_squares,
+    fit_ridge,
     fit_ridge_cv,
 )
-from ..rng import standard_normal
+from ..rng import make_generator, standard_normal
 
 __all__ = [
     "RegressorConfig",
@@ -83,7 +84,6 @@ class RegressorConfig:
         """A short stable digest of the settings (part of the cache key)."""
         import hashlib
         import json
-        from dataclasses import asdict
 
         return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
 
@@ -328,8 +328,6 @@ def fit_regressor(
     reproducible (and :func:`cached_regressor` can keep it)."""
     cfg = config or RegressorConfig()
     if generator is None:
-        from ..rng import make_generator
-
         generator = make_generator(cfg.seed)
     head = head_model.shape
     face_ids = head_model.region(cfg.face_region)
@@ -367,8 +365,6 @@ def fit_regressor(
         dv = (dp @ sb.T).reshape(len(dp), head.n_vertices, 3)
         holdout[name] = float(np.linalg.norm(dv, axis=-1).mean())
     # Refit on everything (keeping the CV-chosen ridge strength).
-    from ..regression import fit_ridge
-
     lstsq = fit_least_squares(p_fe, p_h, intercept=True)
     r = fit_ridge(p_fe, p_h, maps["ridge"].ridge, intercept=True)
     ridge = LinearMap(r.weight, r.bias, maps["ridge"].ridge, maps["ridge"].cv_errors,

@@ -31,8 +31,9 @@ from .._validate import as_array, check_faces
 from ..camera import axis_angle_to_matrix
 from ..errors import InvalidInputError
 from ..landmarks import IBUG68, LandmarkSet
+from ..mesh import boundary_vertices, vertex_normals
 from ..mesh import edges as mesh_edges
-from .correspondence import SurfaceIndex
+from .correspondence import OpenBoundary, SurfaceIndex
 from .nricp import NICPConfig, NICPResult, nricp, stiffness_from_distance
 from .procrustes import SimilarityTransform, procrustes, trimmed_procrustes
 
@@ -259,8 +260,6 @@ def _face_ids(model) -> np.ndarray:
 def _neck_direction(model, vertices: np.ndarray) -> np.ndarray:
     """Unit vector from the head's centre towards the neck's end (the ``neck`` region's
     centroid, else the open boundary's), in the frame of ``vertices`` (V, 3)."""
-    from ..mesh import boundary_vertices
-
     if "neck" in model.regions and len(model.regions["neck"]):
         ids = np.asarray(model.regions["neck"], np.int64)
     else:
@@ -428,8 +427,6 @@ def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
     landmark rows are weighted by ``landmark_weight`` (a number, or (first, last) decaying
     geometrically over the iterations).
     """
-    from ..mesh import vertex_normals
-    from .correspondence import OpenBoundary
 
     lw0, lw1 = ((float(landmark_weight),) * 2 if np.isscalar(landmark_weight)
                 else tuple(float(x) for x in landmark_weight))

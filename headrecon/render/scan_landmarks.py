@@ -66,7 +66,7 @@ from .._validate import as_array, check_faces
 from ..camera import Camera, distance_to_fit
 from ..errors import InvalidInputError, NonFiniteError, ShapeMismatchError
 from ..landmarks import IBUG68
-from ..mesh import Mesh
+from ..mesh import Mesh, face_normals
 from ..registration import SurfaceIndex, geometric_median, trimmed_procrustes
 
 __all__ = [
@@ -415,8 +415,6 @@ class _Scan:
             cp = self.index().query(points[ok])
             out[ok] = cp.points
             if self._normals is None:
-                from ..mesh import face_normals
-
                 self._normals = face_normals(self.mesh.vertices, self.mesh.faces)
             nrm[ok] = self._normals[cp.face_ids]
         return out, nrm

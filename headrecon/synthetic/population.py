@@ -36,7 +36,7 @@ from ..errors import InvalidInputError, ShapeMismatchError
 from ..mesh import Mesh
 from ..rng import standard_normal
 from . import shape as S
-from .templates import Template, get_template
+from .templates import Template, _solve_frontal, get_template
 
 __all__ = [
     "LATENT_NAMES",
@@ -450,8 +450,6 @@ def _coefficients(latents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _anchor_directions() -> tuple[tuple[str, ...], np.ndarray]:
-    from .templates import _solve_frontal
-
     yl0 = float(S.mouth_line(np.array([0.0]))[0])
     yl26 = float(S.mouth_line(np.array([26.0]))[0])
     names = ("stomion", "corner_right", "corner_left", "tmj_right", "tmj_left")
