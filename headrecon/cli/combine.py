@@ -12,7 +12,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from ._common import add_cache_flag, add_json_flag, emit, write_config
+from ._common import add_cache_flag, add_json_flag, emit, progress_callback, write_config
 
 log = logging.getLogger(__name__)
 
@@ -23,7 +23,6 @@ def _run(args: argparse.Namespace) -> int:
     from ..errors import InvalidInputError
     from ..io import resolve_model, save_model
     from ..rng import make_generator
-    from ._common import progress_callback
 
     head = resolve_model(args.head, args.cache_dir)
     face = resolve_model(args.face, args.cache_dir)
@@ -74,22 +73,12 @@ def _run(args: argparse.Namespace) -> int:
 
 def reg_config(args: argparse.Namespace):
     """The :class:`~headrecon.combine.RegConfig` of the parsed options (``--stage1``,
-    ``--stage3``, and ``--registration``, the deprecated name of ``--stage1``)."""
+    ``--stage3``, ``--regression``, ``--components``)."""
     from ..combine import RegConfig
-    from ..errors import InvalidInputError
 
-    stage1 = args.stage1
-    if args.registration is not None:
-        log.warning("--registration is deprecated: use --stage1 %s", args.registration)
-        if stage1 is not None and stage1 != args.registration:
-            raise InvalidInputError(
-                f"--registration (deprecated) and --stage1: expected the same value, got "
-                f"{args.registration!r} and {stage1!r}"
-            )
-        stage1 = args.registration
     return RegConfig(
         n_random_heads=args.n_random_heads,
-        stage1=stage1 or "transfer",
+        stage1=args.stage1,
         stage3=args.stage3,
         regression=args.regression,
         n_components=args.components,
@@ -232,7 +221,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scans", help="directory of face scans (face-model topology, OBJ/PLY)")
     p.add_argument("--n-scans", type=int, default=200, help="face-model samples as scans")
     p.add_argument("--n-random-heads", type=int, default=500, help="CFHM-reg stage 1 n_r")
-    p.add_argument("--stage1", choices=["transfer", "nicp"], default=None,
+    p.add_argument("--stage1", choices=["transfer", "nicp"], default="transfer",
                    help="CFHM-reg stage 1, the face template on each head sample: by its "
                         "barycentric coordinates on the head mean (transfer, default) or "
                         "by NICP (the paper's; slower, see docs/evaluation.md)")
@@ -240,8 +229,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="CFHM-reg stage 3, the template onto each merged mesh: by "
                         "barycentric coordinates (transfer, default) or by the paper's "
                         "NICP with centre-of-mass stiffness weights and ear landmarks")
-    p.add_argument("--registration", choices=["transfer", "nicp"], default=None,
-                   help="deprecated name of --stage1")
     p.add_argument("--regression", choices=["lstsq", "ridge", "gaussian"], default="gaussian",
                    help="CFHM-reg stage-1 map: the paper's least squares, ridge (CV), or the "
                         "MMSE map with the face covariance floored at the face prior "

@@ -53,7 +53,7 @@ def _run(args: argparse.Namespace) -> int:
         example = Path(__file__).resolve().parents[2] / "assets" / "example_synthetic.png"
         if example.exists():
             rec_dir = out / "reconstruction"
-            argv = ["reconstruct", str(example), "-o", str(rec_dir), "--uncertainty"]
+            argv = ["reconstruct", str(example), "-o", str(rec_dir)]
             if args.cache_dir:
                 argv += ["--cache-dir", args.cache_dir]
             rc = cli_main.main(argv)

@@ -15,6 +15,7 @@ from ._common import (
     add_dense_map_flag,
     add_device_flag,
     add_json_flag,
+    as_typed,
     batch_config,
     check_device,
     check_output_dir,
@@ -122,7 +123,6 @@ def check_dense_map(args: argparse.Namespace, model) -> None:
     from ..errors import MissingArtifactError
     from ..fitting.dense import dense_map_for_landmarker
     from ..landmarks2d import LandmarkerConfig
-    from ._common import as_typed
 
     try:
         dense_map_for_landmarker(model, LandmarkerConfig(model=args.landmarker),
@@ -177,12 +177,13 @@ def apply_preset(args: argparse.Namespace) -> None:
 def fit_config(args: argparse.Namespace, model=None):
     """The FitConfig of the flags: the expression bounds ``model`` declares
     (``info.extra["expression_bounds"]``, set by ``headrecon models prepare``), the
-    preset's overrides, then the named flags the user gave (``--iterations``,
-    ``--photometric-weight``, ``--focal``, ``--no-contour``), then ``--set``."""
+    preset's overrides, then the named flags the user gave (``--photometric-weight``,
+    ``--focal``, ``--no-contour``), then ``--set`` (``--set iterations=N`` for the
+    photometric steps)."""
     from ..fitting import FitConfig
 
-    named = {"iterations": args.iterations, "photometric_weight": args.photometric_weight,
-             "focal_px": args.focal, "use_contour": False if args.no_contour else None}
+    named = {"photometric_weight": args.photometric_weight, "focal_px": args.focal,
+             "use_contour": False if args.no_contour else None}
     cfg = FitConfig()
     bounds = None if model is None else model.info.extra.get("expression_bounds")
     if bounds is not None:
@@ -230,9 +231,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", choices=PRESET_NAMES, default="renders",
                    help="renders (default): dense landmarks of the attention face mesh "
                         "through its own dense maps, then 200 photometric steps of weight "
-                        "1000 on 6000 samples (about 6 s per photo on 2 cores; --iterations "
-                        "0 for the landmark fit alone, 0.1 s), the best on the benchmark "
-                        "renders; "
+                        "1000 on 6000 samples (about 6 s per photo on 2 cores; --set "
+                        "iterations=0 for the landmark fit alone, 0.1 s), the best on the "
+                        "benchmark renders; "
                         "photos: iBUG-68 of the attention mesh with 1 noise pass, robust "
                         "k 2, contour sigma 0.045, nose sliding 30 — the best on the FRL "
                         "London photos (docs/fitting.md); "
@@ -250,9 +251,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="FitConfig override, repeatable (e.g. noise_passes=2; numbers as "
                         "numbers, booleans 0/1)")
-    p.add_argument("--iterations", type=int, default=None,
-                   help="photometric refinement steps after the landmark solve (0: none; "
-                        "default: the preset's)")
     p.add_argument("--photometric-weight", type=float, default=None,
                    help="weight of the photometric term (0: landmarks only; default: the "
                         "preset's)")

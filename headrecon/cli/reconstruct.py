@@ -19,6 +19,7 @@ from ._common import (
     add_ear_refit_flag,
     add_fit_settings_flags,
     add_json_flag,
+    as_typed,
     batch_config,
     check_device,
     check_output_dir,
@@ -52,8 +53,6 @@ def check_artifacts(args: argparse.Namespace, model) -> None:
     noise_free = args.uncalibrated or getattr(args, "regression", None) == "gaussian"
     if find_noise(model, cfg, args.cache_dir, detector=key) is None:
         if not noise_free:
-            from ._common import as_typed
-
             raise as_typed(missing_noise_error(model, cfg, key), model, str(args.model))
         logging.getLogger("headrecon.cli").warning(
             "%r has no noise calibration for fits %r: regressing with the noise-free "
@@ -256,9 +255,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "\"uncalibrated\" in parameters.json and the σ written as "
                         "std_mm_uncalibrated.npy")
     add_dense_map_flag(p)
-    p.add_argument("--uncertainty", action="store_true",
-                   help="(kept for old scripts: the per-vertex uncertainty, std_mm.npy and "
-                   "uncertainty.ply, is now always written)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the regressor's synthesised heads (cached per model and seed)")
     add_device_flag(p)

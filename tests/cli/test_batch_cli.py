@@ -47,7 +47,7 @@ def test_fit_folder_records_each_failure_and_resumes(tmp_path, face_npz, landmar
     photos = _photos(tmp_path / "in")
     out = tmp_path / "out"
     # the test face model has no refined dense map: its unrefined one, asked for
-    argv = ["fit", str(photos), "--model", str(face_npz), "-o", str(out), "--iterations", "3",
+    argv = ["fit", str(photos), "--model", str(face_npz), "-o", str(out), "--set", "iterations=3",
             "--no-overlay", "--dense-map", "initial", "--cache-dir", str(landmark_cache)]
     assert main(argv + ["--json"]) == 1  # some inputs failed
     summary = json.loads(capsys.readouterr().out)
@@ -89,7 +89,7 @@ def test_landmarks_pattern_writes_json_and_overlay(tmp_path, landmark_cache, cap
 def test_fit_single_photo_keeps_its_layout(tmp_path, face_npz, landmark_cache):
     out = tmp_path / "one"
     assert main(["fit", str(EXAMPLE), "--model", str(face_npz), "-o", str(out),
-                 "--iterations", "2", "--no-overlay", "--dense-map", "initial",
+                 "--set", "iterations=2", "--no-overlay", "--dense-map", "initial",
                  "--cache-dir", str(landmark_cache)]) == 0
     assert (out / "fit.json").exists() and not (out / MANIFEST).exists()
 
@@ -102,7 +102,7 @@ def test_fit_rejects_an_unknown_device(tmp_path, face_npz, landmark_cache, capsy
 
 def test_fit_on_two_ray_workers_equals_serial(needs_ray, tmp_path, face_npz, landmark_cache):
     photos = _photos(tmp_path / "in", copies=3)
-    base = ["--model", str(face_npz), "--iterations", "3", "--no-overlay", "--dense-map",
+    base = ["--model", str(face_npz), "--set", "iterations=3", "--no-overlay", "--dense-map",
             "initial", "--cache-dir", str(landmark_cache)]
     assert main(["fit", str(photos), "-o", str(tmp_path / "serial"), *base]) == 1
     assert main(["fit", str(photos), "-o", str(tmp_path / "par"), "--workers", "2", *base]) == 1

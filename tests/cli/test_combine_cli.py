@@ -97,8 +97,7 @@ def test_bespoke_bad_labels_fail_before_the_setup(inputs, tmp_path, capsys, text
     [((), "transfer", "transfer"),
      (("--stage1", "nicp"), "nicp", "transfer"),
      (("--stage3", "nicp"), "transfer", "nicp"),
-     (("--stage1", "nicp", "--stage3", "nicp"), "nicp", "nicp"),
-     (("--registration", "nicp"), "nicp", "transfer")],  # the deprecated name
+     (("--stage1", "nicp", "--stage3", "nicp"), "nicp", "nicp")],
 )
 def test_stage_options_reach_the_reg_config(extra, stage1, stage3):
     from headrecon.cli.combine import reg_config
@@ -110,16 +109,13 @@ def test_stage_options_reach_the_reg_config(extra, stage1, stage3):
     assert (cfg.stage1, cfg.stage3) == (stage1, stage3)
 
 
-def test_deprecated_registration_must_agree_with_stage1():
-    from headrecon.cli.combine import reg_config
+def test_the_removed_registration_flag_is_refused(capsys):
     from headrecon.cli.main import build_parser
-    from headrecon.errors import InvalidInputError
 
-    args = build_parser().parse_args(
-        ["combine", "--method", "reg", "--head", "h", "--face", "f", "-o", "o",
-         "--registration", "nicp", "--stage1", "transfer"])
-    with pytest.raises(InvalidInputError, match="--registration"):
-        reg_config(args)
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["combine", "--method", "reg", "--head", "h", "--face", "f",
+                                   "-o", "o", "--registration", "nicp"])
+    assert "--registration" in capsys.readouterr().err
 
 
 def test_stage3_nicp_runs_from_the_command_line(inputs, tmp_path, capsys):

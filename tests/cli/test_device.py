@@ -71,7 +71,7 @@ def test_fit_cli_on_cuda_agrees_with_the_cpu(tmp_path, landmark_cache):
     for dev in ("cpu", "cuda"):
         out = tmp_path / dev
         assert main(["fit", str(EXAMPLE), "--model", str(model), "-o", str(out),
-                     "--iterations", "10", "--no-overlay", "--device", dev, "--cache-dir",
+                     "--set", "iterations=10", "--no-overlay", "--device", dev, "--cache-dir",
                      str(landmark_cache)]) == 0
         res[dev] = json.loads((out / "fit.json").read_text())
     # float32 on two devices: rounding differs, 10 steps keep it far below a real error

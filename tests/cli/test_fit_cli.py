@@ -22,7 +22,7 @@ def test_fit_cli_writes_mesh_parameters_overlay_and_config(tmp_path, frl_dir, ca
     save_model(face_model(rows=30, cols=34, n_identity=6), model_path)
     out = tmp_path / "out"
     rc = main(["fit", str(frl_dir / "neutral_front" / "001_03.jpg"), "--model", str(model_path),
-               "-o", str(out), "--iterations", "5", "--dense-map", "initial",
+               "-o", str(out), "--set", "iterations=5", "--dense-map", "initial",
                "--cache-dir", str(cache), "--json"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
@@ -50,7 +50,7 @@ def test_fit_cli_landmarker_attention_fits_the_attention_mesh(tmp_path, frl_dir,
     for mesh in ("mesh", "attention"):
         out = tmp_path / mesh
         rc = main(["fit", photo, "--model", str(model_path), "-o", str(out), "--landmarks",
-                   "ibug68", "--landmarker", mesh, "--iterations", "0", "--no-overlay",
+                   "ibug68", "--landmarker", mesh, "--set", "iterations=0", "--no-overlay",
                    "--cache-dir", str(landmark_cache)])
         assert rc == 0
         params = json.loads((out / "fit.json").read_text())
@@ -113,7 +113,7 @@ def test_fit_cli_photos_preset_and_set_overrides(tmp_path, frl_dir, landmark_cac
     # the default preset's photometric stage, and a named flag wins over it
     from headrecon.fitting.config import RENDER_OVERRIDES
 
-    for extra, steps in (([], RENDER_OVERRIDES["iterations"]), (["--iterations", "0"], 0)):
+    for extra, steps in (([], RENDER_OVERRIDES["iterations"]), (["--set", "iterations=0"], 0)):
         out3 = tmp_path / f"renders{len(extra)}"
         assert main(["fit", *base, "-o", str(out3), "--photometric-weight", "7",
                      "--dense-map", "initial", *extra]) == 0
