@@ -175,13 +175,13 @@ def learned_correction(model, dmap, lcfg, vcfg, n, metric, cache):
     learned on ``n`` calibration renders (cached)."""
     from tqdm import tqdm
 
-    from headrecon.fitting.correction import build_correction, learn_correction
-    from headrecon.reconstruct.noise import observation_key
-    from headrecon.render.calibration import (
-        CalibrationConfig,
-        calibration_iter,
+    from benchmarks.experiments.fit_correction import (
+        build_correction,
         correction_data,
+        learn_correction,
     )
+    from headrecon.reconstruct.noise import observation_key
+    from headrecon.render.calibration import CalibrationConfig, calibration_iter
 
     key = observation_key(lcfg, vcfg)
 
@@ -255,9 +255,10 @@ def main() -> None:
                          "much of the error is identity-expression confusion")
     ap.add_argument("--correction-renders", type=int, default=0, metavar="N",
                     help="also score every detector fit corrected by a fit correction "
-                         "(headrecon.fitting.correction) learned on N calibration renders "
-                         "of the fitting model's own samples (headrecon.render.calibration, "
-                         "seed 1217: other heads and poses than these renders), fitted with "
+                         "(benchmarks/experiments/fit_correction.py) learned on N calibration "
+                         "renders of the fitting model's own samples "
+                         "(headrecon.render.calibration, seed 1217: other heads and poses "
+                         "than these renders), fitted with "
                          "the same settings; rows tagged +corr; an artifact of the cache's "
                          "store per model, settings and N (kind fit-correction)")
     args = ap.parse_args()

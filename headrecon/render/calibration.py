@@ -31,7 +31,7 @@ from ..model import Model
 from ..rng import make_generator, uniform
 
 __all__ = ["CalibrationConfig", "CalibrationRender", "calibration_iter",
-           "calibration_observations", "correction_data", "painting_landmarks"]
+           "calibration_observations", "painting_landmarks"]
 
 log = logging.getLogger(__name__)
 
@@ -211,39 +211,3 @@ def calibration_observations(renders) -> object:
         np.stack([np.asarray(x.camera.R) for x in renders]),
         np.stack([np.asarray(x.camera.t) for x in renders]),
         np.stack([x.points for x in renders]), keys.pop())
-
-
-def correction_data(model: Model, renders, *, fit_config=None, dense_map=None,
-                    progress=None):
-    """Fit ``model`` to every calibration render in ``renders`` (its own samples, from
-    :func:`calibration_iter`) as :func:`headrecon.fitting.fit_image` does with dense
-    landmarks (the renders' detections through ``dense_map``) and collect each fit with
-    its truth: :class:`headrecon.fitting.correction.CorrectionData` for
-    :func:`headrecon.fitting.correction.learn_correction`. Renders without a face are
-    skipped; ``progress(done)`` after each render."""
-    from ..fitting import fit
-    from ..fitting.correction import CorrectionData
-    from ..fitting.image import dense_target
-
-    names = model.expression_names
-    rows: dict[str, list] = {k: [] for k in ("identity", "expression", "rotation",
-                                             "true_identity", "true_expression",
-                                             "true_rotation")}
-    for k, cr in enumerate(renders, start=1):
-        if cr.found and cr.face is not None:
-            res = fit(model, dense_target(cr.face, dense_map, cr.image), config=fit_config,
-                      landmarks=dense_map.landmarks())
-            rows["identity"].append(res.identity[0])
-            rows["expression"].append(res.expression[0])
-            rows["rotation"].append(res.cameras[0].R)
-            rows["true_identity"].append(np.asarray(cr.identity, np.float64))
-            rows["true_expression"].append([cr.expression.get(n, 0.0) for n in names])
-            rows["true_rotation"].append(cr.camera.R)
-        if progress is not None:
-            progress(k)
-    if not rows["identity"]:
-        raise InvalidInputError(f"model {model.info.name!r}: the detector found no face in "
-                                "any calibration render")
-    return CorrectionData(**{k: np.asarray(v, np.float64).reshape(len(v), -1)
-                             if k in ("expression", "true_expression") else
-                             np.asarray(v, np.float64) for k, v in rows.items()})

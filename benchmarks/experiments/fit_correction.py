@@ -1,9 +1,12 @@
 """A fit's output corrected by what renders with known geometry show about its errors.
 
-An experiment, measured and not adopted: ``fit``, ``reconstruct`` and the presets do not
-use it (docs/fitting.md, "A learned correction of the fit's output": learned on renders
-unlike the test renders it shifts their pitch; a conditional mean carries the prior of the
-renders it was learned on). ``benchmarks/fit_renders.py --correction-renders N`` scores it.
+An experiment, measured and not adopted (issue 33 moved it here from
+``headrecon.fitting.correction``): ``fit``, ``reconstruct`` and the presets do not use it
+(docs/fitting.md, "A learned correction of the fit's output": learned on renders unlike
+the test renders it shifts their pitch; a conditional mean carries the prior of the
+renders it was learned on). ``python -m benchmarks fit_renders --correction-renders N``
+scores it; its learned maps are stored in the artifact store as kind ``fit-correction``.
+It uses only headrecon's public API, like the benchmarks.
 
 The landmark fit of a model to detector points is not the truth plus unbiased noise: on
 renders of ICT-FaceKit samples the fitted head's pitch is off by 2.1° (standard deviation
@@ -12,7 +15,8 @@ identity and expression themselves (to 0.9°), because the detector's points shi
 face's shape and expression in ways the per-point noise model does not describe. A fit
 correction learns
 that relation on calibration renders of the model's own samples
-(:mod:`headrecon.render.calibration`, fitted with the same settings and detector) and
+(:mod:`headrecon.render.calibration`, fitted with the same settings and detector by
+:func:`correction_data`) and
 maps every later fit to the conditional mean of the truth given the fit's output, linear
 in features of the output:
 
@@ -33,6 +37,7 @@ like the calibration renders — docs/fitting.md measures both.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from dataclasses import dataclass, field, replace
@@ -40,10 +45,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import FileFormatError, InvalidInputError
+from headrecon.artifacts import ArtifactError, default_store
+from headrecon.atomic import atomic_path
+from headrecon.camera import Camera, axis_angle_to_matrix, matrix_to_axis_angle
+from headrecon.errors import FileFormatError, InvalidInputError
+from headrecon.fitting import fit
+from headrecon.fitting.image import dense_target
+from headrecon.model import Model
+from headrecon.morphable import MorphableModel
+from headrecon.provenance import source_id_of
 
 __all__ = ["CorrectionData", "FitCorrection", "RIDGES", "CORRECTION_KIND", "build_correction",
-           "correction_settings", "find_correction",
+           "correction_data", "correction_settings", "find_correction",
            "head_angles", "learn_correction", "load_correction", "save_correction"]
 
 log = logging.getLogger(__name__)
@@ -80,8 +93,6 @@ def correction_features(identity: np.ndarray, expression: np.ndarray,
 def _rotation_errors(R_fit: np.ndarray, R_true: np.ndarray) -> np.ndarray:
     """(N, 3) axis-angle (radians, camera frame) of ``R_fit R_trueᵀ``."""
     import torch
-
-    from ..camera import matrix_to_axis_angle
 
     E = np.einsum("nij,nkj->nik", R_fit, R_true)
     return matrix_to_axis_angle(torch.as_tensor(E)).numpy()
@@ -171,8 +182,6 @@ class FitCorrection:
         """Corrected (identity (B, K), expression (B, E), rotation (B, 3, 3))."""
         import torch
 
-        from ..camera import axis_angle_to_matrix
-
         identity = np.asarray(identity, np.float64)
         if identity.ndim != 2 or identity.shape[1] != self.n_identity:
             raise InvalidInputError(f"identity: expected (B, {self.n_identity}), got "
@@ -206,9 +215,6 @@ class FitCorrection:
         re-evaluated; the landmark targets and projections are the fit's (before the
         correction). Expressions stay in the fit's bounds."""
         import torch
-
-        from ..camera import Camera, matrix_to_axis_angle
-        from ..morphable import MorphableModel
 
         s = result.state
         if tuple(result.expression_names) != tuple(self.expression_names):
@@ -296,10 +302,6 @@ def correction_settings(fit_key: str, **settings) -> dict:
 
 def save_correction(corr: FitCorrection, path: str | os.PathLike[str]) -> Path:
     """Write ``corr`` to ``path`` (.npz, atomically)."""
-    import json
-
-    from ..atomic import atomic_path
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = {"format_version": FORMAT_VERSION, "kind": "headrecon.FitCorrection",
@@ -320,8 +322,6 @@ def load_correction(path: str | os.PathLike[str]) -> FitCorrection:
     Raises:
         FileFormatError: not such a file, or of another format version.
     """
-    import json
-
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -350,9 +350,6 @@ def find_correction(model, fit_key: str, cache=None, *, settings: dict | None = 
     """The stored correction of ``model``'s fits of key ``fit_key`` (artifact
     :data:`CORRECTION_KIND`, keyed by the model's declared source id and
     :func:`correction_settings`), checked against the model, or None."""
-    from ..artifacts import default_store
-    from ..provenance import source_id_of
-
     store = default_store(cache) if store is None else store
     art = store.get(CORRECTION_KIND, source_id_of(model),
                     correction_settings(fit_key, **(settings or {})))
@@ -364,9 +361,6 @@ def build_correction(model, fit_key: str, learn, cache=None, *,
     """The stored correction of ``model``'s fits of key ``fit_key``, learned by
     ``learn()`` (returns a :class:`FitCorrection`) and stored when there is none — once,
     when processes ask together (:meth:`~headrecon.artifacts.ArtifactStore.build_once`)."""
-    from ..artifacts import default_store
-    from ..provenance import source_id_of
-
     store = default_store(cache) if store is None else store
     art = store.build_once(CORRECTION_KIND, source_id_of(model),
                            correction_settings(fit_key, **(settings or {})),
@@ -375,11 +369,44 @@ def build_correction(model, fit_key: str, learn, cache=None, *,
 
 
 def _checked(art, model, fit_key: str) -> FitCorrection:
-    from ..artifacts import ArtifactError
-
     corr = load_correction(art.path)
     try:
         corr.check(model, fit_key)
     except InvalidInputError as e:
         raise ArtifactError(f"fit correction artifact {art.path}: {e}") from None
     return corr
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def correction_data(model: Model, renders, *, fit_config=None, dense_map=None,
+                    progress=None):
+    """Fit ``model`` to every calibration render in ``renders`` (its own samples, from
+    :func:`headrecon.render.calibration.calibration_iter`) as
+    :func:`headrecon.fitting.fit_image` does with dense landmarks (the renders' detections
+    through ``dense_map``) and collect each fit with its truth: :class:`CorrectionData`
+    for :func:`learn_correction`. Renders without a face are skipped; ``progress(done)``
+    after each render."""
+    names = model.expression_names
+    rows: dict[str, list] = {k: [] for k in ("identity", "expression", "rotation",
+                                             "true_identity", "true_expression",
+                                             "true_rotation")}
+    for k, cr in enumerate(renders, start=1):
+        if cr.found and cr.face is not None:
+            res = fit(model, dense_target(cr.face, dense_map, cr.image), config=fit_config,
+                      landmarks=dense_map.landmarks())
+            rows["identity"].append(res.identity[0])
+            rows["expression"].append(res.expression[0])
+            rows["rotation"].append(res.cameras[0].R)
+            rows["true_identity"].append(np.asarray(cr.identity, np.float64))
+            rows["true_expression"].append([cr.expression.get(n, 0.0) for n in names])
+            rows["true_rotation"].append(cr.camera.R)
+        if progress is not None:
+            progress(k)
+    if not rows["identity"]:
+        raise InvalidInputError(f"model {model.info.name!r}: the detector found no face in "
+                                "any calibration render")
+    return CorrectionData(**{k: np.asarray(v, np.float64).reshape(len(v), -1)
+                             if k in ("expression", "true_expression") else
+                             np.asarray(v, np.float64) for k, v in rows.items()})

@@ -1,20 +1,20 @@
-"""Fit corrections (headrecon.fitting.correction): a known bias of the fit is learned and
-undone, corrected fits stay consistent, files round-trip and bad ones are refused."""
+"""Fit corrections (benchmarks/experiments/fit_correction.py, an experiment not adopted):
+a known bias of the fit is learned and undone, corrected fits stay consistent, files
+round-trip and bad ones are refused."""
 
 import numpy as np
 import pytest
 import torch
 
-from headrecon.camera import Camera, axis_angle_to_matrix, matrix_to_axis_angle
-from headrecon.fitting.correction import (
+from benchmarks.experiments.fit_correction import (
     CorrectionData,
     head_angles,
     learn_correction,
     load_correction,
     save_correction,
 )
-
-from ._face import face_model
+from headrecon.camera import Camera, axis_angle_to_matrix, matrix_to_axis_angle
+from tests.fitting._face import face_model
 
 W, H, F = 640, 480, 900.0
 
@@ -123,7 +123,7 @@ def test_a_correction_is_learned_once_into_the_store_and_found_by_source_id(rng,
     on first use, then read; another number of renders is another artifact."""
     from types import SimpleNamespace
 
-    from headrecon.fitting.correction import build_correction, find_correction
+    from benchmarks.experiments.fit_correction import build_correction, find_correction
 
     corr = learn_correction(_biased_fits(40, rng), model_digest="abc", fit_key="m+fit-1",
                             expression_names=("a", "b", "c"))
