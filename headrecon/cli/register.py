@@ -102,6 +102,23 @@ def _read_landmark_file(path: str) -> dict:
     return data
 
 
+def _landmark_entries(spec: str, mesh):
+    """(name, vertex index or (3,) point, mm) of each entry of the landmark file ``spec``,
+    checked against ``mesh``."""
+    for name, val in _read_landmark_file(spec).items():
+        if isinstance(val, int) and not isinstance(val, bool):
+            if not 0 <= val < mesh.n_vertices:
+                raise InvalidInputError(f"{spec}: landmark {name!r}: vertex {val} outside "
+                                        f"[0, {mesh.n_vertices})")
+            yield name, val
+        else:
+            p = np.asarray(val, dtype=float)
+            if p.shape != (3,):
+                raise InvalidInputError(f"{spec}: landmark {name!r}: expected an index or "
+                                        f"[x, y, z], got {val!r}")
+            yield name, p
+
+
 def _source_points(spec: str, mesh, own):
     """name -> (triangle (3,), weights (3,))."""
     from ..registration import closest_point_on_surface
@@ -111,18 +128,11 @@ def _source_points(spec: str, mesh, own):
             raise InvalidInputError("--landmarks: '-' for the source needs a model with landmarks")
         return {n: (own.triangles[i], own.weights[i]) for i, n in enumerate(own.names)}
     out = {}
-    for name, val in _read_landmark_file(spec).items():
-        if isinstance(val, int) and not isinstance(val, bool):
-            if not 0 <= val < mesh.n_vertices:
-                raise InvalidInputError(f"{spec}: landmark {name!r}: vertex {val} outside "
-                                        f"[0, {mesh.n_vertices})")
+    for name, val in _landmark_entries(spec, mesh):
+        if isinstance(val, int):
             out[name] = (np.array([val] * 3), np.array([1.0, 0.0, 0.0]))
         else:
-            p = np.asarray(val, dtype=float)
-            if p.shape != (3,):
-                raise InvalidInputError(f"{spec}: landmark {name!r}: expected an index or "
-                                        f"[x, y, z], got {val!r}")
-            cp = closest_point_on_surface(p[None], mesh)
+            cp = closest_point_on_surface(val[None], mesh)
             out[name] = (mesh.faces[cp.face_ids[0]], cp.barycentric[0])
     return out
 
@@ -133,20 +143,8 @@ def _target_points(spec: str, mesh, own) -> dict:
             raise InvalidInputError("--landmarks: '-' for the target needs a model with landmarks")
         pos = own.positions(mesh.vertices)
         return {n: pos[i] for i, n in enumerate(own.names)}
-    out = {}
-    for name, val in _read_landmark_file(spec).items():
-        if isinstance(val, int) and not isinstance(val, bool):
-            if not 0 <= val < mesh.n_vertices:
-                raise InvalidInputError(f"{spec}: landmark {name!r}: vertex {val} outside "
-                                        f"[0, {mesh.n_vertices})")
-            out[name] = mesh.vertices[val]
-        else:
-            p = np.asarray(val, dtype=float)
-            if p.shape != (3,):
-                raise InvalidInputError(f"{spec}: landmark {name!r}: expected an index or "
-                                        f"[x, y, z], got {val!r}")
-            out[name] = p
-    return out
+    return {name: mesh.vertices[val] if isinstance(val, int) else val
+            for name, val in _landmark_entries(spec, mesh)}
 
 
 class _Run:

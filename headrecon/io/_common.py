@@ -78,25 +78,38 @@ def pca_from_orthonormal(
     Raises :class:`FileFormatError` when the basis is not orthonormal to ``tol`` (the
     file then holds something else, e.g. a scaled basis) or the pieces disagree.
     """
+    err = _basis_error(path, mean, basis, variances, "basis")
+    if err > tol:  # huge values give err = inf: refused too
+        raise FileFormatError(
+            path, f"basis: expected orthonormal columns (to {tol:g}), got max |U^T U - I| = "
+            f"{err:.3g} (a scaled basis?)"
+        )
+    return _pca(path, mean, basis, variances, faces)
+
+
+def _basis_error(path: Path, mean: np.ndarray, basis: np.ndarray, variances: np.ndarray,
+                 what: str) -> float:
+    """max |U^T U - I| of ``basis`` U (3N, K) (inf where it overflows, 0 for K = 0), after
+    checking its shape against ``mean`` (N, 3) and ``variances`` (K,), >= 0."""
     n = len(mean)
     if basis.ndim != 2 or basis.shape[0] != 3 * n:
         raise FileFormatError(
-            path, f"basis: expected shape ({3 * n}, K) for {n} vertices, got {basis.shape}"
+            path, f"{what}: expected shape ({3 * n}, K) for {n} vertices, got {basis.shape}"
         )
-    if variances.shape != (basis.shape[1],):
-        raise FileFormatError(
-            path, f"variances: expected shape ({basis.shape[1]},), got {variances.shape}"
-        )
+    k = basis.shape[1]
+    if variances.shape != (k,):
+        raise FileFormatError(path, f"variances: expected shape ({k},), got {variances.shape}")
     if (variances < 0).any():
         raise FileFormatError(path, f"variances: expected >= 0, got min {variances.min():.3g}")
-    if basis.shape[1]:
-        with np.errstate(over="ignore", invalid="ignore"):  # huge values: err = inf, refused
-            err = float(np.abs(basis.T @ basis - np.eye(basis.shape[1])).max())
-        if err > tol:
-            raise FileFormatError(
-                path, f"basis: expected orthonormal columns (to {tol:g}), got max |U^T U - I| = "
-                f"{err:.3g} (a scaled basis?)"
-            )
+    if not k:
+        return 0.0
+    with np.errstate(over="ignore", invalid="ignore"):
+        err = float(np.abs(basis.T @ basis - np.eye(k)).max())
+    return err if np.isfinite(err) else float("inf")
+
+
+def _pca(path: Path, mean, basis, variances, faces) -> PCAModel:
+    """:class:`PCAModel`, its validation errors reported as the file's format errors."""
     try:
         return PCAModel(mean, basis, variances, faces)
     except HeadreconError as exc:
@@ -134,24 +147,9 @@ def pca_from_basis(
     Raises:
         FileFormatError: shapes disagree, a variance is negative, or values overflow.
     """
-    n = len(mean)
-    if basis.ndim != 2 or basis.shape[0] != 3 * n:
-        raise FileFormatError(
-            path, f"{what}: expected shape ({3 * n}, K) for {n} vertices, got {basis.shape}"
-        )
-    k = basis.shape[1]
-    if variances.shape != (k,):
-        raise FileFormatError(
-            path, f"variances: expected shape ({k},), got {variances.shape}"
-        )
-    if (variances < 0).any():
-        raise FileFormatError(path, f"variances: expected >= 0, got min {variances.min():.3g}")
-    err = 0.0
-    if k:
-        with np.errstate(over="ignore", invalid="ignore"):
-            err = float(np.abs(basis.T @ basis - np.eye(k)).max())
-        if not np.isfinite(err):
-            raise FileFormatError(path, f"{what}: values too large (U^T U overflows)")
+    err = _basis_error(path, mean, basis, variances, what)
+    if not np.isfinite(err):
+        raise FileFormatError(path, f"{what}: values too large (U^T U overflows)")
     facts = {"basis_orthonormality_error": err, "basis_reorthonormalized": err > tol}
     if err > tol:
         log.info(
@@ -160,10 +158,7 @@ def pca_from_basis(
             "coefficients rotated", path, what, err, tol)
         w, s, _ = np.linalg.svd(basis * np.sqrt(variances)[None, :], full_matrices=False)
         basis, variances = w, s**2
-    try:
-        return PCAModel(mean, basis, variances, faces), facts
-    except HeadreconError as exc:
-        raise FileFormatError(path, str(exc)) from exc
+    return _pca(path, mean, basis, variances, faces), facts
 
 
 def pca_from_scaled_modes(
@@ -222,10 +217,7 @@ def pca_from_scaled_modes(
         w, s, _ = np.linalg.svd(modes, full_matrices=False)
         basis, var = w, s**2
         facts["orthonormalized"] = True
-    try:
-        return PCAModel(mean, basis, var, faces), facts
-    except HeadreconError as exc:
-        raise FileFormatError(path, str(exc)) from exc
+    return _pca(path, mean, basis, var, faces), facts
 
 
 def as_path(path: str | os.PathLike[str]) -> Path:

@@ -53,27 +53,45 @@ def _orient(path: Path, comp: np.ndarray, n3: int, name: str) -> np.ndarray:
 
 def load_lsfm(path: str | os.PathLike[str], *, scale: float = 1.0, name: str = "lsfm") -> Model:
     """Import an LSFM ``.mat`` model (layout in the module docstring)."""
+    return mat_pca_model(
+        path, fmt="lsfm", importer_version=IMPORTER_VERSION, scale=scale, name=name,
+        mean=("mean", "the mean shape"), basis=("components", "the components"),
+        variances=("eigenvalues", "the eigenvalues"), faces=("trilist",), one_based=False,
+        licence="LSFM (non-commercial research licence)", face_region=True)
+
+
+def mat_pca_model(path: str | os.PathLike[str], *, fmt: str, importer_version: str,
+                  scale: float, name: str, mean: tuple[str, str], basis: tuple[str, str],
+                  variances: tuple[str, str], faces: tuple[str, ...], one_based: bool,
+                  licence: str, face_region: bool) -> Model:
+    """A model from a ``.mat`` file of one PCA shape model (LSFM's and LYHM's layouts).
+
+    ``mean``, ``basis``, ``variances``: (key, description) of the flat mean (3N,), the
+    orthonormal components (K, 3N) or (3N, K) and the eigenvalues (K,); ``faces``: the
+    keys tried for the triangle list, ``one_based`` its indexing. Positions are
+    multiplied by ``scale`` and variances by ``scale**2``; ``face_region``: every vertex
+    is the ``face`` region.
+    """
     path = Path(path).expanduser()
     doc = read_mat(path)
-    mean = checked(path, get(path, doc, "mean", what="the mean shape"), "mean").reshape(-1)
-    n3 = mean.size
-    comp = _orient(path, checked(path, get(path, doc, "components", what="the components"),
-                                 "components"), n3, "components")
-    eig = checked(path, get(path, doc, "eigenvalues", what="the eigenvalues"),
-                  "eigenvalues").reshape(-1)
-    mean_v = flat_to_vertices(path, mean, "mean") * scale
-    faces = faces_from(path, get(path, doc, "trilist", what="the triangle list"), len(mean_v),
-                       one_based=False, name="trilist")
-    shape, facts = pca_from_basis(path, mean_v, comp, eig * scale**2, faces, what="components")
+    flat = checked(path, get(path, doc, mean[0], what=mean[1]), mean[0]).reshape(-1)
+    n3 = flat.size
+    comp = _orient(path, checked(path, get(path, doc, basis[0], what=basis[1]), basis[0]), n3,
+                   basis[0])
+    eig = checked(path, get(path, doc, variances[0], what=variances[1]),
+                  variances[0]).reshape(-1)
+    mean_v = flat_to_vertices(path, flat, mean[0]) * scale
+    tri = faces_from(path, get(path, doc, *faces, what="the triangle list"), len(mean_v),
+                     one_based=one_based, name=faces[0])
+    shape, facts = pca_from_basis(path, mean_v, comp, eig * scale**2, tri, what=basis[0])
     try:
         return Model(
             shape=shape,
-            regions={"face": np.arange(len(mean_v))},
-            info=ModelInfo(source_id=files_source_id("lsfm", IMPORTER_VERSION, [path],
+            regions={"face": np.arange(len(mean_v))} if face_region else {},
+            info=ModelInfo(source_id=files_source_id(fmt, importer_version, [path],
                                                      settings={"scale": scale}),
-                           name=name, source_format="lsfm",
-                           licence="LSFM (non-commercial research licence)",
-                           provenance=f"LSFM .mat imported by headrecon from {path}",
+                           name=name, source_format=fmt, licence=licence,
+                           provenance=f"{fmt.upper()} .mat imported by headrecon from {path}",
                            extra={"scale": scale, **facts}),
         )
     except HeadreconError as exc:

@@ -19,14 +19,9 @@ so no regions are set. ``scale`` multiplies positions if a release is not in mm.
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
-from ..errors import FileFormatError, HeadreconError
-from ..model import Model, ModelInfo
-from ..provenance import files_source_id
-from ._common import checked, faces_from, flat_to_vertices, pca_from_basis
-from ._mat import get, read_mat
-from .lsfm import _orient
+from ..model import Model
+from .lsfm import mat_pca_model
 
 __all__ = ["load_lyhm"]
 
@@ -40,27 +35,8 @@ _FACE_KEYS = ("faces", "tri", "fcs", "trilist", "F", "shp.faces", "shp.tri", "sh
 
 def load_lyhm(path: str | os.PathLike[str], *, scale: float = 1.0, name: str = "lyhm") -> Model:
     """Import an LYHM ``.mat`` model (layout in the module docstring)."""
-    path = Path(path).expanduser()
-    doc = read_mat(path)
-    mean = checked(path, get(path, doc, "shp.mu", what="the mean shape"), "shp.mu").reshape(-1)
-    n3 = mean.size
-    vec = _orient(path, checked(path, get(path, doc, "shp.eigVec", what="the eigenvectors"),
-                                "shp.eigVec"), n3, "shp.eigVec")
-    val = checked(path, get(path, doc, "shp.eigVal", what="the eigenvalues"),
-                  "shp.eigVal").reshape(-1)
-    mean_v = flat_to_vertices(path, mean, "shp.mu") * scale
-    faces = faces_from(path, get(path, doc, *_FACE_KEYS, what="the triangle list"),
-                       len(mean_v), one_based=True)
-    shape, facts = pca_from_basis(path, mean_v, vec, val * scale**2, faces, what="shp.eigVec")
-    try:
-        return Model(
-            shape=shape,
-            info=ModelInfo(source_id=files_source_id("lyhm", IMPORTER_VERSION, [path],
-                                                     settings={"scale": scale}),
-                           name=name, source_format="lyhm",
-                           licence="LYHM (academic licence, University of York)",
-                           provenance=f"LYHM .mat imported by headrecon from {path}",
-                           extra={"scale": scale, **facts}),
-        )
-    except HeadreconError as exc:
-        raise FileFormatError(path, f"inconsistent model: {exc}") from exc
+    return mat_pca_model(
+        path, fmt="lyhm", importer_version=IMPORTER_VERSION, scale=scale, name=name,
+        mean=("shp.mu", "the mean shape"), basis=("shp.eigVec", "the eigenvectors"),
+        variances=("shp.eigVal", "the eigenvalues"), faces=_FACE_KEYS, one_based=True,
+        licence="LYHM (academic licence, University of York)", face_region=False)

@@ -98,6 +98,16 @@ def _make_mesh(path: Path, vertices, faces, uv=None, uv_faces=None, colors=None)
 _V_LINE = re.compile(rb"^v[ \t]+([^\r\n]*)", re.M)
 
 
+def _obj_index(path, lineno: int, token: str, n: int, what: str) -> int:
+    """The 0-based index of an OBJ ``f`` corner's 1-based (or negative, from the end)
+    ``token`` into ``n`` vertices or uvs; an index outside 1..n (or 0) is a format error."""
+    k = int(token)
+    k = k - 1 if k > 0 else n + k
+    if k < 0 or k >= n or token in ("0", "-0"):
+        raise FileFormatError(path, f"line {lineno}: {what} index {token} outside 1..{n}")
+    return k
+
+
 def _fan(n: int) -> list[tuple[int, int, int]]:
     return [(0, i, i + 1) for i in range(1, n - 1)]
 
@@ -155,21 +165,9 @@ def _parse_obj(path: Path, data: bytes) -> dict:
                 nv, nt = len(verts), len(uvs)
                 for c in corners:
                     sub = c.split("/")
-                    v = int(sub[0])
-                    v = v - 1 if v > 0 else nv + v
-                    if v < 0 or v >= nv or sub[0] in ("0", "-0"):
-                        raise FileFormatError(
-                            path, f"line {lineno}: vertex index {sub[0]} outside 1..{nv}"
-                        )
-                    vi.append(v)
+                    vi.append(_obj_index(path, lineno, sub[0], nv, "vertex"))
                     if len(sub) > 1 and sub[1]:
-                        t = int(sub[1])
-                        t = t - 1 if t > 0 else nt + t
-                        if t < 0 or t >= nt or sub[1] in ("0", "-0"):
-                            raise FileFormatError(
-                                path, f"line {lineno}: uv index {sub[1]} outside 1..{nt}"
-                            )
-                        ti.append(t)
+                        ti.append(_obj_index(path, lineno, sub[1], nt, "uv"))
                 if ti and len(ti) != len(vi):
                     raise FileFormatError(path, f"line {lineno}: uv index on some corners only")
                 for a, b, c in _fan(len(vi)):
