@@ -109,6 +109,21 @@ def _locate(points: np.ndarray, mesh: Mesh) -> tuple[BarycentricMap, np.ndarray,
     return bmap, cp.distances, on_boundary
 
 
+def _onto_head_mean(model: Model, head: Model, names: list[str], config) -> np.ndarray:
+    """(V, 3) ``model``'s mean registered onto ``head``'s mean by NICP guided by the
+    landmarks ``names`` both carry (mm, head frame)."""
+    res = nricp(
+        model.shape.mean,
+        model.faces,
+        head.shape.mean,
+        head.faces,
+        source_landmarks=model.landmarks.subset(names),
+        target_landmarks=head.landmarks.subset(names).positions(head.shape.mean),
+        config=config,
+    )
+    return np.asarray(res.vertices)
+
+
 def align_face_to_head(
     head: Model, face: Model, *, scale: bool = True
 ) -> tuple[Model, SimilarityTransform]:
@@ -152,16 +167,7 @@ def prepare(
     names = shared_landmarks(face.landmarks, head.landmarks)
     head_mesh = head.template
     log.info("registering the face mean (%d vertices) onto the head mean", face.n_vertices)
-    res = nricp(
-        face_h.shape.mean,
-        face_h.faces,
-        head_mesh.vertices,
-        head_mesh.faces,
-        source_landmarks=face_h.landmarks.subset(names),
-        target_landmarks=head.landmarks.subset(names).positions(head.shape.mean),
-        config=cfg.face_nicp,
-    )
-    face_on_head = np.asarray(res.vertices)
+    face_on_head = _onto_head_mean(face_h, head, names, cfg.face_nicp)
     face_to_head, _, _ = _locate(face_on_head, head_mesh)
     face_mesh_on_head = Mesh(face_on_head, face_h.faces)
     # Head vertices the face covers: close to the registered face surface, off its rim.
@@ -176,16 +182,7 @@ def prepare(
         t_names = [n for n in template.landmarks.names if n in head.landmarks]
         log.info("registering the combined template (%d vertices) onto the head mean",
                  template.n_vertices)
-        tres = nricp(
-            template.shape.mean,
-            template.faces,
-            head_mesh.vertices,
-            head_mesh.faces,
-            source_landmarks=template.landmarks.subset(t_names),
-            target_landmarks=head.landmarks.subset(t_names).positions(head.shape.mean),
-            config=cfg.template_nicp,
-        )
-        template_on_head = np.asarray(tres.vertices)
+        template_on_head = _onto_head_mean(template, head, t_names, cfg.template_nicp)
         template_to_head, _, _ = _locate(template_on_head, head_mesh)
     fmap, d_face, rim_face = _locate(template_on_head, face_mesh_on_head)
     covered = (d_face < cfg.coverage_mm) & ~rim_face

@@ -432,6 +432,11 @@ class _Clock:
     def __init__(self, say: Callable[[str], None]):
         self.seconds: dict[str, float] = {}
         self._say = say
+        self._t0 = time.perf_counter()
+
+    def elapsed(self) -> float:
+        """Wall seconds since the clock was made."""
+        return time.perf_counter() - self._t0
 
     @contextlib.contextmanager
     def __call__(self, key: str, label: str | None = None):
@@ -440,6 +445,17 @@ class _Clock:
         self.seconds[key] = time.perf_counter() - t
         if label:
             self._say(f"{label}: {self.seconds[key]:.0f} s")
+
+
+def _start(config: PaperConfig | None, runner, progress: Progress):
+    """(config, say, clock) of a regime's run; a Ray runner asked for and missing stops it
+    here, before the long build."""
+    if runner is not None:
+        from ..runner import require_ray
+
+        require_ray(runner)
+    say = _say(progress)
+    return config or PaperConfig(), say, _Clock(say)
 
 
 def _cond(what: str, left, op: str, right, **kw) -> dict:
@@ -627,16 +643,9 @@ def run_synthetic(out: str | Path, config: PaperConfig | None = None, *, cache_d
     from ..synthetic.paper import paper_regime
     from .reconstruction import synthetic_head_test_set
 
-    if runner is not None:  # Ray asked for and missing: stop before the long build
-        from ..runner import require_ray
-
-        require_ray(runner)
-    cfg = config or PaperConfig()
-    say = _say(progress)
+    cfg, say, clock = _start(config, runner, progress)
     out = Path(out)
     paper = paper_results()
-    t_all = time.perf_counter()
-    clock = _Clock(say)
     seconds = clock.seconds
     with clock("regime", "regime built"):
         reg_ime = paper_regime(cfg.regime, cache_dir)
@@ -692,7 +701,7 @@ def run_synthetic(out: str | Path, config: PaperConfig | None = None, *, cache_d
     res["plots"] = _plots(out, "synthetic", curves, bespoke, scores, face_only,
                           "synthetic paper regime")
     res["claims"] = evaluate_claims(res, paper, cfg)
-    seconds["total"] = time.perf_counter() - t_all
+    seconds["total"] = clock.elapsed()
     res["seconds"] = seconds
     return res
 
@@ -735,16 +744,9 @@ def run_real(out: str | Path, head: Model, face: Model, config: PaperConfig | No
     from ..combine import prepare, scans_from_face_model
     from .reconstruction import EVAL_REGIONS, HeadTestSet
 
-    if runner is not None:  # Ray asked for and missing: stop before the long build
-        from ..runner import require_ray
-
-        require_ray(runner)
-    cfg = config or PaperConfig()
-    say = _say(progress)
+    cfg, say, clock = _start(config, runner, progress)
     out = Path(out)
     paper = paper_results()
-    t_all = time.perf_counter()
-    clock = _Clock(say)
     seconds = clock.seconds
     with clock("prepare", "real prepare"):
         setup = prepare(head, face)
@@ -810,7 +812,7 @@ def run_real(out: str | Path, head: Model, face: Model, config: PaperConfig | No
     res["plots"] = _plots(out, "real", curves, [], scores, face_only,
                           "ICT-FaceKit + Surrey")
     res["claims"] = evaluate_claims(res, paper, cfg)
-    seconds["total"] = time.perf_counter() - t_all
+    seconds["total"] = clock.elapsed()
     res["seconds"] = seconds
     return res
 
