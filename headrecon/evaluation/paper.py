@@ -458,6 +458,18 @@ def _start(config: PaperConfig | None, runner, progress: Progress):
     return config or PaperConfig(), say, _Clock(say)
 
 
+def _models_and_fig5(models: dict[str, Model], n_test: int, cfg: PaperConfig, regions,
+                     table: dict, curves) -> dict:
+    """The ``models`` (sizes) and ``fig5`` (the intrinsic evaluation) entries of a regime's
+    results."""
+    return {
+        "models": {n: {"vertices": m.n_vertices, "components": m.shape.n_components}
+                   for n, m in models.items()},
+        "fig5": {"n_test": int(n_test), "n_samples": cfg.n_samples, "regions": list(regions),
+                 "table": table, "curves": [c.to_dict() for c in curves]},
+    }
+
+
 def _cond(what: str, left, op: str, right, **kw) -> dict:
     return {"what": what, "left": None if left is None else float(left), "op": op,
             "right": None if right is None else float(right), **kw}
@@ -685,11 +697,7 @@ def run_synthetic(out: str | Path, config: PaperConfig | None = None, *, cache_d
         "description": cfg.regime.describe(),
         "combined_template": {"vertices": tpl.n_vertices,
                               "face_model_covers": int(setup.template_face_mask.sum())},
-        "models": {n: {"vertices": m.n_vertices, "components": m.shape.n_components}
-                   for n, m in models.items()},
-        "fig5": {"n_test": int(len(test)), "n_samples": cfg.n_samples,
-                 "regions": list(REGIONS), "table": table,
-                 "curves": [c.to_dict() for c in curves]},
+        **_models_and_fig5(models, len(test), cfg, REGIONS, table, curves),
         "fig5b": bespoke,
         "tables": _score_rows(scores, paper),
         "reconstruction": {"n_heads": len(tests), "yaws_deg": list(cfg.yaws),
@@ -796,11 +804,7 @@ def run_real(out: str | Path, head: Model, face: Model, config: PaperConfig | No
         },
         "combined_template": {"vertices": head.n_vertices,
                               "face_model_covers": int(setup.template_face_mask.sum())},
-        "models": {n: {"vertices": m.n_vertices, "components": m.shape.n_components}
-                   for n, m in models.items()},
-        "fig5": {"n_test": int(len(hyb)), "n_samples": cfg.n_samples,
-                 "regions": list(regions), "table": table,
-                 "curves": [c.to_dict() for c in curves]},
+        **_models_and_fig5(models, len(hyb), cfg, regions, table, curves),
         "fig5b": [],
         "tables": _score_rows(scores, paper),
         "reconstruction": {"n_heads": n_rec, "yaws_deg": list(cfg.yaws),

@@ -70,6 +70,7 @@ from ..landmarks2d.landmarker import (
 )
 from ..model import Model, ShapeProbe, probe_rows
 from .observe import EAR_REFIT_SIGMA, fit_face_and_ears
+from .regressor import RegressorConfig, load_npz_with_meta
 
 __all__ = [
     "OBSERVATIONS",
@@ -638,8 +639,6 @@ def noise_settings(regressor_config=None, detector: str | None = None) -> dict:
     """The settings that key a calibration: the regressor config it was measured for
     (:class:`~headrecon.reconstruct.RegressorConfig`, default ``RegressorConfig()``) and
     the fits' :func:`observation_key` (default: the default landmarker's)."""
-    from .regressor import RegressorConfig
-
     cfg = RegressorConfig() if regressor_config is None else regressor_config
     return {"regressor": asdict(cfg), "detector": default_points_key() if detector is None
             else detector}
@@ -761,17 +760,7 @@ def save_noise(noise: ObservationNoise, path) -> Path:
 
 def load_noise(path) -> ObservationNoise:
     """Read a file written by :func:`save_noise`."""
-    import json
-    import zipfile
-
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            a = {k: z[k] for k in z.files}
-        meta = json.loads(bytes(a.pop("meta")).decode())
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, UnicodeDecodeError) as e:
-        raise InvalidInputError(f"{path}: not a headrecon regression-noise file ({e})") from None
-    if meta.get("format") != _FORMAT:
-        raise InvalidInputError(f"{path}: expected format {_FORMAT}, got {meta.get('format')!r}")
+    a, meta = load_npz_with_meta(path, "regression-noise", _FORMAT)
     try:
         names = meta["observations"]
         return ObservationNoise(

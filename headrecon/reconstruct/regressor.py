@@ -477,12 +477,12 @@ def save_regressor(reg: HeadRegressor, path, *, model_digest: str = "",
             np.savez(f, **arrays)
 
 
-def load_regressor(path, model: Model, *, check: bool = True) -> HeadRegressor:
-    """Read a regressor written by :func:`save_regressor` for ``model``.
+def load_npz_with_meta(path, what: str, fmt: str) -> tuple[dict[str, np.ndarray], dict]:
+    """The arrays of an ``.npz`` file and its JSON ``meta`` entry (uint8 bytes), whose
+    ``format`` must be ``fmt``; ``what`` names the kind of file in the errors.
 
     Raises:
-        InvalidInputError: the file is not a regressor, or (``check``) it was built for
-            another model.
+        InvalidInputError: not such a file, or of another format.
     """
     import json
     import zipfile
@@ -492,9 +492,20 @@ def load_regressor(path, model: Model, *, check: bool = True) -> HeadRegressor:
             a = {k: z[k] for k in z.files}
         meta = json.loads(bytes(a.pop("meta")).decode())
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, UnicodeDecodeError) as e:
-        raise InvalidInputError(f"{path}: not a headrecon regressor file ({e})") from None
-    if meta.get("format") != _FORMAT:
-        raise InvalidInputError(f"{path}: expected format {_FORMAT}, got {meta.get('format')!r}")
+        raise InvalidInputError(f"{path}: not a headrecon {what} file ({e})") from None
+    if meta.get("format") != fmt:
+        raise InvalidInputError(f"{path}: expected format {fmt}, got {meta.get('format')!r}")
+    return a, meta
+
+
+def load_regressor(path, model: Model, *, check: bool = True) -> HeadRegressor:
+    """Read a regressor written by :func:`save_regressor` for ``model``.
+
+    Raises:
+        InvalidInputError: the file is not a regressor, or (``check``) it was built for
+            another model.
+    """
+    a, meta = load_npz_with_meta(path, "regressor", _FORMAT)
     probe = ShapeProbe.from_arrays(a)
     a.pop("probe", None)
     a.pop("probe_structure", None)
