@@ -287,6 +287,14 @@ def _lowdin(rows: np.ndarray) -> np.ndarray:
     return (w / np.sqrt(np.clip(ev, 1e-300, None))) @ w.T @ rows
 
 
+def _descending(ev: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(ev, sqrt(ev), v)`` of ``np.linalg.eigh``'s output in descending order, the
+    round-off negatives of a PSD matrix's eigenvalues clipped to 0."""
+    order = np.argsort(ev)[::-1]
+    ev = np.clip(ev[order], 0.0, None)
+    return ev, np.sqrt(ev), v[:, order]
+
+
 def orthonormal_factor(a: np.ndarray, rel_tol: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
     """Thin SVD ``a = U S V^T`` of a tall matrix ``(M, r)``, M >> r, by its Gram matrix.
 
@@ -297,9 +305,7 @@ def orthonormal_factor(a: np.ndarray, rel_tol: float = 1e-7) -> tuple[np.ndarray
     if a.shape[1] == 0:
         return np.zeros((a.shape[0], 0)), np.zeros(0)
     ev, v = np.linalg.eigh(a.T @ a)
-    order = np.argsort(ev)[::-1]
-    ev, v = np.clip(ev[order], 0.0, None), v[:, order]
-    s = np.sqrt(ev)
+    ev, s, v = _descending(ev, v)
     k = int((s > s.max(initial=0.0) * rel_tol).sum())
     u = (a @ (v[:, :k] / s[:k])).T
     return _lowdin(u).T, s[:k]
@@ -320,9 +326,7 @@ def _thin_svd(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     n, dim = d.shape
     if dim > 4 * n:
         ev, w = np.linalg.eigh(d @ d.T)
-        order = np.argsort(ev)[::-1]
-        ev, w = np.clip(ev[order], 0.0, None), w[:, order]
-        s = np.sqrt(ev)
+        ev, s, w = _descending(ev, w)
         rank = int((s > s.max(initial=0.0) * 1e-7).sum())
         vt = np.zeros((n, dim))
         vt[:rank] = _lowdin((w[:, :rank] / s[:rank]).T @ d)
@@ -330,9 +334,7 @@ def _thin_svd(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     if n > 4 * dim:
         # Tall data (many samples of few coordinates): decompose d^T d (dim x dim).
         ev, v = np.linalg.eigh(d.T @ d)
-        order = np.argsort(ev)[::-1]
-        ev, v = np.clip(ev[order], 0.0, None), v[:, order]
-        s = np.sqrt(ev)
+        ev, s, v = _descending(ev, v)
         s = s[: int((s > s.max(initial=0.0) * 1e-7).sum())]
         vt = np.zeros((min(n, dim), dim))
         vt[: len(s)] = _lowdin(v[:, : len(s)].T)
@@ -506,9 +508,7 @@ def fit_pca_stream(
     gram += r.mean()
     ev, w = np.linalg.eigh(gram)
     del gram
-    order = np.argsort(ev)[::-1]
-    ev, w = np.clip(ev[order], 0.0, None), w[:, order]
-    s = np.sqrt(ev)
+    ev, s, w = _descending(ev, w)
     # centred data: rank <= N - 1
     rank = min(int((s > s.max(initial=0.0) * _RANK_TOL).sum()), n - 1)
     var = ev / (n - 1)
@@ -541,9 +541,7 @@ def _stream_scatter(source: ShapeSource, faces: np.ndarray, n_components: int | 
     mu = offset_sum / n
     scatter -= n * np.outer(mu, mu)  # sum (x - m)(x - m)^T
     ev, v = np.linalg.eigh(scatter)
-    order = np.argsort(ev)[::-1]
-    ev, v = np.clip(ev[order], 0.0, None), v[:, order]
-    s = np.sqrt(ev)
+    ev, s, v = _descending(ev, v)
     rank = min(int((s > s.max(initial=0.0) * _RANK_TOL).sum()), n - 1)
     var = ev / (n - 1)
     k = _n_kept(var, rank, n_components, variance_ratio)
