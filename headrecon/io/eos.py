@@ -501,6 +501,12 @@ class _Out:
     def pack(self, fmt: str, *v) -> None:
         self.parts.append(struct.pack(fmt, *v))
 
+    def present(self, value: object) -> bool:
+        """Write the byte eos puts before an optional field (1: absent, 0: present) and
+        say whether ``value`` follows."""
+        self.pack("<B", value is None)
+        return value is not None
+
     def matrix(self, m: np.ndarray) -> None:
         m = np.asarray(m, dtype="<f4")
         m = m.reshape(-1, 1) if m.ndim == 1 else m
@@ -548,26 +554,18 @@ def write_eos_model(model: EosMorphableModel, path: str | os.PathLike[str]) -> P
     o.pack("<I", model.version)
     o.pca(model.shape)
     o.pca(model.color)
-    if model.version >= 2:
-        if model.expression is None:
-            o.pack("<B", 1)
+    if model.version >= 2 and o.present(model.expression):
+        if isinstance(model.expression, EosPcaModel):
+            o.pack("<i", 0)
+            o.pca(model.expression)
         else:
-            o.pack("<B", 0)
-            if isinstance(model.expression, EosPcaModel):
-                o.pack("<i", 0)
-                o.pca(model.expression)
-            else:
-                o.pack("<i", 1)
-                o.blendshapes(model.expression)
-    if model.version >= 3:
-        if model.landmark_definitions is None:
-            o.pack("<B", 1)
-        else:
-            o.pack("<B", 0)
-            o.pack("<Q", len(model.landmark_definitions))
-            for k, v in model.landmark_definitions.items():
-                o.string(k)
-                o.pack("<i", v)
+            o.pack("<i", 1)
+            o.blendshapes(model.expression)
+    if model.version >= 3 and o.present(model.landmark_definitions):
+        o.pack("<Q", len(model.landmark_definitions))
+        for k, v in model.landmark_definitions.items():
+            o.string(k)
+            o.pack("<i", v)
     tc = np.asarray(model.texture_coordinates, dtype="<f8").reshape(-1, 2)
     o.pack("<Q", len(tc))
     o.parts.append(tc.tobytes())
