@@ -35,13 +35,13 @@ import math
 import time
 import tomllib
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import InvalidInputError
+from ..errors import HeadreconError, InvalidInputError
 from ..model import Model
 from ..pca import PCAModel, orthonormal_factor
 
@@ -228,7 +228,6 @@ def _combine_all(head: Model, face: Model, setup, scans, cfg: PaperConfig, reg_c
     """CFHM-GP here, then CFHM-reg and CFHM-ref as two runner tasks (in parallel with
     ``--workers 2``: their per-scan NICP/ICP loops are the slowest part of the build)."""
     from ..combine import cfhm_gp
-    from ..errors import HeadreconError
     from ..runner import map_tasks
 
     results, seconds = {}, {}
@@ -309,7 +308,6 @@ def _face_only(models: dict[str, Model], tests, regs: dict, cfg: PaperConfig) ->
     """The head from the inner face alone (Fig. 9): GP regression of each model on the
     ground-truth inner-face vertices (``PCAModel.posterior_coefficients``, Eq. 17–18, noise
     ``face_only_noise_mm2``), scored like Table 2."""
-    from ..errors import HeadreconError
     from .metrics import ced_curve
     from .reconstruction import failed_errors, head_errors
 
@@ -343,8 +341,6 @@ def _reconstruction(models: dict[str, Model], tests, cfg: PaperConfig, render_vi
                     runner, say, ear_config=None) -> tuple[list, dict, dict]:
     """Tables 1–2 and the face-only experiment: ``gt_face`` on every test head (head i
     at ``yaws[i mod n]``), ``fitted`` on the first ``n_fitted_heads`` of them."""
-    import dataclasses
-
     from ..reconstruct import RegressorConfig, fit_regressor
     from .reconstruction import TestView, evaluate_reconstruction
 
@@ -360,7 +356,7 @@ def _reconstruction(models: dict[str, Model], tests, cfg: PaperConfig, render_vi
             raise InvalidInputError("mode fitted: needs render_views (rendering is done by "
                                     "the caller: headrecon.render.render_test_views)")
         n_fit = min(cfg.n_fitted_heads, len(tests))
-        sub = dataclasses.replace(tests, meshes=tests.meshes[:n_fit],
+        sub = replace(tests, meshes=tests.meshes[:n_fit],
                                   names=tests.names[:n_fit])
         views = render_views(sub, cfg.yaws, cfg.image_size)
         t = time.perf_counter()
@@ -436,6 +432,11 @@ class _Clock:
     def __init__(self, say: Callable[[str], None]):
         self.seconds: dict[str, float] = {}
         self._say = say
+        self._t0 = time.perf_counter()
+
+    def elapsed(self) -> float:
+        """Wall seconds since the clock was made."""
+        return time.perf_counter() - self._t0
 
     @contextlib.contextmanager
     def __call__(self, key: str, label: str | None = None):
@@ -444,6 +445,29 @@ class _Clock:
         self.seconds[key] = time.perf_counter() - t
         if label:
             self._say(f"{label}: {self.seconds[key]:.0f} s")
+
+
+def _start(config: PaperConfig | None, runner, progress: Progress):
+    """(config, say, clock) of a regime's run; a Ray runner asked for and missing stops it
+    here, before the long build."""
+    if runner is not None:
+        from ..runner import require_ray
+
+        require_ray(runner)
+    say = _say(progress)
+    return config or PaperConfig(), say, _Clock(say)
+
+
+def _models_and_fig5(models: dict[str, Model], n_test: int, cfg: PaperConfig, regions,
+                     table: dict, curves) -> dict:
+    """The ``models`` (sizes) and ``fig5`` (the intrinsic evaluation) entries of a regime's
+    results."""
+    return {
+        "models": {n: {"vertices": m.n_vertices, "components": m.shape.n_components}
+                   for n, m in models.items()},
+        "fig5": {"n_test": int(n_test), "n_samples": cfg.n_samples, "regions": list(regions),
+                 "table": table, "curves": [c.to_dict() for c in curves]},
+    }
 
 
 def _cond(what: str, left, op: str, right, **kw) -> dict:
@@ -631,16 +655,9 @@ def run_synthetic(out: str | Path, config: PaperConfig | None = None, *, cache_d
     from ..synthetic.paper import paper_regime
     from .reconstruction import synthetic_head_test_set
 
-    if runner is not None:  # Ray asked for and missing: stop before the long build
-        from ..runner import require_ray
-
-        require_ray(runner)
-    cfg = config or PaperConfig()
-    say = _say(progress)
+    cfg, say, clock = _start(config, runner, progress)
     out = Path(out)
     paper = paper_results()
-    t_all = time.perf_counter()
-    clock = _Clock(say)
     seconds = clock.seconds
     with clock("regime", "regime built"):
         reg_ime = paper_regime(cfg.regime, cache_dir)
@@ -680,11 +697,7 @@ def run_synthetic(out: str | Path, config: PaperConfig | None = None, *, cache_d
         "description": cfg.regime.describe(),
         "combined_template": {"vertices": tpl.n_vertices,
                               "face_model_covers": int(setup.template_face_mask.sum())},
-        "models": {n: {"vertices": m.n_vertices, "components": m.shape.n_components}
-                   for n, m in models.items()},
-        "fig5": {"n_test": int(len(test)), "n_samples": cfg.n_samples,
-                 "regions": list(REGIONS), "table": table,
-                 "curves": [c.to_dict() for c in curves]},
+        **_models_and_fig5(models, len(test), cfg, REGIONS, table, curves),
         "fig5b": bespoke,
         "tables": _score_rows(scores, paper),
         "reconstruction": {"n_heads": len(tests), "yaws_deg": list(cfg.yaws),
@@ -696,7 +709,7 @@ def run_synthetic(out: str | Path, config: PaperConfig | None = None, *, cache_d
     res["plots"] = _plots(out, "synthetic", curves, bespoke, scores, face_only,
                           "synthetic paper regime")
     res["claims"] = evaluate_claims(res, paper, cfg)
-    seconds["total"] = time.perf_counter() - t_all
+    seconds["total"] = clock.elapsed()
     res["seconds"] = seconds
     return res
 
@@ -739,16 +752,9 @@ def run_real(out: str | Path, head: Model, face: Model, config: PaperConfig | No
     from ..combine import prepare, scans_from_face_model
     from .reconstruction import EVAL_REGIONS, HeadTestSet
 
-    if runner is not None:  # Ray asked for and missing: stop before the long build
-        from ..runner import require_ray
-
-        require_ray(runner)
-    cfg = config or PaperConfig()
-    say = _say(progress)
+    cfg, say, clock = _start(config, runner, progress)
     out = Path(out)
     paper = paper_results()
-    t_all = time.perf_counter()
-    clock = _Clock(say)
     seconds = clock.seconds
     with clock("prepare", "real prepare"):
         setup = prepare(head, face)
@@ -798,11 +804,7 @@ def run_real(out: str | Path, head: Model, face: Model, config: PaperConfig | No
         },
         "combined_template": {"vertices": head.n_vertices,
                               "face_model_covers": int(setup.template_face_mask.sum())},
-        "models": {n: {"vertices": m.n_vertices, "components": m.shape.n_components}
-                   for n, m in models.items()},
-        "fig5": {"n_test": int(len(hyb)), "n_samples": cfg.n_samples,
-                 "regions": list(regions), "table": table,
-                 "curves": [c.to_dict() for c in curves]},
+        **_models_and_fig5(models, len(hyb), cfg, regions, table, curves),
         "fig5b": [],
         "tables": _score_rows(scores, paper),
         "reconstruction": {"n_heads": n_rec, "yaws_deg": list(cfg.yaws),
@@ -814,7 +816,7 @@ def run_real(out: str | Path, head: Model, face: Model, config: PaperConfig | No
     res["plots"] = _plots(out, "real", curves, [], scores, face_only,
                           "ICT-FaceKit + Surrey")
     res["claims"] = evaluate_claims(res, paper, cfg)
-    seconds["total"] = time.perf_counter() - t_all
+    seconds["total"] = clock.elapsed()
     res["seconds"] = seconds
     return res
 

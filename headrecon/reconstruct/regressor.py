@@ -38,9 +38,10 @@ from ..regression import (
     LinearMap,
     condition_gaussian,
     fit_least_squares,
+    fit_ridge,
     fit_ridge_cv,
 )
-from ..rng import standard_normal
+from ..rng import make_generator, standard_normal
 
 __all__ = [
     "RegressorConfig",
@@ -83,7 +84,6 @@ class RegressorConfig:
         """A short stable digest of the settings (part of the cache key)."""
         import hashlib
         import json
-        from dataclasses import asdict
 
         return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
 
@@ -328,8 +328,6 @@ def fit_regressor(
     reproducible (and :func:`cached_regressor` can keep it)."""
     cfg = config or RegressorConfig()
     if generator is None:
-        from ..rng import make_generator
-
         generator = make_generator(cfg.seed)
     head = head_model.shape
     face_ids = head_model.region(cfg.face_region)
@@ -367,8 +365,6 @@ def fit_regressor(
         dv = (dp @ sb.T).reshape(len(dp), head.n_vertices, 3)
         holdout[name] = float(np.linalg.norm(dv, axis=-1).mean())
     # Refit on everything (keeping the CV-chosen ridge strength).
-    from ..regression import fit_ridge
-
     lstsq = fit_least_squares(p_fe, p_h, intercept=True)
     r = fit_ridge(p_fe, p_h, maps["ridge"].ridge, intercept=True)
     ridge = LinearMap(r.weight, r.bias, maps["ridge"].ridge, maps["ridge"].cv_errors,
@@ -481,12 +477,12 @@ def save_regressor(reg: HeadRegressor, path, *, model_digest: str = "",
             np.savez(f, **arrays)
 
 
-def load_regressor(path, model: Model, *, check: bool = True) -> HeadRegressor:
-    """Read a regressor written by :func:`save_regressor` for ``model``.
+def load_npz_with_meta(path, what: str, fmt: str) -> tuple[dict[str, np.ndarray], dict]:
+    """The arrays of an ``.npz`` file and its JSON ``meta`` entry (uint8 bytes), whose
+    ``format`` must be ``fmt``; ``what`` names the kind of file in the errors.
 
     Raises:
-        InvalidInputError: the file is not a regressor, or (``check``) it was built for
-            another model.
+        InvalidInputError: not such a file, or of another format.
     """
     import json
     import zipfile
@@ -496,9 +492,20 @@ def load_regressor(path, model: Model, *, check: bool = True) -> HeadRegressor:
             a = {k: z[k] for k in z.files}
         meta = json.loads(bytes(a.pop("meta")).decode())
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, UnicodeDecodeError) as e:
-        raise InvalidInputError(f"{path}: not a headrecon regressor file ({e})") from None
-    if meta.get("format") != _FORMAT:
-        raise InvalidInputError(f"{path}: expected format {_FORMAT}, got {meta.get('format')!r}")
+        raise InvalidInputError(f"{path}: not a headrecon {what} file ({e})") from None
+    if meta.get("format") != fmt:
+        raise InvalidInputError(f"{path}: expected format {fmt}, got {meta.get('format')!r}")
+    return a, meta
+
+
+def load_regressor(path, model: Model, *, check: bool = True) -> HeadRegressor:
+    """Read a regressor written by :func:`save_regressor` for ``model``.
+
+    Raises:
+        InvalidInputError: the file is not a regressor, or (``check``) it was built for
+            another model.
+    """
+    a, meta = load_npz_with_meta(path, "regressor", _FORMAT)
     probe = ShapeProbe.from_arrays(a)
     a.pop("probe", None)
     a.pop("probe_structure", None)

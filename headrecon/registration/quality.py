@@ -28,12 +28,14 @@ from typing import Literal
 import numpy as np
 
 from .._validate import as_array, check_faces
+from ..camera import axis_angle_to_matrix
 from ..errors import InvalidInputError
 from ..landmarks import IBUG68, LandmarkSet
+from ..mesh import boundary_vertices, vertex_normals
 from ..mesh import edges as mesh_edges
-from .correspondence import SurfaceIndex
+from .correspondence import OpenBoundary, SurfaceIndex
 from .nricp import NICPConfig, NICPResult, nricp, stiffness_from_distance
-from .procrustes import SimilarityTransform, procrustes
+from .procrustes import SimilarityTransform, procrustes, trimmed_procrustes
 
 __all__ = [
     "QualityDecision",
@@ -258,8 +260,6 @@ def _face_ids(model) -> np.ndarray:
 def _neck_direction(model, vertices: np.ndarray) -> np.ndarray:
     """Unit vector from the head's centre towards the neck's end (the ``neck`` region's
     centroid, else the open boundary's), in the frame of ``vertices`` (V, 3)."""
-    from ..mesh import boundary_vertices
-
     if "neck" in model.regions and len(model.regions["neck"]):
         ids = np.asarray(model.regions["neck"], np.int64)
     else:
@@ -400,25 +400,9 @@ def _landmark_inliers(source: np.ndarray, target: np.ndarray, max_mm: float,
     The similarity (Umeyama) is refitted ``rounds`` times on the ``keep`` share of the
     pairs with the smallest residuals (a least-trimmed-squares start that one far point
     cannot move)."""
-    mask = np.ones(len(source), bool)
-    t = procrustes(source, target, scale=True)
-    for _ in range(rounds):
-        r = np.linalg.norm(t.apply(source) - target, axis=1)
-        mask = r <= np.quantile(r, keep)
-        if mask.sum() < 3:
-            break
-        t = procrustes(source[mask], target[mask], scale=True)
+    t = trimmed_procrustes(source, target, keep=keep, rounds=rounds).transform
     r = np.linalg.norm(t.apply(source) - target, axis=1) / t.scale
     return r <= max_mm
-
-
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix of an axis-angle vector (3,)."""
-    angle = float(np.linalg.norm(w))
-    if angle < 1e-12:
-        return np.eye(3)
-    kx = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]) / angle
-    return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * (kx @ kx)
 
 
 def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
@@ -443,8 +427,6 @@ def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
     landmark rows are weighted by ``landmark_weight`` (a number, or (first, last) decaying
     geometrically over the iterations).
     """
-    from ..mesh import vertex_normals
-    from .correspondence import OpenBoundary
 
     lw0, lw1 = ((float(landmark_weight),) * 2 if np.isscalar(landmark_weight)
                 else tuple(float(x) for x in landmark_weight))
@@ -525,7 +507,7 @@ def fit_model_to_scan(model, scan_vertices: np.ndarray, scan_faces: np.ndarray,
         w_rot = w_rot * min(1.0, 0.2 / max(float(np.linalg.norm(w_rot)), 1e-12))
         delta = float(np.clip(delta, -0.2, 0.2))
         inst = mean + (a @ c).reshape(-1, 3)
-        g_rot = _rodrigues(w_rot)
+        g_rot = axis_angle_to_matrix(w_rot)
         g = SimilarityTransform(g_rot, o + tau - (1 + delta) * g_rot @ o, 1.0 + delta)
         t = t.compose(g)
     return t.apply(inst)
