@@ -186,10 +186,9 @@ def _detect_guide(model, cfg, cache):
 
     import numpy as np
 
+    from ..errors import ModelNotFoundError
     from ..prepare import orient_model
     from ..registration.transfer import FrameError, axes_rotation
-
-    from ..errors import ModelNotFoundError
 
     log = logging.getLogger("headrecon.cli")
     oriented = orient_model(model, up=cfg.up, forward=cfg.forward, scale=cfg.scale)
