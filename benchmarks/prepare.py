@@ -23,7 +23,8 @@ and the ear points, in mm on the stand-in's mean; the regions' agreement with th
 The prepared models and their caches stay under ``--out`` (``NAME.REF.prepared.npz``,
 ``cache-NAME-REF[-calibrated]/``): ``benchmarks/reconstruct_frl.py --models
 OUT/head.ict.prepared.npz --cache-dir OUT/cache-head-ict-calibrated`` reconstructs the FRL
-photos with the prepared head.
+photos with the prepared head; ``OUT/head.truth.npz`` is the head stand-in with the truth's
+landmarks and regions, for the same run with the annotations exact.
 
 Usage (from the repository root, the repo's venv)::
 
@@ -158,6 +159,10 @@ def main() -> int:
     head = stand_in_model(skin, seed=args.seed, sample_sigma=args.sigma, warp_mm=args.warp_mm,
                           n_components=args.components, name="stand-in-head")
     face = head.marginal(head.region("face"), name="stand-in-face")
+    # the truth beside the stand-ins (never given to prepare): a prepare of it keeps its own
+    # landmarks and regions and builds its artifacts, which separates what the transfer
+    # costs from what the stand-in's population costs (benchmarks/reconstruct_frl.py)
+    save_model(head, out / "head.truth.npz")
     empty = {"landmarks": LandmarkSet.empty(), "regions": {}}
     _write_lyhm(out / "head_lyhm.mat", head.replace(**empty))
     _write_lsfm(out / "face_lsfm.mat", face.replace(**empty))
