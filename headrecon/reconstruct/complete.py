@@ -48,6 +48,7 @@ import math
 import time
 from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -57,6 +58,9 @@ from ..landmarks import IBUG_OUTER_EYE_CORNERS, LandmarkSet
 from ..mesh import Mesh, edges, vertex_normals
 from ..model import Model
 from ..registration import OpenBoundary, SimilarityTransform, SurfaceIndex, procrustes
+
+if TYPE_CHECKING:
+    from .complete_noise import InputNoise
 
 __all__ = [
     "UNITS",
@@ -105,6 +109,10 @@ class CompleteConfig:
         units: ``"auto"`` (from the eye-corner distance), one of :data:`UNITS`, or
             ``"similarity"`` (unknown units: take the landmark similarity's scale).
         min_landmarks: landmarks shared with the model needed for the alignment.
+        keep_mm: with a measured input noise (:mod:`.complete_noise`), the input is kept
+            only at the vertices where that kind of input is within this of the truth
+            (root mean square over the calibration views); elsewhere the head is the
+            regression's. Without one, every observed vertex is kept.
     """
 
     region: str = "face"
@@ -117,10 +125,11 @@ class CompleteConfig:
     rim_mm: float = 15.0
     units: str = "auto"
     min_landmarks: int = 6
+    keep_mm: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("noise_mm", "max_distance_mm", "final_distance_mm", "rim_mm",
-                     "tangential_factor"):
+                     "tangential_factor", "keep_mm"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InvalidInputError(f"{name}: expected a number > 0, got {v!r}")
@@ -189,6 +198,10 @@ class Completion:
         n_observed: number of observed vertices; ``n_region`` of the region.
         timings: stage -> seconds.
         config: the settings used.
+        noise_source: the observation noise: ``"isotropic"`` (``config.noise_mm``) or
+            the measured noise's kind and source.
+        n_used: vertices the last round's posterior was conditioned on (with a measured
+            noise, more than the kept ``n_observed``).
     """
 
     head: Mesh
@@ -210,6 +223,8 @@ class Completion:
     n_region: int
     timings: dict
     config: CompleteConfig
+    noise_source: str = "isotropic"
+    n_used: int = 0
 
     def parameters(self) -> dict:
         """JSON-ready facts (the CLI's ``parameters.json``)."""
@@ -224,10 +239,12 @@ class Completion:
             "landmarks": list(self.landmark_names),
             "landmark_rms_mm": self.landmark_rms_mm,
             "observed_vertices": self.n_observed,
+            "conditioned_vertices": self.n_used,
             "region_vertices": self.n_region,
             "face_deviation_mm": dict(self.face_deviation_mm),
             "timings_s": dict(self.timings),
             "config": self.config.to_dict(),
+            "noise": self.noise_source,
         }
 
 
@@ -330,10 +347,14 @@ def _posterior(shape, ids: np.ndarray, y: np.ndarray, normals: np.ndarray, sigma
     a = shape.scaled_basis.reshape(shape.n_vertices, 3, -1)[ids]  # (L, 3, K)
     r = y - shape.mean[ids]
     an = np.einsum("ld,ldk->lk", normals, a)  # (L, K) nᵀ A_l
-    ws = 1.0 / sigma**2 - 1.0 / sigma_t**2
+    sigma = np.broadcast_to(np.asarray(sigma, float), (len(ids),))
+    sigma_t = np.broadcast_to(np.asarray(sigma_t, float), (len(ids),))
+    wt = 1.0 / sigma_t**2  # (L,)
+    ws = 1.0 / sigma**2 - wt
     flat = a.reshape(-1, a.shape[2])
-    prec = np.eye(a.shape[2]) + flat.T @ flat / sigma_t**2 + ws * an.T @ an
-    rhs = flat.T @ r.reshape(-1) / sigma_t**2 + ws * an.T @ np.einsum("ld,ld->l", normals, r)
+    wflat = np.repeat(wt, 3)
+    prec = np.eye(a.shape[2]) + (flat.T * wflat) @ flat + (an.T * ws) @ an
+    rhs = (flat.T * wflat) @ r.reshape(-1) + (an.T * ws) @ np.einsum("ld,ld->l", normals, r)
     low = np.linalg.cholesky(prec)
     mu = np.linalg.solve(low.T, np.linalg.solve(low, rhs))
     return mu, np.linalg.solve(low.T, np.eye(len(prec)))
@@ -399,6 +420,7 @@ def complete_head_iter(
     *,
     surface_points: LandmarkSet | None = None,
     config: CompleteConfig | None = None,
+    noise: InputNoise | None = None,
 ) -> Iterator[CompletionState]:
     """The rounds of :func:`complete_head` (same arguments); the generator's return value
     (``StopIteration.value``) is the :class:`Completion`."""
@@ -418,6 +440,13 @@ def complete_head_iter(
     head = shape.mean
     observed = np.zeros(model.n_vertices, bool)
     target_in = None
+    sig_v = bias_v = None
+    if noise is not None:  # a kind of input with its measured noise (complete_noise)
+        if noise.n_vertices != model.n_vertices:
+            raise InvalidInputError(f"noise: measured on {noise.n_vertices} vertices, the "
+                                    f"model has {model.n_vertices}")
+        sig_v = noise.sigma_mm(cfg.noise_mm)
+        bias_v = noise.bias_mm
     t1 = time.perf_counter()
     for it in range(cfg.iterations):
         frac = it / max(cfg.iterations - 1, 1)
@@ -436,15 +465,26 @@ def complete_head_iter(
                 f"complete: only {int(keep.sum())} of the model's {cfg.region!r} vertices "
                 f"found the input within {thr:.1f} mm (is it a face, are the landmarks "
                 f"right?)")
+        if sig_v is not None:  # vertices this kind of input does not observe
+            keep &= np.isfinite(sig_v[region])
         ids = region[keep]
         target_in = cp.points[keep]
         normals_in = ni[keep]
         med = float(np.median(cp.distances[keep]) / inv.scale)
-        c, _ = _posterior(shape, ids, pose.apply(target_in), normals_in @ pose.rotation.T,
-                          cfg.noise_mm, cfg.noise_mm * cfg.tangential_factor)
+        sig = cfg.noise_mm if sig_v is None else sig_v[ids]
+        y = pose.apply(target_in)
+        if bias_v is not None:  # the input's measured systematic offset along the normal
+            y = y - bias_v[ids, None] * (normals_in @ pose.rotation.T)
+        c, _ = _posterior(shape, ids, y, normals_in @ pose.rotation.T,
+                          sig, sig * cfg.tangential_factor)
         head = shape.instance(c)
         # the pose by Procrustes of the pairs onto the new estimate (ICP with the model)
-        pose = _pose(target_in, head[ids], similarity=units == "unknown")
+        dst = head[ids]
+        wts = None
+        if bias_v is not None:  # the input sits off the head by its measured offset
+            dst = dst + bias_v[ids, None] * vertex_normals(head, model.faces)[ids]
+            wts = 1.0 / sig**2
+        pose = procrustes(target_in, dst, weights=wts, scale=units == "unknown")
         observed = np.zeros(model.n_vertices, bool)
         observed[ids] = True
         yield CompletionState(it, c, pose, observed, med)
@@ -453,20 +493,31 @@ def complete_head_iter(
     t2 = time.perf_counter()
     # final covariance and pairs with the final pose
     ids = np.nonzero(observed)[0]
+    sig = cfg.noise_mm if sig_v is None else sig_v[ids]
     _, chol = _posterior(shape, ids, pose.apply(target_in), normals_in @ pose.rotation.T,
-                         cfg.noise_mm, cfg.noise_mm * cfg.tangential_factor)
+                         sig, sig * cfg.tangential_factor)
+    n_used = len(ids)
+    if noise is not None:  # kept only where this kind of input is measured reliable
+        sel = noise.rms_mm[ids] <= cfg.keep_mm
+        ids, target_in = ids[sel], target_in[sel]
+        observed = np.zeros(model.n_vertices, bool)
+        observed[ids] = True
     cov = chol @ chol.T
     half = (shape.scaled_basis @ chol).reshape(model.n_vertices, 3, -1)
     std = np.sqrt((half**2).sum(axis=(1, 2)))
     inv = pose.inverse()
     head_in = inv.apply(head)  # posterior mean, input mm frame
-    cp = index.query(head_in[ids])
-    offsets = np.zeros_like(head_in)
-    offsets[ids] = cp.points - head_in[ids]
-    blended, w = _graph_offsets(head_in, model.faces, observed, offsets, cfg.rim_mm)
-    out_in = head_in + blended
-    out_in[ids] = cp.points  # exactly on the input where observed
-    kept_d = SurfaceIndex(vm, f_in).query(out_in[ids]).distances
+    out_in = head_in.copy()
+    w = np.zeros(model.n_vertices)
+    kept_d = np.full(1, np.nan)
+    if len(ids):
+        cp = index.query(head_in[ids])
+        offsets = np.zeros_like(head_in)
+        offsets[ids] = cp.points - head_in[ids]
+        blended, w = _graph_offsets(head_in, model.faces, observed, offsets, cfg.rim_mm)
+        out_in += blended
+        out_in[ids] = cp.points  # exactly on the input where observed
+        kept_d = SurfaceIndex(vm, f_in).query(out_in[ids]).distances
     # input points whose closest output point lies on the kept face, to the output: the
     # input's detail that the model's resolution cannot carry
     cp_out = SurfaceIndex(out_in, model.faces).query(vm)
@@ -486,7 +537,9 @@ def complete_head_iter(
         observed=observed, blend_weight=w, units=units, mm_per_unit=float(k),
         eye_distance_input=eye, model_from_input=pose, landmark_names=names,
         landmark_rms_mm=rms, face_deviation_mm=dev, n_observed=len(ids),
-        n_region=len(region), timings=timings, config=cfg)
+        n_region=len(region), timings=timings, config=cfg,
+        noise_source="isotropic" if noise is None else f"{noise.kind}: {noise.source}",
+        n_used=n_used)
 
 
 def complete_head(
@@ -497,6 +550,7 @@ def complete_head(
     *,
     surface_points: LandmarkSet | None = None,
     config: CompleteConfig | None = None,
+    noise: InputNoise | None = None,
 ) -> Completion:
     """The full head of ``model`` from a face mesh made by another tool.
 
@@ -510,12 +564,20 @@ def complete_head(
         surface_points: further named points on the model's surface (e.g. a dense map's
             :meth:`~headrecon.fitting.dense.DenseMap.landmarks`), paired by name.
         config: :class:`CompleteConfig`.
+        noise: the measured noise of this kind of input
+            (:func:`~.complete_noise.calibrate_input_noise`: a MediaPipe mesh, a fit of
+            another model to an image). Each observed vertex's input point is then taken
+            less the kind's bias along the normal, with its measured spread added to
+            ``config.noise_mm``; vertices the kind does not observe are left out, and the
+            input is kept only where the kind is within ``config.keep_mm`` of the truth.
+            ``None``: an input as good as a surface (a scan, an exact fit), isotropic
+            ``config.noise_mm``, every observed vertex kept.
 
     Returns:
         :class:`Completion` (see the module docstring for the method).
     """
     gen = complete_head_iter(model, vertices, faces, landmarks,
-                             surface_points=surface_points, config=config)
+                             surface_points=surface_points, config=config, noise=noise)
     while True:
         try:
             next(gen)
