@@ -455,10 +455,14 @@ def complete_head_iter(
         q = inv.apply(head[region])
         cp = index.query(q)
         keep = ~boundary.contains(cp, tol=1e-9)
-        keep &= cp.distances <= thr * inv.scale
         nm = vertex_normals(head, model.faces)[region] @ inv.rotation.T
         ni = np.einsum("pk,pkd->pd", cp.barycentric, n_in[f_in[cp.face_ids]])
         ni /= np.maximum(np.linalg.norm(ni, axis=1, keepdims=True), 1e-300)
+        if bias_v is None:
+            keep &= cp.distances <= thr * inv.scale
+        else:  # the distance once the input's measured offset is taken off
+            off = cp.points - q - (bias_v[region] * inv.scale)[:, None] * ni
+            keep &= np.linalg.norm(off, axis=1) <= thr * inv.scale
         keep &= np.einsum("pd,pd->p", nm, ni) >= cos_thr
         if keep.sum() < 10:
             raise InvalidInputError(
