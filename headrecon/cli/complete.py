@@ -12,6 +12,13 @@ The input's landmarks, the first that applies:
 4. otherwise the scan landmarking (renders of the mesh, face detection, back-projection:
    :func:`headrecon.render.scan_landmarks.scan_landmarks`).
 
+What the mesh is worth (``--observation``): a surface (a scan, a registration, an exact
+fit: isotropic ``--noise-mm``, every observed vertex kept), or a kind of input made from
+one image, whose noise is measured once per head model on renders of calibration heads
+(:mod:`headrecon.reconstruct.complete_noise`; stored in the artifact store): ``mediapipe``
+(the default for a MediaPipe mesh) or ``image-fit`` (a fit of the ``--topology`` model to
+an image's landmarks, as eos makes one).
+
 Then :func:`headrecon.reconstruct.complete.complete_head` and the outputs of
 ``reconstruct``: ``head.obj``/``head.ply`` (the input's frame, mm), ``std_mm.npy``,
 ``uncertainty.ply``, ``observed.npy``, ``parameters.json`` (units, scale, pose, face
@@ -31,7 +38,8 @@ KNOWN_TOPOLOGIES = ("synthetic-face",)
 
 
 def _landmarks(args, mesh, model):
-    """(name -> (3,), surface points or None, source description)."""
+    """(name -> (3,), surface points or None, source description, what the mesh is:
+    ``"mediapipe"``, the topology's :class:`~headrecon.model.Model`, or ``None``)."""
     import numpy as np
 
     from ..io import resolve_model
@@ -41,7 +49,7 @@ def _landmarks(args, mesh, model):
     if args.landmarks:
         from ..io.landmark_files import read_landmark_points
 
-        return read_landmark_points(args.landmarks), None, f"file {args.landmarks}"
+        return read_landmark_points(args.landmarks), None, f"file {args.landmarks}", None
     canon = canonical_face_mesh().faces
     if mesh.n_vertices in (468, 478) and len(mesh.faces) >= len(canon) \
             and np.array_equal(mesh.faces[:len(canon)], canon):
@@ -53,7 +61,7 @@ def _landmarks(args, mesh, model):
             # a face mesh as apps get it per frame is in pixels or normalised image
             # units, whose eye distance can pass for mm or m: never guessed
             args.units = "similarity"
-        return lm, sp, "mediapipe face mesh (the model's dense map)"
+        return lm, sp, "mediapipe face mesh (the model's dense map)", "mediapipe"
     candidates = [args.topology] if args.topology else [None, *KNOWN_TOPOLOGIES]
     for name in candidates:
         topo = model if name is None else None
@@ -63,7 +71,7 @@ def _landmarks(args, mesh, model):
             topo = resolve_model(name, cache_dir=args.cache_dir)
         if topo.n_vertices == mesh.n_vertices and np.array_equal(topo.faces, mesh.faces):
             return (topology_landmarks(mesh.vertices, mesh.faces, topo), None,
-                    f"topology of {topo.info.name}")
+                    f"topology of {topo.info.name}", topo)
         if args.topology:  # asked for: say why it does not fit
             topology_landmarks(mesh.vertices, mesh.faces, topo)
     from ..render.scan_landmarks import ScanLandmarkConfig, scan_landmarks
@@ -81,7 +89,41 @@ def _landmarks(args, mesh, model):
         raise InvalidInputError(f"{args.mesh}: no face landmarks found ({res.reason}); "
                                 f"give them with --landmarks FILE")
     return ({k: np.asarray(v) for k, v in res.points.items() if k.startswith("ibug")}, None,
-            "scan landmarking (renders, detector)")
+            "scan landmarking (renders, detector)", None)
+
+
+def _input_noise(args, model, what, cfg):
+    """The measured noise of ``--observation``'s kind of input (built once per model and
+    kind in the artifact store), or ``None`` for a surface."""
+    from ..errors import InvalidInputError
+
+    kind = args.observation
+    if kind == "auto":
+        kind = "mediapipe" if what == "mediapipe" else "surface"
+    if kind == "surface":
+        return None
+    from ..reconstruct.complete_noise import (
+        calibrate_input_noise,
+        image_fit_input,
+        mediapipe_input,
+    )
+    from ..render import render_head_images
+
+    if kind == "mediapipe":
+        if what != "mediapipe":
+            raise InvalidInputError(f"{args.mesh}: --observation mediapipe needs a MediaPipe "
+                                    f"face mesh (468 or 478 points, its canonical triangles)")
+        if cfg.units != "similarity":
+            raise InvalidInputError("--observation mediapipe: measured with --units similarity "
+                                    "(the units of a per-frame mesh are not known)")
+        make, settings = mediapipe_input(model, cache=args.cache_dir)
+    else:  # image-fit
+        if what is None or what == "mediapipe":
+            raise InvalidInputError(f"{args.mesh}: --observation image-fit needs a mesh in a "
+                                    f"known model's topology (--topology MODEL)")
+        make, settings = image_fit_input(what, cache=args.cache_dir)
+    return calibrate_input_noise(model, make, settings, render_views=render_head_images,
+                                 n_views=args.calibration_views, cache=args.cache_dir)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -95,13 +137,19 @@ def _run(args: argparse.Namespace) -> int:
 
     kw = {} if args.noise_mm is None else {"noise_mm": args.noise_mm}
     CompleteConfig(units=args.units, **kw)  # bad values stop before any work
+    if args.calibration_views < 10:
+        from ..errors import InvalidInputError
+
+        raise InvalidInputError(f"--calibration-views: expected at least 10, got "
+                                f"{args.calibration_views}")
     out = check_output_dir(args.output)
     mesh = read_mesh(args.mesh)
     model = resolve_model(args.model, cache_dir=args.cache_dir)
-    lm, surface, source = _landmarks(args, mesh, model)
+    lm, surface, source, what = _landmarks(args, mesh, model)
     cfg = CompleteConfig(units=args.units, **kw)
+    noise = _input_noise(args, model, what, cfg)
     res = complete_head(model, mesh.vertices, mesh.faces, lm, surface_points=surface,
-                        config=cfg)
+                        config=cfg, noise=noise)
     out.mkdir(parents=True, exist_ok=True)
     files = {}
     for ext in ("obj", "ply"):
@@ -131,11 +179,13 @@ def _run(args: argparse.Namespace) -> int:
     dev = res.face_deviation_mm
     summary = {"files": files, "units": res.units, "mm_per_unit": res.mm_per_unit,
                "landmark_source": source, "observed": res.n_observed,
+               "noise": res.noise_source, "conditioned": res.n_used,
                "face_deviation_mm": dev, "timings_s": res.timings}
     text = "\n".join([f"wrote {v}" for v in files.values()] + [
         f"landmarks: {source} ({len(res.landmark_names)} used, rms {res.landmark_rms_mm:.2f} mm)",
         f"units: {res.units} (x{res.mm_per_unit:.4g} to mm; eye-corner distance "
         f"{res.eye_distance_input:.4g} in the input's units)",
+        f"noise: {res.noise_source} (conditioned on {res.n_used} vertices)",
         f"observed: {res.n_observed} of {res.n_region} {cfg.region} vertices, kept within "
         f"{dev['kept_max']:.2g} mm of the input; input to head {dev['input_to_output_mean']:.2f}"
         f" mm mean",
@@ -164,6 +214,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise-mm", type=float, default=None,
                    help="observation noise of the face along its normal, mm (default: "
                         "CompleteConfig's 2, measured in benchmarks/complete.py)")
+    p.add_argument("--observation", default="auto",
+                   choices=("auto", "surface", "mediapipe", "image-fit"),
+                   help="what the mesh is worth: surface (a scan, a registration, an exact "
+                        "fit: --noise-mm, every observed vertex kept), mediapipe (the "
+                        "detector's face mesh of one image) or image-fit (a fit of the "
+                        "--topology model to one image, as eos makes): the noise of that "
+                        "kind of input measured on renders of calibration heads, the face "
+                        "kept only where it is within 1 mm of the truth; auto (default): "
+                        "mediapipe for a MediaPipe mesh, else surface")
+    p.add_argument("--calibration-views", type=int, default=40, metavar="N",
+                   help="renders the noise of a mediapipe or image-fit input is measured on "
+                        "(default 40; stored, measured once per model and kind)")
     add_json_flag(p)
     add_cache_flag(p)
     p.set_defaults(func=_run)

@@ -75,6 +75,25 @@ def test_bad_inputs_are_refused_with_a_message(face, tmp_path, capsys):
     assert rc == 2 and "expected 68, 51, 40 or 108 unnamed points" in err and "Traceback" not in err
 
 
+def test_an_observation_kind_that_does_not_fit_the_mesh_is_refused(face, tmp_path, capsys):
+    """--observation mediapipe needs a MediaPipe mesh, image-fit a known topology; both
+    are refused before any calibration is measured."""
+    d, f, path = face
+    rc = main(["complete", str(path), "-o", str(tmp_path / "o"), "--observation", "mediapipe"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "needs a MediaPipe face mesh" in err and "Traceback" not in err
+    lm = d.face_model.landmarks.positions(f.vertices)
+    (tmp_path / "lm.csv").write_text(
+        "x,y,z\n" + "\n".join(",".join(f"{x:.6f}" for x in p) for p in lm) + "\n")
+    rc = main(["complete", str(path), "-o", str(tmp_path / "o"), "--observation",
+               "image-fit", "--landmarks", str(tmp_path / "lm.csv")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "needs a mesh in a known model's topology" in err
+    rc = main(["complete", str(path), "-o", str(tmp_path / "o"), "--calibration-views", "3"])
+    assert rc == 2 and "--calibration-views" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
 def test_a_raw_scan_without_landmarks_is_landmarked_on_renders(tmp_path, capsys,
                                                                landmark_cache):
     """No landmark file, no known topology: the scan landmarking finds the face on renders
