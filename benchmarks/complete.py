@@ -4,9 +4,13 @@ Per held-out head of the synthetic default (exact geometry, in no model's traini
 one frontal render (the evaluation's renderer, painted features) and these inputs:
 
 * ``mediapipe``: the face mesh the detector gives for the render (468 points, pixels and
-  MediaPipe's relative depth: units unknown, the similarity's scale is taken);
+  MediaPipe's relative depth: units unknown, the similarity's scale is taken), completed
+  with the measured noise of such meshes (``headrecon complete``'s default for them:
+  :mod:`headrecon.reconstruct.complete_noise`, 40 renders of calibration heads, not
+  these); ``mediapipe as a surface``: the same mesh with 2 mm isotropic noise, all kept;
 * ``surrey``: a Surrey Face Model 3448 fit of the render (``fit_image``, iBUG-68, the
-  eos topology; needs ``--sfm DIR``, skipped without it);
+  eos topology; needs ``--sfm DIR``, skipped without it), completed with the measured
+  noise of such fits (``--observation image-fit``); ``surrey as a surface`` likewise;
 * ``face-model``: the head's exact face in the synthetic face model's topology (an ideal
   fit in another model's topology);
 * ``scan``: a raw synthetic face scan (three frontal range views, noise, holes, random
@@ -18,8 +22,11 @@ render. Scored as the project's evaluation scores heads
 (:func:`headrecon.evaluation.reconstruction.head_errors`: similarity alignment, distance
 of each ground-truth vertex of the 26,001-vertex test template to the nearest point of the
 result, mm; also over the test template's face and cranium), against the mean head's.
+The calibrations' time is printed once (they are stored and reused).
 Also: the error of the posterior mean alone (no kept
-face, ``post.``), the kept face's largest distance to the input (mm), the mean distance of
+face, ``post.``), the vertices kept from the input (``kept``; with a measured noise only
+where that kind of input is within 1 mm of the truth), the kept face's largest distance
+to the input (mm), the mean distance of
 the input's points to the completed head where it was kept (``in->out``: detail the
 model's resolution cannot carry) and the time of the completion alone.
 
@@ -100,6 +107,28 @@ def main() -> None:
 
         sfm = load_sfm(args.sfm)
 
+    from headrecon.reconstruct.complete_noise import (
+        calibrate_input_noise,
+        image_fit_input,
+        mediapipe_input,
+    )
+    from headrecon.render import render_head_images
+
+    calibrated = {}
+    for name, (make, settings) in (("mediapipe", mediapipe_input(model, args.cache_dir)),
+                                   *((("surrey", image_fit_input(sfm, args.cache_dir)),)
+                                     if sfm is not None else ())):
+        t = time.perf_counter()
+        calibrated[name] = calibrate_input_noise(model, make, settings,
+                                                 render_views=render_head_images,
+                                                 cache=args.cache_dir)
+        n = calibrated[name]
+        print(f"noise of {name} inputs: {n.source}; {time.perf_counter() - t:.1f} s (stored: "
+              f"0 s when reused); median bias {np.median(np.abs(n.bias_mm[n.observed()])):.2f}"
+              f" mm, spread {np.median(n.sd_mm[n.observed()]):.2f} mm; within 1 mm of the "
+              f"truth at {int((n.rms_mm <= 1.0).sum())} of {int(n.observed().sum())} "
+              f"vertices", flush=True)
+
     regions = {r: tests.regions[r] for r in ("face", "cranium") if r in tests.regions}
     by_region: dict[tuple, dict] = {}
 
@@ -122,9 +151,9 @@ def main() -> None:
             "observed": None if res is None else res.n_observed,
             "units": None if res is None else res.units, "seconds": seconds})
 
-    def run(kind, i, v, f, lm, truth=None, sp=None, cfg=None):
+    def run(kind, i, v, f, lm, truth=None, sp=None, cfg=None, noise=None):
         t = time.perf_counter()
-        res = complete_head(model, v, f, lm, surface_points=sp, config=cfg)
+        res = complete_head(model, v, f, lm, surface_points=sp, config=cfg, noise=noise)
         dt = time.perf_counter() - t
         add(kind, i, score(res.head, i, truth, (kind, i)), res, dt,
             score(model.mesh(res.model_from_input.inverse().apply(
@@ -136,13 +165,17 @@ def main() -> None:
         faces = detect(view.image, cache=args.cache_dir)
         if faces:
             lm, sp = mediapipe_landmarks(faces[0].points, dmap)
-            run("mediapipe", i, faces[0].points, tri, lm, sp=sp, cfg=SIMILARITY)
+            run("mediapipe", i, faces[0].points, tri, lm, sp=sp, cfg=SIMILARITY,
+                noise=calibrated["mediapipe"])
+            run("mediapipe as a surface", i, faces[0].points, tri, lm, sp=sp, cfg=SIMILARITY)
         if sfm is not None:
             from headrecon.fitting.image import fit_image
 
             fit = fit_image(view.image, sfm, landmarks="ibug68", cache=args.cache_dir)
             v = fit.result.vertices[0]
-            run("surrey", i, v, sfm.faces, topology_landmarks(v, sfm.faces, sfm))
+            slm = topology_landmarks(v, sfm.faces, sfm)
+            run("surrey", i, v, sfm.faces, slm, noise=calibrated["surrey"])
+            run("surrey as a surface", i, v, sfm.faces, slm)
         face = d.test_head_mesh(i, "face")
         run("face-model", i, face.vertices, face.faces,
             topology_landmarks(face.vertices, face.faces, d.face_model))
@@ -173,17 +206,20 @@ def main() -> None:
     print(f"\n{len(views)} held-out heads of the synthetic default, frontal renders; "
           f"mean per-vertex error (test template, similarity-aligned), mm")
     print(f"{'input':<24}{'n':>3}{'error':>8}{'face':>7}{'cranium':>9}{'post.':>7}"
-          f"{'kept max':>10}{'in->out':>9}{'s':>7}")
+          f"{'kept':>6}{'kept max':>10}{'in->out':>9}{'s':>7}")
     for kind, rs in rows.items():
         e = np.mean([r["error_mm"] for r in rs])
         po = [r["posterior_only_mm"] for r in rs if r["posterior_only_mm"] is not None]
-        km = [r["kept_max_mm"] for r in rs if r["kept_max_mm"] is not None]
+        km = [r["kept_max_mm"] for r in rs if r["kept_max_mm"] is not None
+              and np.isfinite(r["kept_max_mm"])]
+        kept = [r["observed"] for r in rs if r["observed"] is not None]
         io = [r["input_to_output_mm"] for r in rs if r["input_to_output_mm"] is not None]
         s = [r["seconds"] for r in rs if r["seconds"] is not None]
         fe = np.mean([r["region_error_mm"].get("face", np.nan) for r in rs])
         ce = np.mean([r["region_error_mm"].get("cranium", np.nan) for r in rs])
         print(f"{kind:<24}{len(rs):>3}{e:>8.2f}{fe:>7.2f}{ce:>9.2f}"
               f"{(f'{np.mean(po):.2f}' if po else '-'):>7}"
+              f"{(f'{np.mean(kept):.0f}' if kept else '-'):>6}"
               f"{(f'{max(km):.1e}' if km else '-'):>10}"
               f"{(f'{np.mean(io):.2f}' if io else '-'):>9}"
               f"{(f'{np.mean(s):.2f}' if s else '-'):>7}")

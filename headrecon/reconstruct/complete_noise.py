@@ -67,6 +67,8 @@ MIN_OBSERVED_SHARE = 0.5
 #: Calibration heads' seed (:func:`~.calibrate.calibration_heads`).
 DEFAULT_SEED = 7001
 _ICP_ROUNDS = 5
+#: Version of the measurement (keys the artifact: a changed method measures again).
+METHOD_VERSION = 1
 
 #: ``make_input(image) -> (vertices, faces, landmarks, surface_points, config)`` or
 #: ``None`` when nothing was found on the image.
@@ -259,7 +261,7 @@ def calibrate_input_noise(
     if not (isinstance(n_views, int) and n_views >= 10):
         raise InvalidInputError(f"n_views: expected an integer >= 10, got {n_views!r}")
     store = default_store(cache) if store is None else store
-    key = {"inputs": dict(settings), "n_views": n_views, "seed": seed,
+    key = {"method": METHOD_VERSION, "inputs": dict(settings), "n_views": n_views, "seed": seed,
            "yaws": [float(y) for y in yaws], "size": size, "region": region,
            "max_distance_mm": MAX_DISTANCE_MM, "min_observed_share": MIN_OBSERVED_SHARE}
     sid = source_id_of(model)
