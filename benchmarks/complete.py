@@ -31,8 +31,8 @@ the input's points to the completed head where it was kept (``in->out``: detail 
 model's resolution cannot carry) and the time of the completion alone.
 
 Run: ``.venv/bin/python -m benchmarks complete
-[--heads 5] [--sfm /path/to/sfm] [--noise-sweep]``. Prints a table; ``--json FILE``
-writes the figures.
+[--heads 5] [--sfm /path/to/sfm] [--noise-sweep]``. Prints a table (also written to
+``benchmarks/results/complete.md``); ``--json FILE`` writes the figures.
 """
 
 from __future__ import annotations
@@ -229,4 +229,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    import _results
+
+    sys.exit(_results.run("complete", main))

@@ -194,7 +194,8 @@ class Completion:
         landmark_rms_mm: their RMS residual after it, mm.
         face_deviation_mm: mean, p95 and max distance of the kept vertices to the input
             surface, and mean / p95 distance of the input points near the kept face to
-            the output surface (the detail the model's resolution cannot carry), mm.
+            the output surface (the detail the model's resolution cannot carry), mm;
+            ``None`` when nothing was kept.
         n_observed: number of observed vertices; ``n_region`` of the region.
         timings: stage -> seconds.
         config: the settings used.
@@ -458,11 +459,11 @@ def complete_head_iter(
         nm = vertex_normals(head, model.faces)[region] @ inv.rotation.T
         ni = np.einsum("pk,pkd->pd", cp.barycentric, n_in[f_in[cp.face_ids]])
         ni /= np.maximum(np.linalg.norm(ni, axis=1, keepdims=True), 1e-300)
-        if bias_v is None:
-            keep &= cp.distances <= thr * inv.scale
-        else:  # the distance once the input's measured offset is taken off
-            off = cp.points - q - (bias_v[region] * inv.scale)[:, None] * ni
-            keep &= np.linalg.norm(off, axis=1) <= thr * inv.scale
+        # the raw distance, also with a measured bias: taking the bias off first let in
+        # pairs that the threshold keeps out, and measured worse (heads 0-4: Surrey fits
+        # 1.77 against 1.70 mm, MediaPipe 1.69 / 1.68; 20 calibration-like heads: 2.34 /
+        # 2.32, 2.10 / 2.09)
+        keep &= cp.distances <= thr * inv.scale
         keep &= np.einsum("pd,pd->p", nm, ni) >= cos_thr
         if keep.sum() < 10:
             raise InvalidInputError(
@@ -513,7 +514,7 @@ def complete_head_iter(
     head_in = inv.apply(head)  # posterior mean, input mm frame
     out_in = head_in.copy()
     w = np.zeros(model.n_vertices)
-    kept_d = np.full(1, np.nan)
+    kept_d = None
     if len(ids):
         cp = index.query(head_in[ids])
         offsets = np.zeros_like(head_in)
@@ -526,11 +527,17 @@ def complete_head_iter(
     # input's detail that the model's resolution cannot carry
     cp_out = SurfaceIndex(out_in, model.faces).query(vm)
     sel = observed[model.faces[cp_out.face_ids]].all(1)
-    back = cp_out.distances[sel] if sel.any() else np.zeros(1)
-    dev = {"kept_mean": float(kept_d.mean()), "kept_p95": float(np.quantile(kept_d, 0.95)),
-           "kept_max": float(kept_d.max()), "input_to_output_mean": float(back.mean()),
-           "input_to_output_p95": float(np.quantile(back, 0.95)),
+    back = cp_out.distances[sel]
+    # None when nothing was kept (no input within keep_mm's reliability)
+    dev = {"kept_mean": None, "kept_p95": None, "kept_max": None,
+           "input_to_output_mean": None, "input_to_output_p95": None,
            "input_points_compared": int(sel.sum())}
+    if kept_d is not None:
+        dev.update(kept_mean=float(kept_d.mean()), kept_p95=float(np.quantile(kept_d, 0.95)),
+                   kept_max=float(kept_d.max()))
+    if len(back):
+        dev.update(input_to_output_mean=float(back.mean()),
+                   input_to_output_p95=float(np.quantile(back, 0.95)))
     timings["blend"] = time.perf_counter() - t2
     timings["total"] = time.perf_counter() - t0
     log.info("complete: %d of %d %s vertices observed; units %s (x%.4g); %.2f s",

@@ -54,40 +54,48 @@ def test_save_and_load_round_trip(tmp_path):
     np.testing.assert_array_equal(m.bias_mm, n.bias_mm)
 
 
-def _biased_face(model, offset_mm):
-    """A sample of the model, its face pushed ``offset_mm`` out along the normals: a
-    systematic error as a face-mesh tool makes one."""
+def _biased_face(model, offset):
+    """A sample of the model, its face given as the face of another head ``offset``
+    standard deviations away along the model's second to fourth modes: a systematic
+    error that the model can take (a face-mesh tool's). Returns (head, face, landmarks,
+    face vertex ids, the offset along the true normals at them)."""
     c = np.random.default_rng(5).standard_normal(model.shape.n_components) * 0.8
     head = model.shape.instance(c)
+    d = np.zeros_like(c)
+    d[1:4] = offset
+    other = model.shape.instance(c + d)
     ids = model.region("face")
-    moved = head + offset_mm * vertex_normals(head, model.faces)
-    face, _ = model.mesh(moved).submesh(ids)
+    face, _ = model.mesh(other).submesh(ids)
     pos = model.landmarks.positions(head)
     lm = {n: pos[i] for i, n in enumerate(model.landmarks.names) if n.startswith("ibug")}
-    return head, face, lm, ids
+    n = vertex_normals(head, model.faces)[ids]
+    return head, face, lm, ids, np.einsum("pd,pd->p", other[ids] - head[ids], n)
 
 
-def _rigid_error(out, head):
-    return np.linalg.norm(procrustes(out, head, scale=False).apply(out) - head, axis=1).mean()
+def _rigid_error(out, head, ids):
+    """Mean distance over ``ids`` after the rigid alignment of those vertices."""
+    a, b = out[ids], head[ids]
+    return np.linalg.norm(procrustes(a, b, scale=False).apply(a) - b, axis=1).mean()
 
 
 def test_the_measured_bias_is_taken_off_and_the_input_kept_only_where_reliable(model):
-    head, face, lm, ids = _biased_face(model, 4.0)
+    head, face, lm, ids, off = _biased_face(model, 1.5)
     plain = complete_head(model, face.vertices, face.faces, lm)
-    _, exact, _, _ = _biased_face(model, 0.0)
+    _, exact, _, _, _ = _biased_face(model, 0.0)
     best = _rigid_error(complete_head(model, exact.vertices, exact.faces, lm
-                                      ).posterior_head.vertices, head)
-    # the kind's noise: 4 mm out on the face, spread 0.5 mm; reliable (rms 0.5 mm) only
-    # on the first 100 face vertices
-    rms = np.full(len(ids), 4.0)
+                                      ).posterior_head.vertices, head, ids)
+    # the kind's noise: that offset, spread 0.5 mm; reliable (rms 0.5 mm) only on the
+    # first 100 face vertices (however far the biased face is there: kept as it is)
+    rms = np.full(len(ids), 3.0)
     rms[:100] = 0.5
-    noise = _noise(model, ids, 4.0, 0.5, rms)
+    noise = _noise(model, ids, off, 0.5, rms)
     res = complete_head(model, face.vertices, face.faces, lm, noise=noise)
     assert res.noise_source == "test: made in the test" and plain.noise_source == "isotropic"
-    # the posterior head is near the exact face's, not the pushed-out face's (measured
-    # 2.52 mm; exact face 2.12, pushed out as a surface 3.19)
-    err = _rigid_error(res.posterior_head.vertices, head)
-    assert err < best + 0.5 and err < _rigid_error(plain.posterior_head.vertices, head) - 0.5
+    # the posterior face is near the exact face's, not the other head's (measured 1.79
+    # mm; from the exact face 1.11, the biased face as a surface 5.73)
+    err = _rigid_error(res.posterior_head.vertices, head, ids)
+    worse = _rigid_error(plain.posterior_head.vertices, head, ids)
+    assert err < best + 1.0 and err < 0.5 * worse
     # kept: only reliable vertices, and those on the input; the rest conditioned on
     kept = np.nonzero(res.observed)[0]
     assert 0 < len(kept) <= 100 and set(kept) <= set(ids[:100])
@@ -98,17 +106,17 @@ def test_the_measured_bias_is_taken_off_and_the_input_kept_only_where_reliable(m
 
 
 def test_nothing_reliable_gives_the_regression_alone(model):
-    head, face, lm, ids = _biased_face(model, 0.0)
+    head, face, lm, ids, _ = _biased_face(model, 0.0)
     res = complete_head(model, face.vertices, face.faces, lm,
                         noise=_noise(model, ids, 0.0, 3.0, 3.0))
     assert res.n_observed == 0 and not res.blend_weight.any()
     out = res.model_from_input.apply(res.head.vertices)
     np.testing.assert_allclose(out, res.posterior_head.vertices, atol=1e-9)
-    assert np.isnan(res.face_deviation_mm["kept_max"])
+    assert res.face_deviation_mm["kept_max"] is None
 
 
 def test_a_noise_of_another_model_is_refused(model):
-    _, face, lm, _ = _biased_face(model, 0.0)
+    _, face, lm, _, _ = _biased_face(model, 0.0)
     other = InputNoise(np.zeros(10), np.ones(10), np.ones(10), np.ones(10), "x", "y", 10)
     with pytest.raises(InvalidInputError, match="measured on 10 vertices"):
         complete_head(model, face.vertices, face.faces, lm, noise=other)
