@@ -77,7 +77,9 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                        "against the mean head's and `reconstruct`'s, the kept face",
               command="--heads 5 --sfm ../shared/data/sfm",
               docs="docs/reconstruction.md, Completing a head from another tool's face mesh",
-              threads=2),
+              threads=2,
+              runtime="127 s with the input-noise calibrations stored (measuring them first: "
+                      "63 s MediaPipe, 106 s Surrey fits)"),
     Benchmark(name="combine_real",
               measures="CFHM-reg/GP/ref on ICT-FaceKit skin + SFM: build time, memory, "
                        "generalization; `--save-models` for the evaluations",

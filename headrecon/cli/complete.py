@@ -187,8 +187,10 @@ def _run(args: argparse.Namespace) -> int:
         f"{res.eye_distance_input:.4g} in the input's units)",
         f"noise: {res.noise_source} (conditioned on {res.n_used} vertices)",
         f"observed: {res.n_observed} of {res.n_region} {cfg.region} vertices, kept within "
-        f"{dev['kept_max']:.2g} mm of the input; input to head {dev['input_to_output_mean']:.2f}"
-        f" mm mean" if res.n_observed else
+        f"{dev['kept_max']:.2g} mm of the input" + (
+            "" if dev["input_to_output_mean"] is None else
+            f"; input to head {dev['input_to_output_mean']:.2f} mm mean")
+        if res.n_observed else
         f"observed: none of the {cfg.region} vertices kept (the input is within "
         f"{cfg.keep_mm:g} mm of the truth nowhere, as measured): the regression's head",
         f"seconds: {res.timings['total']:.2f}"])

@@ -27,11 +27,16 @@ Steps (:func:`complete_head_iter` yields a :class:`CompletionState` after each r
    lies on the input's open boundary, is farther than the round's distance threshold
    (``max_distance_mm`` tightened to ``final_distance_mm``) or the normals differ by more
    than ``normal_deg``.
-3. **Posterior.** The head coefficients given those pairs with isotropic noise
-   ``noise_mm`` (posterior mean and covariance, above); the pose is then refined by a
+3. **Posterior.** The head coefficients given those pairs with noise ``noise_mm`` along
+   the normal (posterior mean and covariance, above); the pose is then refined by a
    (rigid or similarity) Procrustes of the pairs onto the new estimate, as in ICP with a
-   shape model (Blanz & Vetter 1999; Amberg et al. 2008).
+   shape model (Blanz & Vetter 1999; Amberg et al. 2008). With the measured noise of a
+   kind of input (``noise=``, :mod:`.complete_noise`: a MediaPipe mesh, a fit of another
+   model to an image), each pair's input point is taken less the kind's bias at that
+   vertex, with its measured spread added to ``noise_mm``, and vertices the kind does
+   not observe are left out (the pose's Procrustes likewise, weighted by the noise).
 4. **Output.** The posterior mean head, with the vertices observed in the last round
+   (with a measured noise: only those where the kind is within ``keep_mm`` of the truth)
    moved onto their input points and the offset carried outward over ``rim_mm`` of
    graph distance with a smooth (cubic) fall-off, so the observed face is kept where it
    was observed and meets the completed head without a step.
