@@ -133,3 +133,57 @@ def test_a_raw_scan_without_landmarks_is_landmarked_on_renders(tmp_path, capsys,
     err = head_errors(head, model.landmarks, gt, model.landmarks).mm.mean()
     base = head_errors(model.template, model.landmarks, gt, model.landmarks).mm.mean()
     assert err < 0.9 * base
+
+
+def test_a_mediapipe_mesh_is_completed_with_its_measured_noise(tmp_path, capsys,
+                                                                landmark_cache):
+    """The detector's MediaPipe mesh of the example render: by default its kind's noise is
+    measured on renders (10 here, stored in the cache and reused) and the mesh kept only
+    where such meshes are within 1 mm of the truth. The head is far better than the same
+    mesh taken as a surface (measured 1.92 against 3.16 mm) but, on this person at yaw
+    20°, not better than the mean head (1.83 mm; the benchmark's five frontal heads: 1.68
+    against 1.82): asserted as measured, so that a change either way is seen."""
+    from headrecon.errors import DependencyError
+    from headrecon.evaluation.reconstruction import head_errors
+    from headrecon.landmarks2d import landmarks, load_image
+    from headrecon.landmarks2d.maps import canonical_face_mesh
+    from headrecon.render import Renderer
+
+    try:
+        Renderer(8, 8).close()
+    except DependencyError as exc:
+        pytest.skip(f"no offscreen OpenGL: {exc}")
+    from pathlib import Path
+
+    image = load_image(Path(__file__).resolve().parents[2] / "assets" / "example_synthetic.png")
+    found = landmarks(image, cache=landmark_cache)[0]
+    path = write_mesh(Mesh(found.points, canonical_face_mesh().faces), tmp_path / "mp.obj")
+    rc = main(["complete", str(path), "-o", str(tmp_path / "out"), "--json",
+               "--calibration-views", "10", "--cache-dir", str(landmark_cache)])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["noise"].startswith("mediapipe: 10 of 10 renders")
+    assert summary["observed"] < 0.2 * summary["conditioned"]
+    params = json.loads((tmp_path / "out" / "parameters.json").read_text())
+    kept = params["face_deviation_mm"]["kept_max"]
+    assert kept is None or kept < 1.0
+    # scored against the example's person (scripts/make_example_image.py, yaw 20°)
+    from headrecon.synthetic import default_population, get_template
+
+    root = Path(__file__).resolve().parents[2]
+    t = json.loads((root / "assets" / "example_synthetic.json").read_text())
+    truth = default_population().mesh(np.asarray(t["latent"]), t["template"],
+                                      seed=int(t["residual_seed"]))
+    lm = get_template(t["template"]).landmarks
+    model = default_models().head_model
+    head = read_mesh(tmp_path / "out" / "head.ply")
+    err = head_errors(head, model.landmarks, truth, lm).mm.mean()
+    base = head_errors(model.template, model.landmarks, truth, lm).mm.mean()
+    from headrecon.fitting.dense import dense_map_for
+    from headrecon.reconstruct.complete import CompleteConfig, complete_head, mediapipe_landmarks
+
+    mlm, sp = mediapipe_landmarks(found.points, dense_map_for(model, cache_dir=landmark_cache))
+    surface = complete_head(model, found.points, canonical_face_mesh().faces, mlm,
+                            surface_points=sp, config=CompleteConfig(units="similarity"))
+    err_surface = head_errors(surface.head, model.landmarks, truth, lm).mm.mean()
+    assert err < 0.7 * err_surface and err < 1.15 * base
