@@ -79,7 +79,9 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                        "against the mean head's and `reconstruct`'s, the kept face",
               command="--heads 5 --sfm ../shared/data/sfm",
               docs="docs/reconstruction.md, Completing a head from another tool's face mesh",
-              threads=2),
+              threads=2,
+              runtime="127 s with the input-noise calibrations stored (measuring them first: "
+                      "63 s MediaPipe, 106 s Surrey fits)"),
     Benchmark(name="combine_real",
               measures="CFHM-reg/GP/ref on ICT-FaceKit skin + SFM: build time, memory, "
                        "generalization; `--save-models` for the evaluations",
@@ -157,7 +159,10 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                        "face, new topologies, no annotations): landmark error against the "
                        "truth, region overlap, wall time, per reference",
               docs="benchmarks/results/prepare.md, docs/guide/own-model.md",
-              runtime="19–80 s per prepare (shared 2 cores)"),
+              command="--calibrate",
+              runtime="90–186 s per prepare with its dense map and regressor, 561–675 s "
+                      "for a head with --calibrate; 29 min for the whole run (shared 2 "
+                      "cores, load 3)"),
     Benchmark(name="raw_scans",
               measures="raw scans end to end: registration error, failure detection, "
                        "throughput, models from registrations",
