@@ -64,6 +64,18 @@ def _write_lsfm(path: Path, model) -> None:
                             "eigenvalues": s.variances, "trilist": s.faces})  # 0-based
 
 
+def _write_flame(path: Path, model) -> None:
+    """FLAME's ``.npz`` layout (metres): ``shapedirs`` = the scaled identity modes, then the
+    expression offsets (one column per blendshape)."""
+    s = model.shape
+    n = s.n_vertices
+    cols = [s.scaled_basis.reshape(n, 3, -1)]
+    if model.expressions is not None:
+        cols.append(np.moveaxis(model.expressions.offsets, 0, -1))
+    np.savez(path, v_template=s.mean / 1000.0, f=s.faces,
+             shapedirs=np.concatenate(cols, axis=2) / 1000.0)
+
+
 def _run(args: list[str]) -> tuple[float, str]:
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "headrecon", *args], capture_output=True,
@@ -134,6 +146,11 @@ def main() -> int:
     p.add_argument("--warp-mm", type=float, default=6.0, help="size of the smooth warp")
     p.add_argument("--components", type=int, default=60)
     p.add_argument("--sheet", action="store_true", help="also draw the picture sheets")
+    p.add_argument("--stand-ins", default="head,face",
+                   help="comma separated: head (LYHM .mat), face (LSFM .mat), head-flame "
+                   "(the head with all --flame-components modes and ICT-FaceKit's 53 "
+                   "expressions, as a FLAME .npz: a stand-in with ICT-FaceKit's capacity)")
+    p.add_argument("--flame-components", type=int, default=100)
     p.add_argument("--calibrate", action="store_true",
                    help="also time the head's prepare with --calibrate (its noise "
                    "calibration: minutes)")
@@ -171,12 +188,25 @@ def main() -> int:
           f"{args.warp_mm} mm")
     refs = {"synthetic-head": "synthetic-head", "ict": str(ref_path)}
     results = {"config": vars(args), "runs": []}
-    for fmt, name, truth in (("lyhm", "head", head), ("lsfm", "face", face)):
+    stand_ins = [("lyhm", "head", head), ("lsfm", "face", face)]
+    if "head-flame" in args.stand_ins.split(","):
+        flame = stand_in_model(skin, seed=args.seed, sample_sigma=args.sigma,
+                               warp_mm=args.warp_mm, n_components=args.flame_components,
+                               name="stand-in-head-flame", expressions=True)
+        _write_flame(out / "head-flame_flame.npz", flame.replace(**empty))
+        stand_ins.append(("flame", "head-flame", flame))
+    for fmt, name, truth in stand_ins:
+        if name not in args.stand_ins.split(","):
+            continue
         imported = out / f"{name}.npz"
-        _run(["models", "import", fmt, str(out / f"{name}_{fmt}.mat"), "-o", str(imported)])
+        ext = "npz" if fmt == "flame" else "mat"
+        extra = (["--n-shape", str(truth.shape.n_components)] if fmt == "flame" else [])
+        _run(["models", "import", fmt, str(out / f"{name}_{fmt}.{ext}"), "-o", str(imported),
+              *extra])
         for ref in args.references.split(","):
             target = out / f"{name}.{ref}.prepared.npz"
-            runs = [False, True] if (args.calibrate and name == "head") else [False]
+            runs = ([False, True] if args.calibrate and name.startswith("head")
+                    else [False])
             for calibrate in runs:
                 cache = _fresh_cache(out / f"cache-{name}-{ref}"
                                      f"{'-calibrated' if calibrate else ''}")

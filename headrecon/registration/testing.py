@@ -176,7 +176,7 @@ def smooth_warp(points: np.ndarray, amplitude_mm: float, rng: np.random.Generato
 
 def stand_in_model(model: Model, *, seed: int = 0, sample_sigma: float = 1.0,
                    warp_mm: float = 0.0, n_components: int | None = None,
-                   name: str = "stand-in") -> Model:
+                   name: str = "stand-in", expressions: bool = False) -> Model:
     """``model`` remeshed into a topology nobody has seen, with its annotations as the truth.
 
     One 1-to-4 midpoint subdivision (the surface is unchanged, the vertex count about
@@ -187,14 +187,16 @@ def stand_in_model(model: Model, *, seed: int = 0, sample_sigma: float = 1.0,
     basis is carried by the same interpolation and re-decomposed (thin SVD of the scaled
     basis), so the Gaussian is the original's on the new vertices. Landmarks and regions
     are carried through the subdivision (a midpoint is in a region when both ends are)
-    and the shuffle: they are the truth to compare a transfer with. Expressions, UVs are
-    dropped (the LYHM/LSFM releases have none).
+    and the shuffle: they are the truth to compare a transfer with. UVs are dropped, and
+    expressions unless ``expressions`` (the LYHM/LSFM releases have none; a FLAME-like
+    stand-in does): then the offsets go through the same subdivision and shuffle.
 
     Args:
         model: an annotated model (mm).
         seed: seeds the permutation and the new mean.
         sample_sigma: size of the mean's change, standard deviations.
         n_components: keep this many modes (default all).
+        expressions: keep ``model``'s expressions.
 
     Returns:
         A :class:`~headrecon.Model` with the truth landmarks and regions; strip them
@@ -229,4 +231,11 @@ def stand_in_model(model: Model, *, seed: int = 0, sample_sigma: float = 1.0,
     info = ModelInfo(name=name, source_format="native", licence=model.info.licence,
                      provenance=f"stand_in_model of {model.info.name} (seed {seed}, "
                      f"sample_sigma {sample_sigma}, warp_mm {warp_mm})")
-    return Model(shape=shape, landmarks=truth, regions=in_region, info=info)
+    blend = None
+    if expressions and model.expressions is not None:
+        from ..blendshapes import Blendshapes
+
+        off = np.stack([w @ o for o in model.expressions.offsets])[:, perm]
+        blend = Blendshapes(model.expressions.names, off)
+    return Model(shape=shape, landmarks=truth, regions=in_region, info=info,
+                 expressions=blend)

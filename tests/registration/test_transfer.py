@@ -156,3 +156,26 @@ def test_fit_takes_the_bounds_the_prepared_model_declares(stand_in):
     assert fit_config(args, m).expression_bounds == (-3.0, 3.0)
     args.set = ["expression_bounds=-1:1"]                           # --set still wins
     assert fit_config(args, m).expression_bounds == (-1.0, 1.0)
+
+
+def test_stand_in_carries_expressions_through_the_remeshing_when_asked():
+    from headrecon.blendshapes import Blendshapes
+    from headrecon.registration.testing import stand_in_model
+    from headrecon.synthetic import default_models
+
+    head = default_models().head_model
+    rng = np.random.default_rng(1)
+    off = rng.normal(size=(2, head.n_vertices, 3))
+    m = head.replace(expressions=Blendshapes(("a", "b"), off))
+    plain = stand_in_model(m, seed=7, n_components=5)
+    assert plain.expressions is None
+    s = stand_in_model(m, seed=7, n_components=5, expressions=True)
+    assert s.expressions.names == ("a", "b")
+    # a landmark's position moves with the expression as on the original surface
+    lm = m.landmarks.subset(["ibug31"])
+    moved = lm.positions(m.expressions.apply(m.shape.mean, [1.0, 0.0])) - \
+        lm.positions(m.shape.mean)
+    lm_s = s.landmarks.subset(["ibug31"])
+    moved_s = lm_s.positions(s.expressions.apply(s.shape.mean, [1.0, 0.0])) - \
+        lm_s.positions(s.shape.mean)
+    np.testing.assert_allclose(moved_s, moved, atol=1e-9)
