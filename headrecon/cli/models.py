@@ -281,7 +281,7 @@ def _prepare_artifacts(model, kind: str, args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     dm = find_refined_map(model, cache_dir=args.cache_dir)
     if dm is None:
-        _, dm, found, _, _ = refined_dense_map(model, args.dense_renders, 1217,
+        _, dm, found, _, _ = refined_dense_map(model, args.dense_renders, DENSE_MAP_SEED,
                                                LandmarkerConfig(), args.cache_dir)
         art = store_refined_map(dm, model, cache_dir=args.cache_dir).to_dict()
         out["dense_map"] = {"artifact": art, "renders": args.dense_renders,
@@ -375,9 +375,9 @@ def _add_prepare_flags(p: argparse.ArgumentParser, *, in_import: bool) -> None:
                    help="annotations only: do not build the refined dense map and (a head) "
                    "the regressor, which fit and reconstruct need (built by default; "
                    "`headrecon models dense-map` builds the map later)")
-    g.add_argument("--dense-renders", type=int, default=60, metavar="N",
-                   help="renders the dense map is refined on (default 60, as `models "
-                   "dense-map`)")
+    g.add_argument("--dense-renders", type=int, default=DENSE_MAP_RENDERS, metavar="N",
+                   help=f"renders the dense map is refined on (default {DENSE_MAP_RENDERS}, "
+                   "as `models dense-map`)")
     g.add_argument("--calibrate", action="store_true",
                    help="also measure a head's noise calibration (`headrecon models "
                    "calibrate`: a few minutes; resumable)")
@@ -715,6 +715,12 @@ def _dense_stats(dm, obs) -> dict:
     return out
 
 
+#: Renders and seed of a refined dense map, ``models dense-map``'s defaults and what
+#: ``models prepare`` builds with: the two make the same map.
+DENSE_MAP_RENDERS = 60
+DENSE_MAP_SEED = 1217
+
+
 def refined_dense_map(model, renders: int, seed: int, landmarker_config, cache=None):
     """The NICP map of the detector's face-mesh points onto ``model`` refined on
     ``renders`` renders of its samples (``headrecon models dense-map``, ``models prepare``):
@@ -841,13 +847,14 @@ def _register_dense_map(msub: argparse._SubParsersAction) -> None:
         "(<cache>/artifacts/dense-map/, keyed by the model's source id and the detections: "
         "where headrecon.fitting.dense.dense_map_for looks) unless -o.")
     d.add_argument("model", help="model: native .npz, cached name or synthetic-face")
-    d.add_argument("--renders", type=int, default=60, help="calibration renders (default 60)")
+    d.add_argument("--renders", type=int, default=DENSE_MAP_RENDERS,
+                   help=f"calibration renders (default {DENSE_MAP_RENDERS})")
     d.add_argument("--held-out", type=int, default=0, metavar="N",
                    help="also render N held-out views (seed + 1) and report the error "
                    "of the initial and the refined map on them")
-    d.add_argument("--seed", type=int, default=1217,
-                   help="seed of the calibration renders (default 1217; the benchmarks "
-                   "use 0)")
+    d.add_argument("--seed", type=int, default=DENSE_MAP_SEED,
+                   help=f"seed of the calibration renders (default {DENSE_MAP_SEED}; the "
+                   "benchmarks use 0)")
     d.add_argument("--error-modes", type=int, default=0, metavar="K",
                    help="also measure K correlated detector-error modes on the calibration "
                    "renders (headrecon.fitting.dense.error_modes; default 0: none — on the "
